@@ -1,0 +1,29 @@
+"""apfjax: a JAX-vectorised batch planner for parameter sweeps of the adaptive
+artificial potential field method (and the traditional Khatib field as a baseline)."""
+
+from apfjax.errors import InputError
+from apfjax.generators import paper_cases
+from apfjax.params import NUMERIC_FIELDS, Params
+from apfjax.planner import METRIC_NAMES, STATUS_NAMES, RolloutResult, rollout, simulate, simulate_batch
+from apfjax.potentials import heading_table
+from apfjax.scenarios import ScenarioBatch, Scenarios, load_scenarios, save_scenarios
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "InputError",
+    "METRIC_NAMES",
+    "NUMERIC_FIELDS",
+    "Params",
+    "RolloutResult",
+    "STATUS_NAMES",
+    "ScenarioBatch",
+    "Scenarios",
+    "heading_table",
+    "load_scenarios",
+    "paper_cases",
+    "rollout",
+    "save_scenarios",
+    "simulate",
+    "simulate_batch",
+]

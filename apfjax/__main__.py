@@ -1,0 +1,5 @@
+import sys
+
+from apfjax.cli import main
+
+sys.exit(main())

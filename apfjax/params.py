@@ -1,0 +1,158 @@
+"""Planner parameters (SPEC section 1): a pytree whose numbers are leaves and whose
+program-changing choices (``K``, ``restore``, ``variant``) are static.
+
+Every numeric field may be a scalar or a 1-D array over a leading grid axis; all
+grid-shaped fields must share that length ``G``. A new numeric value never
+recompiles; a new ``K``, ``restore`` or ``variant`` compiles once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import numpy as np
+
+from apfjax.errors import InputError
+
+NUMERIC_FIELDS = (
+    "w_a",
+    "w2",
+    "sigma",
+    "lam",
+    "kappa",
+    "stall_ratio",
+    "goal_ratio",
+    "w2_floor_ratio",
+    "budget_ratio",
+    "eta",
+    "rho0",
+)
+STATIC_FIELDS = ("K", "restore", "variant")
+VARIANTS = ("adaptive", "traditional")
+RESTORES = ("reset", "gradual")
+
+# (lower, lower_inclusive, upper, upper_inclusive) for each numeric field.
+_RANGES: dict[str, tuple[float, bool, float, bool]] = {
+    "w_a": (0.0, True, math.inf, False),
+    "w2": (0.0, True, math.inf, False),
+    "sigma": (0.0, False, math.inf, False),
+    "lam": (0.0, False, math.inf, False),
+    "kappa": (0.0, False, 1.0, True),
+    "stall_ratio": (0.0, True, math.inf, False),
+    "goal_ratio": (0.0, True, math.inf, False),
+    "w2_floor_ratio": (0.0, True, 1.0, True),
+    "budget_ratio": (0.0, False, math.inf, False),
+    "eta": (0.0, True, math.inf, False),
+    "rho0": (0.0, False, math.inf, False),
+}
+
+
+def _range_text(name: str) -> str:
+    lo, lo_in, hi, hi_in = _RANGES[name]
+    left = "[" if lo_in else "("
+    right = "]" if hi_in else ")"
+    return f"{left}{lo:g}, {hi:g}{right}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Parameters of the adaptive / traditional APF planner.
+
+    Numeric fields: a scalar, or shape ``(G,)`` for ``G`` grid points rolled out at once.
+
+    w_a: attractive weight.            w2: obstacle scale (adaptive variant).
+    sigma: Gaussian width.             lam: step length.
+    kappa: w2 adaptation factor (1 switches adaptation off).
+    stall_ratio: a step is a stall when it moves less than ``stall_ratio * lam`` from
+        the position one step earlier.
+    goal_ratio: reached when within ``goal_ratio * lam`` of the goal.
+    w2_floor_ratio: w2cur never drops below ``w2_floor_ratio * w2``.
+    budget_ratio: step budget ``ceil(budget_ratio * |goal - start| / lam)``.
+    eta, rho0: Khatib potential gain and influence distance (traditional variant).
+    K: number of headings (static).  restore: "reset" | "gradual" (static).
+    variant: "adaptive" | "traditional" (static).
+    """
+
+    w_a: Any = 1.0
+    w2: Any = 300.0
+    sigma: Any = 0.75
+    lam: Any = 0.2
+    kappa: Any = 0.5
+    stall_ratio: Any = 1.5
+    goal_ratio: Any = 1.0
+    w2_floor_ratio: Any = 1e-3
+    budget_ratio: Any = 10.0
+    eta: Any = 10.0
+    rho0: Any = 2.0
+    K: int = dataclasses.field(default=120, metadata=dict(static=True))
+    restore: str = dataclasses.field(default="reset", metadata=dict(static=True))
+    variant: str = dataclasses.field(default="adaptive", metadata=dict(static=True))
+
+    def replace(self, **changes: Any) -> "Params":
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def grid_size(self) -> int | None:
+        """``G`` if any numeric field has a grid axis, else ``None``."""
+        sizes = {np.shape(getattr(self, f))[0] for f in NUMERIC_FIELDS if np.ndim(getattr(self, f)) == 1}
+        if not sizes:
+            return None
+        if len(sizes) > 1:
+            raise InputError(f"grid-shaped fields have different lengths {sorted(sizes)}", source="Params")
+        return sizes.pop()
+
+    def validate(self, source: str = "Params") -> "Params":
+        """Check every value against SPEC section 1; raises :class:`InputError`."""
+        if isinstance(self.K, bool) or not isinstance(self.K, (int, np.integer)) or self.K < 3:
+            raise InputError(f"must be an integer >= 3, got {self.K!r}", source=source, field="K")
+        if self.restore not in RESTORES:
+            raise InputError(f"must be one of {RESTORES}, got {self.restore!r}", source=source, field="restore")
+        if self.variant not in VARIANTS:
+            raise InputError(f"must be one of {VARIANTS}, got {self.variant!r}", source=source, field="variant")
+        for name in NUMERIC_FIELDS:
+            value = getattr(self, name)
+            try:
+                arr = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError(f"must be a number, got {value!r}", source=source, field=name) from None
+            if arr.ndim > 1:
+                raise InputError(f"must be a scalar or a 1-D grid axis, got shape {arr.shape}", source=source, field=name)
+            if arr.ndim == 1 and arr.size == 0:
+                raise InputError("grid axis is empty", source=source, field=name)
+            if not np.all(np.isfinite(arr)):
+                raise InputError(f"must be finite, got {value!r}", source=source, field=name)
+            lo, lo_in, hi, hi_in = _RANGES[name]
+            ok = (arr >= lo if lo_in else arr > lo) & (arr <= hi if hi_in else arr < hi)
+            if not np.all(ok):
+                bad = arr[~ok].ravel()[0] if arr.ndim else arr
+                raise InputError(f"must be in {_range_text(name)}, got {float(bad):g}", source=source, field=name)
+        self.grid_size  # raises on mismatched grid lengths
+        return self
+
+    def as_arrays(self, dtype) -> "Params":
+        """The same parameters with every numeric field an array of ``dtype``, all of
+        shape ``(G,)`` when there is a grid axis, else ``()``."""
+        g = self.grid_size
+        shape = () if g is None else (g,)
+        values = {
+            name: jax.numpy.broadcast_to(jax.numpy.asarray(getattr(self, name), dtype=dtype), shape)
+            for name in NUMERIC_FIELDS
+        }
+        return dataclasses.replace(self, **values)
+
+    def point(self, index: int) -> "Params":
+        """The scalar parameters of grid point ``index``."""
+        values = {
+            name: (float(np.asarray(getattr(self, name))[index]) if np.ndim(getattr(self, name)) == 1 else getattr(self, name))
+            for name in NUMERIC_FIELDS
+        }
+        return dataclasses.replace(self, **values)
+
+    def numeric_dict(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in NUMERIC_FIELDS}
+
+
+jax.tree_util.register_dataclass(Params, data_fields=list(NUMERIC_FIELDS), meta_fields=list(STATIC_FIELDS))

@@ -1,0 +1,123 @@
+"""The heading table and the potentials of SPEC section 1, for one robot position.
+
+Pure functions of one scenario; ``vmap`` batches them. ``K`` headings, ``M`` obstacle
+slots. The obstacle reductions are written as unrolled elementwise chains over the
+``M`` slots (not ``jnp.min`` over an obstacle axis): XLA:CPU fuses the chain into one
+loop over headings, which is several times faster than its reduction kernel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+RHO_MIN = 1e-9  # traditional variant: distances are clamped here (SPEC section 1)
+
+
+def heading_table(K: int = 120) -> np.ndarray:
+    """(K, 2) float64 unit headings ``u_k = (cos 2πk/K, sin 2πk/K)``.
+
+    When ``K % 4 == 0`` the table is exactly mirror-symmetric: the first quadrant is
+    computed (axis vectors exact) and the rest filled by sign flips, so that
+    ``u[K/2-k] == (-x_k, y_k)`` and ``u[K-k] == (x_k, -y_k)`` hold bit for bit and
+    symmetric scenes tie exactly. Cast to the working dtype after building it.
+    """
+    if K < 1:
+        raise ValueError(f"K must be positive, got {K}")
+    if K % 4:
+        theta = 2.0 * math.pi * np.arange(K) / K
+        return np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    q = K // 4
+    u = np.empty((K, 2))
+    theta = 2.0 * math.pi * np.arange(q + 1) / K
+    u[: q + 1, 0] = np.cos(theta)
+    u[: q + 1, 1] = np.sin(theta)
+    u[0] = (1.0, 0.0)
+    u[q] = (0.0, 1.0)
+    for k in range(q + 1, 2 * q + 1):  # second quadrant: mirror of the first in x
+        u[k] = (-u[2 * q - k, 0], u[2 * q - k, 1])
+    for k in range(2 * q + 1, K):  # lower half: mirror of the upper in y
+        u[k] = (u[K - k, 0], -u[K - k, 1])
+    return u
+
+
+def candidates(p, headings, lam):
+    """(K, 2) candidate positions ``p + lam * u_k``. p: (2,), headings: (K, 2)."""
+    return p + lam * headings
+
+
+def attractive(cands, goal, w_a):
+    """(K,) ``w_a * |goal - c_k|^2``. cands: (K, 2), goal: (2,)."""
+    d = goal - cands
+    return w_a * (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+
+
+def adaptive_exponent(p, headings, lam, sigma, robot_radius, obstacle_xy, obstacle_radius, obstacle_influence, obstacle_mask):
+    """(K,) ``min_i (|c_k - o_i|^2 - R^2 - r_i^2) / (sigma s_i)^2`` over present obstacles.
+
+    ``+inf`` where no obstacle is present, so ``exp(-x)`` is then 0. Uses
+    ``|c_k - o_i|^2 = |p - o_i|^2 + 2 lam u_k.(p - o_i) + lam^2`` so that each
+    (heading, obstacle) pair costs two multiply-adds and a min (SPEC section 3).
+
+    p: (2,), headings: (K, 2), obstacle_xy: (M, 2), the other obstacle fields: (M,).
+    """
+    K = headings.shape[0]
+    M = obstacle_xy.shape[0]
+    dtype = headings.dtype
+    x = jnp.full((K,), jnp.inf, dtype=dtype)
+    if M == 0:
+        return x
+    d = p - obstacle_xy  # (M, 2)
+    inv_width2 = 1.0 / (sigma * obstacle_influence) ** 2  # (M,)
+    base = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + lam * lam - robot_radius * robot_radius - obstacle_radius * obstacle_radius) * inv_width2
+    slope = (2.0 * lam) * d * inv_width2[:, None]  # (M, 2)
+    # Padded slots: +inf offset and zero slope, so they never win the min and never
+    # make NaNs from whatever coordinates the padding holds.
+    base = jnp.where(obstacle_mask, base, jnp.inf)
+    slope = jnp.where(obstacle_mask[:, None], slope, 0.0)
+    ux = headings[:, 0]
+    uy = headings[:, 1]
+    for i in range(M):
+        x = jnp.minimum(x, base[i] + slope[i, 0] * ux + slope[i, 1] * uy)
+    return x
+
+
+def adaptive_obstacle(exponent, w2cur):
+    """(K,) ``w2cur * exp(-exponent)``; exactly 0 when ``w2cur == 0`` (no 0 * inf)."""
+    return jnp.where(w2cur > 0, w2cur * jnp.exp(-exponent), 0.0)
+
+
+def traditional_obstacle(p, headings, lam, robot_radius, obstacle_xy, obstacle_radius, obstacle_influence, obstacle_mask, eta, rho0):
+    """(K,) Khatib potential ``sum_i 1/2 eta (1/rho_i - 1/rho0_i)^2`` where ``rho_i <= rho0_i``.
+
+    ``rho_i = max(|c_k - o_i| - r_i - R, 1e-9)``, ``rho0_i = rho0 * s_i``. Shapes as
+    :func:`adaptive_exponent`.
+    """
+    K = headings.shape[0]
+    M = obstacle_xy.shape[0]
+    dtype = headings.dtype
+    total = jnp.zeros((K,), dtype=dtype)
+    if M == 0:
+        return total
+    d = p - obstacle_xy  # (M, 2)
+    base = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + lam * lam  # (M,)
+    slope = (2.0 * lam) * d  # (M, 2)
+    reach = rho0 * obstacle_influence  # (M,)
+    inv_reach = 1.0 / reach
+    gap = obstacle_radius + robot_radius  # (M,)
+    ux = headings[:, 0]
+    uy = headings[:, 1]
+    for i in range(M):
+        dist2 = jnp.maximum(base[i] + slope[i, 0] * ux + slope[i, 1] * uy, 0.0)
+        rho = jnp.maximum(jnp.sqrt(dist2) - gap[i], RHO_MIN)
+        term = 0.5 * eta * (1.0 / rho - inv_reach[i]) ** 2
+        total = total + jnp.where(obstacle_mask[i] & (rho <= reach[i]), term, 0.0)
+    return total
+
+
+def obstacle_distances(p, obstacle_xy):
+    """(M,) ``|p - o_i|``. p: (2,), obstacle_xy: (M, 2)."""
+    d = p - obstacle_xy
+    return jnp.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])

@@ -1,0 +1,30 @@
+import math
+
+import numpy as np
+import pytest
+
+import apfjax
+
+
+def make_random_records(n: int, seed: int, max_obstacles: int = 8) -> list[dict]:
+    """n random scenarios in a 10 x 10 arena, obstacles scattered between start and goal."""
+    rng = np.random.default_rng(seed)
+    records = []
+    while len(records) < n:
+        R = float(rng.uniform(0.1, 0.5))
+        start = rng.uniform([0, 0], [3, 10])
+        goal = rng.uniform([7, 0], [10, 10])
+        obstacles = []
+        for _ in range(int(rng.integers(0, max_obstacles + 1))):
+            x, y = rng.uniform([2, 0], [8, 10])
+            r = float(rng.uniform(0.2, 1.2))
+            s = float(rng.choice([1.0, rng.uniform(0.7, 1.6)]))
+            if min(math.hypot(x - p[0], y - p[1]) for p in (start, goal)) > r + R + 0.05:
+                obstacles.append([float(x), float(y), r, s])
+        records.append({"name": f"r{len(records)}", "start": start.tolist(), "goal": goal.tolist(), "robot_radius": R, "obstacles": obstacles})
+    return records
+
+
+@pytest.fixture(scope="session")
+def random_scenarios() -> apfjax.Scenarios:
+    return apfjax.Scenarios.from_records(make_random_records(120, seed=7), source="random")

@@ -1,0 +1,119 @@
+"""The JAX planner against the independent NumPy float64 implementation (tests/reference.py)."""
+
+import numpy as np
+import pytest
+
+import apfjax
+from tests import reference
+
+MAX_STEPS = 160
+
+# Both variants, both restore rules, adaptation on and off, several widths and steps.
+POINTS = [
+    dict(),
+    dict(restore="gradual", sigma=1.2, w2=150.0),
+    dict(kappa=1.0, lam=0.3),
+    dict(restore="gradual", kappa=0.7, sigma=0.5, w2=500.0, lam=0.15, stall_ratio=1.2, w2_floor_ratio=0.05),
+    dict(variant="traditional"),
+    dict(variant="traditional", eta=100.0, rho0=1.0, lam=0.25),
+]
+
+
+def _params(point):
+    return apfjax.Params(**point)
+
+
+@pytest.fixture(scope="module")
+def reference_runs(random_scenarios):
+    dicts = reference.scenario_dicts(random_scenarios)
+    return [[reference.plan(sc, point, MAX_STEPS) for sc in dicts] for point in POINTS]
+
+
+def test_heading_table_matches_reference_and_is_mirror_symmetric():
+    for K in (120, 8, 36, 7, 30):
+        table = apfjax.heading_table(K)
+        np.testing.assert_array_equal(table, reference.headings(K))
+        np.testing.assert_allclose(np.hypot(table[:, 0], table[:, 1]), 1.0, rtol=0, atol=1e-15)
+    u = apfjax.heading_table(120)
+    for k in range(31):
+        assert u[60 - k, 0] == -u[k, 0] and u[60 - k, 1] == u[k, 1]
+    for k in range(1, 120):
+        assert u[120 - k, 0] == u[k, 0] and u[120 - k, 1] == -u[k, 1]
+    assert tuple(u[0]) == (1.0, 0.0) and tuple(u[30]) == (0.0, 1.0)
+
+
+@pytest.mark.parametrize("which", range(len(POINTS)))
+def test_float64_matches_numpy_reference(random_scenarios, reference_runs, which):
+    result = apfjax.rollout(random_scenarios, _params(POINTS[which]), max_steps=MAX_STEPS, dtype="float64")
+    statuses = set()
+    for i, ref in enumerate(reference_runs[which]):
+        n = ref["steps"]
+        statuses.add(ref["status"])
+        assert result.status_names[i] == ref["status"], f"scenario {i}"
+        assert result.steps[i] == n
+        np.testing.assert_array_equal(result.heading[i, :n], ref["headings"], err_msg=f"scenario {i}")
+        assert result.stall_events[i] == ref["stall_events"]
+        np.testing.assert_allclose(result.positions[i, : n + 1], ref["positions"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(result.w2cur[i, :n], ref["w2cur"], rtol=1e-12)
+        for metric in ("path_length", "path_ratio", "min_clearance", "final_distance", "turning"):
+            got, want = getattr(result, metric)[i], ref[metric]
+            if np.isinf(want):
+                assert got == want
+            else:
+                assert abs(got - want) <= 1e-9, (metric, i, got, want)
+    # The sample must exercise more than one outcome, or it proves little.
+    assert len(statuses) >= 2, statuses
+
+
+def _replay_check(result, scenarios, point, i):
+    """SPEC section 3: every step is a heading step within 1e-5 (relative) of the best
+    potential at its position, w2cur and status follow the rules. Evaluated in float64
+    on the float32 trajectory."""
+    prm = {**reference.DEFAULTS, **point}
+    sc = reference.scenario_dicts(scenarios)[i]
+    sc = {**sc, "start": np.asarray(sc["start"]), "goal": np.asarray(sc["goal"])}
+    table = reference.headings(prm["K"])
+    pos = result.positions[i].astype(np.float64)
+    n = int(result.steps[i])
+    lam = prm["lam"]
+    w2 = prm["w2"]
+    stalls = 0
+    for t in range(n):
+        k = int(result.heading[i, t])
+        w2cur = float(result.w2cur[i, t])
+        u = reference.potential(pos[t], w2cur, sc, prm, table)
+        assert u[k] - u.min() <= 1e-5 * abs(u.min()) + 1e-6, (i, t, k, int(np.argmin(u)))
+        np.testing.assert_allclose(pos[t + 1], pos[t] + lam * table[k], rtol=0, atol=1e-4)
+        stall = t > 0 and np.hypot(*(pos[t + 1] - pos[t - 1])) < prm["stall_ratio"] * lam
+        stalls += int(stall)
+        if t + 1 < n:
+            np.testing.assert_allclose(result.w2cur[i, t + 1], reference.next_w2(w2cur, stall, prm), rtol=1e-6)
+            # Not finished yet: neither collided nor reached at this position.
+            assert not reference.collided_at(pos[t + 1], sc) or reference.clearance_at(pos[t + 1], sc) > -1e-5
+            assert np.hypot(*(pos[t + 1] - sc["goal"])) > prm["goal_ratio"] * lam - 1e-5
+    assert result.stall_events[i] == stalls
+    status = result.status_names[i]
+    last = pos[n]
+    if status == "collided":
+        assert reference.clearance_at(last, sc) < 1e-5
+    elif status == "reached":
+        assert np.hypot(*(last - sc["goal"])) <= prm["goal_ratio"] * lam + 1e-5
+    else:
+        budget = int(np.ceil(np.float32(prm["budget_ratio"]) * np.float32(np.hypot(*(sc["goal"] - sc["start"]))) / np.float32(lam)))
+        assert n == min(MAX_STEPS, budget) or abs(n - min(MAX_STEPS, budget)) <= 1
+
+
+@pytest.mark.parametrize("which", range(len(POINTS)))
+def test_float32_replay(random_scenarios, which):
+    point = POINTS[which]
+    result = apfjax.rollout(random_scenarios, _params(point), max_steps=MAX_STEPS, dtype="float32")
+    assert result.positions.dtype == np.float32
+    for i in range(len(random_scenarios)):
+        _replay_check(result, random_scenarios, point, i)
+
+
+def test_float32_mostly_agrees_with_float64(random_scenarios, reference_runs):
+    """Near-ties aside, float32 takes the same path: most outcomes must match exactly."""
+    result = apfjax.rollout(random_scenarios, _params(POINTS[0]), max_steps=MAX_STEPS, dtype="float32")
+    same = [result.status_names[i] == ref["status"] and result.steps[i] == ref["steps"] for i, ref in enumerate(reference_runs[0])]
+    assert np.mean(same) >= 0.9

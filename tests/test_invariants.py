@@ -1,0 +1,145 @@
+"""Invariants of the core: padding, batching, grids, freezing, collisions, finiteness,
+no recompilation."""
+
+import numpy as np
+import pytest
+
+import apfjax
+from apfjax import planner
+
+STEPS = 120
+
+
+@pytest.fixture(scope="module")
+def scenarios(random_scenarios):
+    return random_scenarios.subset(range(40))
+
+
+def _same(a, b):
+    for name in ("positions", "w2cur", "heading", *apfjax.METRIC_NAMES):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("variant", ["adaptive", "traditional"])
+def test_masked_obstacles_change_nothing(scenarios, dtype, variant):
+    params = apfjax.Params(variant=variant, restore="gradual")
+    plain = apfjax.rollout(scenarios, params, max_steps=STEPS, dtype=dtype)
+    padded = scenarios.padded(scenarios.capacity + 5)
+    # Fill the padding with garbage, including an obstacle right on the start.
+    rng = np.random.default_rng(0)
+    xy = padded.obstacle_xy.copy()
+    xy[:, scenarios.capacity :] = rng.uniform(-5, 15, size=xy[:, scenarios.capacity :].shape)
+    xy[:, -1] = padded.start
+    radius = padded.obstacle_radius.copy()
+    radius[:, scenarios.capacity :] = 3.0
+    import dataclasses
+
+    garbage = dataclasses.replace(padded, obstacle_xy=xy, obstacle_radius=radius)
+    _same(plain, apfjax.rollout(garbage, params, max_steps=STEPS, dtype=dtype))
+
+
+def test_batch_equals_single_runs(scenarios):
+    params = apfjax.Params(restore="gradual")
+    batch = apfjax.rollout(scenarios, params, max_steps=STEPS)
+    for i in range(0, len(scenarios), 7):
+        one = apfjax.rollout(scenarios.subset([i]), params, max_steps=STEPS)
+        for name in ("positions", "w2cur", "heading", *apfjax.METRIC_NAMES):
+            np.testing.assert_array_equal(getattr(one, name)[0], getattr(batch, name)[i], err_msg=name)
+
+
+def test_grid_equals_loop_over_points(scenarios):
+    grid = apfjax.Params(sigma=np.array([0.5, 0.75, 1.5]), w2=np.array([100.0, 300.0, 600.0]), lam=0.15, restore="gradual")
+    together = apfjax.rollout(scenarios, grid, max_steps=STEPS)
+    assert together.positions.shape == (3, len(scenarios), STEPS + 1, 2)
+    for g in range(3):
+        alone = apfjax.rollout(scenarios, grid.point(g), max_steps=STEPS)
+        for name in ("positions", "w2cur", "heading", *apfjax.METRIC_NAMES):
+            np.testing.assert_array_equal(getattr(alone, name), getattr(together, name)[g], err_msg=name)
+
+
+@pytest.mark.parametrize("variant", ["adaptive", "traditional"])
+def test_finished_runs_are_frozen_and_collisions_never_missed(scenarios, variant):
+    result = apfjax.rollout(scenarios, apfjax.Params(variant=variant, sigma=0.4, w2=50.0), max_steps=STEPS)
+    assert set(result.status_names) >= {"reached", "collided"} or variant == "traditional"
+    for i in range(len(scenarios)):
+        n = result.steps[i]
+        frozen = result.positions[i, n:]
+        assert (frozen == frozen[0]).all()
+        assert (result.heading[i, n:] == -1).all() and (result.heading[i, :n] >= 0).all()
+        assert (result.w2cur[i, n:] == result.w2cur[i, n - 1]).all() if n else True
+        m = scenarios.obstacle_mask[i]
+        xy = scenarios.obstacle_xy[i][m]
+        gap = np.hypot(*(result.positions[i, 1 : n + 1, None, :] - xy[None]).transpose(2, 0, 1)) - scenarios.obstacle_radius[i][m] - scenarios.robot_radius[i]
+        overlaps = (gap < 0).any(axis=1) if m.any() else np.zeros(n, bool)
+        if overlaps.any():
+            assert result.status_names[i] == "collided"
+            assert overlaps.argmax() == n - 1  # the run stopped at its first contact
+        if result.status_names[i] == "collided":
+            assert overlaps[-1]
+
+
+def test_outputs_are_finite(scenarios):
+    result = apfjax.rollout(scenarios, apfjax.Params(sigma=0.2, w2=1e4), max_steps=STEPS)
+    for name in ("positions", "w2cur", "path_length", "path_ratio", "final_distance", "turning"):
+        assert np.isfinite(getattr(result, name)).all(), name
+    has = scenarios.obstacle_counts > 0
+    assert np.isfinite(result.min_clearance[has]).all()
+    assert np.isposinf(result.min_clearance[~has]).all()
+
+
+def test_zero_obstacles_go_straight():
+    records = [{"name": "free", "start": [0, 0], "goal": [3, 4], "robot_radius": 0.3, "obstacles": []}]
+    for variant in ("adaptive", "traditional"):
+        sc = apfjax.Scenarios.from_records(records)
+        assert sc.capacity == 0
+        result = apfjax.rollout(sc, apfjax.Params(variant=variant, lam=0.1), dtype="float64")
+        assert result.status_names[0] == "reached"
+        assert result.stall_events[0] == 0
+        assert abs(result.path_ratio[0] - 1.0) < 0.02
+        assert np.isposinf(result.min_clearance[0])
+
+
+def test_w2_adaptation_rules():
+    """On the trap of case 3, reset returns to w2 after every non-stall, gradual divides by kappa."""
+    sc = apfjax.paper_cases().subset([2])
+    for restore in ("reset", "gradual"):
+        r = apfjax.rollout(sc, apfjax.Params(restore=restore), dtype="float64")
+        w = r.w2cur[0, : r.steps[0]]
+        assert w[0] == 300.0 and w.min() < 300.0 and (w >= 0.3 - 1e-12).all()
+        ratios = set(np.round(w[1:] / w[:-1], 9)) - {1.0}
+        if restore == "gradual":
+            assert ratios <= {0.5, 2.0}
+        else:
+            assert all(x == 0.5 or np.isclose(b, 300.0) for x, b in zip(w[1:] / w[:-1], w[1:]))
+
+
+def test_no_recompile_for_new_values_or_contents(scenarios, random_scenarios):
+    # Warm up one shape, then change only values and contents.
+    base = apfjax.Params(sigma=np.array([0.5, 1.0]), w2=np.array([100.0, 200.0]))
+    apfjax.rollout(scenarios, base, max_steps=50, trajectories=False)
+    size = planner.simulate_batch_jit._cache_size()
+    other = random_scenarios.subset(range(40, 80)).padded(scenarios.capacity) if random_scenarios.subset(range(40, 80)).capacity <= scenarios.capacity else None
+    apfjax.rollout(scenarios, apfjax.Params(sigma=np.array([0.3, 2.0]), w2=np.array([50.0, 900.0]), lam=0.3, kappa=0.9, eta=5.0), max_steps=50, trajectories=False)
+    if other is not None:
+        apfjax.rollout(other, base.replace(budget_ratio=3.0, goal_ratio=0.5), max_steps=50, trajectories=False)
+    assert planner.simulate_batch_jit._cache_size() == size
+    # A categorical change does compile (once).
+    apfjax.rollout(scenarios, base.replace(restore="gradual"), max_steps=50, trajectories=False)
+    apfjax.rollout(scenarios, base.replace(restore="gradual", sigma=np.array([0.9, 0.1])), max_steps=50, trajectories=False)
+    assert planner.simulate_batch_jit._cache_size() == size + 1
+
+
+def test_jit_and_vmap_of_simulate_directly(scenarios):
+    """The core composes: simulate under jax.jit and jax.vmap by hand matches rollout."""
+    import jax
+    import jax.numpy as jnp
+
+    params = apfjax.Params()
+    headings = jnp.asarray(apfjax.heading_table(params.K), jnp.float32)
+    batch = scenarios.batch("float32")
+    run = jax.jit(jax.vmap(lambda s: apfjax.simulate(s, params.as_arrays("float32"), headings, max_steps=STEPS)[0]))
+    metrics = run(batch)
+    ref = apfjax.rollout(scenarios, params, max_steps=STEPS)
+    np.testing.assert_array_equal(np.asarray(metrics.status), ref.status)
+    np.testing.assert_array_equal(np.asarray(metrics.steps), ref.steps)
