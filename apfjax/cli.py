@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
 from typing import Sequence
 
 from apfjax.errors import InputError
@@ -53,9 +55,149 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--x64", action="store_true", help="compute in float64 (default float32)")
     plan.add_argument("--max-steps", type=int, default=None, metavar="N", help="scan length (default: the largest step budget)")
     plan.add_argument("--json", action="store_true", help="print one JSON object per scenario instead of a table")
+    plan.add_argument("--out", metavar="DIR", default=None, help="folder for trajectories.rrd (default: runs/plan)")
+    plan.add_argument("--trajectories", choices=("all", "none"), default="all",
+                      help="record every run to DIR/trajectories.rrd (all, the default) or nothing (none)")
     _add_param_flags(plan)
     plan.set_defaults(run=_run_plan)
+
+    sweep = sub.add_parser("sweep", help="run a sweep file: results table, summary, heatmaps, recording")
+    sweep.add_argument("sweep", nargs="?", metavar="SWEEP.toml", help="sweep file (default: the bundled paper sweep)")
+    sweep.add_argument("--out", metavar="DIR", help="output folder (default: runs/NAME)")
+    sweep.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR")
+    sweep.add_argument("--force", action="store_true", help="overwrite a previous sweep in DIR")
+    sweep.add_argument("--x64", action="store_true", help="compute in float64 whatever the file says")
+    sweep.add_argument("--chunk-size", type=int, default=None, metavar="N", help="runs per chunk (default: from --memory-mb)")
+    sweep.add_argument("--memory-mb", type=float, default=None, metavar="MB", help="working memory per chunk [512]")
+    sweep.add_argument("--trajectories", default="20", metavar="N|all|none",
+                       help="runs per grid point logged to trajectories.rrd, failures first [20]")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar and no final summary")
+    sweep.set_defaults(run=_run_sweep)
+
+    view = sub.add_parser("view", help="open a run folder's trajectories.rrd in the Rerun viewer (needs a display)")
+    view.add_argument("folder", metavar="DIR", help="a run folder (or an .rrd file)")
+    view.set_defaults(run=_run_view)
+
+    scen = sub.add_parser("scenarios", help="write generated scenarios to a scenario file")
+    gens = scen.add_subparsers(dest="generator", metavar="GENERATOR")
+    gens.required = True
+    from apfjax.generators import GENERATORS
+
+    for name, gen in GENERATORS.items():
+        g = gens.add_parser(name, help=gen.help)
+        g.add_argument("--out", required=True, metavar="FILE.json", help="scenario file to write")
+        for arg_name, arg in gen.args.items():
+            flags = sorted({f"--{arg_name}", f"--{arg_name.replace('_', '-')}"}, key=len, reverse=True)
+            kind = {"int": int, "count": int, "float": float, "range": float, "irange": int, "box": float}[arg.kind]
+            nargs = {"range": "+", "irange": "+", "box": 4}.get(arg.kind)
+            g.add_argument(*flags, dest=f"gen_{arg_name}", type=kind, nargs=nargs, default=None, metavar="X",
+                           help=f"{arg.help} [{arg.default}]")
+        g.set_defaults(run=_run_scenarios)
     return parser
+
+
+def _run_scenarios(args: argparse.Namespace) -> int:
+    from apfjax.generators import GENERATORS, generate
+    from apfjax.scenarios import save_scenarios
+
+    given = {}
+    for name, arg in GENERATORS[args.generator].args.items():
+        value = getattr(args, f"gen_{name}")
+        if value is None:
+            continue
+        if arg.kind in ("range", "irange"):
+            if len(value) > 2:
+                raise InputError("takes one value or two (lo hi)", source="command line", field=f"--{name.replace('_', '-')}")
+            value = value * 2 if len(value) == 1 else value
+        given[name] = value
+    try:
+        scenarios = generate(args.generator, given, source="command line")
+    except InputError as exc:
+        field = f"--{exc.field.replace('_', '-')}" if exc.field else None
+        raise InputError(exc.detail, source="command line", field=field) from None
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise InputError("folder does not exist", source=str(out.parent), field="--out")
+    save_scenarios(scenarios, out)
+    print(f"wrote {len(scenarios)} {args.generator} scenarios to {out}")
+    return 0
+
+
+def _parse_trajectories(text: str):
+    if text in ("all", "none"):
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise InputError(f"must be a count, 'all' or 'none', got {text!r}", source="command line", field="--trajectories")
+    return n
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
+    from apfjax.sweep.runner import SweepError
+
+    trajectories = _parse_trajectories(args.trajectories)
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise InputError(f"must be >= 1, got {args.chunk_size}", source="command line", field="--chunk-size")
+    if args.memory_mb is not None and not args.memory_mb > 0:
+        raise InputError(f"must be > 0, got {args.memory_mb:g}", source="command line", field="--memory-mb")
+    if args.resume and args.force:
+        raise InputError("--resume and --force exclude each other", source="command line", field="--resume")
+    path = Path(args.sweep) if args.sweep else bundled_sweep("paper")
+    spec = load_sweep(path)
+    out = Path(args.out) if args.out else Path("runs") / spec.name
+    record = None
+    if trajectories != "none":
+        from apfjax import recording
+
+        record = recording.sweep_recorder(trajectories, log=_warn)
+    kwargs = {} if args.memory_mb is None else {"memory_mb": args.memory_mb}
+    try:
+        outcome = run_sweep(
+            spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
+            chunk_runs=args.chunk_size, progress=not args.quiet, record=record, **kwargs,
+        )
+    except KeyboardInterrupt:
+        print(f"apfjax: interrupted; finished chunks are kept. Continue with: apfjax sweep {args.sweep or ''} --out {out} --resume".replace("  ", " "), file=sys.stderr)
+        return 130
+    except SweepError as exc:
+        print(f"apfjax: error: {exc}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        _print_sweep_summary(outcome, spec)
+    return 0
+
+
+def _print_sweep_summary(outcome, spec) -> None:
+    from apfjax.report import format_table
+
+    rows = sorted(outcome.summary, key=lambda r: (-r["success_rate"], -r["success_ci_low"], r["grid_index"]))
+    swept = [a.name for a in spec.grid]
+    shown = []
+    for r in rows[:5]:
+        row = {"grid": r["grid_index"], **{n: r[n] for n in swept}}
+        row["success"] = f"{r['success_rate']:.3f} [{r['success_ci_low']:.3f}, {r['success_ci_high']:.3f}]"
+        row["runs"] = r["runs"]
+        shown.append(row)
+    m = outcome.manifest
+    t = m["timings"]
+    print(f"{spec.name}: {m['runs']} runs ({m['scenarios']} scenarios x {m['grid_points']} grid points) in {t['total_s']:.1f} s "
+          f"(compile {t['compile_s']:.1f} s, kernel {t['kernel_s']:.1f} s)")
+    print("best grid points by success rate (95% Wilson interval):")
+    print(format_table(shown, ["grid", *swept, "success", "runs"]))
+    print(f"results:   {outcome.results}")
+    print(f"summary:   {outcome.summary_csv}")
+    print(f"heatmaps:  {outcome.out / 'heatmaps'} ({len(outcome.heatmaps)} PNG)")
+    if outcome.recording is not None:
+        print(f"recording: {outcome.recording}")
+    print(f"manifest:  {outcome.out / 'manifest.json'}")
+
+
+def _warn(message: str) -> None:
+    print(f"apfjax: {message}", file=sys.stderr)
 
 
 def _run_plan(args: argparse.Namespace) -> int:
@@ -70,7 +212,11 @@ def _run_plan(args: argparse.Namespace) -> int:
     from apfjax.scenarios import load_scenarios
 
     scenarios = paper_cases() if args.paper else load_scenarios(args.scenarios)
-    result = rollout(scenarios, params, max_steps=args.max_steps, dtype="float64" if args.x64 else "float32", trajectories=False)
+    record = args.trajectories != "none"
+    out = Path(args.out) if args.out else Path("runs") / "plan"
+    if record and out.exists() and not out.is_dir():
+        raise InputError("exists and is not a folder", source=str(out), field="--out")
+    result = rollout(scenarios, params, max_steps=args.max_steps, dtype="float64" if args.x64 else "float32", trajectories=record)
     rows = []
     for i, name in enumerate(scenarios.names):
         row = {"scenario": name}
@@ -85,7 +231,28 @@ def _run_plan(args: argparse.Namespace) -> int:
         from apfjax.report import format_table
 
         print(format_table(rows, PLAN_COLUMNS))
+    if record:
+        from apfjax import recording
+
+        if recording.rerun_disabled():
+            _warn("RERUN=off is set in the environment, which disables the Rerun SDK: trajectories.rrd is not written "
+                  "(unset RERUN to record)")
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            path = recording.write_plan_recording(out / "trajectories.rrd", scenarios, params, result)
+            if not args.json:
+                print(f"recording: {path}")
     return 0
+
+
+def _run_view(args: argparse.Namespace) -> int:
+    import subprocess
+
+    path = Path(args.folder)
+    rrd = path / "trajectories.rrd" if path.is_dir() else path
+    if not rrd.is_file():
+        raise InputError("holds no trajectories.rrd", source=str(path), field="view")
+    return subprocess.call([sys.executable, "-m", "rerun", str(rrd)])
 
 
 def _version() -> str:
@@ -94,9 +261,24 @@ def _version() -> str:
     return __version__
 
 
+def use_all_cores() -> None:
+    """One JAX CPU device per core, so that sweeps split their runs over every core
+    (set here, in the entry point, before JAX starts; never at import)."""
+    import jax
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        try:
+            jax.config.update("jax_num_cpu_devices", cores)
+        except RuntimeError:  # the backend is already running (main() called from Python)
+            pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "sweep":
+        use_all_cores()
     try:
         return args.run(args)
     except InputError as exc:

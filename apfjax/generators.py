@@ -1,10 +1,26 @@
-"""Scenario generators. Each returns a validated :class:`~apfjax.scenarios.Scenarios`."""
+"""Scenario generators: the paper's cases and four families of random scenes.
+
+Each generator is deterministic for its arguments (``seed`` included) on any machine:
+it draws from one ``numpy.random.default_rng(seed)`` in a fixed order, in float64.
+No generated start or goal touches an obstacle (a ``margin`` of free space is kept).
+
+The registry :data:`GENERATORS` describes every generator's arguments, so that sweep
+files and ``apfjax scenarios`` validate them the same way (unknown keys are errors).
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from apfjax.errors import InputError
 from apfjax.scenarios import Scenarios
 
 PAPER_RADIUS = 0.5  # the paper gives no radii; SPEC section 2 fixes R = r = 0.5
+MAX_TRIES = 10_000
 
 
 def paper_cases() -> Scenarios:
@@ -21,3 +37,337 @@ def paper_cases() -> Scenarios:
         {"name": "case3", "start": [2, 6], "goal": [10.8, 6], "robot_radius": r, "obstacles": [[12, 6, r, 4.0 / 3.0]]},
     ]
     return Scenarios.from_records(records, source="paper_cases")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _uniform(rng, value):
+    lo, hi = value
+    return float(lo) if lo == hi else float(rng.uniform(lo, hi))
+
+
+def _integer(rng, value):
+    lo, hi = value
+    return int(lo) if lo == hi else int(rng.integers(lo, hi + 1))
+
+
+def _clear(p, obstacles, robot_radius, margin):
+    """True when the disc robot at p keeps ``margin`` of free space to every obstacle."""
+    return all(math.hypot(p[0] - x, p[1] - y) - r - robot_radius > margin for x, y, r, *_ in obstacles)
+
+
+def _record(name, start, goal, robot_radius, obstacles):
+    return {
+        "name": name,
+        "start": [float(start[0]), float(start[1])],
+        "goal": [float(goal[0]), float(goal[1])],
+        "robot_radius": float(robot_radius),
+        "obstacles": [[float(v) for v in ob] for ob in obstacles],
+    }
+
+
+def _rotate(local, origin, angle):
+    """Local (along, across) coordinates to the plane, frame at ``origin`` turned by ``angle``."""
+    c, s = math.cos(angle), math.sin(angle)
+    a, b = local
+    return (origin[0] + a * c - b * s, origin[1] + a * s + b * c)
+
+
+def _disc_line(p0, p1, radius, spacing):
+    """Disc centres from p0 to p1 (both included), no more than ``spacing`` apart."""
+    length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
+    n = max(1, math.ceil(length / spacing))
+    return [(p0[0] + (p1[0] - p0[0]) * j / n, p0[1] + (p1[1] - p0[1]) * j / n) for j in range(n + 1)]
+
+
+def _random_clutter(rng, n, arena, radius, keep_clear, robot_radius, margin, existing):
+    obstacles = []
+    xmin, ymin, xmax, ymax = arena
+    for _ in range(MAX_TRIES):
+        if len(obstacles) == n:
+            return obstacles
+        r = _uniform(rng, radius)
+        x, y = rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)
+        ob = (float(x), float(y), r)
+        if all(_clear(p, [ob], robot_radius, margin) for p in keep_clear):
+            obstacles.append(ob)
+    raise InputError(f"could not place {n} obstacles clear of start and goal; enlarge the arena or shrink the obstacles", field="obstacles")
+
+
+# ----------------------------------------------------------------------------- generators
+
+
+def random_scenes(*, count, seed, obstacles, radius, arena, robot_radius, min_distance, margin):
+    """Uniform clutter: start and goal anywhere in ``arena`` at least ``min_distance``
+    apart, then ``obstacles`` discs (a count or an inclusive [lo, hi] range) of radius in
+    ``radius``, each placed uniformly and kept clear of start and goal."""
+    rng = np.random.default_rng(seed)
+    xmin, ymin, xmax, ymax = arena
+    records = []
+    for i in range(count):
+        R = _uniform(rng, robot_radius)
+        for _ in range(MAX_TRIES):
+            start = rng.uniform([xmin, ymin], [xmax, ymax])
+            goal = rng.uniform([xmin, ymin], [xmax, ymax])
+            if math.hypot(*(goal - start)) >= min_distance:
+                break
+        else:
+            raise InputError(f"no start and goal {min_distance:g} apart fit in the arena {list(arena)}", field="min_distance")
+        n = _integer(rng, obstacles)
+        obs = _random_clutter(rng, n, arena, radius, (start, goal), R, margin, [])
+        records.append(_record(f"random-s{seed}-{i:05d}", start, goal, R, obs))
+    return records
+
+
+def trap_scenes(*, count, seed, width, depth, obstacle_radius, robot_radius, goal_distance, arena, margin):
+    """Concave U-shaped traps of discs, the classic local minimum.
+
+    The robot starts inside the U; the U's closed bottom lies between it and the goal, so
+    the opening faces away from the goal. ``width`` is the free space between the arms,
+    ``depth`` the free length from the opening to the bottom, ``goal_distance`` the free
+    space between the bottom's outer surface and the goal. Position and orientation are
+    random (the U's origin uniform in ``arena``).
+    """
+    rng = np.random.default_rng(seed)
+    xmin, ymin, xmax, ymax = arena
+    records = []
+    for i in range(count):
+        w, d = _uniform(rng, width), _uniform(rng, depth)
+        r, R = _uniform(rng, obstacle_radius), _uniform(rng, robot_radius)
+        g = _uniform(rng, goal_distance)
+        angle = float(rng.uniform(0.0, 2.0 * math.pi))
+        origin = (float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax)))
+        spacing = 1.5 * r  # neighbouring discs overlap: the wall has no hole
+        half = w / 2 + r  # arm centre line, across
+        local = _disc_line((d + r, -half), (d + r, half), r, spacing)  # bottom
+        local += _disc_line((0.0, half), (d + r, half), r, spacing)[:-1]  # arms, corners once
+        local += _disc_line((0.0, -half), (d + r, -half), r, spacing)[:-1]
+        obs = [(*_rotate(c, origin, angle), r) for c in local]
+        start = _rotate((d / 2, 0.0), origin, angle)
+        goal = _rotate((d + 2 * r + R + g, float(rng.uniform(-w / 4, w / 4))), origin, angle)
+        if not (_clear(start, obs, R, margin) and _clear(goal, obs, R, margin)):
+            raise InputError(f"a trap of width {w:.3g} and depth {d:.3g} cannot hold a robot of radius {R:.3g}", field="width")
+        records.append(_record(f"trap-s{seed}-{i:05d}", start, goal, R, obs))
+    return records
+
+
+def corridor_scenes(*, count, seed, gap, wall_length, obstacle_radius, robot_radius, distance, arena, margin):
+    """A straight wall of discs across the way from start to goal, with one gap.
+
+    ``gap`` is the free space between the surfaces of the two discs bordering it (the
+    robot fits through when it exceeds ``2 * robot_radius``); the wall is
+    ``wall_length`` long, centred between start and goal, which are ``distance`` apart.
+    """
+    rng = np.random.default_rng(seed)
+    xmin, ymin, xmax, ymax = arena
+    records = []
+    for i in range(count):
+        w = _uniform(rng, gap)
+        r, R = _uniform(rng, obstacle_radius), _uniform(rng, robot_radius)
+        L = _uniform(rng, wall_length)
+        angle = float(rng.uniform(0.0, 2.0 * math.pi))
+        origin = (float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax)))
+        spacing = 1.5 * r
+        room = max(L / 2 - w / 2 - 2 * r, 0.0)
+        centre = float(rng.uniform(-room, room))  # gap centre along the wall
+        lo_edge, hi_edge = centre - w / 2 - r, centre + w / 2 + r  # centres of the bordering discs
+        if lo_edge < -L / 2 or hi_edge > L / 2:
+            raise InputError(f"a wall of length {L:.3g} cannot hold a gap of {w:.3g} between discs of radius {r:.3g}", field="wall_length")
+        local = _disc_line((0.0, -L / 2), (0.0, lo_edge), r, spacing)
+        local += _disc_line((0.0, hi_edge), (0.0, L / 2), r, spacing)
+        obs = [(*_rotate(c, origin, angle), r) for c in local]
+        across = float(rng.uniform(-L / 4, L / 4))
+        start = _rotate((-distance / 2, across), origin, angle)
+        goal = _rotate((distance / 2, float(rng.uniform(-L / 4, L / 4))), origin, angle)
+        if not (_clear(start, obs, R, margin) and _clear(goal, obs, R, margin)):
+            raise InputError(f"start or goal {distance:g} apart touches the wall; increase distance", field="distance")
+        records.append(_record(f"corridor-s{seed}-{i:05d}", start, goal, R, obs))
+    return records
+
+
+def goal_near_obstacle_scenes(*, count, seed, clearance, obstacle_radius, robot_radius, distance, influence, obstacles, radius, arena, margin):
+    """The goal inside an obstacle's field (goals non-reachable with obstacles nearby).
+
+    One obstacle lies beyond the goal, within 90 degrees of the direction of approach,
+    its surface ``clearance`` (beyond the robot radius) from the goal; its ``influence``
+    may widen its field as in the paper's case 3. ``obstacles`` more random discs
+    clutter the ``arena``.
+    """
+    rng = np.random.default_rng(seed)
+    xmin, ymin, xmax, ymax = arena
+    records = []
+    for i in range(count):
+        R, r = _uniform(rng, robot_radius), _uniform(rng, obstacle_radius)
+        c, s = _uniform(rng, clearance), _uniform(rng, influence)
+        approach = float(rng.uniform(0.0, 2.0 * math.pi))
+        behind = approach + float(rng.uniform(-math.pi / 2, math.pi / 2))
+        goal = (float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax)))
+        start = (goal[0] - distance * math.cos(approach), goal[1] - distance * math.sin(approach))
+        near = (goal[0] + (R + r + c) * math.cos(behind), goal[1] + (R + r + c) * math.sin(behind), r, s)
+        if not _clear(start, [near], R, margin):
+            raise InputError("start touches the obstacle near the goal; increase distance", field="distance")
+        clutter = _random_clutter(rng, _integer(rng, obstacles), arena, radius, (start, goal), R, margin, [near])
+        records.append(_record(f"goal_near_obstacle-s{seed}-{i:05d}", start, goal, R, [near, *clutter]))
+    return records
+
+
+def paper_scenes():
+    return paper_cases().to_records()
+
+
+# ----------------------------------------------------------------------------- registry
+
+
+@dataclasses.dataclass(frozen=True)
+class Arg:
+    """One generator argument. kind: "int", "count", "float", "range" ([lo, hi] floats;
+    a number means lo = hi), "irange" (the same, integers), "box" ([xmin, ymin, xmax, ymax])."""
+
+    kind: str
+    default: Any
+    minimum: float = 0.0
+    help: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Generator:
+    function: Callable[..., list]
+    args: dict
+    help: str
+
+
+_ARENA = Arg("box", [0.0, 0.0, 20.0, 20.0], help="xmin ymin xmax ymax")
+_MARGIN = Arg("float", 0.1, help="free space kept around start and goal")
+_COUNT = Arg("count", 100, minimum=1, help="scenarios to generate")
+_SEED = Arg("int", 0, minimum=-math.inf, help="random seed")
+_ROBOT = Arg("range", [0.5, 0.5], help="robot radius (a number or [lo, hi])")
+
+GENERATORS: dict[str, Generator] = {
+    "paper": Generator(paper_scenes, {}, "the three cases of the paper"),
+    "random": Generator(
+        random_scenes,
+        {
+            "count": _COUNT, "seed": _SEED,
+            "obstacles": Arg("irange", [10, 10], help="obstacles per scenario (a count or [lo, hi])"),
+            "radius": Arg("range", [0.3, 1.0], help="obstacle radius range"),
+            "arena": _ARENA, "robot_radius": _ROBOT,
+            "min_distance": Arg("float", 10.0, help="least start-goal distance"),
+            "margin": _MARGIN,
+        },
+        "uniform random clutter",
+    ),
+    "trap": Generator(
+        trap_scenes,
+        {
+            "count": _COUNT, "seed": _SEED,
+            "width": Arg("range", [2.0, 4.0], help="free width between the arms"),
+            "depth": Arg("range", [2.0, 4.0], help="free depth from opening to bottom"),
+            "obstacle_radius": Arg("range", [0.4, 0.4], help="wall disc radius"),
+            "robot_radius": _ROBOT,
+            "goal_distance": Arg("range", [1.0, 4.0], help="free space from the bottom to the goal"),
+            "arena": _ARENA, "margin": _MARGIN,
+        },
+        "U-shaped traps opening away from the goal",
+    ),
+    "corridor": Generator(
+        corridor_scenes,
+        {
+            "count": _COUNT, "seed": _SEED,
+            "gap": Arg("range", [1.2, 2.5], help="free width of the gap"),
+            "wall_length": Arg("range", [12.0, 12.0], help="wall length"),
+            "obstacle_radius": Arg("range", [0.4, 0.4], help="wall disc radius"),
+            "robot_radius": _ROBOT,
+            "distance": Arg("float", 12.0, help="start-goal distance across the wall"),
+            "arena": _ARENA, "margin": _MARGIN,
+        },
+        "a wall of discs with one gap (the narrow passage)",
+    ),
+    "goal_near_obstacle": Generator(
+        goal_near_obstacle_scenes,
+        {
+            "count": _COUNT, "seed": _SEED,
+            "clearance": Arg("range", [0.1, 1.0], help="free space between goal robot and obstacle"),
+            "obstacle_radius": Arg("range", [0.5, 1.0], help="radius of the obstacle near the goal"),
+            "robot_radius": _ROBOT,
+            "distance": Arg("float", 10.0, help="start-goal distance"),
+            "influence": Arg("range", [1.0, 1.5], help="influence multiplier of the near obstacle"),
+            "obstacles": Arg("irange", [0, 3], help="extra random obstacles"),
+            "radius": Arg("range", [0.3, 1.0], help="extra obstacle radius range"),
+            "arena": _ARENA, "margin": _MARGIN,
+        },
+        "goals inside an obstacle's field",
+    ),
+}
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+
+def check_args(name: str, given: dict) -> dict:
+    """Validate ``given`` against generator ``name``; return every argument, defaults filled.
+
+    Raises :class:`InputError` with ``field`` set to the offending key.
+    """
+    if name not in GENERATORS:
+        raise InputError(f"unknown generator {name!r}; one of {sorted(GENERATORS)}", field="generator")
+    spec = GENERATORS[name].args
+    unknown = sorted(set(given) - set(spec))
+    if unknown:
+        raise InputError(f"unknown argument of generator {name!r} (it takes {sorted(spec) or 'none'})", field=unknown[0])
+    out = {}
+    for key, arg in spec.items():
+        value = given.get(key, arg.default)
+        out[key] = _convert(key, arg, value)
+    return out
+
+
+def _convert(key: str, arg: Arg, value: Any):
+    def bad(why):
+        return InputError(why, field=key)
+
+    if arg.kind in ("int", "count"):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise bad(f"must be an integer, got {value!r}")
+        if value < arg.minimum:
+            raise bad(f"must be >= {arg.minimum:g}, got {value}")
+        return int(value)
+    if arg.kind == "float":
+        if not _is_number(value) or not math.isfinite(value):
+            raise bad(f"must be a finite number, got {value!r}")
+        if value < arg.minimum:
+            raise bad(f"must be >= {arg.minimum:g}, got {value:g}")
+        return float(value)
+    if arg.kind in ("range", "irange"):
+        pair = [value, value] if _is_number(value) else value
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2 or not all(_is_number(v) for v in pair):
+            raise bad(f"must be a number or [lo, hi], got {value!r}")
+        if arg.kind == "irange" and not all(float(v).is_integer() for v in pair):
+            raise bad(f"must be integers, got {value!r}")
+        lo, hi = (int(v) for v in pair) if arg.kind == "irange" else (float(v) for v in pair)
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise bad(f"must be finite, got {value!r}")
+        if lo > hi:
+            raise bad(f"range is reversed: [{lo:g}, {hi:g}]")
+        if lo < arg.minimum:
+            raise bad(f"must be >= {arg.minimum:g}, got {lo:g}")
+        return [lo, hi]
+    if arg.kind == "box":
+        if not isinstance(value, (list, tuple)) or len(value) != 4 or not all(_is_number(v) and math.isfinite(v) for v in value):
+            raise bad(f"must be [xmin, ymin, xmax, ymax], got {value!r}")
+        xmin, ymin, xmax, ymax = (float(v) for v in value)
+        if xmin >= xmax or ymin >= ymax:
+            raise bad(f"is empty or reversed: {list(value)}")
+        return [xmin, ymin, xmax, ymax]
+    raise AssertionError(arg.kind)
+
+
+def generate(name: str, args: dict | None = None, *, source: str = "generator", capacity: int | None = None) -> Scenarios:
+    """Scenarios from generator ``name`` with ``args`` (validated; defaults filled)."""
+    try:
+        full = check_args(name, dict(args or {}))
+        records = GENERATORS[name].function(**full)
+    except InputError as exc:
+        raise exc.located(source) from None
+    return Scenarios.from_records(records, source=f"{source} ({name})", capacity=capacity)

@@ -102,8 +102,7 @@ def total_potential(p, w2cur, scenario: ScenarioBatch, params: Params, headings)
 
     p: (2,), w2cur: (), headings: (K, 2); ``params.variant`` picks the obstacle term.
     """
-    cands = potentials.candidates(p, headings, params.lam)
-    u_a = potentials.attractive(cands, scenario.goal, params.w_a)
+    u_a = potentials.attractive(p, scenario.goal, headings, params.lam, params.w_a)
     if params.variant == "adaptive":
         x = potentials.adaptive_exponent(
             p, headings, params.lam, params.sigma, scenario.robot_radius,
@@ -243,6 +242,17 @@ def simulate_batch(batch: ScenarioBatch, params: Params, headings, *, max_steps:
 simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("max_steps", "trajectories", "grid"))
 
 
+def simulate_runs(batch: ScenarioBatch, params: Params, headings, *, max_steps: int, trajectories: bool = True):
+    """``simulate`` over ``R`` runs, each with its own scenario and parameter point:
+    ``batch`` leaves lead with ``(R,)`` and so do ``params``' numeric leaves. Used to
+    replay chosen runs of a sweep (for their trajectories) with one compiled program."""
+    run = lambda sc, pa: simulate(sc, pa, headings, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
+    return jax.vmap(run, in_axes=(0, 0))(batch, params)
+
+
+simulate_runs_jit = jax.jit(simulate_runs, static_argnames=("max_steps", "trajectories"))
+
+
 @dataclasses.dataclass(frozen=True)
 class RolloutResult:
     """What :func:`rollout` returns, as NumPy arrays; ``...`` is ``(G,)`` with a grid, else ``()``.
@@ -331,3 +341,132 @@ def rollout(
         heading=recs.heading if recs is not None else None,
         **metrics._asdict(),
     )
+
+
+
+class _Queue(NamedTuple):
+    """Carry of :func:`simulate_queue`: ``B`` lanes working through ``N`` runs."""
+
+    run: Any  # (B,) int32 run held by each lane; N when idle
+    state: PlanState  # (B,) leaves
+    scenario: ScenarioBatch  # (B,) leaves: each lane's scenario
+    params: Params  # (B,) numeric leaves: each lane's parameter point
+    budget: Any  # (B,) int32
+    next_run: Any  # () int32 first run not yet started
+    out: Metrics  # (N,) leaves
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda a: a[index], tree)
+
+
+def _select(mask, new, old):
+    return jax.tree.map(lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o), new, old)
+
+
+def simulate_queue(batch: ScenarioBatch, params: Params, headings, n_runs=None, first_run=0, *, max_steps: int, lanes: int,
+                   refill_every: int = 8):
+    """Metrics of every (grid point, scenario) run, computed by ``lanes`` lanes that each
+    take the next pending run as soon as theirs finishes (a work queue).
+
+    batch: ``S`` scenarios; params: numeric leaves of shape ``(G,)``; run ``r`` is grid
+    point ``r // S`` with scenario ``r % S``. Only runs ``first_run <= r < n_runs`` are
+    computed (the rest is padding, or another device's share; their metrics are zeros);
+    default all ``G * S``.
+    Returns Metrics with leaves ``(G, S)``. Unlike a fixed-length scan over the whole batch, finished
+    runs cost nothing: the loop ends when the last run does, and a lane never idles
+    while runs are pending. Each run follows exactly the steps of :func:`simulate`.
+    """
+    S = batch.start.shape[0]
+    G = params.w2.shape[0]
+    N = G * S
+    B = min(lanes, N)
+
+    def load(run):
+        """(B,) runs -> their scenarios, parameters, initial states and budgets."""
+        safe = jnp.minimum(run, N - 1)
+        sc = _take(batch, safe % S)
+        pa = _take(params, safe // S)
+        state = jax.vmap(init_state)(sc, pa)
+        budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(sc, pa)
+        return sc, pa, state, budget
+
+    n_runs = jnp.asarray(N if n_runs is None else n_runs, jnp.int32)
+    first_run = jnp.asarray(first_run, jnp.int32)
+    run0 = first_run + jnp.arange(B, dtype=jnp.int32)
+    run0 = jnp.where(run0 < n_runs, run0, N)
+    sc0, pa0, st0, bu0 = load(run0)
+    metric_dtypes = Metrics(*(jnp.int32, jnp.int32) + (batch.start.dtype,) * 3 + (jnp.int32,) + (batch.start.dtype,) * 2)
+    out0 = Metrics(*(jnp.zeros((N,), d) for d in metric_dtypes))
+    carry = _Queue(run0, st0, sc0, pa0, bu0, first_run + B, out0)
+
+    step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu)[0])
+
+    def cond(q: _Queue):
+        return jnp.any(q.run < N)
+
+    def body(q: _Queue):
+        # Several steps between refills: a finished run idles at most refill_every - 1
+        # steps, and the gathers and scatters of a refill are paid once per block.
+        state = jax.lax.fori_loop(0, refill_every, lambda _, st: step(st, q.scenario, q.params, q.budget), q.state)
+        holding = q.run < N
+        finished = holding & ((state.status != RUNNING) | (state.steps >= q.budget))
+        metrics = jax.vmap(_metrics)(state, q.scenario)
+        out = jax.tree.map(lambda o, m: o.at[jnp.where(finished, q.run, N)].set(m, mode="drop"), q.out, metrics)
+        rank = (jnp.cumsum(finished.astype(jnp.int32)) - 1).astype(jnp.int32)
+        candidate = q.next_run + rank
+        new_run = jnp.where(finished, jnp.where(candidate < n_runs, candidate, N), q.run)
+        refill = finished & (new_run < N)
+        sc_new, pa_new, st_new, bu_new = load(new_run)
+        return _Queue(
+            run=new_run,
+            state=_select(refill, st_new, state),
+            scenario=_select(refill, sc_new, q.scenario),
+            params=dataclasses.replace(q.params, **{f: jnp.where(refill, getattr(pa_new, f), getattr(q.params, f)) for f in _numeric(q.params)}),
+            budget=jnp.where(refill, bu_new, q.budget),
+            next_run=(q.next_run + jnp.sum(finished.astype(jnp.int32))).astype(jnp.int32),
+            out=out,
+        )
+
+    final = jax.lax.while_loop(cond, body, carry)
+    return jax.tree.map(lambda a: a.reshape(G, S), final.out)
+
+
+def _numeric(params: Params):
+    from apfjax.params import NUMERIC_FIELDS
+
+    return NUMERIC_FIELDS
+
+
+simulate_queue_jit = jax.jit(simulate_queue, static_argnames=("max_steps", "lanes", "refill_every"))
+
+
+def simulate_queue_sharded(batch: ScenarioBatch, params: Params, headings, n_runs, *, max_steps: int, lanes: int,
+                           devices, refill_every: int = 8):
+    """:func:`simulate_queue` with the runs split over ``devices`` (for example the host
+    CPU devices that ``jax_num_cpu_devices`` makes, one per core): each device works
+    through a contiguous share with its own lanes, so every core stays busy, small
+    operations included. Returns Metrics (G, S) like ``simulate_queue``."""
+    from jax.sharding import Mesh, PartitionSpec as P
+
+    mesh = Mesh(np.array(devices), ("d",))
+    D = len(devices)
+
+    def share(batch, params, headings, n_runs):
+        d = jax.lax.axis_index("d")
+        per = (n_runs + D - 1) // D
+        lo = jnp.minimum(d * per, n_runs)
+        hi = jnp.minimum(lo + per, n_runs)
+        m = simulate_queue(batch, params, headings, hi, lo, max_steps=max_steps, lanes=lanes, refill_every=refill_every)
+        return jax.tree.map(lambda a: a[None], m)
+
+    parts = jax.shard_map(share, mesh=mesh, in_specs=(P(), P(), P(), P()), out_specs=P("d"), check_vma=False)(
+        batch, params, headings, n_runs
+    )
+    per = (n_runs + D - 1) // D
+    owner = jnp.minimum(jnp.arange(parts.status.shape[1] * parts.status.shape[2]) // jnp.maximum(per, 1), D - 1)
+    owner = owner.reshape(parts.status.shape[1:])
+    return jax.tree.map(lambda a: jnp.take_along_axis(a, owner[None], axis=0)[0], parts)
+
+
+simulate_queue_sharded_jit = jax.jit(simulate_queue_sharded, static_argnames=("max_steps", "lanes", "devices", "refill_every"))

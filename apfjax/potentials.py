@@ -48,10 +48,16 @@ def candidates(p, headings, lam):
     return p + lam * headings
 
 
-def attractive(cands, goal, w_a):
-    """(K,) ``w_a * |goal - c_k|^2``. cands: (K, 2), goal: (2,)."""
-    d = goal - cands
-    return w_a * (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+def attractive(p, goal, headings, lam, w_a):
+    """(K,) ``w_a * |goal - c_k|^2`` at the candidates ``c_k = p + lam u_k``.
+
+    Expanded as ``w_a (|g - p|^2 + lam^2) - 2 w_a lam u_k.(g - p)``: two multiply-adds
+    per heading instead of forming the (K, 2) candidates. p, goal: (2,), headings: (K, 2).
+    """
+    d = goal - p
+    offset = w_a * (d[0] * d[0] + d[1] * d[1] + lam * lam)
+    slope = (-2.0 * w_a * lam) * d
+    return offset + slope[0] * headings[:, 0] + slope[1] * headings[:, 1]
 
 
 def adaptive_exponent(p, headings, lam, sigma, robot_radius, obstacle_xy, obstacle_radius, obstacle_influence, obstacle_mask):
@@ -121,3 +127,22 @@ def obstacle_distances(p, obstacle_xy):
     """(M,) ``|p - o_i|``. p: (2,), obstacle_xy: (M, 2)."""
     d = p - obstacle_xy
     return jnp.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+
+
+def field(points, goal, w_a, w2cur, sigma, robot_radius, obstacle_xy, obstacle_radius, obstacle_influence, obstacle_mask,
+          *, variant="adaptive", eta=10.0, rho0=2.0):
+    """(N,) the total potential at arbitrary ``points`` (N, 2) of one scenario, for
+    pictures of the field. Direct forms (no heading expansion)."""
+    d = goal - points
+    total = w_a * (d[:, 0] ** 2 + d[:, 1] ** 2)
+    rel = points[:, None, :] - obstacle_xy[None]  # (N, M, 2)
+    dist2 = rel[..., 0] ** 2 + rel[..., 1] ** 2
+    if variant == "adaptive":
+        x = (dist2 - robot_radius**2 - obstacle_radius**2) / (sigma * obstacle_influence) ** 2
+        x = jnp.where(obstacle_mask, x, jnp.inf)
+        best = jnp.min(x, axis=1, initial=jnp.inf)
+        return total + jnp.where(w2cur > 0, w2cur * jnp.exp(-best), 0.0)
+    rho = jnp.maximum(jnp.sqrt(dist2) - obstacle_radius - robot_radius, RHO_MIN)
+    reach = rho0 * obstacle_influence
+    term = jnp.where(obstacle_mask & (rho <= reach), 0.5 * eta * (1.0 / rho - 1.0 / reach) ** 2, 0.0)
+    return total + term.sum(axis=1)

@@ -1,0 +1,363 @@
+"""Rerun recordings (``trajectories.rrd``) of plans and sweeps.
+
+What a recording holds (entity paths):
+
+* ``scenes/sNNNNNN``: one scenario, static: obstacles as circles of their true radii,
+  the goal's tolerance circle (``goal_ratio * lam``), start and goal points labelled
+  with the scenario name.
+* ``grid/gNNNNNN/paths``: every logged run of grid point ``NNNNNN`` as one batch of
+  line strips, coloured by outcome (class ids of the ``/`` annotation context:
+  reached, collided, timeout) and labelled ``name #index: status``.
+* ``grid/gNNNNNN/robot``: the robots of those runs along the ``step`` timeline
+  (``send_columns``, one column per step, not one call per step).
+* ``grid/gNNNNNN/w2``: w2cur of those runs over ``step``, one series per run.
+* ``grid/index``: a table of the grid points' parameters; ``legend``: the colours.
+* ``heatmaps/NAME``: the sweep's success-rate heatmaps (PNG).
+* ``potential/sNNNNNN/image`` and ``/surface`` (plans only): the total potential over
+  the arena at the start's w2, as an image and a 3-D surface.
+
+A default blueprint lays out the scene with paths, the w2 series and the heatmaps.
+Recording is headless: nothing is spawned or served; the file is written with a
+``RecordingStream`` and ``save``, then ``disconnect``ed. Writing goes to a temporary
+name and is renamed at the end, so a reader never sees half a recording.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from apfjax import planner, potentials
+from apfjax.params import NUMERIC_FIELDS, STATIC_FIELDS, Params
+from apfjax.planner import COLLIDED, REACHED, STATUS_NAMES, TIMEOUT
+from apfjax.scenarios import Scenarios
+
+OUTCOME_COLORS = {REACHED: (46, 160, 67), COLLIDED: (220, 50, 47), TIMEOUT: (255, 153, 0)}
+FAILURE_FIRST = {COLLIDED: 0, TIMEOUT: 1, REACHED: 2}  # order in which runs are picked
+REPLAY_BATCH = 1024  # runs per replay call (padded, so one compile per program)
+POTENTIAL_PICTURES = 16  # plans: potential pictures for at most this many scenarios
+POTENTIAL_RESOLUTION = 128
+
+
+def rerun_disabled() -> bool:
+    """True when ``RERUN`` in the environment switches the SDK off (it then logs nothing)."""
+    return os.environ.get("RERUN", "").strip().lower() in ("off", "0", "false", "no")
+
+
+def select_runs(grid_index: np.ndarray, scenario_index: np.ndarray, status: np.ndarray, per_point) -> np.ndarray:
+    """Row indices of the runs to log: at most ``per_point`` per grid point (``"all"``:
+    every run), failures first (collided, then timeout, then reached), then by
+    scenario index. Returned sorted by (grid index, scenario index)."""
+    if per_point == "none" or per_point == 0:
+        return np.zeros(0, dtype=np.int64)
+    priority = np.vectorize(FAILURE_FIRST.get)(status) if len(status) else status
+    order = np.lexsort((scenario_index, priority, grid_index))
+    if per_point == "all":
+        chosen = order
+    else:
+        g = grid_index[order]
+        first = np.r_[0, np.flatnonzero(np.diff(g)) + 1]
+        rank = np.arange(len(g)) - np.repeat(first, np.diff(np.r_[first, len(g)]))
+        chosen = order[rank < int(per_point)]
+    return chosen[np.lexsort((scenario_index[chosen], grid_index[chosen]))]
+
+
+def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray, grid_index: np.ndarray,
+           *, max_steps: int, dtype: str = "float32"):
+    """Roll out the chosen runs again, keeping their trajectories.
+
+    Runs are grouped by program (``K``, ``restore``, ``variant``) and replayed in padded
+    batches of REPLAY_BATCH. Returns (positions (R, max_steps + 1, 2), w2cur (R,
+    max_steps), status (R,), steps (R,)) in the order given.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    R = len(scenario_index)
+    positions = np.zeros((R, max_steps + 1, 2), dtype=dtype)
+    w2cur = np.zeros((R, max_steps), dtype=dtype)
+    status = np.zeros(R, dtype=np.int32)
+    steps = np.zeros(R, dtype=np.int32)
+    programs = {}
+    for r, g in enumerate(grid_index):
+        p = points[g]
+        programs.setdefault(tuple(p[f] for f in STATIC_FIELDS), []).append(r)
+    for statics, rows in programs.items():
+        rows = np.asarray(rows)
+        size = min(REPLAY_BATCH, 1 << (len(rows) - 1).bit_length())  # one padded shape per program
+        for b0 in range(0, len(rows), size):
+            part = rows[b0 : b0 + size]
+            pad = np.concatenate([part, np.full(size - len(part), part[-1])])
+            numeric = {f: np.array([points[grid_index[r]][f] for r in pad], dtype=np.float64) for f in NUMERIC_FIELDS}
+            params = Params(**numeric, **dict(zip(STATIC_FIELDS, statics)))
+            with jax.enable_x64(dtype == "float64"):
+                metrics, recs = planner.simulate_runs_jit(
+                    scenarios.subset(scenario_index[pad]).batch(dtype), params.as_arrays(dtype),
+                    jnp.asarray(potentials.heading_table(params.K), dtype=dtype), max_steps=max_steps,
+                )
+                n = len(part)
+                positions[part] = np.asarray(recs.position)[:n]
+                w2cur[part] = np.asarray(recs.w2cur)[:n]
+                status[part] = np.asarray(metrics.status)[:n]
+                steps[part] = np.asarray(metrics.steps)[:n]
+    return positions, w2cur, status, steps
+
+
+def _circle_batch(centres, radii):
+    centres = np.asarray(centres, dtype=np.float32).reshape(-1, 2)
+    radii = np.asarray(radii, dtype=np.float32).reshape(-1, 1)
+    return centres, np.repeat(radii, 2, axis=1)
+
+
+class Recorder:
+    """Writes one ``.rrd`` file; use as a context manager."""
+
+    def __init__(self, path: Path, application_id: str = "apfjax"):
+        import rerun as rr
+
+        self.rr = rr
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self.rec = rr.RecordingStream(application_id, recording_id=f"{application_id}-{self.path.parent.name}")
+        self.heatmaps: list[str] = []
+        self.potentials: list[str] = []
+        self._scenes: set[int] = set()
+
+    def __enter__(self):
+        self.rec.save(self.tmp)
+        rr = self.rr
+        self.rec.log("/", rr.AnnotationContext([(code, name, OUTCOME_COLORS[code]) for code, name in enumerate(STATUS_NAMES)]), static=True)
+        legend = "\n".join(
+            f"* <span style='color:rgb{OUTCOME_COLORS[c]}'>&#9632;</span> **{STATUS_NAMES[c]}**" for c in (REACHED, COLLIDED, TIMEOUT)
+        )
+        self.rec.log("legend", rr.TextDocument(f"### Outcome colours\n{legend}\n\nPaths and robots are coloured by outcome; "
+                                               "hover a path for its scenario name, index and status.", media_type="text/markdown"), static=True)
+        return self
+
+    def scene(self, scenarios: Scenarios, index: int, tolerance: float) -> None:
+        """Log scenario ``index`` once (static)."""
+        if index in self._scenes:
+            return
+        self._scenes.add(index)
+        rr = self.rr
+        m = scenarios.obstacle_mask[index]
+        name = scenarios.names[index]
+        centres, half = _circle_batch(
+            np.vstack([scenarios.obstacle_xy[index][m], scenarios.goal[index][None]]),
+            np.r_[scenarios.obstacle_radius[index][m], tolerance],
+        )
+        colors = [(120, 120, 120)] * int(m.sum()) + [(46, 160, 67)]
+        labels = [f"{name} obstacle {j}" for j in range(int(m.sum()))] + [f"{name} goal tolerance"]
+        path = f"scenes/s{index:06d}"
+        self.rec.log(
+            path,
+            rr.Ellipses2D(centers=centres, half_sizes=half, colors=colors, labels=labels, show_labels=False),
+            rr.Points2D(
+                np.vstack([scenarios.start[index], scenarios.goal[index]]).astype(np.float32),
+                radii=[float(scenarios.robot_radius[index]), 0.08], colors=[(40, 90, 220), (46, 160, 67)],
+                labels=[f"{name} start", f"{name} goal"], show_labels=False,
+            ),
+            static=True,
+        )
+
+    def runs(self, key: str, positions, w2cur, status, steps, labels, robot_radius) -> None:
+        """Log a batch of runs of one grid point: paths (static), robots and w2 over ``step``.
+
+        positions: (R, T + 1, 2), w2cur: (R, T), status, steps, robot_radius: (R,).
+        """
+        rr = self.rr
+        R = len(status)
+        if R == 0:
+            return
+        status = np.asarray(status)
+        steps = np.asarray(steps)
+        T = int(steps.max()) + 1 if R else 1  # nothing moves past the longest run
+        strips = [positions[r, : steps[r] + 1].astype(np.float32) for r in range(R)]
+        self.rec.log(f"{key}/paths", rr.LineStrips2D(strips, class_ids=status.astype(np.uint16), labels=labels,
+                                                      show_labels=False, radii=rr.Radius.ui_points(1.5)), static=True)
+        pos = np.ascontiguousarray(positions[:, :T].transpose(1, 0, 2)).reshape(-1, 2).astype(np.float32)
+        self.rec.send_columns(
+            f"{key}/robot",
+            indexes=[rr.TimeColumn("step", sequence=np.arange(T))],
+            columns=rr.Points2D.columns(positions=pos, radii=np.tile(np.asarray(robot_radius, np.float32), T),
+                                        class_ids=np.tile(status.astype(np.uint16), T)).partition(np.full(T, R)),
+        )
+        colors = [OUTCOME_COLORS[int(s)] for s in status]
+        self.rec.log(f"{key}/w2", rr.SeriesLines(names=labels, colors=colors, widths=1.0), static=True)
+        w2 = np.ascontiguousarray(w2cur[:, : max(T - 1, 1)].T).reshape(-1).astype(np.float64)
+        self.rec.send_columns(
+            f"{key}/w2",
+            indexes=[rr.TimeColumn("step", sequence=np.arange(max(T - 1, 1)))],
+            columns=rr.Scalars.columns(scalars=w2).partition(np.full(max(T - 1, 1), R)),
+        )
+
+    def heatmap(self, png: Path) -> None:
+        key = f"heatmaps/{_entity_name(png.stem)}"
+        self.rec.log(key, self.rr.EncodedImage(path=png, media_type="image/png"), static=True)
+        self.heatmaps.append(key)
+
+    def text(self, key: str, markdown: str) -> None:
+        self.rec.log(key, self.rr.TextDocument(markdown, media_type="text/markdown"), static=True)
+
+    def potential(self, key: str, image_rgb: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, vertex_colors: np.ndarray) -> None:
+        rr = self.rr
+        self.rec.log(f"{key}/image", rr.Image(image_rgb), static=True)
+        self.rec.log(f"{key}/surface", rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles, vertex_colors=vertex_colors), static=True)
+        self.potentials.append(key)
+
+    def blueprint(self, title: str):
+        import rerun.blueprint as rrb
+
+        side = [rrb.TimeSeriesView(name="w2cur over steps", origin="/grid", contents="+ /grid/**/w2")]
+        pictures = [rrb.Spatial2DView(name=k.split("/")[-1], origin=f"/{k}") for k in self.heatmaps]
+        for k in self.potentials:
+            pictures.append(rrb.Spatial2DView(name=f"{k.split('/')[-1]} potential", origin=f"/{k}/image"))
+            pictures.append(rrb.Spatial3DView(name=f"{k.split('/')[-1]} surface", origin=f"/{k}/surface"))
+        if pictures:
+            side.append(rrb.Tabs(*pictures, name="heatmaps and potentials"))
+        side.append(rrb.TextDocumentView(name="legend", origin="/legend"))
+        scene = rrb.Spatial2DView(name=f"{title}: scenes and paths", origin="/",
+                                  contents=["+ /scenes/**", "+ /grid/**/paths", "+ /grid/**/robot"])
+        return rrb.Blueprint(rrb.Horizontal(scene, rrb.Vertical(*side, row_shares=[2, 3, 1][: len(side)]), column_shares=[3, 2]),
+                             rrb.TimePanel(state="expanded"), collapse_panels=False)
+
+    def close(self, title: str) -> Path:
+        self.rec.send_blueprint(self.blueprint(title))
+        self.rec.flush()
+        self.rec.disconnect()
+        os.replace(self.tmp, self.path)
+        return self.path
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            try:
+                self.rec.disconnect()
+            finally:
+                self.tmp.unlink(missing_ok=True)
+        return False
+
+
+def _entity_name(text: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "._-=" else "_" for ch in text)
+
+
+def _point_label(point: dict, swept: list[str]) -> str:
+    return ", ".join(f"{k}={point[k]:g}" if isinstance(point[k], float) else f"{k}={point[k]}" for k in swept)
+
+
+def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, results: Path | None = None,
+                          heatmaps: list[Path] | None = None) -> Path:
+    """``out/trajectories.rrd`` for a finished sweep: the chosen runs replayed, scenes,
+    heatmaps and the blueprint. ``per_point``: an int, ``"all"`` or ``"none"``."""
+    import pyarrow.parquet as pq
+
+    results = results or out / "results.parquet"
+    table = pq.read_table(results, columns=["grid_index", "scenario_index", "status"])
+    names = {n: i for i, n in enumerate(STATUS_NAMES)}
+    grid_index = table.column("grid_index").to_numpy()
+    scenario_index = table.column("scenario_index").to_numpy()
+    status = np.array([names[s] for s in table.column("status").to_pylist()], dtype=np.int32)
+    rows = select_runs(grid_index, scenario_index, status, per_point)
+    points = spec.grid_points()
+    swept = [a.name for a in spec.grid]
+    positions, w2cur, rstatus, rsteps = replay(scenarios, points, scenario_index[rows], grid_index[rows],
+                                               max_steps=spec.max_steps, dtype=spec.dtype)
+    steps_table = pq.read_table(results, columns=["steps"]).column("steps").to_numpy()[rows]
+    # In float32 a replay is a different compiled program, and a near-tie can go the other
+    # way (SPEC section 3); such runs are logged as replayed and labelled with both.
+    differs = (rstatus != status[rows]) | (rsteps != steps_table)
+    path = out / "trajectories.rrd"
+    with Recorder(path) as rec:
+        index_lines = ["| grid point | " + " | ".join(swept or ["(no swept axes)"]) + " |", "|---" * (1 + max(1, len(swept))) + "|"]
+        for g in np.unique(grid_index[rows]):
+            index_lines.append(f"| g{g:06d} | " + " | ".join(str(points[g][k]) for k in swept) + " |")
+        rec.text("grid/index", "### Grid points with logged runs\n" + "\n".join(index_lines))
+        starts = np.r_[0, np.flatnonzero(np.diff(grid_index[rows])) + 1, len(rows)]
+        for a, b in zip(starts[:-1], starts[1:]):
+            if a == b:
+                continue
+            g = int(grid_index[rows[a]])
+            sel = scenario_index[rows[a:b]]
+            p = points[g]
+            for s in sel:
+                rec.scene(scenarios, int(s), p["goal_ratio"] * p["lam"])
+            point_label = _point_label(p, swept)
+            labels = [
+                f"{scenarios.names[s]} #{s}: {STATUS_NAMES[st]} ({point_label})"
+                + (f" [replay differs from the table: {STATUS_NAMES[status[rows[a + j]]]} in {steps_table[a + j]} steps]" if differs[a + j] else "")
+                for j, (s, st) in enumerate(zip(sel, rstatus[a:b]))
+            ]
+            rec.runs(f"grid/g{g:06d}", positions[a:b], w2cur[a:b], rstatus[a:b], rsteps[a:b], labels, scenarios.robot_radius[sel])
+        for png in heatmaps or []:
+            rec.heatmap(png)
+        return rec.close(spec.name)
+
+
+def sweep_recorder(per_point, log: Callable[[str], None] = print):
+    """The ``record`` hook :func:`apfjax.sweep.run_sweep` calls after the tables."""
+
+    def record(out, spec, scenarios, rows, heatmaps=None):
+        if rerun_disabled():
+            log("RERUN=off is set in the environment, which disables the Rerun SDK: trajectories.rrd is not written "
+                "(unset RERUN to record)")
+            return None
+        return write_sweep_recording(Path(out), spec, scenarios, per_point, heatmaps=heatmaps)
+
+    return record
+
+
+def potential_picture(scenarios: Scenarios, index: int, params: Params, resolution: int = POTENTIAL_RESOLUTION):
+    """The total potential of scenario ``index`` over its arena at ``w2cur = w2``.
+
+    Returns (rgb image (n, n, 3) uint8 with the arena's +y up, mesh vertices (n*n, 3),
+    triangles (2(n-1)^2, 3), vertex colours (n*n, 3)). Heights are clipped at the 90th
+    percentile so that the obstacle peaks do not flatten the rest, as in the paper's
+    figures.
+    """
+    import jax.numpy as jnp
+    from matplotlib import colormaps
+
+    m = scenarios.obstacle_mask[index]
+    pts = np.vstack([scenarios.start[index], scenarios.goal[index], scenarios.obstacle_xy[index][m]])
+    reach = np.r_[0, 0, scenarios.obstacle_radius[index][m]] + 2.0
+    lo = (pts - reach[:, None]).min(axis=0)
+    hi = (pts + reach[:, None]).max(axis=0)
+    xs = np.linspace(lo[0], hi[0], resolution)
+    ys = np.linspace(lo[1], hi[1], resolution)
+    X, Y = np.meshgrid(xs, ys)
+    grid = np.column_stack([X.ravel(), Y.ravel()])
+    u = np.asarray(potentials.field(
+        jnp.asarray(grid, jnp.float32), jnp.asarray(scenarios.goal[index], jnp.float32), float(params.w_a), float(params.w2),
+        float(params.sigma), float(scenarios.robot_radius[index]), jnp.asarray(scenarios.obstacle_xy[index], jnp.float32),
+        jnp.asarray(scenarios.obstacle_radius[index], jnp.float32), jnp.asarray(scenarios.obstacle_influence[index], jnp.float32),
+        jnp.asarray(m), variant=params.variant, eta=float(params.eta), rho0=float(params.rho0),
+    ))
+    cap = float(np.percentile(u, 90))
+    z = np.minimum(u, cap)
+    unit = (z - z.min()) / max(z.max() - z.min(), 1e-12)
+    rgb = (colormaps["viridis"](unit)[:, :3] * 255).astype(np.uint8)
+    image = rgb.reshape(resolution, resolution, 3)[::-1]  # image rows run downwards
+    height = 0.5 * float(max(hi - lo))
+    vertices = np.column_stack([grid, unit * height]).astype(np.float32)
+    i = np.arange(resolution - 1)
+    a = (i[:, None] * resolution + i[None, :]).ravel()
+    tri = np.vstack([np.column_stack([a, a + 1, a + resolution]), np.column_stack([a + 1, a + resolution + 1, a + resolution])])
+    return image, vertices, tri.astype(np.uint32), rgb
+
+
+def write_plan_recording(path: Path, scenarios: Scenarios, params: Params, result) -> Path | None:
+    """``trajectories.rrd`` for ``apfjax plan``: every scenario's run at one parameter
+    point, its scene, and the potential pictures of the first POTENTIAL_PICTURES."""
+    with Recorder(Path(path)) as rec:
+        n = len(scenarios)
+        tolerance = float(params.goal_ratio) * float(params.lam)
+        for s in range(n):
+            rec.scene(scenarios, s, tolerance)
+        labels = [f"{scenarios.names[s]} #{s}: {result.status_names[s]}" for s in range(n)]
+        rec.runs("grid/g000000", result.positions, result.w2cur, result.status, result.steps, labels, scenarios.robot_radius)
+        for s in range(min(n, POTENTIAL_PICTURES)):
+            rec.potential(f"potential/s{s:06d}", *potential_picture(scenarios, s, params))
+        return rec.close("plan")

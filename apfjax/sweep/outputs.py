@@ -1,0 +1,146 @@
+"""The sweep's tables: ``results.parquet`` (one row per run) and ``summary.csv`` (one
+row per grid point), written atomically (a reader never sees half a file)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from apfjax.params import NUMERIC_FIELDS
+from apfjax.scenarios import Scenarios
+from apfjax.sweep.spec import ALL_PARAMS, SweepSpec
+
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
+
+SUMMARY_COLUMNS = (
+    "runs", "success_rate", "collision_rate", "timeout_rate", "success_ci_low", "success_ci_high",
+    "median_steps_success", "median_path_ratio_success",
+)
+
+
+def param_types() -> dict[str, pa.DataType]:
+    types = {f: pa.float64() for f in NUMERIC_FIELDS}
+    types.update(K=pa.int32(), restore=pa.string(), variant=pa.string())
+    return {f: types[f] for f in ALL_PARAMS}
+
+
+def grid_table(spec: SweepSpec) -> pa.Table:
+    """(G rows) grid_index and every parameter's value at that grid point."""
+    points = spec.grid_points()
+    cols = {"grid_index": pa.array(np.arange(len(points), dtype=np.int32))}
+    for f, typ in param_types().items():
+        cols[f] = pa.array([p[f] for p in points], typ)
+    return pa.table(cols)
+
+
+def atomic_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp")
+
+
+def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec, scenarios: Scenarios) -> int:
+    """Stream chunk tables (in grid-index order) into ``results.parquet``; returns rows."""
+    grid = grid_table(spec)
+    names = pa.array(scenarios.names, pa.string())
+    tmp = atomic_path(path)
+    writer = None
+    rows = 0
+    try:
+        for table in chunk_tables:
+            g = table.column("grid_index")
+            cols = {
+                "scenario": names.take(table.column("scenario_index")),
+                "scenario_index": table.column("scenario_index"),
+                "grid_index": g,
+            }
+            for f in ALL_PARAMS:
+                cols[f] = grid.column(f).take(g)
+            for name in table.column_names:
+                if name not in cols:
+                    cols[name] = table.column(name)
+            out = pa.table(cols)
+            if writer is None:
+                writer = pq.ParquetWriter(tmp, out.schema, compression="zstd")
+            writer.write_table(out)
+            rows += out.num_rows
+    finally:
+        if writer is not None:
+            writer.close()
+    os.replace(tmp, path)
+    return rows
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% Wilson score interval for a binomial proportion."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
+    """One dict per grid point from ``results.parquet``, streamed batch by batch (rows of
+    a grid point are contiguous), so memory stays bounded by one grid point's runs."""
+    points = spec.grid_points()
+    rows: list[dict] = []
+    state = {"g": None, "status": [], "steps": [], "ratio": []}
+
+    def flush():
+        if state["g"] is None:
+            return
+        status = np.concatenate(state["status"])
+        steps = np.concatenate(state["steps"])
+        ratio = np.concatenate(state["ratio"])
+        n = len(status)
+        ok = status == "reached"
+        k = int(ok.sum())
+        lo, hi = wilson_interval(k, n)
+        row = {"grid_index": state["g"], **{f: points[state["g"]][f] for f in ALL_PARAMS}}
+        row.update(
+            runs=n,
+            success_rate=k / n,
+            collision_rate=float((status == "collided").mean()),
+            timeout_rate=float((status == "timeout").mean()),
+            success_ci_low=lo,
+            success_ci_high=hi,
+            median_steps_success=float(np.median(steps[ok])) if k else math.nan,
+            median_path_ratio_success=float(np.median(ratio[ok])) if k else math.nan,
+        )
+        rows.append(row)
+
+    pf = pq.ParquetFile(results_path)
+    for batch in pf.iter_batches(columns=["grid_index", "status", "steps", "path_ratio"], batch_size=65536):
+        g = batch.column("grid_index").to_numpy()
+        status = np.asarray(batch.column("status").to_pylist(), dtype=object)
+        steps = batch.column("steps").to_numpy()
+        ratio = batch.column("path_ratio").to_numpy()
+        cuts = np.flatnonzero(np.diff(g)) + 1
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(g)]):
+            if g[a] != state["g"]:
+                flush()
+                state.update(g=int(g[a]), status=[], steps=[], ratio=[])
+            state["status"].append(status[a:b])
+            state["steps"].append(steps[a:b])
+            state["ratio"].append(ratio[a:b])
+    flush()
+    return rows
+
+
+def write_summary(path: Path, rows: list[dict]) -> None:
+    tmp = atomic_path(path)
+    columns = ["grid_index", *ALL_PARAMS, *SUMMARY_COLUMNS]
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, columns)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else (f"{v:.10g}" if isinstance(v, float) else v)) for k, v in row.items()})
+    os.replace(tmp, path)

@@ -1,0 +1,49 @@
+"""The sweep kernel (a work queue with early stopping) against the plain scan."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import apfjax
+from apfjax import planner, potentials
+from apfjax.generators import generate
+
+GRID = apfjax.Params(sigma=np.array([0.4, 0.8, 1.6, 0.8]), w2=np.array([80.0, 300.0, 900.0, 300.0]),
+                     lam=np.array([0.2, 0.2, 0.3, 0.25]), restore="gradual")
+
+
+def _both(scenarios, params, dtype, lanes, max_steps=150, n_runs=None):
+    with jax.enable_x64(dtype == "float64"):
+        args = (scenarios.batch(dtype), params.as_arrays(dtype), jnp.asarray(potentials.heading_table(params.K), dtype))
+        plain, _ = planner.simulate_batch_jit(*args, max_steps=max_steps, trajectories=False, grid=True)
+        queued = planner.simulate_queue_jit(*args, n_runs, max_steps=max_steps, lanes=lanes, refill_every=5)
+        return jax.tree.map(np.asarray, plain), jax.tree.map(np.asarray, queued)
+
+
+@pytest.mark.parametrize("lanes", [7, 64, 1000])
+@pytest.mark.parametrize("variant", ["adaptive", "traditional"])
+def test_queue_equals_scan_in_float64(random_scenarios, lanes, variant):
+    params = GRID.replace(variant=variant)
+    plain, queued = _both(random_scenarios.subset(range(60)), params, "float64", lanes)
+    for name in apfjax.METRIC_NAMES:
+        a, b = getattr(plain, name), getattr(queued, name)
+        if name in ("status", "steps", "stall_events"):
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        else:  # identical decisions; sums may round differently by the last ulp
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def test_queue_agrees_in_float32(random_scenarios):
+    plain, queued = _both(random_scenarios.subset(range(60)), GRID, "float32", 64)
+    same = (plain.status == queued.status) & (plain.steps == queued.steps)
+    assert same.mean() >= 0.97  # near-ties may legitimately go the other way (SPEC section 3)
+
+
+def test_queue_skips_padding_and_stops_early():
+    sc = generate("random", {"count": 40, "seed": 3})
+    plain, queued = _both(sc, GRID, "float64", 16, n_runs=jnp.asarray(3 * 40 + 7, jnp.int32))
+    flat_p = jax.tree.map(lambda a: a.reshape(-1), plain)
+    flat_q = jax.tree.map(lambda a: a.reshape(-1), queued)
+    np.testing.assert_array_equal(flat_q.steps[: 127], flat_p.steps[: 127])
+    assert (flat_q.steps[127:] == 0).all()  # never run

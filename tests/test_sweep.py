@@ -1,0 +1,325 @@
+"""apfjax sweep as a user runs it, and the library underneath."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+import apfjax
+from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
+from apfjax.sweep import chunks as chunking
+from apfjax.sweep.runner import SweepError
+
+SMALL = """
+name = "small"
+max_steps = 150
+[[scenarios]]
+generator = "paper"
+[[scenarios]]
+generator = "random"
+count = 13
+seed = 2
+obstacles = [3, 8]
+arena = [0, 0, 12, 12]
+min_distance = 6.0
+[params]
+kappa = 0.5
+[grid]
+variant = ["adaptive", "traditional"]
+sigma = [0.5, 1.0, 2.0]
+w2 = {start = 50, stop = 800, num = 3, scale = "log"}
+lam = [0.2, 0.3]
+"""
+
+
+def cli(*args, **kw):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run([sys.executable, "-m", "apfjax", *args], capture_output=True, text=True, timeout=600, env=env, **kw)
+
+
+@pytest.fixture()
+def small_sweep(tmp_path):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    return path
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("small")
+    path = folder / "small.toml"
+    path.write_text(SMALL)
+    out = folder / "out"
+    done = cli("sweep", str(path), "--out", str(out), "--trajectories", "none", "--chunk-size", "16")
+    assert done.returncode == 0, done.stderr
+    return path, out, done
+
+
+def test_outputs_read_back(small_run):
+    path, out, done = small_run
+    spec = load_sweep(path)
+    table = pq.read_table(out / "results.parquet")
+    n_scen = 3 + 13
+    assert table.num_rows == spec.grid_size * n_scen == 2 * 3 * 3 * 2 * n_scen
+    schema = table.schema
+    assert schema.field("scenario").type == pa.string()
+    assert schema.field("status").type == pa.string()
+    for name in ("scenario_index", "grid_index", "steps", "stall_events", "K"):
+        assert schema.field(name).type == pa.int32(), name
+    for name in (*apfjax.NUMERIC_FIELDS, "path_length", "path_ratio", "min_clearance", "final_distance", "turning"):
+        assert schema.field(name).type == pa.float64(), name
+    assert set(table.column("status").to_pylist()) <= {"reached", "collided", "timeout"}
+    df = table.to_pydict()
+    # one row per (grid point, scenario), sorted, parameters as swept
+    pairs = list(zip(df["grid_index"], df["scenario_index"]))
+    assert pairs == sorted(pairs) and len(set(pairs)) == len(pairs)
+    assert set(df["sigma"]) == {0.5, 1.0, 2.0} and set(df["w2"]) == {50.0, 200.0, 800.0}
+    assert set(df["kappa"]) == {0.5} and set(df["variant"]) == {"adaptive", "traditional"}
+    assert df["scenario"][:3] == ["case1", "case2", "case3"]
+
+    with open(out / "summary.csv") as fh:
+        summary = list(csv.DictReader(fh))
+    assert len(summary) == spec.grid_size
+    status = np.array(df["status"])
+    grid = np.array(df["grid_index"])
+    for row in summary:
+        g = int(row["grid_index"])
+        mine = status[grid == g]
+        assert int(row["runs"]) == len(mine) == n_scen
+        assert float(row["success_rate"]) == pytest.approx(np.mean(mine == "reached"))
+        assert float(row["collision_rate"]) == pytest.approx(np.mean(mine == "collided"))
+        assert float(row["timeout_rate"]) == pytest.approx(np.mean(mine == "timeout"))
+        assert float(row["success_ci_low"]) <= float(row["success_rate"]) <= float(row["success_ci_high"])
+        steps = np.array(df["steps"])[(grid == g) & (status == "reached")]
+        if len(steps):
+            assert float(row["median_steps_success"]) == pytest.approx(np.median(steps))
+
+    from matplotlib.image import imread
+
+    pngs = sorted((out / "heatmaps").glob("*.png"))
+    assert len(pngs) == 2 * 2  # one per (variant, lam); sigma x w2 inside
+    for png in pngs:
+        img = imread(png)
+        assert img.ndim == 3 and img.shape[0] >= 300 and img.shape[1] >= 400
+    assert "variant=adaptive" in pngs[0].name
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and sorted(manifest["chunks"]["done"]) == list(range(manifest["chunks"]["total"]))
+    assert manifest["versions"]["jax"] and manifest["devices"]
+    resolved = load_sweep(out / "sweep.toml")
+    assert resolved.grid == spec.grid and resolved.fingerprint() == spec.fingerprint()
+    assert "best grid points" in done.stdout and "results.parquet" in done.stdout
+
+
+def test_finished_folder_is_not_overwritten_without_force(small_run):
+    path, out, _ = small_run
+    before = (out / "results.parquet").read_bytes()
+    again = cli("sweep", str(path), "--out", str(out), "--trajectories", "none", "--quiet")
+    assert again.returncode == 2 and "--force" in again.stderr
+    assert (out / "results.parquet").read_bytes() == before
+
+
+def test_killed_sweep_resumes_to_the_same_table(small_run, tmp_path):
+    path, full, _ = small_run
+    out = tmp_path / "killed"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "apfjax", "sweep", str(path), "--out", str(out), "--trajectories", "none",
+                             "--chunk-size", "16", "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    manifest = out / "manifest.json"
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        try:
+            if len(json.loads(manifest.read_text())["chunks"]["done"]) >= 3:
+                break
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    state = json.loads(manifest.read_text())
+    assert not state["complete"] and 3 <= len(state["chunks"]["done"]) < state["chunks"]["total"]
+    assert not (out / "results.parquet").exists()
+    refused = cli("sweep", str(path), "--out", str(out), "--trajectories", "none", "--quiet", "--chunk-size", "16")
+    assert refused.returncode == 2 and "--resume" in refused.stderr
+    resumed = cli("sweep", str(path), "--out", str(out), "--trajectories", "none", "--resume", "--chunk-size", "16")
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming" in resumed.stderr
+    a = pq.read_table(full / "results.parquet")
+    b = pq.read_table(out / "results.parquet")
+    assert a.equals(b)
+    assert (full / "summary.csv").read_text() == (out / "summary.csv").read_text()
+
+
+def test_resume_refuses_a_changed_sweep(small_sweep, tmp_path):
+    out = tmp_path / "o"
+    spec = load_sweep(small_sweep)
+    run_sweep(spec, out, chunk_runs=40, progress=False)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["complete"] = False
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    small_sweep.write_text(SMALL.replace("seed = 2", "seed = 3"))
+    again = cli("sweep", str(small_sweep), "--out", str(out), "--resume", "--chunk-size", "40", "--trajectories", "none")
+    assert again.returncode == 2 and "different sweep" in again.stderr
+
+
+def test_each_program_compiles_once(small_sweep, tmp_path, monkeypatch):
+    spec = load_sweep(small_sweep)
+    kernels = []
+    real = chunking.Kernel
+
+    class Counting(real):
+        def __init__(self):
+            super().__init__()
+            kernels.append(self)
+
+    monkeypatch.setattr(chunking, "Kernel", Counting)
+    run_sweep(spec, tmp_path / "o", chunk_runs=20, progress=False)
+    # two variants -> two compiled programs, whatever the numeric values and chunk count
+    assert len(kernels[0]._compiled) == 2
+
+
+def test_non_finite_chunk_is_reported_not_written(small_sweep, tmp_path, monkeypatch):
+    spec = load_sweep(small_sweep)
+    real_run = chunking.Kernel.run
+
+    def poisoned(self, inputs):
+        out = real_run(self, inputs)
+        if inputs.chunk.index == 2:
+            out["path_length"] = out["path_length"].copy()
+            out["path_length"][0] = np.nan
+        return out
+
+    monkeypatch.setattr(chunking.Kernel, "run", poisoned)
+    with pytest.raises(SweepError, match="chunk 2 .*non-finite path_length"):
+        run_sweep(spec, tmp_path / "o", chunk_runs=40, progress=False)
+    assert not (tmp_path / "o" / "chunks" / "chunk-000002.parquet").exists()
+    assert not (tmp_path / "o" / "results.parquet").exists()
+    assert json.loads((tmp_path / "o" / "manifest.json").read_text())["chunks"]["done"] == [0, 1]
+
+
+def test_chunks_cover_every_run_once():
+    spec = load_sweep(bundled_sweep("paper"))
+    for runs in (1, 2, 5, 7, 100, 10_000):
+        plan = chunking.plan_chunks(spec, 3, runs)
+        seen = set()
+        for c in plan.chunks:
+            assert c.shape == plan.chunks[0].shape
+            for g in range(*c.grid):
+                for s in range(*c.scenarios):
+                    assert (g, s) not in seen
+                    seen.add((g, s))
+            # a chunk stays inside one categorical block
+            assert c.grid[0] // plan.block == (c.grid[1] - 1) // plan.block
+        assert len(seen) == spec.grid_size * 3
+
+
+PAPER_TABLE = [
+    # (variant, restore, kappa, lam, w2, sigma) -> statuses of case1..3
+    (("adaptive", "reset", 0.5, 0.2, 300.0, 0.75), ["reached"] * 3, [67, 66, 76]),
+    (("adaptive", "reset", 1.0, 0.2, 300.0, 0.75), ["reached", "timeout", "timeout"], None),
+    (("traditional", "reset", 0.5, 0.2, 300.0, 0.75), ["reached", "timeout", "timeout"], None),
+    (("adaptive", "gradual", 0.5, 0.1, 100.0, 2.0), ["reached"] * 3, [161, 151, 127]),
+    (("adaptive", "gradual", 1.0, 0.1, 100.0, 2.0), ["timeout"] * 3, None),
+    (("adaptive", "reset", 0.5, 0.1, 100.0, 2.0), ["reached", "timeout", "timeout"], None),
+    (("adaptive", "reset", 1.0, 0.1, 100.0, 2.0), ["timeout"] * 3, None),
+]
+
+
+def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
+    spec = load_sweep(bundled_sweep("paper"))
+    outcome = run_sweep(spec, tmp_path / "paper", progress=False)
+    table = pq.read_table(outcome.results).to_pydict()
+    keys = ("variant", "restore", "kappa", "lam", "w2", "sigma")
+    found = {}
+    for i in range(len(table["scenario"])):
+        found.setdefault(tuple(table[k][i] for k in keys), {})[table["scenario"][i]] = (table["status"][i], table["steps"][i])
+    for point, statuses, steps in PAPER_TABLE:
+        got = found[point]
+        assert [got[c][0] for c in ("case1", "case2", "case3")] == statuses, point
+        if steps:
+            assert [got[c][1] for c in ("case1", "case2", "case3")] == steps, point
+    assert len(outcome.heatmaps) == 16
+
+
+def test_scenarios_command_writes_a_shareable_file(tmp_path):
+    out = tmp_path / "traps.json"
+    done = cli("scenarios", "trap", "--count", "12", "--seed", "4", "--width", "2.5", "3.5", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    back = apfjax.load_scenarios(out)
+    again = apfjax.generators.generate("trap", {"count": 12, "seed": 4, "width": [2.5, 3.5]})
+    assert back.names == again.names and np.array_equal(back.obstacle_xy, again.obstacle_xy)
+    bad = cli("scenarios", "random", "--count", "0", "--out", str(tmp_path / "x.json"))
+    assert bad.returncode == 2 and "--count" in bad.stderr and not (tmp_path / "x.json").exists()
+
+
+BAD_SWEEPS = [
+    ("colour = 'red'\n", "colour", "unknown key"),
+    ("[grid]\nsigma = 'wide'\n", "grid.sigma", "list of values"),
+    ("[grid]\nsigma = []\n", "grid.sigma", "empty"),
+    ("[grid]\nsigma = {start = 2, stop = 1, num = 3}\n", "grid.sigma", "reversed"),
+    ("[grid]\nsigma = {start = 1, stop = 2, num = 0}\n", "grid.sigma.num", "empty"),
+    ("[grid]\nsigma = [0.5, nan]\n", "grid.sigma[1]", "finite"),
+    ("[grid]\nsigma = [0.5, -1.0]\n", "grid.sigma", "(0, inf)"),
+    ("[grid]\nsmell = [1, 2]\n", "grid.smell", "unknown parameter"),
+    ("[params]\nkappa = 2.0\n", "params.kappa", "(0, 1]"),
+    ("[params]\nrestore = 'never'\n", "params.restore", "reset"),
+    ("[params]\nw2 = 'lots'\n", "params.w2", "number"),
+    ("[heatmap]\nx = 'eta'\n", "heatmap.x", "not a grid axis"),
+]
+
+BASE = 'name = "bad"\nmax_steps = 50\n[[scenarios]]\ngenerator = "paper"\n'
+
+
+@pytest.mark.parametrize("extra,key,words", BAD_SWEEPS)
+def test_bad_sweep_files_exit_2_and_write_nothing(tmp_path, extra, key, words):
+    path = tmp_path / "bad.toml"
+    text = extra + BASE if not extra.startswith("[") else BASE + extra
+    path.write_text(text)
+    out = tmp_path / "out"
+    done = cli("sweep", str(path), "--out", str(out), "--quiet")
+    assert done.returncode == 2, done.stderr
+    line = done.stderr.strip()
+    assert len(line.splitlines()) == 1 and "bad.toml" in line and key in line and words in line, line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "text,key",
+    [
+        ('name = "x"\nmax_steps = 50\n[[scenarios]]\nfile = "missing.json"\n', "scenarios[0].file"),
+        ('name = "x"\nmax_steps = "many"\n[[scenarios]]\ngenerator = "paper"\n', "max_steps"),
+        ('name = "x"\n[[scenarios]]\ngenerator = "paper"\n', "max_steps"),
+        ('name = "x"\nmax_steps = 50\n', "scenarios"),
+        ('name = "x"\nmax_steps = 50\n[[scenarios]]\ngenerator = "random"\ncount = -3\n', "scenarios[0].count"),
+        ('name = "x"\nmax_steps = 50\n[[scenarios]]\ngenerator = "random"\nobstacles = [9, 2]\n', "scenarios[0].obstacles"),
+        ('name = "x"\nmax_steps = 50\n[[scenarios]]\ngenerator = "paper"\n[params]\nsigma = 1.0\n[grid]\nsigma = [1.0, 2.0]\n', "grid.sigma"),
+        ('name = "x"\nmax_steps = 50\n[[scenarios]\n', None),
+    ],
+)
+def test_more_bad_sweep_files(tmp_path, text, key):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    done = cli("sweep", str(path), "--out", str(tmp_path / "out"), "--quiet")
+    assert done.returncode == 2
+    line = done.stderr.strip()
+    assert len(line.splitlines()) == 1 and "bad.toml" in line and (key is None or key in line), line
+    assert not (tmp_path / "out").exists()
+
+
+def test_start_inside_an_obstacle_in_a_scenario_file(tmp_path):
+    scen = tmp_path / "inside.json"
+    scen.write_text(json.dumps({"scenarios": [{"name": "stuck", "start": [1, 1], "goal": [8, 1], "robot_radius": 0.5, "obstacles": [[1.2, 1, 0.5]]}]}))
+    path = tmp_path / "s.toml"
+    path.write_text('name = "x"\nmax_steps = 50\n[[scenarios]]\nfile = "inside.json"\n')
+    done = cli("sweep", str(path), "--out", str(tmp_path / "out"), "--quiet")
+    assert done.returncode == 2
+    assert "inside.json" in done.stderr and "stuck" in done.stderr and "obstacles[0]" in done.stderr and "start" in done.stderr
+    assert not (tmp_path / "out").exists()
