@@ -1,0 +1,176 @@
+"""Shared pieces of the benchmarks: setup in the entry point, scenarios, timing, output.
+
+Run the benchmarks from the repository root: ``python benchmarks/throughput.py``.
+Each one calls :func:`setup` first, which makes one JAX CPU device per core (before
+JAX starts), then prints a table and writes JSON to ``benchmarks/results/``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+K = 120
+
+
+def setup(devices: int | None = None) -> None:
+    """One JAX CPU device per core (set before JAX starts, never at import)."""
+    import jax
+
+    cores = devices or len(os.sched_getaffinity(0))
+    if cores > 1:
+        jax.config.update("jax_num_cpu_devices", cores)
+
+
+def machine() -> dict:
+    import jax
+
+    model = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": model, "cores": len(os.sched_getaffinity(0)), "python": platform.python_version(),
+        "jax": jax.__version__, "numpy": np.__version__, "devices": [str(d) for d in jax.devices()],
+    }
+
+
+def scenarios(n: int, obstacles: int, seed: int = 0):
+    """``n`` scenarios with exactly ``obstacles`` discs each, in a 20 x 20 arena."""
+    from apfjax.generators import generate
+
+    return generate("random", {"count": n, "seed": seed, "obstacles": obstacles, "min_distance": 12.0})
+
+
+def best_time(fn, repeats: int = 3) -> float:
+    """Best wall time of ``repeats`` calls of ``fn`` (which must block until done)."""
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def table(rows: list[dict], columns: list[str]) -> str:
+    from apfjax.report import format_table
+
+    return format_table(rows, columns)
+
+
+def write(name: str, payload: dict) -> Path:
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    payload = {"benchmark": name, "machine": machine(), "argv": sys.argv[1:], **payload}
+    path.write_text(json.dumps(payload, indent=1, default=float) + "\n")
+    return path
+
+
+# ------------------------------------------------------------------ NumPy baselines
+
+
+def numpy_loop(sc, params: dict, steps: int):
+    """A per-scenario NumPy port of SPEC section 1 (float64, one scenario at a time,
+    each step vectorised over headings and obstacles), as a port of the paper's MATLAB
+    code runs. Returns (status codes, steps taken) per scenario; every run takes all
+    ``steps`` steps (fixed workload) unless it collides or arrives."""
+    from apfjax.potentials import heading_table
+
+    u = heading_table(K)
+    lam, w_a, w2, sigma = params["lam"], params["w_a"], params["w2"], params["sigma"]
+    kappa, floor, stall_ratio, goal_ratio = params["kappa"], params["w2_floor_ratio"], params["stall_ratio"], params["goal_ratio"]
+    status = np.full(len(sc), 2)
+    taken = np.zeros(len(sc), dtype=int)
+    for s in range(len(sc)):
+        m = sc.obstacle_mask[s]
+        o, r, infl = sc.obstacle_xy[s][m], sc.obstacle_radius[s][m], sc.obstacle_influence[s][m]
+        R, g = sc.robot_radius[s], sc.goal[s]
+        p = sc.start[s].copy()
+        prev = None
+        w2cur = w2
+        for t in range(steps):
+            c = p + lam * u  # (K, 2)
+            ua = w_a * ((g - c) ** 2).sum(axis=1)
+            if len(o):
+                d2 = ((c[:, None, :] - o[None]) ** 2).sum(axis=2)  # (K, M)
+                uob = w2cur * np.exp(-(d2 - R * R - r * r) / (sigma * infl) ** 2).max(axis=1)
+            else:
+                uob = 0.0
+            k = int(np.argmin(ua + uob))
+            nxt = c[k]
+            stall = prev is not None and np.hypot(*(nxt - prev)) < stall_ratio * lam
+            w2cur = max(kappa * w2cur, floor * w2) if stall else w2
+            prev, p = p, nxt
+            taken[s] = t + 1
+            if len(o) and (np.hypot(*(p - o).T) < R + r).any():
+                status[s] = 1
+                break
+            if np.hypot(*(p - g)) <= goal_ratio * lam:
+                status[s] = 0
+                break
+    return status, taken
+
+
+def numpy_batched(sc, params: dict, steps: int, dtype=np.float32):
+    """The same method in NumPy, batched over scenarios: each step is a handful of
+    (S, K, M) array operations. Runs every scenario for ``steps`` steps, freezing
+    finished ones. Returns (status codes, steps taken)."""
+    from apfjax.potentials import heading_table
+
+    u = heading_table(K).astype(dtype)
+    f = lambda v: np.asarray(v, dtype)  # noqa: E731
+    lam, w_a, w2, sigma = (f(params[k]) for k in ("lam", "w_a", "w2", "sigma"))
+    kappa, floor, stall_ratio, goal_ratio = (f(params[k]) for k in ("kappa", "w2_floor_ratio", "stall_ratio", "goal_ratio"))
+    o, r, infl, mask = f(sc.obstacle_xy), f(sc.obstacle_radius), f(sc.obstacle_influence), sc.obstacle_mask
+    R, g = f(sc.robot_radius), f(sc.goal)
+    S = len(sc)
+    p = f(sc.start).copy()
+    prev = p.copy()
+    w2cur = np.full(S, w2, dtype)
+    status = np.full(S, -1)
+    taken = np.zeros(S, dtype=int)
+    inv = 1.0 / (sigma * infl) ** 2  # (S, M)
+    ux, uy = u[:, 0], u[:, 1]
+    for t in range(steps):
+        # The same algebra as apfjax (SPEC section 3): |c - o|^2 expanded, one exp per heading.
+        gd = g - p  # (S, 2)
+        ua = w_a * ((gd**2).sum(axis=1) + lam * lam)[:, None] - (2 * w_a * lam) * (gd[:, 0:1] * ux + gd[:, 1:2] * uy)
+        d = p[:, None, :] - o  # (S, M, 2)
+        base = np.where(mask, ((d**2).sum(axis=2) + lam * lam - (R * R)[:, None] - r * r) * inv, np.inf)  # (S, M)
+        sx, sy = (2 * lam) * d[..., 0] * inv, (2 * lam) * d[..., 1] * inv
+        x = (base[:, None, :] + sx[:, None, :] * ux[None, :, None] + sy[:, None, :] * uy[None, :, None]).min(axis=2) if o.shape[1] else np.full((S, len(u)), np.inf, dtype)
+        uob = w2cur[:, None] * np.exp(-x)
+        k = np.argmin(ua + uob, axis=1)
+        nxt = p + lam * u[k]
+        running = status < 0
+        stall = (t > 0) & (np.hypot(*(nxt - prev).T) < stall_ratio * lam)
+        w2next = np.where(stall, np.maximum(kappa * w2cur, floor * w2), w2)
+        hit = (mask & (np.hypot(nxt[:, None, 0] - o[..., 0], nxt[:, None, 1] - o[..., 1]) < R[:, None] + r)).any(axis=1)
+        home = np.hypot(*(nxt - g).T) <= goal_ratio * lam
+        prev = np.where(running[:, None], p, prev)
+        p = np.where(running[:, None], nxt, p)
+        w2cur = np.where(running, w2next, w2cur)
+        taken = np.where(running, t + 1, taken)
+        status = np.where(running & hit, 1, np.where(running & home, 0, status))
+    return np.where(status < 0, 2, status), taken
+
+
+def scenario_steps_per_s(runs: int, steps: int, seconds: float) -> float:
+    return runs * steps / seconds if seconds > 0 else math.inf

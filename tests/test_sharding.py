@@ -1,0 +1,36 @@
+"""Splitting a chunk over several host CPU devices gives the results of one device.
+
+The devices must be set before JAX starts, so the check runs in a fresh process."""
+
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent(
+    """
+    import jax, numpy as np, jax.numpy as jnp
+    jax.config.update("jax_num_cpu_devices", 2)
+    jax.config.update("jax_enable_x64", True)
+    import apfjax
+    from apfjax import planner, potentials
+    from apfjax.generators import generate
+    assert len(jax.devices()) == 2
+    sc = generate("random", {"count": 37, "seed": 5, "obstacles": [0, 12]})
+    for dtype in ("float64", "float32"):
+        p = apfjax.Params(sigma=np.array([0.5, 1.0, 2.0]), w2=np.array([100.0, 300.0, 50.0]), restore="gradual").as_arrays(dtype)
+        args = (sc.batch(dtype), p, jnp.asarray(potentials.heading_table(120), dtype))
+        for n in (111, 100, 1):
+            one = planner.simulate_queue_jit(*args, jnp.int32(n), max_steps=120, lanes=64)
+            two = planner.simulate_queue_sharded_jit(*args, jnp.int32(n), max_steps=120, lanes=64, devices=tuple(jax.devices()))
+            for name in apfjax.METRIC_NAMES:
+                a, b = np.asarray(getattr(one, name)), np.asarray(getattr(two, name))
+                assert a.shape == b.shape == (3, 37), name
+                assert np.array_equal(a, b), (dtype, n, name)
+    print("ok")
+    """
+)
+
+
+def test_two_devices_equal_one():
+    done = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-3000:]
