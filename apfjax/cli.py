@@ -72,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--trajectories", default="20", metavar="N|all|none",
                        help="runs per grid point logged to trajectories.rrd, failures first [20]")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar and no final summary")
+    sweep.add_argument("--executor", choices=("local", "ray"), default="local", help="where chunks run [local]")
+    sweep.add_argument("--address", default=None, metavar="ADDRESS",
+                       help="with --executor ray: the cluster, as ray.init takes it (auto, ray://host:port); "
+                            "default: start a local Ray instance")
     sweep.set_defaults(run=_run_sweep)
 
     view = sub.add_parser("view", help="open a run folder's trajectories.rrd in the Rerun viewer (needs a display)")
@@ -155,7 +159,13 @@ def _run_sweep(args: argparse.Namespace) -> int:
 
         record = recording.sweep_recorder(trajectories, log=_warn)
     kwargs = {} if args.memory_mb is None else {"memory_mb": args.memory_mb}
+    if args.address is not None and args.executor != "ray":
+        raise InputError("--address needs --executor ray", source="command line", field="--address")
     try:
+        if args.executor == "ray":
+            from apfjax.sweep.executors import RayExecutor
+
+            kwargs["executor"] = RayExecutor(args.address)
         outcome = run_sweep(
             spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
             chunk_runs=args.chunk_size, progress=not args.quiet, record=record, **kwargs,
@@ -193,6 +203,10 @@ def _print_sweep_summary(outcome, spec) -> None:
     print(f"heatmaps:  {outcome.out / 'heatmaps'} ({len(outcome.heatmaps)} PNG)")
     if outcome.recording is not None:
         print(f"recording: {outcome.recording}")
+    nodes = m.get("execution", {}).get("nodes")
+    if nodes:
+        for node, info in nodes.items():
+            print(f"ray node {node}: {info['runs']} runs, {info['runs_per_s']} runs/s")
     print(f"manifest:  {outcome.out / 'manifest.json'}")
 
 
@@ -277,7 +291,7 @@ def use_all_cores() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "sweep":
+    if args.command == "sweep" and args.executor == "local":
         use_all_cores()
     try:
         return args.run(args)

@@ -323,3 +323,12 @@ def test_start_inside_an_obstacle_in_a_scenario_file(tmp_path):
     assert done.returncode == 2
     assert "inside.json" in done.stderr and "stuck" in done.stderr and "obstacles[0]" in done.stderr and "start" in done.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_ray_executor_without_ray_says_how_to_install(small_sweep, tmp_path):
+    code = ("import sys; sys.modules['ray'] = None\n"
+            "from apfjax.cli import main\n"
+            f"sys.exit(main(['sweep', {str(small_sweep)!r}, '--out', {str(tmp_path / 'o')!r}, '--executor', 'ray']))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2
+    assert 'pip install "apfjax[ray]"' in done.stderr and not (tmp_path / "o").exists()

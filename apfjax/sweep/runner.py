@@ -123,6 +123,7 @@ def run_sweep(
     progress: bool = True,
     record: Callable | None = None,
     log: Callable[[str], None] | None = None,
+    executor=None,
 ) -> SweepOutcome:
     """Run ``spec`` into folder ``out`` and write every output.
 
@@ -130,7 +131,8 @@ def run_sweep(
     force: overwrite a previous sweep in ``out``. dtype: override the file's dtype.
     chunk_runs: runs per chunk (default: what ``memory_mb`` of working memory holds).
     record: ``record(out, spec, scenarios, summary_rows, heatmap_paths) -> Path | None`` writes the
-    Rerun recording (see :mod:`apfjax.recording`). Raises :class:`InputError` for bad
+    Rerun recording (see :mod:`apfjax.recording`). executor: where chunks run
+    (:mod:`apfjax.sweep.executors`; default this process). Raises :class:`InputError` for bad
     input before writing anything, :class:`SweepError` if a chunk comes out non-finite.
     """
     t_start = time.perf_counter()
@@ -174,7 +176,9 @@ def run_sweep(
     if done:
         log(f"resuming: {len(done)} of {len(plan)} chunks already done")
 
-    kernel = chunking.Kernel()
+    from apfjax.sweep.executors import LocalExecutor
+
+    executor = executor or LocalExecutor()
     total_runs = sum(c.runs for c in plan.chunks)
     done_runs = sum(plan.chunks[i].runs for i in done)
     write_s = 0.0
@@ -182,12 +186,9 @@ def run_sweep(
 
     bar = tqdm(total=total_runs, initial=done_runs, unit="run", unit_scale=True, disable=not progress,
                desc=spec.name, dynamic_ncols=True, file=sys.stderr, smoothing=0.1)
+    pending = [c for c in plan.chunks if c.index not in done]
     try:
-        for chunk in plan.chunks:
-            if chunk.index in done:
-                continue
-            inputs = chunking.chunk_inputs(spec, chunk, scenarios)
-            metrics = kernel.run(inputs)
+        for chunk, metrics in executor.run(spec, scenarios, pending):
             bad = chunking.non_finite(metrics)
             if bad:
                 raise SweepError(
@@ -202,12 +203,13 @@ def run_sweep(
             os.replace(tmp, path)
             done.add(chunk.index)
             manifest["chunks"]["done"] = sorted(done)
-            manifest["timings"] = {"compile_s": kernel.compile_s, "kernel_s": kernel.kernel_s}
+            manifest["timings"] = {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s}
             _write_json(out / MANIFEST, manifest)
             write_s += time.perf_counter() - t
             bar.update(chunk.runs)
     finally:
         bar.close()
+        executor.close()
 
     t = time.perf_counter()
     results = out / "results.parquet"
@@ -228,11 +230,11 @@ def run_sweep(
     tmp = outputs.atomic_path(out / "sweep.toml")
     tmp.write_text(f"# resolved from {Path(spec.path).name} by apfjax\n" + tomli_w.dumps(spec.resolved()))
     os.replace(tmp, out / "sweep.toml")
-    manifest.update(complete=True, finished=_now())
+    manifest.update(complete=True, finished=_now(), execution=executor.describe())
     manifest["timings"] = {
         "scenarios_s": round(scenarios_s, 4),
-        "compile_s": round(kernel.compile_s, 4),
-        "kernel_s": round(kernel.kernel_s, 4),
+        "compile_s": round(executor.compile_s, 4),
+        "kernel_s": round(executor.kernel_s, 4),
         "chunk_write_s": round(write_s, 4),
         "tables_and_heatmaps_s": round(tables_s, 4),
         "recording_s": round(record_s, 4),

@@ -1,0 +1,144 @@
+"""--executor ray against a local Ray instance (started by the command, one worker per
+core): the same tables and heatmaps as the local executor, through worker deaths and
+driver interrupts."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+pytest.importorskip("ray")
+
+SWEEP = """
+name = "ray"
+max_steps = 150
+[[scenarios]]
+generator = "paper"
+[[scenarios]]
+generator = "random"
+count = 13
+seed = 2
+obstacles = [3, 8]
+arena = [0, 0, 12, 12]
+min_distance = 6.0
+[grid]
+variant = ["adaptive", "traditional"]
+sigma = [0.5, 1.0, 2.0]
+w2 = {start = 50, stop = 800, num = 3, scale = "log"}
+lam = [0.2, 0.3]
+"""
+CHUNK = "16"
+
+
+def sweep_args(path, out, *extra):
+    return [sys.executable, "-m", "apfjax", "sweep", str(path), "--out", str(out), "--chunk-size", CHUNK,
+            "--trajectories", "none", *extra]
+
+
+def run(*args):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RAY_USAGE_STATS_ENABLED": "0"}
+    return subprocess.run(list(args), capture_output=True, text=True, timeout=600, env=env)
+
+
+@pytest.fixture(scope="module")
+def sweep_file(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ray")
+    path = folder / "ray.toml"
+    path.write_text(SWEEP)
+    local = folder / "local"
+    done = run(*sweep_args(path, local, "--quiet"))
+    assert done.returncode == 0, done.stderr
+    return path, local
+
+
+def same_outputs(a, b):
+    assert pq.read_table(a / "results.parquet").equals(pq.read_table(b / "results.parquet"))
+    assert (a / "summary.csv").read_text() == (b / "summary.csv").read_text()
+    from matplotlib.image import imread
+
+    names = sorted(p.name for p in (a / "heatmaps").glob("*.png"))
+    assert names == sorted(p.name for p in (b / "heatmaps").glob("*.png")) and names
+    for n in names:
+        assert np.array_equal(imread(a / "heatmaps" / n), imread(b / "heatmaps" / n)), n
+
+
+def wait_for_chunks(manifest, count, proc, limit=300):
+    deadline = time.time() + limit
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if len(json.loads(manifest.read_text())["chunks"]["done"]) >= count:
+                return True
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.1)
+    return False
+
+
+def test_ray_equals_local(sweep_file, tmp_path):
+    path, local = sweep_file
+    out = tmp_path / "ray"
+    done = run(*sweep_args(path, out, "--executor", "ray"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    same_outputs(local, out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["execution"]["executor"] == "ray" and manifest["execution"]["nodes"]
+    assert "ray node" in done.stdout
+
+
+def _worker_pids():
+    found = subprocess.run(["pgrep", "-f", "ray::_ray_chunk"], capture_output=True, text=True).stdout.split()
+    return [int(p) for p in found]
+
+
+def test_killed_worker_loses_and_duplicates_nothing(sweep_file, tmp_path):
+    path, local = sweep_file
+    out = tmp_path / "ray"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RAY_USAGE_STATS_ENABLED": "0"}
+    proc = subprocess.Popen(sweep_args(path, out, "--executor", "ray", "--quiet"), env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert wait_for_chunks(out / "manifest.json", 2, proc)
+    killed = 0
+    deadline = time.time() + 120
+    while not killed and time.time() < deadline and proc.poll() is None:
+        for pid in _worker_pids():
+            try:
+                os.kill(pid, signal.SIGKILL)
+                killed += 1
+                break
+            except ProcessLookupError:
+                pass
+        time.sleep(0.05)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr[-3000:]
+    assert killed == 1
+    same_outputs(local, out)
+
+
+def test_interrupted_driver_resumes(sweep_file, tmp_path):
+    path, local = sweep_file
+    out = tmp_path / "ray"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RAY_USAGE_STATS_ENABLED": "0"}
+    proc = subprocess.Popen(sweep_args(path, out, "--executor", "ray", "--quiet"), env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert wait_for_chunks(out / "manifest.json", 2, proc)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=300)
+    state = json.loads((out / "manifest.json").read_text())
+    if state["complete"]:
+        pytest.skip("the sweep finished before the interrupt landed")
+    assert proc.returncode == 130 and "--resume" in stderr
+    done = run(*sweep_args(path, out, "--executor", "ray", "--resume"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    same_outputs(local, out)
+
+
+def test_address_without_ray_executor_is_refused(sweep_file, tmp_path):
+    path, _ = sweep_file
+    done = run(*sweep_args(path, tmp_path / "x", "--address", "auto"))
+    assert done.returncode == 2 and "--address" in done.stderr and not (tmp_path / "x").exists()
