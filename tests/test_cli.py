@@ -1,14 +1,22 @@
 """The command line as a user runs it: a subprocess."""
 
 import json
+import os
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 
+REPO = str(Path(__file__).resolve().parent.parent)
+
 
 def apfjax_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "apfjax", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+    # plan writes runs/plan/trajectories.rrd under the working directory: keep it out of the repo
+    cwd = cwd or tempfile.mkdtemp(prefix="apfjax-cli-")
+    return subprocess.run([sys.executable, "-m", "apfjax", *args], capture_output=True, text=True, cwd=cwd, timeout=300,
+                          env={**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [REPO, os.environ.get("PYTHONPATH")]))})
 
 
 def test_plan_paper_prints_the_table():

@@ -15,30 +15,20 @@ import pytest
 
 pytest.importorskip("ray")
 
-SWEEP = """
-name = "ray"
-max_steps = 150
-[[scenarios]]
-generator = "paper"
-[[scenarios]]
-generator = "random"
-count = 13
-seed = 2
-obstacles = [3, 8]
-arena = [0, 0, 12, 12]
-min_distance = 6.0
-[grid]
-variant = ["adaptive", "traditional"]
-sigma = [0.5, 1.0, 2.0]
-w2 = {start = 50, stop = 800, num = 3, scale = "log"}
-lam = [0.2, 0.3]
-"""
+from tests.test_sweep import SMALL as SWEEP  # noqa: E402  (the same small sweep as the local tests)
+
 CHUNK = "16"
 
 
 def sweep_args(path, out, *extra):
     return [sys.executable, "-m", "apfjax", "sweep", str(path), "--out", str(out), "--chunk-size", CHUNK,
             "--trajectories", "none", *extra]
+
+
+def start_ray_sweep(path, out):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RAY_USAGE_STATS_ENABLED": "0"}
+    return subprocess.Popen(sweep_args(path, out, "--executor", "ray", "--quiet"), env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def run(*args):
@@ -99,9 +89,7 @@ def _worker_pids():
 def test_killed_worker_loses_and_duplicates_nothing(sweep_file, tmp_path):
     path, local = sweep_file
     out = tmp_path / "ray"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RAY_USAGE_STATS_ENABLED": "0"}
-    proc = subprocess.Popen(sweep_args(path, out, "--executor", "ray", "--quiet"), env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_ray_sweep(path, out)
     assert wait_for_chunks(out / "manifest.json", 2, proc)
     killed = 0
     deadline = time.time() + 120
@@ -123,9 +111,7 @@ def test_killed_worker_loses_and_duplicates_nothing(sweep_file, tmp_path):
 def test_interrupted_driver_resumes(sweep_file, tmp_path):
     path, local = sweep_file
     out = tmp_path / "ray"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RAY_USAGE_STATS_ENABLED": "0"}
-    proc = subprocess.Popen(sweep_args(path, out, "--executor", "ray", "--quiet"), env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_ray_sweep(path, out)
     assert wait_for_chunks(out / "manifest.json", 2, proc)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=300)
