@@ -332,3 +332,13 @@ def test_ray_executor_without_ray_says_how_to_install(small_sweep, tmp_path):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2
     assert 'pip install "apfjax[ray]"' in done.stderr and not (tmp_path / "o").exists()
+
+
+def test_grid_point_matches_the_full_grid():
+    spec = load_sweep(bundled_sweep("paper"))
+    points = spec.grid_points()
+    for i in (0, 1, 35, 36, 287, len(points) - 1):
+        assert spec.grid_point(i) == points[i]
+    # categorical axes outermost: each (variant, restore) is one contiguous block
+    blocks = [(p["variant"], p["restore"]) for p in points]
+    assert blocks == sorted(blocks, key=lambda b: (["adaptive", "traditional"].index(b[0]), ["reset", "gradual"].index(b[1])))

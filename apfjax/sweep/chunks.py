@@ -94,13 +94,13 @@ class ChunkInputs:
 def chunk_inputs(spec: SweepSpec, chunk: Chunk, scenarios: Scenarios, dtype: str | None = None) -> ChunkInputs:
     """The padded inputs of ``chunk``; ``scenarios`` is ``spec.load_scenarios()``."""
     gb, sb = chunk.shape
-    points = spec.grid_points()
     g = np.arange(chunk.grid[0], chunk.grid[1])
     g = np.concatenate([g, np.full(gb - len(g), g[-1])])  # pad by repeating the last point
     s = np.arange(chunk.scenarios[0], chunk.scenarios[1])
     s = np.concatenate([s, np.full(sb - len(s), s[-1])])
-    numeric = {f: np.array([points[i][f] for i in g], dtype=np.float64) for f in NUMERIC_FIELDS}
-    static = {f: points[g[0]][f] for f in STATIC_FIELDS}
+    points = [spec.grid_point(i) for i in g]
+    numeric = {f: np.array([p[f] for p in points], dtype=np.float64) for f in NUMERIC_FIELDS}
+    static = {f: points[0][f] for f in STATIC_FIELDS}
     return ChunkInputs(chunk, scenarios.subset(s), Params(**numeric, **static), dtype or spec.dtype, spec.max_steps)
 
 

@@ -143,7 +143,7 @@ def run_sweep(
     t = time.perf_counter()
     scenarios = spec.load_scenarios()
     scenarios_s = time.perf_counter() - t
-    K = max(p["K"] for p in spec.grid_points())
+    K = max(next((a.values for a in spec.grid if a.name == "K"), (spec.grid_point(0)["K"],)))
     if chunk_runs is None:
         chunk_runs = chunking.default_chunk_runs(K, scenarios.capacity, memory_mb)
     if chunk_runs < 1:

@@ -105,6 +105,17 @@ class SweepSpec:
         names = [a.name for a in self.grid]
         return [{**base, **dict(zip(names, combo))} for combo in itertools.product(*(a.values for a in self.grid))]
 
+    def grid_point(self, index: int) -> dict:
+        """Grid point ``index``'s full parameter dict, without building the whole grid."""
+        base = {f: getattr(Params(), f) for f in ALL_PARAMS}
+        base.update(self.params)
+        if self.grid:
+            coords = np.unravel_index(int(index), [len(a.values) for a in self.grid])
+            base.update({a.name: a.values[int(c)] for a, c in zip(self.grid, coords)})
+        elif index != 0:
+            raise IndexError(index)
+        return base
+
     def load_scenarios(self) -> Scenarios:
         """All scenarios of all sources, in order, deterministic for the file."""
         parts = [src.load(f"{self.path}: scenarios[{i}]") for i, src in enumerate(self.sources)]
