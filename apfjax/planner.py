@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from apfjax import potentials
-from apfjax.params import Params
+from apfjax.params import NUMERIC_FIELDS, Params
 from apfjax.scenarios import ScenarioBatch, Scenarios
 
 STATUS_NAMES = ("reached", "collided", "timeout")
@@ -422,7 +422,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, headings, n_runs=None, 
             run=new_run,
             state=_select(refill, st_new, state),
             scenario=_select(refill, sc_new, q.scenario),
-            params=dataclasses.replace(q.params, **{f: jnp.where(refill, getattr(pa_new, f), getattr(q.params, f)) for f in _numeric(q.params)}),
+            params=dataclasses.replace(q.params, **{f: jnp.where(refill, getattr(pa_new, f), getattr(q.params, f)) for f in NUMERIC_FIELDS}),
             budget=jnp.where(refill, bu_new, q.budget),
             next_run=(q.next_run + jnp.sum(finished.astype(jnp.int32))).astype(jnp.int32),
             out=out,
@@ -430,12 +430,6 @@ def simulate_queue(batch: ScenarioBatch, params: Params, headings, n_runs=None, 
 
     final = jax.lax.while_loop(cond, body, carry)
     return jax.tree.map(lambda a: a.reshape(G, S), final.out)
-
-
-def _numeric(params: Params):
-    from apfjax.params import NUMERIC_FIELDS
-
-    return NUMERIC_FIELDS
 
 
 simulate_queue_jit = jax.jit(simulate_queue, static_argnames=("max_steps", "lanes", "refill_every"))

@@ -43,11 +43,6 @@ def heading_table(K: int = 120) -> np.ndarray:
     return u
 
 
-def candidates(p, headings, lam):
-    """(K, 2) candidate positions ``p + lam * u_k``. p: (2,), headings: (K, 2)."""
-    return p + lam * headings
-
-
 def attractive(p, goal, headings, lam, w_a):
     """(K,) ``w_a * |goal - c_k|^2`` at the candidates ``c_k = p + lam u_k``.
 
