@@ -18,14 +18,23 @@ from apfjax.params import NUMERIC_FIELDS, RESTORES, VARIANTS
 PLAN_COLUMNS = ("scenario", "status", "steps", "path_length", "path_ratio", "min_clearance", "stall_events", "final_distance", "turning")
 
 
+def _flag(name: str) -> str:
+    """``w2_floor_ratio`` -> ``--w2-floor-ratio``."""
+    return f"--{name.replace('_', '-')}"
+
+
+def _flags(name: str) -> list[str]:
+    """Both spellings of a flag, ``--w2-floor-ratio`` and ``--w2_floor_ratio``."""
+    return sorted({f"--{name}", _flag(name)}, key=len, reverse=True)
+
+
 def _add_param_flags(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("planner parameters (SPEC section 1; defaults in brackets)")
     from apfjax.params import Params
 
     defaults = Params()
     for name in NUMERIC_FIELDS:
-        flags = sorted({f"--{name}", f"--{name.replace('_', '-')}"}, key=len, reverse=True)
-        group.add_argument(*flags, dest=name, type=float, default=None, metavar="X", help=f"[{getattr(defaults, name):g}]")
+        group.add_argument(*_flags(name), dest=name, type=float, default=None, metavar="X", help=f"[{getattr(defaults, name):g}]")
     group.add_argument("--K", dest="K", type=int, default=None, metavar="N", help=f"number of headings [{defaults.K}]")
     group.add_argument("--restore", choices=RESTORES, default=None, help=f"[{defaults.restore}]")
     group.add_argument("--variant", choices=VARIANTS, default=None, help=f"[{defaults.variant}]")
@@ -39,8 +48,7 @@ def _params_from_args(args: argparse.Namespace):
     try:
         return params.validate(source="command line")
     except InputError as exc:
-        flag = f"--{exc.field.replace('_', '-')}" if exc.field else None
-        raise InputError(exc.detail, source="command line", field=flag) from None
+        raise InputError(exc.detail, source="command line", field=_flag(exc.field) if exc.field else None) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,10 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
         g = gens.add_parser(name, help=gen.help)
         g.add_argument("--out", required=True, metavar="FILE.json", help="scenario file to write")
         for arg_name, arg in gen.args.items():
-            flags = sorted({f"--{arg_name}", f"--{arg_name.replace('_', '-')}"}, key=len, reverse=True)
             kind = {"int": int, "count": int, "float": float, "range": float, "irange": int, "box": float}[arg.kind]
             nargs = {"range": "+", "irange": "+", "box": 4}.get(arg.kind)
-            g.add_argument(*flags, dest=f"gen_{arg_name}", type=kind, nargs=nargs, default=None, metavar="X",
+            g.add_argument(*_flags(arg_name), dest=f"gen_{arg_name}", type=kind, nargs=nargs, default=None, metavar="X",
                            help=f"{arg.help} [{arg.default}]")
         g.set_defaults(run=_run_scenarios)
     return parser
@@ -111,14 +118,13 @@ def _run_scenarios(args: argparse.Namespace) -> int:
             continue
         if arg.kind in ("range", "irange"):
             if len(value) > 2:
-                raise InputError("takes one value or two (lo hi)", source="command line", field=f"--{name.replace('_', '-')}")
+                raise InputError("takes one value or two (lo hi)", source="command line", field=_flag(name))
             value = value * 2 if len(value) == 1 else value
         given[name] = value
     try:
         scenarios = generate(args.generator, given, source="command line")
     except InputError as exc:
-        field = f"--{exc.field.replace('_', '-')}" if exc.field else None
-        raise InputError(exc.detail, source="command line", field=field) from None
+        raise InputError(exc.detail, source="command line", field=_flag(exc.field) if exc.field else None) from None
     out = Path(args.out)
     if not out.parent.is_dir():
         raise InputError("folder does not exist", source=str(out.parent), field="--out")
@@ -249,8 +255,7 @@ def _run_plan(args: argparse.Namespace) -> int:
         from apfjax import recording
 
         if recording.rerun_disabled():
-            _warn("RERUN=off is set in the environment, which disables the Rerun SDK: trajectories.rrd is not written "
-                  "(unset RERUN to record)")
+            _warn(recording.RERUN_OFF_MESSAGE)
         else:
             out.mkdir(parents=True, exist_ok=True)
             path = recording.write_plan_recording(out / "trajectories.rrd", scenarios, params, result)

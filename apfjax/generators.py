@@ -81,7 +81,7 @@ def _disc_line(p0, p1, radius, spacing):
     return [(p0[0] + (p1[0] - p0[0]) * j / n, p0[1] + (p1[1] - p0[1]) * j / n) for j in range(n + 1)]
 
 
-def _random_clutter(rng, n, arena, radius, keep_clear, robot_radius, margin, existing):
+def _random_clutter(rng, n, arena, radius, keep_clear, robot_radius, margin):
     obstacles = []
     xmin, ymin, xmax, ymax = arena
     for _ in range(MAX_TRIES):
@@ -115,7 +115,7 @@ def random_scenes(*, count, seed, obstacles, radius, arena, robot_radius, min_di
         else:
             raise InputError(f"no start and goal {min_distance:g} apart fit in the arena {list(arena)}", field="min_distance")
         n = _integer(rng, obstacles)
-        obs = _random_clutter(rng, n, arena, radius, (start, goal), R, margin, [])
+        obs = _random_clutter(rng, n, arena, radius, (start, goal), R, margin)
         records.append(_record(f"random-s{seed}-{i:05d}", start, goal, R, obs))
     return records
 
@@ -207,7 +207,7 @@ def goal_near_obstacle_scenes(*, count, seed, clearance, obstacle_radius, robot_
         near = (goal[0] + (R + r + c) * math.cos(behind), goal[1] + (R + r + c) * math.sin(behind), r, s)
         if not _clear(start, [near], R, margin):
             raise InputError("start touches the obstacle near the goal; increase distance", field="distance")
-        clutter = _random_clutter(rng, _integer(rng, obstacles), arena, radius, (start, goal), R, margin, [near])
+        clutter = _random_clutter(rng, _integer(rng, obstacles), arena, radius, (start, goal), R, margin)
         records.append(_record(f"goal_near_obstacle-s{seed}-{i:05d}", start, goal, R, [near, *clutter]))
     return records
 
@@ -242,6 +242,7 @@ _MARGIN = Arg("float", 0.1, help="free space kept around start and goal")
 _COUNT = Arg("count", 100, minimum=1, help="scenarios to generate")
 _SEED = Arg("int", 0, minimum=-math.inf, help="random seed")
 _ROBOT = Arg("range", [0.5, 0.5], help="robot radius (a number or [lo, hi])")
+_WALL_RADIUS = Arg("range", [0.4, 0.4], help="wall disc radius")
 
 GENERATORS: dict[str, Generator] = {
     "paper": Generator(paper_scenes, {}, "the three cases of the paper"),
@@ -263,7 +264,7 @@ GENERATORS: dict[str, Generator] = {
             "count": _COUNT, "seed": _SEED,
             "width": Arg("range", [2.0, 4.0], help="free width between the arms"),
             "depth": Arg("range", [2.0, 4.0], help="free depth from opening to bottom"),
-            "obstacle_radius": Arg("range", [0.4, 0.4], help="wall disc radius"),
+            "obstacle_radius": _WALL_RADIUS,
             "robot_radius": _ROBOT,
             "goal_distance": Arg("range", [1.0, 4.0], help="free space from the bottom to the goal"),
             "arena": _ARENA, "margin": _MARGIN,
@@ -276,7 +277,7 @@ GENERATORS: dict[str, Generator] = {
             "count": _COUNT, "seed": _SEED,
             "gap": Arg("range", [1.2, 2.5], help="free width of the gap"),
             "wall_length": Arg("range", [12.0, 12.0], help="wall length"),
-            "obstacle_radius": Arg("range", [0.4, 0.4], help="wall disc radius"),
+            "obstacle_radius": _WALL_RADIUS,
             "robot_radius": _ROBOT,
             "distance": Arg("float", 12.0, help="start-goal distance across the wall"),
             "arena": _ARENA, "margin": _MARGIN,

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from apfjax import potentials
-from apfjax.params import NUMERIC_FIELDS, Params
+from apfjax.params import Params
 from apfjax.scenarios import ScenarioBatch, Scenarios
 
 STATUS_NAMES = ("reached", "collided", "timeout")
@@ -343,7 +343,6 @@ def rollout(
     )
 
 
-
 class _Queue(NamedTuple):
     """Carry of :func:`simulate_queue`: ``B`` lanes working through ``N`` runs."""
 
@@ -422,7 +421,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, headings, n_runs=None, 
             run=new_run,
             state=_select(refill, st_new, state),
             scenario=_select(refill, sc_new, q.scenario),
-            params=dataclasses.replace(q.params, **{f: jnp.where(refill, getattr(pa_new, f), getattr(q.params, f)) for f in NUMERIC_FIELDS}),
+            params=_select(refill, pa_new, q.params),
             budget=jnp.where(refill, bu_new, q.budget),
             next_run=(q.next_run + jnp.sum(finished.astype(jnp.int32))).astype(jnp.int32),
             out=out,

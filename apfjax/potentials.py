@@ -136,7 +136,7 @@ def field(points, goal, w_a, w2cur, sigma, robot_radius, obstacle_xy, obstacle_r
         x = (dist2 - robot_radius**2 - obstacle_radius**2) / (sigma * obstacle_influence) ** 2
         x = jnp.where(obstacle_mask, x, jnp.inf)
         best = jnp.min(x, axis=1, initial=jnp.inf)
-        return total + jnp.where(w2cur > 0, w2cur * jnp.exp(-best), 0.0)
+        return total + adaptive_obstacle(best, w2cur)
     rho = jnp.maximum(jnp.sqrt(dist2) - obstacle_radius - robot_radius, RHO_MIN)
     reach = rho0 * obstacle_influence
     term = jnp.where(obstacle_mask & (rho <= reach), 0.5 * eta * (1.0 / rho - 1.0 / reach) ** 2, 0.0)

@@ -42,6 +42,10 @@ POTENTIAL_PICTURES = 16  # plans: potential pictures for at most this many scena
 POTENTIAL_RESOLUTION = 128
 
 
+RERUN_OFF_MESSAGE = ("RERUN=off is set in the environment, which disables the Rerun SDK: trajectories.rrd is not "
+                     "written (unset RERUN to record)")
+
+
 def rerun_disabled() -> bool:
     """True when ``RERUN`` in the environment switches the SDK off (it then logs nothing)."""
     return os.environ.get("RERUN", "").strip().lower() in ("off", "0", "false", "no")
@@ -255,7 +259,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
     import pyarrow.parquet as pq
 
     results = results or out / "results.parquet"
-    table = pq.read_table(results, columns=["grid_index", "scenario_index", "status"])
+    table = pq.read_table(results, columns=["grid_index", "scenario_index", "status", "steps"])
     names = {n: i for i, n in enumerate(STATUS_NAMES)}
     grid_index = table.column("grid_index").to_numpy()
     scenario_index = table.column("scenario_index").to_numpy()
@@ -265,7 +269,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
     swept = [a.name for a in spec.grid]
     positions, w2cur, rstatus, rsteps = replay(scenarios, points, scenario_index[rows], grid_index[rows],
                                                max_steps=spec.max_steps, dtype=spec.dtype)
-    steps_table = pq.read_table(results, columns=["steps"]).column("steps").to_numpy()[rows]
+    steps_table = table.column("steps").to_numpy()[rows]
     # In float32 a replay is a different compiled program, and a near-tie can go the other
     # way (SPEC section 3); such runs are logged as replayed and labelled with both.
     differs = (rstatus != status[rows]) | (rsteps != steps_table)
@@ -301,8 +305,7 @@ def sweep_recorder(per_point, log: Callable[[str], None] = print):
 
     def record(out, spec, scenarios, rows, heatmaps=None):
         if rerun_disabled():
-            log("RERUN=off is set in the environment, which disables the Rerun SDK: trajectories.rrd is not written "
-                "(unset RERUN to record)")
+            log(RERUN_OFF_MESSAGE)
             return None
         return write_sweep_recording(Path(out), spec, scenarios, per_point, heatmaps=heatmaps)
 
@@ -348,7 +351,7 @@ def potential_picture(scenarios: Scenarios, index: int, params: Params, resoluti
     return image, vertices, tri.astype(np.uint32), rgb
 
 
-def write_plan_recording(path: Path, scenarios: Scenarios, params: Params, result) -> Path | None:
+def write_plan_recording(path: Path, scenarios: Scenarios, params: Params, result) -> Path:
     """``trajectories.rrd`` for ``apfjax plan``: every scenario's run at one parameter
     point, its scene, and the potential pictures of the first POTENTIAL_PICTURES."""
     with Recorder(Path(path)) as rec:

@@ -22,13 +22,12 @@ RESULTS = Path(__file__).resolve().parent / "results"
 K = 120
 
 
-def setup(devices: int | None = None) -> None:
-    """One JAX CPU device per core (set before JAX starts, never at import)."""
-    import jax
+def setup() -> None:
+    """One JAX CPU device per core (set before JAX starts, never at import), as the
+    ``apfjax`` command line does."""
+    from apfjax.cli import use_all_cores
 
-    cores = devices or len(os.sched_getaffinity(0))
-    if cores > 1:
-        jax.config.update("jax_num_cpu_devices", cores)
+    use_all_cores()
 
 
 def machine() -> dict:

@@ -144,8 +144,7 @@ class Kernel:
                 self._compiled[key] = lowered.compile()
                 self.compile_s += time.perf_counter() - t
             t = time.perf_counter()
-            real = (chunk.grid[1] - chunk.grid[0]) * (chunk.scenarios[1] - chunk.scenarios[0])
-            metrics = self._compiled[key](*args, jnp.asarray(real, jnp.int32))  # padding is never run
+            metrics = self._compiled[key](*args, jnp.asarray(chunk.runs, jnp.int32))  # padding is never run
             metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
             self.kernel_s += time.perf_counter() - t
         ng = chunk.grid[1] - chunk.grid[0]
