@@ -67,9 +67,8 @@ def adaptive_exponent(p, headings, lam, sigma, robot_radius, obstacle_xy, obstac
     K = headings.shape[0]
     M = obstacle_xy.shape[0]
     dtype = headings.dtype
-    x = jnp.full((K,), jnp.inf, dtype=dtype)
     if M == 0:
-        return x
+        return jnp.full((K,), jnp.inf, dtype=dtype)
     d = p - obstacle_xy  # (M, 2)
     inv_width2 = 1.0 / (sigma * obstacle_influence) ** 2  # (M,)
     base = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + lam * lam - robot_radius * robot_radius - obstacle_radius * obstacle_radius) * inv_width2
@@ -80,9 +79,22 @@ def adaptive_exponent(p, headings, lam, sigma, robot_radius, obstacle_xy, obstac
     slope = jnp.where(obstacle_mask[:, None], slope, 0.0)
     ux = headings[:, 0]
     uy = headings[:, 1]
-    for i in range(M):
-        x = jnp.minimum(x, base[i] + slope[i, 0] * ux + slope[i, 1] * uy)
-    return x
+    terms = [base[i] + slope[i, 0] * ux + slope[i, 1] * uy for i in range(M)]
+    while len(terms) > 1:  # a balanced tree of mins: short dependency chains
+        pairs = [select_min(terms[j], terms[j + 1]) for j in range(0, len(terms) - 1, 2)]
+        terms = pairs + ([terms[-1]] if len(terms) % 2 else [])
+    return terms[0]
+
+
+def select_min(a, b):
+    """Elementwise ``min(a, b)`` for NaN-free inputs, as a compare and a select.
+
+    ``jnp.minimum`` must propagate NaNs, which XLA:CPU compiles to four vector
+    instructions (min, compare-unordered, two blends); a compare and a select are two.
+    The inputs here are finite or ``+inf`` (scenarios are validated), where both give
+    the same value.
+    """
+    return jnp.where(a < b, a, b)
 
 
 def adaptive_obstacle(exponent, w2cur):

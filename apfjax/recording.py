@@ -78,7 +78,6 @@ def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray,
     max_steps), status (R,), steps (R,)) in the order given.
     """
     import jax
-    import jax.numpy as jnp
 
     R = len(scenario_index)
     positions = np.zeros((R, max_steps + 1, 2), dtype=dtype)
@@ -99,8 +98,7 @@ def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray,
             params = Params(**numeric, **dict(zip(STATIC_FIELDS, statics)))
             with jax.enable_x64(dtype == "float64"):
                 metrics, recs = planner.simulate_runs_jit(
-                    scenarios.subset(scenario_index[pad]).batch(dtype), params.as_arrays(dtype),
-                    jnp.asarray(potentials.heading_table(params.K), dtype=dtype), max_steps=max_steps,
+                    scenarios.subset(scenario_index[pad]).batch(dtype), params.as_arrays(dtype), max_steps=max_steps,
                 )
                 n = len(part)
                 positions[part] = np.asarray(recs.position)[:n]

@@ -15,7 +15,6 @@ import common
 
 common.setup()
 
-import numpy as np  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
 from apfjax.recording import sweep_recorder  # noqa: E402

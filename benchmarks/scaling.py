@@ -14,22 +14,20 @@ import common
 common.setup()
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import apfjax  # noqa: E402
-from apfjax import planner, potentials  # noqa: E402
+from apfjax import planner  # noqa: E402
 from throughput import apfjax_runner  # noqa: E402
 
 
 def grid_runner(sc, points: int, steps: int):
     params = apfjax.Params(sigma=np.linspace(0.3, 2.0, points), w2=np.linspace(50, 1000, points), budget_ratio=1e6).as_arrays("float32")
-    heads = jnp.asarray(potentials.heading_table(common.K), jnp.float32)
     batch = sc.batch("float32")
     t = time.perf_counter()
-    compiled = planner.simulate_batch_jit.lower(batch, params, heads, max_steps=steps, trajectories=False, grid=True).compile()
+    compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False, grid=True).compile()
     compile_s = time.perf_counter() - t
-    return (lambda: jax.block_until_ready(compiled(batch, params, heads)[0])), compile_s
+    return (lambda: jax.block_until_ready(compiled(batch, params)[0])), compile_s
 
 
 def measure(run, runs: int, steps: int) -> dict:

@@ -19,12 +19,11 @@ import common
 common.setup()
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
 
 import apfjax  # noqa: E402
-from apfjax import planner, potentials  # noqa: E402
+from apfjax import planner  # noqa: E402
 
 PARAMS = dict(w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, kappa=0.5, w2_floor_ratio=1e-3, stall_ratio=1.5, goal_ratio=1.0)
 
@@ -32,18 +31,17 @@ PARAMS = dict(w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, kappa=0.5, w2_floor_ratio=
 def apfjax_runner(sc, steps: int):
     """A compiled fixed-workload rollout of ``sc`` and its compile time."""
     params = apfjax.Params(**PARAMS, budget_ratio=1e6).as_arrays("float32")  # the budget never ends a run
-    heads = jnp.asarray(potentials.heading_table(common.K), jnp.float32)
     devices = jax.devices()
     batch = sc.batch("float32")
     if len(devices) > 1 and len(sc) % len(devices) == 0:
         sharding = NamedSharding(Mesh(np.array(devices), ("s",)), P("s"))
         batch = jax.device_put(batch, sharding)
     t = time.perf_counter()
-    compiled = planner.simulate_batch_jit.lower(batch, params, heads, max_steps=steps, trajectories=False).compile()
+    compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False).compile()
     compile_s = time.perf_counter() - t
 
     def run():
-        metrics, _ = compiled(batch, params, heads)
+        metrics, _ = compiled(batch, params)
         return jax.block_until_ready(metrics)
 
     return run, compile_s

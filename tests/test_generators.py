@@ -1,6 +1,5 @@
 """Scenario generators: deterministic for their seed, and keeping their promises."""
 
-import math
 
 import numpy as np
 import pytest

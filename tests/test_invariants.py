@@ -133,12 +133,10 @@ def test_no_recompile_for_new_values_or_contents(scenarios, random_scenarios):
 def test_jit_and_vmap_of_simulate_directly(scenarios):
     """The core composes: simulate under jax.jit and jax.vmap by hand matches rollout."""
     import jax
-    import jax.numpy as jnp
 
     params = apfjax.Params()
-    headings = jnp.asarray(apfjax.heading_table(params.K), jnp.float32)
     batch = scenarios.batch("float32")
-    run = jax.jit(jax.vmap(lambda s: apfjax.simulate(s, params.as_arrays("float32"), headings, max_steps=STEPS)[0]))
+    run = jax.jit(jax.vmap(lambda s: apfjax.simulate(s, params.as_arrays("float32"), max_steps=STEPS)[0]))
     metrics = run(batch)
     ref = apfjax.rollout(scenarios, params, max_steps=STEPS)
     np.testing.assert_array_equal(np.asarray(metrics.status), ref.status)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import apfjax
-from apfjax import planner, potentials
+from apfjax import planner
 from apfjax.generators import generate
 
 GRID = apfjax.Params(sigma=np.array([0.4, 0.8, 1.6, 0.8]), w2=np.array([80.0, 300.0, 900.0, 300.0]),
@@ -15,7 +15,7 @@ GRID = apfjax.Params(sigma=np.array([0.4, 0.8, 1.6, 0.8]), w2=np.array([80.0, 30
 
 def _both(scenarios, params, dtype, lanes, max_steps=150, n_runs=None):
     with jax.enable_x64(dtype == "float64"):
-        args = (scenarios.batch(dtype), params.as_arrays(dtype), jnp.asarray(potentials.heading_table(params.K), dtype))
+        args = (scenarios.batch(dtype), params.as_arrays(dtype))
         plain, _ = planner.simulate_batch_jit(*args, max_steps=max_steps, trajectories=False, grid=True)
         queued = planner.simulate_queue_jit(*args, n_runs, max_steps=max_steps, lanes=lanes, refill_every=5)
         return jax.tree.map(np.asarray, plain), jax.tree.map(np.asarray, queued)

@@ -12,13 +12,13 @@ SCRIPT = textwrap.dedent(
     jax.config.update("jax_num_cpu_devices", 2)
     jax.config.update("jax_enable_x64", True)
     import apfjax
-    from apfjax import planner, potentials
+    from apfjax import planner
     from apfjax.generators import generate
     assert len(jax.devices()) == 2
     sc = generate("random", {"count": 37, "seed": 5, "obstacles": [0, 12]})
     for dtype in ("float64", "float32"):
         p = apfjax.Params(sigma=np.array([0.5, 1.0, 2.0]), w2=np.array([100.0, 300.0, 50.0]), restore="gradual").as_arrays(dtype)
-        args = (sc.batch(dtype), p, jnp.asarray(potentials.heading_table(120), dtype))
+        args = (sc.batch(dtype), p)
         for n in (111, 100, 1):
             one = planner.simulate_queue_jit(*args, jnp.int32(n), max_steps=120, lanes=64)
             two = planner.simulate_queue_sharded_jit(*args, jnp.int32(n), max_steps=120, lanes=64, devices=tuple(jax.devices()))

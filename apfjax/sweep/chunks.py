@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 
-from apfjax import planner, potentials
+from apfjax import planner
 from apfjax.params import NUMERIC_FIELDS, STATIC_FIELDS, Params
 from apfjax.scenarios import Scenarios
 from apfjax.sweep.spec import SweepSpec
@@ -129,7 +129,6 @@ class Kernel:
             args = (
                 inputs.scenarios.batch(inputs.dtype),
                 params.as_arrays(inputs.dtype),
-                jnp.asarray(potentials.heading_table(params.K), dtype=inputs.dtype),
             )
             key = (params.K, params.restore, params.variant, inputs.dtype, inputs.max_steps, chunk.shape, inputs.scenarios.capacity)
             if key not in self._compiled:

@@ -35,7 +35,6 @@ import math
 import numbers
 import tomllib
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
