@@ -133,13 +133,13 @@ def first_argmin(u):
     and even a min followed by a min of matching indices, to reductions along the short
     heading axis that cost several times more.
     """
-    K = u.shape[0]
-    best = u[0]
-    k = jnp.asarray(0, jnp.int32)
-    for j in range(1, K):
-        better = u[j] < best
-        k = jnp.where(better, jnp.int32(j), k)
-        best = jnp.where(better, u[j], best)
+    cols = potentials.rows(u)
+    best = cols[0]
+    k = jnp.zeros((), jnp.int32)
+    for j in range(1, len(cols)):
+        better = cols[j] < best
+        k = jax.lax.select(better, jnp.full((), j, jnp.int32), k)
+        best = jax.lax.select(better, cols[j], best)
     return k
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -77,10 +78,51 @@ def adaptive_exponent(p, headings, lam, sigma, robot_radius, obstacle_xy, obstac
     # make NaNs from whatever coordinates the padding holds.
     base = jnp.where(obstacle_mask, base, jnp.inf)
     slope = jnp.where(obstacle_mask[:, None], slope, 0.0)
-    ux = headings[:, 0]
-    uy = headings[:, 1]
-    terms = [base[i] + slope[i, 0] * ux + slope[i, 1] * uy for i in range(M)]
-    while len(terms) > 1:  # a balanced tree of mins: short dependency chains
+    ux, uy = headings[:, 0], headings[:, 1]
+
+    def group_min(x, base, slope_x, slope_y):  # one group's (G,) columns
+        terms = [b + sx * ux + sy * uy for b, sx, sy in zip(rows(base), rows(slope_x), rows(slope_y))]
+        return select_min(x, tree_min(terms))
+
+    columns = (base, slope[:, 0], slope[:, 1])
+    return fold_obstacles(group_min, jnp.full((K,), jnp.inf, dtype=dtype), columns, (jnp.inf, 0.0, 0.0))
+
+
+GROUP = 32  # obstacle slots unrolled per step of the obstacle fold
+
+
+def fold_obstacles(fn, init, columns, padding):
+    """``fn(carry, *columns)`` folded over the obstacle slots; columns: a tuple of (M,)
+    arrays, one value per slot.
+
+    Up to ``GROUP`` slots are unrolled in one call of ``fn``. More are cut into equal
+    groups of at most ``GROUP`` (the last padded with ``padding``, one value per column
+    that makes a slot change nothing) and folded in slot order by a ``fori_loop``, so
+    that the compiled program, and its compile time, stays the size of one group
+    whatever the capacity.
+    """
+    M = columns[0].shape[0]
+    if M <= GROUP:
+        return fn(init, *columns)
+    n = -(-M // GROUP)
+    size = -(-M // n)
+    columns = [jnp.concatenate([c, jnp.full((n * size - M,), v, c.dtype)]) for c, v in zip(columns, padding)]
+    # Groups are sliced in place (a scan over stacked groups would, under vmap,
+    # transpose the whole (batch, M) block every step).
+    return jax.lax.fori_loop(
+        0, n, lambda g, carry: fn(carry, *(jax.lax.dynamic_slice_in_dim(c, g * size, size) for c in columns)), init)
+
+
+def rows(a):
+    """The ``a.shape[0]`` rows of ``a`` as a list (one split: cheap to trace)."""
+    return [r[0] for r in jnp.split(a, a.shape[0])] if a.shape[0] > 1 else [a[0]]
+
+
+def tree_min(terms):
+    """Elementwise min of a list of equal-shape arrays as a balanced tree of
+    :func:`select_min`: XLA fuses it into one loop, and the tree's dependency chains
+    are ``log2(len)`` long instead of ``len``, so the CPU overlaps the links."""
+    while len(terms) > 1:
         pairs = [select_min(terms[j], terms[j + 1]) for j in range(0, len(terms) - 1, 2)]
         terms = pairs + ([terms[-1]] if len(terms) % 2 else [])
     return terms[0]
@@ -94,7 +136,7 @@ def select_min(a, b):
     The inputs here are finite or ``+inf`` (scenarios are validated), where both give
     the same value.
     """
-    return jnp.where(a < b, a, b)
+    return jax.lax.select(a < b, a, b)
 
 
 def adaptive_obstacle(exponent, w2cur):
@@ -118,16 +160,20 @@ def traditional_obstacle(p, headings, lam, robot_radius, obstacle_xy, obstacle_r
     base = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + lam * lam  # (M,)
     slope = (2.0 * lam) * d  # (M, 2)
     reach = rho0 * obstacle_influence  # (M,)
-    inv_reach = 1.0 / reach
     gap = obstacle_radius + robot_radius  # (M,)
     ux = headings[:, 0]
     uy = headings[:, 1]
-    for i in range(M):
-        dist2 = jnp.maximum(base[i] + slope[i, 0] * ux + slope[i, 1] * uy, 0.0)
-        rho = jnp.maximum(jnp.sqrt(dist2) - gap[i], RHO_MIN)
-        term = 0.5 * eta * (1.0 / rho - inv_reach[i]) ** 2
-        total = total + jnp.where(obstacle_mask[i] & (rho <= reach[i]), term, 0.0)
-    return total
+
+    def group_sum(total, *columns):  # one group's (G,) columns
+        for b, sx, sy, g, rc, present in zip(*(rows(c) for c in columns)):
+            dist2 = jnp.maximum(b + sx * ux + sy * uy, 0.0)
+            rho = jnp.maximum(jnp.sqrt(dist2) - g, RHO_MIN)
+            term = 0.5 * eta * (1.0 / rho - 1.0 / rc) ** 2
+            total = total + jnp.where(present & (rho <= rc), term, 0.0)
+        return total
+
+    columns = (base, slope[:, 0], slope[:, 1], gap, reach, obstacle_mask)
+    return fold_obstacles(group_sum, total, columns, (0.0, 0.0, 0.0, 0.0, 1.0, False))
 
 
 def obstacle_distances(p, obstacle_xy):

@@ -1,9 +1,13 @@
 """Benchmark 2: the machine's limit as XLA reaches it, and apfjax's fraction of it.
 
-Peak float32 FMA throughput: a fused elementwise chain ``x = x * a + b`` (64 links) over
-a batch split across the host's CPU devices; peak ``exp`` throughput: a fused chain of
-``exp`` calls. Then apfjax's adaptive kernel at 100 obstacles (fixed workload), with the
-flops per scenario-step of ``throughput.K_FLOPS``, as a fraction of the FMA peak.
+Peak float32 FMA throughput from simple fused elementwise kernels over a batch split
+across the host's CPU devices: ``x = x * a + b`` as one dependent chain per element (this
+measures FMA latency more than throughput), as 12 independent chains per element (enough
+to fill the FMA pipelines), and the same 12 chains compiled with 512-bit vectors
+(``xla_cpu_prefer_vector_width=512``; XLA:CPU emits 256-bit vectors by default). The peak
+is the best of them. Peak ``exp`` throughput likewise: one chain of ``exp`` per element and
+8 independent ones. Then apfjax's adaptive kernel at 100 obstacles (fixed workload), with
+the flops per scenario-step of ``throughput.K_FLOPS``, as a fraction of each peak.
 
     python benchmarks/machine_limit.py
 """
@@ -23,7 +27,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
 
 from throughput import K_FLOPS, apfjax_runner  # noqa: E402
 
-LINKS = 64
+WIDE = {"xla_cpu_prefer_vector_width": 512}
 
 
 def sharded(x):
@@ -33,33 +37,32 @@ def sharded(x):
     return jax.device_put(x, NamedSharding(Mesh(np.array(devices), ("s",)), P("s")))
 
 
-def fma_peak(n: int, repeats: int) -> float:
-    a = jnp.float32(0.999)
-    b = jnp.float32(1e-3)
-
-    @jax.jit
-    def chain(x):
-        for _ in range(LINKS):
-            x = x * a + b
-        return x
-
-    x = sharded(jnp.ones((n,), jnp.float32))
-    jax.block_until_ready(chain(x))
-    t = common.best_time(lambda: jax.block_until_ready(chain(x)), repeats)
-    return 2 * LINKS * n / t
+def _rate(fn, x, work: float, repeats: int, options=None) -> float:
+    compiled = jax.jit(fn).lower(x).compile(options) if options else jax.jit(fn).lower(x).compile()
+    jax.block_until_ready(compiled(x))
+    return work / common.best_time(lambda: jax.block_until_ready(compiled(x)), repeats)
 
 
-def exp_peak(n: int, repeats: int) -> float:
-    @jax.jit
-    def chain(x):
-        for _ in range(16):
-            x = jnp.exp(x) * jnp.float32(-0.5)  # stays in [-0.5, 0]: no overflow, no subnormals
-        return x
+def fma_peak(n: int, repeats: int, chains: int, links: int, options=None) -> float:
+    """FLOP/s of ``chains`` independent chains of ``links`` multiply-adds per element."""
+    def kernel(x):
+        xs = [x + np.float32(0.01 * c) for c in range(chains)]
+        for _ in range(links):
+            xs = [v * np.float32(0.999) + np.float32(1e-3) for v in xs]
+        return sum(xs[1:], xs[0])
 
-    x = sharded(jnp.full((n,), -0.25, jnp.float32))
-    jax.block_until_ready(chain(x))
-    t = common.best_time(lambda: jax.block_until_ready(chain(x)), repeats)
-    return 16 * n / t
+    return _rate(kernel, sharded(jnp.ones((n,), jnp.float32)), 2.0 * chains * links * n, repeats, options)
+
+
+def exp_peak(n: int, repeats: int, chains: int, links: int = 16) -> float:
+    """exp/s of ``chains`` independent chains of ``links`` exps per element."""
+    def kernel(x):
+        xs = [x - np.float32(0.01 * c) for c in range(chains)]
+        for _ in range(links):
+            xs = [jnp.exp(v) * np.float32(-0.5) for v in xs]  # stays in [-0.5, 0]: no overflow, no subnormals
+        return sum(xs[1:], xs[0])
+
+    return _rate(kernel, sharded(jnp.full((n,), -0.25, jnp.float32)), float(chains * links * n), repeats)
 
 
 def main() -> None:
@@ -69,8 +72,15 @@ def main() -> None:
     ap.add_argument("--scenarios", type=int, default=4096)
     ap.add_argument("--steps", type=int, default=100)
     args = ap.parse_args()
-    fma = fma_peak(args.elements, args.repeats)
-    exps = exp_peak(args.elements, args.repeats)
+    n, r = args.elements, args.repeats
+    fmas = {
+        "one dependent chain": fma_peak(n, r, 1, 64),
+        "12 independent chains": fma_peak(n // 4, r, 12, 32),
+        "12 chains, 512-bit vectors": fma_peak(n // 4, r, 12, 32, WIDE),
+    }
+    exps = {"one dependent chain": exp_peak(n, r, 1), "8 independent chains": exp_peak(n // 4, r, 8)}
+    fma, exp_best = max(fmas.values()), max(exps.values())
+    default_fma = max(fmas["one dependent chain"], fmas["12 independent chains"])
     sc = common.scenarios(args.scenarios, 100, seed=100)
     run, compile_s = apfjax_runner(sc, args.steps)
     run()
@@ -78,19 +88,23 @@ def main() -> None:
     rate = args.scenarios * args.steps / t
     flops = K_FLOPS(100)
     achieved = rate * flops["fma_flops"]
-    rows = [
-        {"what": "peak float32 FMA (fused chain)", "value": f"{fma / 1e9:.1f} GFLOP/s"},
-        {"what": "peak exp (fused chain)", "value": f"{exps / 1e9:.2f} G exp/s"},
+    rows = [{"what": f"float32 FMA, {k}", "value": f"{v / 1e9:.1f} GFLOP/s"} for k, v in fmas.items()]
+    rows += [{"what": f"exp, {k}", "value": f"{v / 1e9:.2f} G exp/s"} for k, v in exps.items()]
+    rows += [
         {"what": "apfjax, 100 obstacles", "value": f"{rate / 1e6:.3f} M scenario-steps/s"},
         {"what": "FMA flops per scenario-step", "value": f"{flops['fma_flops']}"},
-        {"what": "apfjax FMA throughput", "value": f"{achieved / 1e9:.1f} GFLOP/s = {achieved / fma:.0%} of peak"},
-        {"what": "apfjax exp throughput", "value": f"{rate * flops['exp'] / 1e9:.3f} G exp/s = {rate * flops['exp'] / exps:.0%} of peak"},
+        {"what": "apfjax FMA throughput", "value": f"{achieved / 1e9:.1f} GFLOP/s"},
+        {"what": "  of the peak (best kernel)", "value": f"{achieved / fma:.0%}"},
+        {"what": "  of the 256-bit peak (XLA's default)", "value": f"{achieved / default_fma:.0%}"},
+        {"what": "  of the one-chain kernel", "value": f"{achieved / fmas['one dependent chain']:.0%}"},
+        {"what": "apfjax exp throughput", "value": f"{rate * flops['exp'] / 1e9:.3f} G exp/s = {rate * flops['exp'] / exp_best:.0%} of peak"},
         {"what": "compile time at 100 obstacles", "value": f"{compile_s:.2f} s"},
     ]
     print(common.table(rows, ["what", "value"]))
     path = common.write("machine_limit", {
-        "fma_flops_per_s": fma, "exp_per_s": exps, "apfjax_steps_per_s_100": rate, "fma_flops_per_step": flops["fma_flops"],
-        "fraction_of_fma_peak": achieved / fma, "compile_s_100": compile_s,
+        "fma_flops_per_s": fmas, "fma_peak": fma, "exp_per_s": exps, "exp_peak": exp_best,
+        "apfjax_steps_per_s_100": rate, "fma_flops_per_step": flops["fma_flops"], "fraction_of_fma_peak": achieved / fma,
+        "fraction_of_default_width_peak": achieved / default_fma, "compile_s_100": compile_s,
     })
     print(f"\nwrote {path}")
 

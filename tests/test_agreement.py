@@ -117,3 +117,20 @@ def test_float32_mostly_agrees_with_float64(random_scenarios, reference_runs):
     result = apfjax.rollout(random_scenarios, _params(POINTS[0]), max_steps=MAX_STEPS, dtype="float32")
     same = [result.status_names[i] == ref["status"] and result.steps[i] == ref["steps"] for i, ref in enumerate(reference_runs[0])]
     assert np.mean(same) >= 0.9
+
+
+@pytest.mark.parametrize("point", [POINTS[1], POINTS[5]], ids=["adaptive", "traditional"])
+def test_float64_matches_reference_above_one_obstacle_group(point):
+    """Capacities above ``potentials.GROUP`` fold the obstacles in groups (the last one
+    padded); the headings must still be exactly the reference's."""
+    from apfjax import potentials
+    from apfjax.generators import generate
+
+    scenarios = generate("random", {"count": 10, "seed": 11, "obstacles": [potentials.GROUP + 1, 2 * potentials.GROUP + 7]})
+    assert scenarios.capacity > potentials.GROUP
+    result = apfjax.rollout(scenarios, _params(point), max_steps=100, dtype="float64")
+    for i, sc in enumerate(reference.scenario_dicts(scenarios)):
+        ref = reference.plan(sc, point, 100)
+        n = ref["steps"]
+        assert result.status_names[i] == ref["status"] and result.steps[i] == n, i
+        np.testing.assert_array_equal(result.heading[i, :n], ref["headings"], err_msg=f"scenario {i}")
