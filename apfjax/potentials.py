@@ -1,9 +1,11 @@
 """The heading table and the potentials of SPEC section 1, for one robot position.
 
 Pure functions of one scenario; ``vmap`` batches them. ``K`` headings, ``M`` obstacle
-slots. The obstacle reductions are written as unrolled elementwise chains over the
-``M`` slots (not ``jnp.min`` over an obstacle axis): XLA:CPU fuses the chain into one
-loop over headings, which is several times faster than its reduction kernel.
+slots. The obstacle reductions are unrolled elementwise expressions over the slots (a
+balanced tree of compare-select mins for the adaptive term, an ordered sum for the
+traditional one), not ``jnp.min`` / ``jnp.sum`` over an obstacle axis: XLA:CPU fuses them
+into one vectorised loop over headings, several times faster than its reduction kernels.
+Capacities above ``GROUP`` slots are folded over groups (:func:`fold_obstacles`).
 """
 
 from __future__ import annotations
