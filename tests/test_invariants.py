@@ -141,3 +141,21 @@ def test_jit_and_vmap_of_simulate_directly(scenarios):
     ref = apfjax.rollout(scenarios, params, max_steps=STEPS)
     np.testing.assert_array_equal(np.asarray(metrics.status), ref.status)
     np.testing.assert_array_equal(np.asarray(metrics.steps), ref.steps)
+
+
+def test_first_argmin_is_numpys_argmin_with_ties_and_infinities():
+    """The unrolled heading scan, batched, picks NumPy's first minimum (ties to the lowest
+    index), on values with many exact ties, +inf entries and all-equal rows."""
+    import jax
+    import jax.numpy as jnp
+
+    from apfjax import planner
+
+    rng = np.random.default_rng(3)
+    u = rng.integers(0, 6, size=(300, 120)).astype(np.float32)
+    u[rng.random(u.shape) < 0.2] = np.inf
+    u[0] = 2.0
+    u[1] = np.inf
+    u[2, 119] = -1.0
+    got = np.asarray(jax.jit(jax.vmap(planner.first_argmin))(jnp.asarray(u)))
+    np.testing.assert_array_equal(got, np.argmin(u, axis=1))
