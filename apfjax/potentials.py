@@ -134,7 +134,8 @@ def select_min(a, b):
     """Elementwise ``min(a, b)`` for NaN-free inputs, as a compare and a select.
 
     ``jnp.minimum`` must propagate NaNs, which XLA:CPU compiles to four vector
-    instructions (min, compare-unordered, two blends); a compare and a select are two.
+    instructions (min, compare-unordered, two blends); a compare and a select become
+    one (LLVM emits a plain ``vminps``).
     The inputs here are finite or ``+inf`` (scenarios are validated), where both give
     the same value.
     """
