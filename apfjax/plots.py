@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import itertools
-import os
 import re
 from pathlib import Path
 
 import numpy as np
+
+from apfjax.files import atomic_write
 
 HEATMAP_DPI = 100
 
@@ -82,9 +83,8 @@ def write_heatmaps(folder: Path, rows: list[dict], axes: list[tuple[str, tuple]]
         fig.tight_layout()
         name = "success" + ("_" + "_".join(f"{k}={_label(v)}" for k, v in fixed.items()) if fixed else "") + ".png"
         path = folder / _slug(name)
-        tmp = path.with_name(f".{path.name}.tmp.png")
-        fig.savefig(tmp)
+        with atomic_write(path) as tmp:
+            fig.savefig(tmp)
         plt.close(fig)
-        os.replace(tmp, path)
         paths.append(path)
     return paths

@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from apfjax import planner, potentials
+from apfjax import files, planner, potentials
 from apfjax.params import NUMERIC_FIELDS, STATIC_FIELDS, Params
 from apfjax.planner import COLLIDED, REACHED, STATUS_NAMES, TIMEOUT
 from apfjax.scenarios import Scenarios
@@ -122,7 +122,7 @@ class Recorder:
 
         self.rr = rr
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self.tmp = files.temporary(self.path)
         self.rec = rr.RecordingStream(application_id, recording_id=f"{application_id}-{self.path.parent.name}")
         self.heatmaps: list[str] = []
         self.potentials: list[str] = []

@@ -17,6 +17,7 @@ from typing import Any, Iterable, NamedTuple, Sequence
 import numpy as np
 
 from apfjax.errors import InputError
+from apfjax.files import atomic_write
 
 SCENARIO_KEYS = ("name", "start", "goal", "robot_radius", "obstacles")
 REQUIRED_KEYS = ("start", "goal", "robot_radius", "obstacles")
@@ -224,10 +225,8 @@ def load_scenarios(path: str | Path, *, capacity: int | None = None) -> Scenario
 
 def save_scenarios(scenarios: Scenarios, path: str | Path) -> None:
     """Write ``scenarios`` as a scenario file, atomically (a reader never sees half of it)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({"scenarios": scenarios.to_records()}, indent=1) + "\n")
-    tmp.replace(path)
+    with atomic_write(Path(path)) as tmp:
+        tmp.write_text(json.dumps({"scenarios": scenarios.to_records()}, indent=1) + "\n")
 
 
 def _reject_constant(name: str):

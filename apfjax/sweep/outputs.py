@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 from pathlib import Path
 from typing import Iterable
 
@@ -13,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from apfjax.files import atomic_write
 from apfjax.params import NUMERIC_FIELDS
 from apfjax.scenarios import Scenarios
 from apfjax.sweep.spec import ALL_PARAMS, SweepSpec
@@ -40,39 +40,34 @@ def grid_table(spec: SweepSpec) -> pa.Table:
     return pa.table(cols)
 
 
-def atomic_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp")
-
-
 def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec, scenarios: Scenarios) -> int:
     """Stream chunk tables (in grid-index order) into ``results.parquet``; returns rows."""
     grid = grid_table(spec)
     names = pa.array(scenarios.names, pa.string())
-    tmp = atomic_path(path)
     writer = None
     rows = 0
-    try:
-        for table in chunk_tables:
-            g = table.column("grid_index")
-            cols = {
-                "scenario": names.take(table.column("scenario_index")),
-                "scenario_index": table.column("scenario_index"),
-                "grid_index": g,
-            }
-            for f in ALL_PARAMS:
-                cols[f] = grid.column(f).take(g)
-            for name in table.column_names:
-                if name not in cols:
-                    cols[name] = table.column(name)
-            out = pa.table(cols)
-            if writer is None:
-                writer = pq.ParquetWriter(tmp, out.schema, compression="zstd")
-            writer.write_table(out)
-            rows += out.num_rows
-    finally:
-        if writer is not None:
-            writer.close()
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        try:
+            for table in chunk_tables:
+                g = table.column("grid_index")
+                cols = {
+                    "scenario": names.take(table.column("scenario_index")),
+                    "scenario_index": table.column("scenario_index"),
+                    "grid_index": g,
+                }
+                for f in ALL_PARAMS:
+                    cols[f] = grid.column(f).take(g)
+                for name in table.column_names:
+                    if name not in cols:
+                        cols[name] = table.column(name)
+                out = pa.table(cols)
+                if writer is None:
+                    writer = pq.ParquetWriter(tmp, out.schema, compression="zstd")
+                writer.write_table(out)
+                rows += out.num_rows
+        finally:
+            if writer is not None:
+                writer.close()
     return rows
 
 
@@ -136,11 +131,9 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
 
 
 def write_summary(path: Path, rows: list[dict]) -> None:
-    tmp = atomic_path(path)
     columns = ["grid_index", *ALL_PARAMS, *SUMMARY_COLUMNS]
-    with open(tmp, "w", newline="") as fh:
+    with atomic_write(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, columns)
         writer.writeheader()
         for row in rows:
             writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else (f"{v:.10g}" if isinstance(v, float) else v)) for k, v in row.items()})
-    os.replace(tmp, path)

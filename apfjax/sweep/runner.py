@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import os
 import platform
 import shutil
 import sys
@@ -24,6 +23,7 @@ from typing import Callable
 import pyarrow.parquet as pq
 
 from apfjax.errors import InputError
+from apfjax.files import atomic_write
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep import outputs
 from apfjax.sweep.spec import SweepSpec
@@ -53,9 +53,8 @@ def _now() -> str:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = outputs.atomic_path(path)
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=1) + "\n")
 
 
 def _versions() -> dict:
@@ -197,10 +196,8 @@ def run_sweep(
                 )
             t = time.perf_counter()
             table = chunking.metrics_table(metrics)
-            path = chunk_path(chunk)
-            tmp = outputs.atomic_path(path)
-            pq.write_table(table, tmp)
-            os.replace(tmp, path)
+            with atomic_write(chunk_path(chunk)) as tmp:
+                pq.write_table(table, tmp)
             done.add(chunk.index)
             manifest["chunks"]["done"] = sorted(done)
             manifest["timings"] = {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s}
@@ -227,9 +224,8 @@ def run_sweep(
     record_s = time.perf_counter() - t
     import tomli_w
 
-    tmp = outputs.atomic_path(out / "sweep.toml")
-    tmp.write_text(f"# resolved from {Path(spec.path).name} by apfjax\n" + tomli_w.dumps(spec.resolved()))
-    os.replace(tmp, out / "sweep.toml")
+    with atomic_write(out / "sweep.toml") as tmp:
+        tmp.write_text(f"# resolved from {Path(spec.path).name} by apfjax\n" + tomli_w.dumps(spec.resolved()))
     manifest.update(complete=True, finished=_now(), execution=executor.describe())
     manifest["timings"] = {
         "scenarios_s": round(scenarios_s, 4),
