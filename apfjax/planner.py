@@ -90,7 +90,7 @@ def heading_constant(K: int, dtype):
 def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
     """The state before the first step of one run (one scenario, one parameter point)."""
     dtype = scenario.start.dtype
-    clear = _min_clearance_at(scenario.start, scenario)
+    clear = _min_clearance(potentials.obstacle_distances(scenario.start, scenario.obstacle_xy), scenario)
     return PlanState(
         p=scenario.start,
         p_prev=scenario.start,
@@ -180,7 +180,7 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
 
     dk = jnp.abs(k - state.last_heading) % K
     turn = jnp.where(state.last_heading >= 0, jnp.minimum(dk, K - dk) * (2.0 * math.pi / K), 0.0)
-    clear = jnp.min(jnp.where(scenario.obstacle_mask, dist - scenario.obstacle_radius - scenario.robot_radius, jnp.inf), initial=jnp.inf)
+    clear = _min_clearance(dist, scenario)
 
     new = PlanState(
         p=p_next,
@@ -241,8 +241,8 @@ def _norm(v):
     return jnp.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
 
 
-def _min_clearance_at(p, scenario: ScenarioBatch):
-    dist = potentials.obstacle_distances(p, scenario.obstacle_xy)
+def _min_clearance(dist, scenario: ScenarioBatch):
+    """() min over present obstacles of ``dist - r_i - R``; +inf without obstacles. dist: (M,)."""
     clear = jnp.where(scenario.obstacle_mask, dist - scenario.obstacle_radius - scenario.robot_radius, jnp.inf)
     return jnp.min(clear, initial=jnp.inf)
 

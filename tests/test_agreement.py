@@ -76,7 +76,6 @@ def _replay_check(result, scenarios, point, i):
     pos = result.positions[i].astype(np.float64)
     n = int(result.steps[i])
     lam = prm["lam"]
-    w2 = prm["w2"]
     stalls = 0
     for t in range(n):
         k = int(result.heading[i, t])

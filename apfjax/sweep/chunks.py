@@ -126,10 +126,7 @@ class Kernel:
         (grid index, scenario index) order, with ``grid_index`` and ``scenario_index``."""
         chunk, params = inputs.chunk, inputs.params
         with jax.enable_x64(inputs.dtype == "float64"):
-            args = (
-                inputs.scenarios.batch(inputs.dtype),
-                params.as_arrays(inputs.dtype),
-            )
+            args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype))
             key = (params.K, params.restore, params.variant, inputs.dtype, inputs.max_steps, chunk.shape, inputs.scenarios.capacity)
             if key not in self._compiled:
                 t = time.perf_counter()
@@ -187,6 +184,8 @@ def metrics_table(metrics: dict[str, np.ndarray]) -> pa.Table:
     }
     names = np.asarray(planner.STATUS_NAMES, dtype=object)
     for name, typ in METRIC_TYPES.items():
-        values = names[metrics[name]] if name == "status" else metrics[name]
-        cols[name] = pa.array(values, typ) if name == "status" else pa.array(np.asarray(values).astype(typ.to_pandas_dtype()), typ)
+        if name == "status":
+            cols[name] = pa.array(names[metrics[name]], typ)
+        else:
+            cols[name] = pa.array(np.asarray(metrics[name]).astype(typ.to_pandas_dtype()), typ)
     return pa.table(cols)
