@@ -54,6 +54,19 @@ def scenarios(n: int, obstacles: int, seed: int = 0):
     return generate("random", {"count": n, "seed": seed, "obstacles": obstacles, "min_distance": 12.0})
 
 
+def sharded(tree):
+    """``tree`` (arrays or a pytree of them) with its leading axis split over the host's
+    JAX devices, one share per core; unchanged on one device or when the axis does not
+    split evenly."""
+    import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.devices()
+    if len(devices) == 1 or jax.tree.leaves(tree)[0].shape[0] % len(devices):
+        return tree
+    return jax.device_put(tree, NamedSharding(Mesh(np.array(devices), ("s",)), PartitionSpec("s")))
+
+
 def best_time(fn, repeats: int = 3) -> float:
     """Best wall time of ``repeats`` calls of ``fn`` (which must block until done)."""
     times = []

@@ -23,18 +23,10 @@ common.setup()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
 
 from throughput import K_FLOPS, apfjax_runner  # noqa: E402
 
 WIDE = {"xla_cpu_prefer_vector_width": 512}
-
-
-def sharded(x):
-    devices = jax.devices()
-    if len(devices) == 1:
-        return x
-    return jax.device_put(x, NamedSharding(Mesh(np.array(devices), ("s",)), P("s")))
 
 
 def _rate(fn, x, work: float, repeats: int, options=None) -> float:
@@ -51,7 +43,7 @@ def fma_peak(n: int, repeats: int, chains: int, links: int, options=None) -> flo
             xs = [v * np.float32(0.999) + np.float32(1e-3) for v in xs]
         return sum(xs[1:], xs[0])
 
-    return _rate(kernel, sharded(jnp.ones((n,), jnp.float32)), 2.0 * chains * links * n, repeats, options)
+    return _rate(kernel, common.sharded(jnp.ones((n,), jnp.float32)), 2.0 * chains * links * n, repeats, options)
 
 
 def exp_peak(n: int, repeats: int, chains: int, links: int = 16) -> float:
@@ -62,7 +54,7 @@ def exp_peak(n: int, repeats: int, chains: int, links: int = 16) -> float:
             xs = [jnp.exp(v) * np.float32(-0.5) for v in xs]  # stays in [-0.5, 0]: no overflow, no subnormals
         return sum(xs[1:], xs[0])
 
-    return _rate(kernel, sharded(jnp.full((n,), -0.25, jnp.float32)), float(chains * links * n), repeats)
+    return _rate(kernel, common.sharded(jnp.full((n,), -0.25, jnp.float32)), float(chains * links * n), repeats)
 
 
 def main() -> None:

@@ -20,7 +20,6 @@ common.setup()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
 
 import apfjax  # noqa: E402
 from apfjax import planner  # noqa: E402
@@ -31,11 +30,7 @@ PARAMS = dict(w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, kappa=0.5, w2_floor_ratio=
 def apfjax_runner(sc, steps: int):
     """A compiled fixed-workload rollout of ``sc`` and its compile time."""
     params = apfjax.Params(**PARAMS, budget_ratio=1e6).as_arrays("float32")  # the budget never ends a run
-    devices = jax.devices()
-    batch = sc.batch("float32")
-    if len(devices) > 1 and len(sc) % len(devices) == 0:
-        sharding = NamedSharding(Mesh(np.array(devices), ("s",)), P("s"))
-        batch = jax.device_put(batch, sharding)
+    batch = common.sharded(sc.batch("float32"))
     t = time.perf_counter()
     compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False).compile()
     compile_s = time.perf_counter() - t
