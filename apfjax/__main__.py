@@ -2,4 +2,4 @@ import sys
 
 from apfjax.cli import main
 
-sys.exit(main())
+sys.exit(main(handle_signals=True))

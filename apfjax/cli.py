@@ -1,6 +1,8 @@
 """The ``apfjax`` command line: argument parsing only; the work is library calls.
 
-Exit status 0 on success, 2 on bad input (a one-line message naming the file and field).
+Exit status 0 on success, 2 on bad input (a one-line message naming the file and field),
+1 when a file cannot be written or a sweep cannot finish, 130 / 143 when interrupted
+(Ctrl-C / SIGTERM).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from apfjax.errors import InputError
+from apfjax.errors import InputError, OutputError, SweepError
 from apfjax.params import NUMERIC_FIELDS, RESTORES, VARIANTS
 
 PLAN_COLUMNS = ("scenario", "status", "steps", "path_length", "path_ratio", "min_clearance", "stall_events", "final_distance", "turning")
@@ -66,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", metavar="DIR", default=None, help="folder for trajectories.rrd (default: runs/plan)")
     plan.add_argument("--trajectories", choices=("all", "none"), default="all",
                       help="record every run to DIR/trajectories.rrd (all, the default) or nothing (none)")
+    plan.add_argument("--allow-large", action="store_true", help="lift the size limits (runs, steps, memory; see README)")
     _add_param_flags(plan)
     plan.set_defaults(run=_run_plan)
 
@@ -80,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--trajectories", default="20", metavar="N|all|none",
                        help="runs per grid point logged to trajectories.rrd, failures first [20]")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar and no final summary")
+    sweep.add_argument("--allow-large", action="store_true",
+                       help="lift the size limits (grid points, runs, steps, memory, chunks; see README)")
     sweep.add_argument("--executor", choices=("local", "ray"), default="local", help="where chunks run [local]")
     sweep.add_argument("--address", default=None, metavar="ADDRESS",
                        help="with --executor ray: the cluster, as ray.init takes it (auto, ray://host:port); "
@@ -126,6 +131,8 @@ def _run_scenarios(args: argparse.Namespace) -> int:
     except InputError as exc:
         raise InputError(exc.detail, source="command line", field=_flag(exc.field) if exc.field else None) from None
     out = Path(args.out)
+    if out.is_dir():
+        raise InputError("is a folder; give the scenario file's name", source=str(out), field="--out")
     if not out.parent.is_dir():
         raise InputError("folder does not exist", source=str(out.parent), field="--out")
     save_scenarios(scenarios, out)
@@ -145,9 +152,30 @@ def _parse_trajectories(text: str):
     return n
 
 
+def _resume_hint(args: argparse.Namespace, out: Path) -> str:
+    """The command that continues this sweep, repeating every option the resume needs."""
+    parts = ([args.sweep] if args.sweep else []) + ["--out", str(out), "--resume"]
+    if args.x64:
+        parts.append("--x64")
+    if args.chunk_size is not None:
+        parts += ["--chunk-size", str(args.chunk_size)]
+    if args.memory_mb is not None:
+        parts += ["--memory-mb", f"{args.memory_mb:g}"]
+    if args.executor != "local":
+        parts += ["--executor", args.executor] + (["--address", args.address] if args.address else [])
+    if args.trajectories != "20":
+        parts += ["--trajectories", args.trajectories]
+    if args.allow_large:
+        parts.append("--allow-large")
+    import shlex
+
+    return "apfjax sweep " + " ".join(shlex.quote(p) for p in parts)
+
+
 def _run_sweep(args: argparse.Namespace) -> int:
+    from apfjax import interrupts
+    from apfjax.limits import DEFAULT, Limits
     from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
-    from apfjax.sweep.runner import SweepError
 
     trajectories = _parse_trajectories(args.trajectories)
     if args.chunk_size is not None and args.chunk_size < 1:
@@ -156,17 +184,19 @@ def _run_sweep(args: argparse.Namespace) -> int:
         raise InputError(f"must be > 0, got {args.memory_mb:g}", source="command line", field="--memory-mb")
     if args.resume and args.force:
         raise InputError("--resume and --force exclude each other", source="command line", field="--resume")
+    if args.address is not None and args.executor != "ray":
+        raise InputError("--address needs --executor ray", source="command line", field="--address")
     path = Path(args.sweep) if args.sweep else bundled_sweep("paper")
     spec = load_sweep(path)
     out = Path(args.out) if args.out else Path("runs") / spec.name
+    hint = f"apfjax: interrupted; finished chunks are kept. Continue with: {_resume_hint(args, out)}"
+    interrupts.set_message(hint)
     record = None
     if trajectories != "none":
         from apfjax import recording
 
         record = recording.sweep_recorder(trajectories, log=_warn)
     kwargs = {} if args.memory_mb is None else {"memory_mb": args.memory_mb}
-    if args.address is not None and args.executor != "ray":
-        raise InputError("--address needs --executor ray", source="command line", field="--address")
     try:
         if args.executor == "ray":
             from apfjax.sweep.executors import RayExecutor
@@ -174,13 +204,16 @@ def _run_sweep(args: argparse.Namespace) -> int:
             kwargs["executor"] = RayExecutor(args.address)
         outcome = run_sweep(
             spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
-            chunk_runs=args.chunk_size, progress=not args.quiet, record=record, **kwargs,
+            chunk_runs=args.chunk_size, progress=not args.quiet, record=record, log=_warn,
+            limits=Limits.lifted() if args.allow_large else DEFAULT, **kwargs,
         )
     except KeyboardInterrupt:
-        print(f"apfjax: interrupted; finished chunks are kept. Continue with: apfjax sweep {args.sweep or ''} --out {out} --resume".replace("  ", " "), file=sys.stderr)
+        print(hint, file=sys.stderr)
         return 130
-    except SweepError as exc:
+    except (SweepError, OutputError) as exc:
         print(f"apfjax: error: {exc}", file=sys.stderr)
+        if isinstance(exc, OutputError) and (out / "manifest.json").exists():
+            print(f"apfjax: finished chunks are kept. Continue with: {_resume_hint(args, out)}", file=sys.stderr)
         return 1
     if not args.quiet:
         _print_sweep_summary(outcome, spec)
@@ -236,7 +269,13 @@ def _run_plan(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / "plan"
     if record and out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder", source=str(out), field="--out")
-    result = rollout(scenarios, params, max_steps=args.max_steps, dtype="float64" if args.x64 else "float32", trajectories=record)
+    dtype = "float64" if args.x64 else "float32"
+    max_steps = _size_plan(args, scenarios, params, dtype, record)
+    if record:
+        from apfjax.files import make_folder
+
+        make_folder(out)  # before the work: a folder that cannot be made fails now
+    result = rollout(scenarios, params, max_steps=max_steps, dtype=dtype, trajectories=record)
     rows = []
     for i, name in enumerate(scenarios.names):
         row = {"scenario": name}
@@ -257,11 +296,40 @@ def _run_plan(args: argparse.Namespace) -> int:
         if recording.rerun_disabled():
             _warn(recording.RERUN_OFF_MESSAGE)
         else:
-            out.mkdir(parents=True, exist_ok=True)
             path = recording.write_plan_recording(out / "trajectories.rrd", scenarios, params, result)
             if not args.json:
                 print(f"recording: {path}")
     return 0
+
+
+def _size_plan(args: argparse.Namespace, scenarios, params, dtype: str, record: bool) -> int:
+    """The plan's scan length, after refusing what is too large or what ``dtype`` cannot
+    compute faithfully (before any work)."""
+    from apfjax import limits
+    from apfjax.planner import largest_budget
+
+    bounds = limits.Limits.lifted() if args.allow_large else limits.DEFAULT
+    source = args.scenarios or "--paper"
+    limits.check_scenarios(len(scenarios), scenarios.capacity, bounds, source)
+    limits.check_headings([params.K], bounds, "command line", "--K")
+    try:
+        limits.check_parameters({f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, "command line")
+    except InputError as exc:
+        raise InputError(exc.detail, source="command line", field=_flag(exc.field)) from None
+    limits.check_scene_numerics(scenarios, float(params.lam), dtype, source)
+    if args.max_steps is not None:
+        max_steps = args.max_steps
+        limits.check_max_steps(max_steps, "command line", "--max-steps")
+    else:
+        max_steps = largest_budget(scenarios, params)
+        limits.check_max_steps(max_steps, source, "step budget",
+                               " (ceil(budget_ratio * |goal - start| / lam), the default --max-steps); raise --lam, lower "
+                               "--budget-ratio or give --max-steps")
+    limits.check_work(len(scenarios), max_steps, bounds, source, what="the plan")
+    if record:
+        limits.check_trajectories(len(scenarios), max_steps, bounds, source, "--trajectories",
+                                  "use --trajectories none (metrics only) or fewer scenarios")
+    return max_steps
 
 
 def _run_view(args: argparse.Namespace) -> int:
@@ -293,9 +361,16 @@ def use_all_cores() -> None:
             pass
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> int:
+    """Run the command line. ``handle_signals``: end the process at once and cleanly on
+    Ctrl-C or SIGTERM (:mod:`apfjax.interrupts`; the console script sets it)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    local = not (args.command == "sweep" and args.executor == "ray") and args.command != "view"
+    if handle_signals and local:
+        from apfjax import interrupts
+
+        interrupts.install()  # before JAX starts its threads
     if args.command == "sweep" and args.executor == "local":
         use_all_cores()
     try:
@@ -303,15 +378,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"apfjax: error: {exc}", file=sys.stderr)
         return 2
+    except (OutputError, SweepError) as exc:
+        print(f"apfjax: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("apfjax: interrupted", file=sys.stderr)
         return 130
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
-
 def main_entry() -> None:
     """Console-script entry point (``apfjax``)."""
-    sys.exit(main())
+    sys.exit(main(handle_signals=True))

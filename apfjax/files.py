@@ -1,25 +1,98 @@
 """Writing files atomically: a reader (or a resumed run) never sees half a file under
-its final name."""
+its final name, and a failed write leaves no temporary file behind.
+
+Temporary names are ``.NAME.tmp-PID.SUFFIX`` beside the final name: unique per
+process, hidden, and recognisably apfjax's (so a later run may remove stale ones of the
+files it owns). Any ``OSError`` while writing (a full disk, a read-only folder) becomes
+an :class:`~apfjax.errors.OutputError` naming the final path.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
+import re
+import threading
 from pathlib import Path
 from typing import Iterator
+
+from apfjax.errors import InputError, OutputError
+
+_LIVE: set[Path] = set()  # temporaries being written now (removed on an interrupt)
+# Held while a temporary is synced and renamed, so that an interrupt (which takes it
+# before removing the live temporaries) never races a rename half-way.
+REPLACING = threading.RLock()
 
 
 def temporary(path: Path) -> Path:
     """The hidden temporary name beside ``path`` that its content is written under
-    first: ``.NAME.tmp.SUFFIX``, keeping the suffix for writers that read it (matplotlib)."""
+    first: ``.NAME.tmp-PID.SUFFIX``, keeping the suffix for writers that read it (matplotlib)."""
     path = Path(path)
-    return path.with_name(f".{path.stem}.tmp{path.suffix}")
+    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+
+
+def is_temporary_of(candidate: str, name: str) -> bool:
+    """True when file name ``candidate`` is a temporary of final name ``name`` (any PID)."""
+    p = Path(name)
+    return re.fullmatch(rf"\.{re.escape(p.stem)}\.tmp-\d+{re.escape(p.suffix)}", candidate) is not None
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 @contextlib.contextmanager
 def atomic_write(path: Path) -> Iterator[Path]:
-    """Yields the temporary path to write; renames it to ``path`` when the block ends
-    without an exception (an exception leaves ``path`` as it was)."""
+    """Yields the temporary path to write; when the block ends without an exception the
+    content is synced and renamed to ``path``. An exception leaves ``path`` as it was and
+    removes the temporary; an ``OSError`` is raised as :class:`OutputError`."""
+    path = Path(path)
     tmp = temporary(path)
-    yield tmp
-    os.replace(tmp, path)
+    _LIVE.add(tmp)
+    try:
+        yield tmp
+        with REPLACING:
+            _fsync(tmp)
+            os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OutputError(path, exc) from None
+        raise
+    finally:
+        _LIVE.discard(tmp)
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """``path`` holds ``data``, written atomically."""
+    with atomic_write(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+
+
+def remove_live_temporaries() -> None:
+    """Remove the temporaries of writes in progress (called when interrupted)."""
+    for tmp in list(_LIVE):
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def make_folder(path: Path, what: str = "--out") -> None:
+    """Create folder ``path`` (and its parents). An existing file there is an
+    :class:`InputError`; a folder that cannot be made, an :class:`OutputError`."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError("exists and is not a folder", source=str(path), field=what)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(path, exc, action="cannot create folder") from None

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Any, Callable
 
 import numpy as np
 
-from apfjax.errors import InputError
+from apfjax.errors import InputError, short
+from apfjax.limits import MAX_OBSTACLES_GENERATED, MAX_SCENARIOS_GENERATED, finite_float
 from apfjax.scenarios import Scenarios
 
 PAPER_RADIUS = 0.5  # the paper gives no radii; SPEC section 2 fixes R = r = 0.5
@@ -78,6 +80,9 @@ def _disc_line(p0, p1, radius, spacing):
     """Disc centres from p0 to p1 (both included), no more than ``spacing`` apart."""
     length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
     n = max(1, math.ceil(length / spacing))
+    if n > MAX_OBSTACLES_GENERATED:  # refuse before building: a tiny radius makes millions of discs
+        raise InputError(f"a wall of discs of radius {radius:.3g} over {length:.3g} needs {n:,} discs, above "
+                         f"{MAX_OBSTACLES_GENERATED:,} per scene; use larger discs or a smaller scene", field="obstacle_radius")
     return [(p0[0] + (p1[0] - p0[0]) * j / n, p0[1] + (p1[1] - p0[1]) * j / n) for j in range(n + 1)]
 
 
@@ -228,6 +233,8 @@ class Arg:
     default: Any
     minimum: float = 0.0
     help: str = ""
+    maximum: float = math.inf
+    positive: bool = False  # the minimum is exclusive (a disc radius of 0 makes a wall of infinitely many discs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,10 +246,10 @@ class Generator:
 
 _ARENA = Arg("box", [0.0, 0.0, 20.0, 20.0], help="xmin ymin xmax ymax")
 _MARGIN = Arg("float", 0.1, help="free space kept around start and goal")
-_COUNT = Arg("count", 100, minimum=1, help="scenarios to generate")
+_COUNT = Arg("count", 100, minimum=1, maximum=MAX_SCENARIOS_GENERATED, help="scenarios to generate")
 _SEED = Arg("int", 0, minimum=-math.inf, help="random seed")
 _ROBOT = Arg("range", [0.5, 0.5], help="robot radius (a number or [lo, hi])")
-_WALL_RADIUS = Arg("range", [0.4, 0.4], help="wall disc radius")
+_WALL_RADIUS = Arg("range", [0.4, 0.4], positive=True, help="wall disc radius")
 
 GENERATORS: dict[str, Generator] = {
     "paper": Generator(paper_scenes, {}, "the three cases of the paper"),
@@ -250,8 +257,8 @@ GENERATORS: dict[str, Generator] = {
         random_scenes,
         {
             "count": _COUNT, "seed": _SEED,
-            "obstacles": Arg("irange", [10, 10], help="obstacles per scenario (a count or [lo, hi])"),
-            "radius": Arg("range", [0.3, 1.0], help="obstacle radius range"),
+            "obstacles": Arg("irange", [10, 10], maximum=MAX_OBSTACLES_GENERATED, help="obstacles per scenario (a count or [lo, hi])"),
+            "radius": Arg("range", [0.3, 1.0], positive=True, help="obstacle radius range"),
             "arena": _ARENA, "robot_radius": _ROBOT,
             "min_distance": Arg("float", 10.0, help="least start-goal distance"),
             "margin": _MARGIN,
@@ -289,21 +296,17 @@ GENERATORS: dict[str, Generator] = {
         {
             "count": _COUNT, "seed": _SEED,
             "clearance": Arg("range", [0.1, 1.0], help="free space between goal robot and obstacle"),
-            "obstacle_radius": Arg("range", [0.5, 1.0], help="radius of the obstacle near the goal"),
+            "obstacle_radius": Arg("range", [0.5, 1.0], positive=True, help="radius of the obstacle near the goal"),
             "robot_radius": _ROBOT,
             "distance": Arg("float", 10.0, help="start-goal distance"),
-            "influence": Arg("range", [1.0, 1.5], help="influence multiplier of the near obstacle"),
-            "obstacles": Arg("irange", [0, 3], help="extra random obstacles"),
-            "radius": Arg("range", [0.3, 1.0], help="extra obstacle radius range"),
+            "influence": Arg("range", [1.0, 1.5], positive=True, help="influence multiplier of the near obstacle"),
+            "obstacles": Arg("irange", [0, 3], maximum=MAX_OBSTACLES_GENERATED, help="extra random obstacles"),
+            "radius": Arg("range", [0.3, 1.0], positive=True, help="extra obstacle radius range"),
             "arena": _ARENA, "margin": _MARGIN,
         },
         "goals inside an obstacle's field",
     ),
 }
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
 
 
 def check_args(name: str, given: dict) -> dict:
@@ -328,38 +331,47 @@ def _convert(key: str, arg: Arg, value: Any):
     def bad(why):
         return InputError(why, field=key)
 
+    def in_range(v, shown):
+        if v < arg.minimum or (arg.positive and v <= arg.minimum):
+            raise bad(f"must be {'>' if arg.positive else '>='} {arg.minimum:g}, got {shown}")
+        if v > arg.maximum:
+            raise bad(f"must be <= {int(arg.maximum):,}, got {shown}")
+
     if arg.kind in ("int", "count"):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-            raise bad(f"must be an integer, got {value!r}")
-        if value < arg.minimum:
-            raise bad(f"must be >= {arg.minimum:g}, got {value}")
+            raise bad(f"must be an integer, got {short(value)}")
+        in_range(value, short(value))
         return int(value)
     if arg.kind == "float":
-        if not _is_number(value) or not math.isfinite(value):
-            raise bad(f"must be a finite number, got {value!r}")
-        if value < arg.minimum:
-            raise bad(f"must be >= {arg.minimum:g}, got {value:g}")
-        return float(value)
+        number = finite_float(value)
+        if number is None:
+            raise bad(f"must be a finite number, got {short(value)}")
+        in_range(number, f"{number:g}")
+        return number
     if arg.kind in ("range", "irange"):
-        pair = [value, value] if _is_number(value) else value
-        if not isinstance(pair, (list, tuple)) or len(pair) != 2 or not all(_is_number(v) for v in pair):
-            raise bad(f"must be a number or [lo, hi], got {value!r}")
-        if arg.kind == "irange" and not all(float(v).is_integer() for v in pair):
-            raise bad(f"must be integers, got {value!r}")
-        lo, hi = (int(v) for v in pair) if arg.kind == "irange" else (float(v) for v in pair)
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise bad(f"must be finite, got {value!r}")
+        pair = [value, value] if finite_float(value) is not None or isinstance(value, numbers.Real) else value
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            raise bad(f"must be a number or [lo, hi], got {short(value)}")
+        numbers_ = [finite_float(v) for v in pair]
+        if any(v is None for v in numbers_):
+            raise bad(f"must be finite numbers, got {short(value)}")
+        if arg.kind == "irange":
+            if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) or float(v).is_integer() for v in pair):
+                raise bad(f"must be integers, got {short(value)}")
+            lo, hi = (int(v) for v in numbers_)
+        else:
+            lo, hi = numbers_
         if lo > hi:
             raise bad(f"range is reversed: [{lo:g}, {hi:g}]")
-        if lo < arg.minimum:
-            raise bad(f"must be >= {arg.minimum:g}, got {lo:g}")
+        in_range(lo, f"{lo:g}")
+        in_range(hi, f"{hi:g}")
         return [lo, hi]
     if arg.kind == "box":
-        if not isinstance(value, (list, tuple)) or len(value) != 4 or not all(_is_number(v) and math.isfinite(v) for v in value):
-            raise bad(f"must be [xmin, ymin, xmax, ymax], got {value!r}")
+        if not isinstance(value, (list, tuple)) or len(value) != 4 or any(finite_float(v) is None for v in value):
+            raise bad(f"must be [xmin, ymin, xmax, ymax] of finite numbers, got {short(value)}")
         xmin, ymin, xmax, ymax = (float(v) for v in value)
         if xmin >= xmax or ymin >= ymax:
-            raise bad(f"is empty or reversed: {list(value)}")
+            raise bad(f"is empty or reversed: {short(list(value))}")
         return [xmin, ymin, xmax, ymax]
     raise AssertionError(arg.kind)
 

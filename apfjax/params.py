@@ -15,7 +15,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from apfjax.errors import InputError
+from apfjax.errors import InputError, short
+from apfjax.limits import MAX_HEADINGS
 
 NUMERIC_FIELDS = (
     "w_a",
@@ -106,24 +107,26 @@ class Params:
 
     def validate(self, source: str = "Params") -> "Params":
         """Check every value against SPEC section 1; raises :class:`InputError`."""
-        if isinstance(self.K, bool) or not isinstance(self.K, (int, np.integer)) or self.K < 3:
-            raise InputError(f"must be an integer >= 3, got {self.K!r}", source=source, field="K")
+        if isinstance(self.K, bool) or not isinstance(self.K, (int, np.integer)) or not 3 <= self.K <= MAX_HEADINGS:
+            raise InputError(f"must be an integer in [3, {MAX_HEADINGS:,}], got {short(self.K)}", source=source, field="K")
         if self.restore not in RESTORES:
-            raise InputError(f"must be one of {RESTORES}, got {self.restore!r}", source=source, field="restore")
+            raise InputError(f"must be one of {RESTORES}, got {short(self.restore)}", source=source, field="restore")
         if self.variant not in VARIANTS:
-            raise InputError(f"must be one of {VARIANTS}, got {self.variant!r}", source=source, field="variant")
+            raise InputError(f"must be one of {VARIANTS}, got {short(self.variant)}", source=source, field="variant")
         for name in NUMERIC_FIELDS:
             value = getattr(self, name)
             try:
                 arr = np.asarray(value, dtype=np.float64)
             except (TypeError, ValueError):
-                raise InputError(f"must be a number, got {value!r}", source=source, field=name) from None
+                raise InputError(f"must be a number, got {short(value)}", source=source, field=name) from None
+            except OverflowError:
+                raise InputError(f"must be finite, got {short(value)}", source=source, field=name) from None
             if arr.ndim > 1:
                 raise InputError(f"must be a scalar or a 1-D grid axis, got shape {arr.shape}", source=source, field=name)
             if arr.ndim == 1 and arr.size == 0:
                 raise InputError("grid axis is empty", source=source, field=name)
             if not np.all(np.isfinite(arr)):
-                raise InputError(f"must be finite, got {value!r}", source=source, field=name)
+                raise InputError(f"must be finite, got {short(value)}", source=source, field=name)
             lo, lo_in, hi, hi_in = _RANGES[name]
             ok = (arr >= lo if lo_in else arr > lo) & (arr <= hi if hi_in else arr < hi)
             if not np.all(ok):

@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from apfjax import potentials
-from apfjax.params import Params
+from apfjax import limits, potentials
+from apfjax.params import NUMERIC_FIELDS, Params
 from apfjax.scenarios import ScenarioBatch, Scenarios
 
 STATUS_NAMES = ("reached", "collided", "timeout")
@@ -338,11 +338,11 @@ def rollout(
     params = (params or Params()).validate()
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    limits.check_numerics(scenarios, {f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, source="rollout")
     if max_steps is None:
         max_steps = largest_budget(scenarios, params)
     max_steps = int(max_steps)
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    limits.check_max_steps(max_steps, "rollout")
     grid = params.grid_size is not None
     with jax.enable_x64(dtype == "float64"):
         metrics, recs = simulate_batch_jit(

@@ -44,6 +44,17 @@ def heatmap_groups(rows: list[dict], axes: list[tuple[str, tuple]], x: str | Non
         yield fixed, rate, runs
 
 
+def heatmap_name(fixed: dict) -> str:
+    """File name of the heatmap that holds the axes in ``fixed`` at those values."""
+    return _slug("success" + ("_" + "_".join(f"{k}={_label(v)}" for k, v in fixed.items()) if fixed else "") + ".png")
+
+
+def heatmap_names(axes: list[tuple[str, tuple]], x: str | None, y: str | None) -> list[str]:
+    """The file names :func:`write_heatmaps` writes, in order, without drawing anything."""
+    others = [(n, v) for n, v in axes if n not in (x, y)]
+    return [heatmap_name(dict(zip((n for n, _ in others), combo))) for combo in itertools.product(*(v for _, v in others))]
+
+
 def write_heatmaps(folder: Path, rows: list[dict], axes: list[tuple[str, tuple]], x: str | None, y: str | None,
                    fixed_params: dict, title: str) -> list[Path]:
     """Write one PNG per combination of the non-plotted axes; returns the paths.
@@ -81,8 +92,7 @@ def write_heatmaps(folder: Path, rows: list[dict], axes: list[tuple[str, tuple]]
         ax.set_title(f"{title}: success rate\n{sub}\n{n} runs per cell", fontsize=8)
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
         fig.tight_layout()
-        name = "success" + ("_" + "_".join(f"{k}={_label(v)}" for k, v in fixed.items()) if fixed else "") + ".png"
-        path = folder / _slug(name)
+        path = folder / heatmap_name(fixed)
         with atomic_write(path) as tmp:
             fig.savefig(tmp)
         plt.close(fig)

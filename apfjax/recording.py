@@ -31,6 +31,7 @@ from typing import Callable
 import numpy as np
 
 from apfjax import files, planner, potentials
+from apfjax.errors import OutputError
 from apfjax.params import NUMERIC_FIELDS, STATIC_FIELDS, Params
 from apfjax.planner import COLLIDED, REACHED, STATUS_NAMES, TIMEOUT
 from apfjax.scenarios import Scenarios
@@ -114,22 +115,31 @@ def _circle_batch(centres, radii):
     return centres, np.repeat(radii, 2, axis=1)
 
 
+FLUSH_TIMEOUT_S = 120.0  # the SDK's encoder must hand over the recording within this
+
+
 class Recorder:
-    """Writes one ``.rrd`` file; use as a context manager."""
+    """Writes one ``.rrd`` file; use as a context manager.
+
+    The SDK encodes into memory (``binary_stream``) and apfjax writes the bytes itself,
+    atomically: a full disk or a read-only folder is an ordinary
+    :class:`~apfjax.errors.OutputError`, never a hung SDK writer thread (its file sink can
+    wait forever on a full disk), and the SDK's flush is bounded by FLUSH_TIMEOUT_S.
+    """
 
     def __init__(self, path: Path, application_id: str = "apfjax"):
         import rerun as rr
 
         self.rr = rr
         self.path = Path(path)
-        self.tmp = files.temporary(self.path)
         self.rec = rr.RecordingStream(application_id, recording_id=f"{application_id}-{self.path.parent.name}")
+        self.stream = None
         self.heatmaps: list[str] = []
         self.potentials: list[str] = []
         self._scenes: set[int] = set()
 
     def __enter__(self):
-        self.rec.save(self.tmp)
+        self.stream = self.rec.binary_stream()
         rr = self.rr
         self.rec.log("/", rr.AnnotationContext([(code, name, OUTCOME_COLORS[code]) for code, name in enumerate(STATUS_NAMES)]), static=True)
         legend = "\n".join(
@@ -228,17 +238,17 @@ class Recorder:
 
     def close(self, title: str) -> Path:
         self.rec.send_blueprint(self.blueprint(title))
-        self.rec.flush()
+        self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        data = self.stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S)
         self.rec.disconnect()
-        os.replace(self.tmp, self.path)
+        if not data:
+            raise OutputError(self.path, f"the Rerun SDK handed over no data within {FLUSH_TIMEOUT_S:g} s")
+        files.write_bytes(self.path, data)
         return self.path
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is not None:
-            try:
-                self.rec.disconnect()
-            finally:
-                self.tmp.unlink(missing_ok=True)
+            self.rec.disconnect()
         return False
 
 
@@ -298,16 +308,31 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
         return rec.close(spec.name)
 
 
-def sweep_recorder(per_point, log: Callable[[str], None] = print):
-    """The ``record`` hook :func:`apfjax.sweep.run_sweep` calls after the tables."""
+class SweepRecorder:
+    """The ``record`` hook :func:`apfjax.sweep.run_sweep` calls after the tables:
+    ``per_point`` runs per grid point (an int, ``"all"`` or ``"none"``)."""
 
-    def record(out, spec, scenarios, rows, heatmaps=None):
+    def __init__(self, per_point, log: Callable[[str], None] = print):
+        self.per_point = per_point
+        self.log = log
+
+    def logged_runs(self, grid_points: int, scenarios: int) -> int:
+        """How many runs the recording replays and holds (what sizes its memory)."""
+        if self.per_point == "none" or rerun_disabled():
+            return 0
+        per = scenarios if self.per_point == "all" else min(int(self.per_point), scenarios)
+        return grid_points * per
+
+    def __call__(self, out, spec, scenarios, rows, heatmaps=None):
         if rerun_disabled():
-            log(RERUN_OFF_MESSAGE)
+            self.log(RERUN_OFF_MESSAGE)
             return None
-        return write_sweep_recording(Path(out), spec, scenarios, per_point, heatmaps=heatmaps)
+        return write_sweep_recording(Path(out), spec, scenarios, self.per_point, heatmaps=heatmaps)
 
-    return record
+
+def sweep_recorder(per_point, log: Callable[[str], None] = print) -> SweepRecorder:
+    """The ``record`` hook for :func:`apfjax.sweep.run_sweep`: ``per_point`` runs per grid point."""
+    return SweepRecorder(per_point, log)
 
 
 def potential_picture(scenarios: Scenarios, index: int, params: Params, resolution: int = POTENTIAL_RESOLUTION):

@@ -11,16 +11,19 @@ import dataclasses
 import json
 import math
 import numbers
+import unicodedata
 from pathlib import Path
 from typing import Any, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-from apfjax.errors import InputError
+from apfjax.errors import InputError, short
 from apfjax.files import atomic_write
+from apfjax.limits import MAX_FILE_BYTES, finite_float
 
 SCENARIO_KEYS = ("name", "start", "goal", "robot_radius", "obstacles")
 REQUIRED_KEYS = ("start", "goal", "robot_radius", "obstacles")
+MAX_NAME = 200  # characters of a scenario name
 
 
 class ScenarioBatch(NamedTuple):
@@ -197,27 +200,45 @@ class Scenarios:
         )
 
 
-def load_scenarios(path: str | Path, *, capacity: int | None = None) -> Scenarios:
-    """Read a scenario file (SPEC section 4, JSON ``{"scenarios": [...]}``)."""
-    path = Path(path)
+def read_text_file(path: Path, what: str) -> str:
+    """The UTF-8 text of a user's file, or one-line :class:`InputError` naming it."""
     source = str(path)
     try:
-        text = path.read_text()
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise InputError(f"is {size / 2**20:,.0f} MB, above the limit of {MAX_FILE_BYTES // 2**20} MB for a {what}", source=source)
+        data = path.read_bytes()
     except FileNotFoundError:
-        raise InputError("no such scenario file", source=source) from None
+        raise InputError(f"no such {what}", source=source) from None
+    except IsADirectoryError:
+        raise InputError(f"is a folder, not a {what}", source=source) from None
     except OSError as exc:
-        raise InputError(f"cannot be read ({exc.strerror})", source=source) from None
+        raise InputError(f"cannot be read ({exc.strerror or exc})", source=source) from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        hint = " (it looks like UTF-16)" if data[:2] in (b"\xff\xfe", b"\xfe\xff") else ""
+        raise InputError(f"is not UTF-8 text: byte 0x{data[exc.start]:02x} at offset {exc.start}{hint}", source=source) from None
+
+
+def load_scenarios(path: str | Path, *, capacity: int | None = None) -> Scenarios:
+    """Read a scenario file (UTF-8 JSON ``{"scenarios": [...]}``, as :meth:`Scenarios.from_records` takes)."""
+    path = Path(path)
+    source = str(path)
+    text = read_text_file(path, "scenario file")
     try:
         data = json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
         raise InputError(f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})", source=source) from None
-    except ValueError as exc:
-        raise InputError(str(exc), source=source) from None
+    except RecursionError:
+        raise InputError("not a scenario file: JSON nested too deeply", source=source) from None
+    except ValueError as exc:  # non-finite constants, integers of more than 4300 digits
+        raise InputError(str(exc).split(";")[0], source=source) from None
     if not isinstance(data, dict):
         raise InputError('must be a JSON object {"scenarios": [...]}', source=source)
     unknown = sorted(set(data) - {"scenarios"})
     if unknown:
-        raise InputError("unknown key", source=source, field=unknown[0])
+        raise InputError("unknown key", source=source, field=short(unknown[0], 40))
     if "scenarios" not in data:
         raise InputError("missing key", source=source, field="scenarios")
     return Scenarios.from_records(data["scenarios"], source=source, capacity=capacity)
@@ -235,16 +256,30 @@ def _reject_constant(name: str):
 
 def _number(value: Any, where: str, label: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise InputError(f"{label} must be a number, got {value!r}", field=where)
-    value = float(value)
-    if not math.isfinite(value):
-        raise InputError(f"{label} must be finite, got {value!r}", field=where)
-    return value
+        raise InputError(f"{label} must be a number, got {short(value)}", field=where)
+    out = finite_float(value)
+    if out is None:
+        raise InputError(f"{label} must be finite, got {short(value)}", field=where)
+    return out
+
+
+def check_name(name: Any, field: str = "name") -> str:
+    """A scenario (or sweep) name: a non-empty string of printable characters (no
+    control, format or bidi-override characters, which would break printed tables), at
+    most MAX_NAME characters."""
+    if not isinstance(name, str) or not name:
+        raise InputError(f"must be a non-empty string, got {short(name)}", field=field)
+    if len(name) > MAX_NAME:
+        raise InputError(f"must be at most {MAX_NAME} characters, got {len(name):,}", field=field)
+    bad = next((ch for ch in name if unicodedata.category(ch) in ("Cc", "Cf", "Cs", "Co", "Cn", "Zl", "Zp")), None)
+    if bad is not None:
+        raise InputError(f"must not hold control or format characters, got U+{ord(bad):04X} in {short(name, 40)}", field=field)
+    return name
 
 
 def _point(value: Any, where: str) -> list[float]:
     if not isinstance(value, (list, tuple)) or len(value) != 2:
-        raise InputError(f"must be [x, y], got {value!r}", field=where)
+        raise InputError(f"must be [x, y], got {short(value)}", field=where)
     return [_number(v, f"{where}[{j}]", "coordinate") for j, v in enumerate(value)]
 
 
@@ -253,13 +288,11 @@ def _parse_record(rec: Any, index: int, source: str):
     try:
         if not isinstance(rec, dict):
             raise InputError(f"must be an object, got {type(rec).__name__}")
-        name = rec.get("name", f"scenario{index}")
-        if not isinstance(name, str) or not name:
-            raise InputError(f"must be a non-empty string, got {name!r}", field="name")
+        name = check_name(rec.get("name", f"scenario{index}"))
         label = f"scenario {name!r} (#{index})"
         unknown = sorted(set(rec) - set(SCENARIO_KEYS))
         if unknown:
-            raise InputError("unknown key", field=unknown[0])
+            raise InputError("unknown key", field=short(unknown[0], 40))
         for key in REQUIRED_KEYS:
             if key not in rec:
                 raise InputError("missing key", field=key)
@@ -272,12 +305,12 @@ def _parse_record(rec: Any, index: int, source: str):
             raise InputError("start and goal coincide", field="goal")
         raw = rec["obstacles"]
         if not isinstance(raw, (list, tuple)):
-            raise InputError(f"must be a list of [x, y, r] or [x, y, r, influence], got {raw!r}", field="obstacles")
+            raise InputError(f"must be a list of [x, y, r] or [x, y, r, influence], got {short(raw)}", field="obstacles")
         obstacles = []
         for j, ob in enumerate(raw):
             where = f"obstacles[{j}]"
             if not isinstance(ob, (list, tuple)) or len(ob) not in (3, 4):
-                raise InputError(f"must be [x, y, r] or [x, y, r, influence], got {ob!r}", field=where)
+                raise InputError(f"must be [x, y, r] or [x, y, r, influence], got {short(ob)}", field=where)
             x = _number(ob[0], f"{where}[0]", "x")
             y = _number(ob[1], f"{where}[1]", "y")
             r = _number(ob[2], f"{where}[2]", "radius")

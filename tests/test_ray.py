@@ -128,3 +128,45 @@ def test_address_without_ray_executor_is_refused(sweep_file, tmp_path):
     path, _ = sweep_file
     done = run(*sweep_args(path, tmp_path / "x", "--address", "auto"))
     assert done.returncode == 2 and "--address" in done.stderr and not (tmp_path / "x").exists()
+
+
+# 23 scenarios in chunks of 23 runs: 7 of a chunk's 23 lanes lie past the last multiple of
+# 8, where XLA's vectorised loops run their scalar remainder. The local executor (one CPU
+# device per core) runs the sharded program, whose devices never put a run there; a
+# one-device program does, and rounds those runs differently in float32. Ray workers that
+# kept JAX's default single device differed here in 34 path_ratio and 12 final_distance
+# values of 414 (by 1 or 2 ulp) on a 2-core machine.
+TAILS = """
+name = "tails"
+max_steps = 200
+[[scenarios]]
+generator = "random"
+count = 23
+seed = 1
+obstacles = [3, 10]
+arena = [0, 0, 14, 14]
+min_distance = 7.0
+[grid]
+sigma = [0.5, 1.0, 2.0]
+w2 = {start = 50, stop = 800, num = 3, scale = "log"}
+lam = [0.2, 0.3]
+"""
+
+
+def test_ray_equals_local_bit_for_bit_in_float32(tmp_path):
+    path = tmp_path / "tails.toml"
+    path.write_text(TAILS)
+
+    def args(out, *extra):
+        return [sys.executable, "-m", "apfjax", "sweep", str(path), "--out", str(out), "--chunk-size", "23",
+                "--trajectories", "none", "--quiet", *extra]
+
+    done = run(*args(tmp_path / "local"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    done = run(*args(tmp_path / "ray", "--executor", "ray"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    same_outputs(tmp_path / "local", tmp_path / "ray")
+    local_devices = len(json.loads((tmp_path / "local" / "manifest.json").read_text())["devices"])
+    execution = json.loads((tmp_path / "ray" / "manifest.json").read_text())["execution"]
+    assert execution["worker_cpu_devices"] == local_devices
+    assert all(node["devices"] == [f"{local_devices} cpu"] for node in execution["nodes"].values())

@@ -111,7 +111,8 @@ def test_outputs_read_back(small_run):
         assert img.ndim == 3 and img.shape[0] >= 300 and img.shape[1] >= 400
     assert "variant=adaptive" in pngs[0].name
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["complete"] and sorted(manifest["chunks"]["done"]) == list(range(manifest["chunks"]["total"]))
+    assert manifest["complete"] and [r["index"] for r in manifest["chunks"]["done"]] == list(range(manifest["chunks"]["total"]))
+    assert manifest["format"] == "apfjax-sweep" and manifest["format_version"] == 1
     assert manifest["versions"]["jax"] and manifest["devices"]
     resolved = load_sweep(out / "sweep.toml")
     assert resolved.grid == spec.grid and resolved.fingerprint() == spec.fingerprint()
@@ -201,7 +202,7 @@ def test_non_finite_chunk_is_reported_not_written(small_sweep, tmp_path, monkeyp
         run_sweep(spec, tmp_path / "o", chunk_runs=40, progress=False)
     assert not (tmp_path / "o" / "chunks" / "chunk-000002.parquet").exists()
     assert not (tmp_path / "o" / "results.parquet").exists()
-    assert json.loads((tmp_path / "o" / "manifest.json").read_text())["chunks"]["done"] == [0, 1]
+    assert [r["index"] for r in json.loads((tmp_path / "o" / "manifest.json").read_text())["chunks"]["done"]] == [0, 1]
 
 
 def test_chunks_cover_every_run_once():

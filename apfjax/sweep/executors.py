@@ -5,12 +5,19 @@ way whatever the executor.
 * :class:`LocalExecutor`: this process, chunk after chunk, on every local JAX device.
 * :class:`RayExecutor`: one Ray task per chunk on a Ray cluster (``pip install
   "apfjax[ray]"``). A worker rebuilds nothing but the chunk's inputs, from the sweep and
-  the chunk, and runs the same compiled code as the local executor.
+  the chunk, and runs the same compiled code as the local executor: it gives its JAX as
+  many CPU devices as the local executor has on the driver's machine, because the program
+  depends on the device count (one device: :func:`apfjax.planner.simulate_queue`; several:
+  its sharded form), and in float32 the two can round a run differently (in the one-device
+  program the runs in a chunk's last few lanes take the scalar remainder of XLA's
+  vectorised loops, which rounds differently from the vector body).
 """
 
 from __future__ import annotations
 
 import collections
+import os
+import re
 import time
 from typing import Iterable, Iterator
 
@@ -48,30 +55,95 @@ class LocalExecutor:
         pass
 
 
+def local_device_count() -> int:
+    """The JAX CPU devices ``apfjax sweep`` gives the local executor on this machine
+    (:func:`apfjax.cli.use_all_cores`): ``jax_num_cpu_devices`` where this process set
+    it, else XLA_FLAGS's ``--xla_force_host_platform_device_count``, else one per core.
+    Reads the configuration only; starts no JAX backend."""
+    import jax
+
+    if jax.config.jax_num_cpu_devices >= 1:
+        return int(jax.config.jax_num_cpu_devices)
+    forced = re.search(r"--xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    if forced:
+        return max(1, int(forced.group(1)))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores)
+
+
 _WORKER_KERNEL = None
 
 
-def _ray_chunk(spec: SweepSpec, scenarios: Scenarios, chunk: chunking.Chunk):
-    """Ray task body: one chunk's metrics, with this worker's timings and node."""
+def _worker_devices(count: int) -> str:
+    """Give this worker process's JAX ``count`` CPU devices, before its backend starts
+    (a Ray worker is a fresh process that nobody else configures), so that it compiles
+    the program the driver's local executor compiles. Returns what it got ("2 cpu")."""
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:  # this process's JAX was already running (another task's code): keep its devices
+        pass
+    devices = jax.devices()
+    return f"{len(devices)} {devices[0].platform}"
+
+
+def _ray_chunk(spec: SweepSpec, scenarios: Scenarios, chunk: chunking.Chunk, devices: int):
+    """Ray task body: one chunk's metrics, with this worker's timings, node and devices."""
     global _WORKER_KERNEL
     import ray
 
     if _WORKER_KERNEL is None:  # one kernel (and its compiled programs) per worker process
-        _WORKER_KERNEL = chunking.Kernel()
-    kernel = _WORKER_KERNEL
+        _WORKER_KERNEL = chunking.Kernel(), _worker_devices(devices)
+    kernel, got = _WORKER_KERNEL
     c0, k0 = kernel.compile_s, kernel.kernel_s
     metrics = kernel.run(chunking.chunk_inputs(spec, chunk, scenarios))
-    return metrics, kernel.compile_s - c0, kernel.kernel_s - k0, ray.get_runtime_context().get_node_id()
+    return metrics, kernel.compile_s - c0, kernel.kernel_s - k0, ray.get_runtime_context().get_node_id(), got
+
+
+def _init_local_ray(ray, **kwargs) -> None:
+    """``ray.init`` of a local instance all of whose servers (GCS, raylet, workers, agents)
+    listen on the loopback address only. Ray, unauthenticated by default, binds them to all
+    interfaces or to the node's address unless that address is the loopback one, and it
+    takes the address from the network even when given ``_node_ip_address="127.0.0.1"``,
+    except with its cluster switch off (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, its default
+    on Windows and macOS, read at import into ``ray_constants.ENABLE_RAY_CLUSTER``). So the
+    switch is off for the start, in the environment the Ray processes inherit and in the
+    constant, and put back after it; a start on any other address is refused."""
+    from ray._private import ray_constants
+
+    name = getattr(ray_constants, "ENABLE_RAY_CLUSTERS_ENV_VAR", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")
+    saved_env, saved_flag = os.environ.get(name), getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
+    os.environ[name] = "0"
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        ray.init(**kwargs)
+    finally:
+        if saved_env is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = saved_env
+        if saved_flag is None:
+            del ray_constants.ENABLE_RAY_CLUSTER
+        else:
+            ray_constants.ENABLE_RAY_CLUSTER = saved_flag
+    ip = ray.util.get_node_ip_address()
+    if ip not in ("127.0.0.1", "::1"):
+        ray.shutdown()
+        raise RuntimeError(f"the local Ray instance would listen on {ip}, not on the loopback address only")
 
 
 class RayExecutor:
     """Chunks as Ray tasks. ``address``: what ``ray.init`` takes (``auto``,
-    ``ray://host:port``); None starts a local Ray instance with one worker per core.
-    A task that fails or loses its worker is retried RAY_RETRIES times, then reported."""
+    ``ray://host:port``); None starts a local Ray instance with one worker per core,
+    listening on 127.0.0.1 only. A task that fails or loses its worker is retried
+    RAY_RETRIES times, then reported. ``devices``: the JAX CPU devices each worker gives
+    itself (default :func:`local_device_count`, the local executor's, so that both
+    compile the same program and write identical tables)."""
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, retries: int = RAY_RETRIES):
+    def __init__(self, address: str | None = None, retries: int = RAY_RETRIES, devices: int | None = None):
         try:
             import ray
         except ImportError:
@@ -79,16 +151,20 @@ class RayExecutor:
                              field="--executor") from None
         self.ray = ray
         self.retries = retries
+        self.devices = local_device_count() if devices is None else int(devices)
         self.started_here = False
         t = time.perf_counter()
         if not ray.is_initialized():
             try:
                 if address is None:
-                    ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False,
-                             object_store_memory=256 * 2**20)
+                    _init_local_ray(ray, include_dashboard=False, log_to_driver=False, configure_logging=False,
+                                    object_store_memory=256 * 2**20)
                 else:
                     ray.init(address=address, log_to_driver=False, configure_logging=False)
             except (ConnectionError, RuntimeError, ValueError) as exc:
+                if address is None:
+                    raise InputError(f"cannot start a local Ray instance ({exc})".replace("\n", " "),
+                                     source="command line", field="--executor") from None
                 raise InputError(f"cannot reach the Ray cluster at {address!r} ({exc})".replace("\n", " "),
                                  source="command line", field="--address") from None
             self.started_here = True
@@ -98,18 +174,19 @@ class RayExecutor:
         self.kernel_s = 0.0
         self.runs_per_node: dict[str, int] = collections.Counter()
         self.kernel_s_per_node: dict[str, float] = collections.Counter()
+        self.devices_per_node: dict[str, set] = collections.defaultdict(set)
         self.task_s: list[float] = []
 
     def run(self, spec: SweepSpec, scenarios: Scenarios, pending: Iterable[chunking.Chunk]) -> Iterator:
         ray = self.ray
-        from apfjax.sweep.runner import SweepError
+        from apfjax.errors import SweepError
 
         task = ray.remote(num_cpus=1, max_retries=self.retries, retry_exceptions=True)(_ray_chunk)
         spec_ref, scen_ref = ray.put(spec), ray.put(scenarios)
         started = {}
         futures = {}
         for chunk in pending:
-            ref = task.remote(spec_ref, scen_ref, chunk)
+            ref = task.remote(spec_ref, scen_ref, chunk, self.devices)
             futures[ref] = chunk
             started[ref] = time.perf_counter()
         while futures:
@@ -117,7 +194,7 @@ class RayExecutor:
             for ref in ready:
                 chunk = futures.pop(ref)
                 try:
-                    metrics, compile_s, kernel_s, node = ray.get(ref)
+                    metrics, compile_s, kernel_s, node, devices = ray.get(ref)
                 except ray.exceptions.RayError as exc:
                     first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                     raise SweepError(f"chunk {chunk.index} failed after {self.retries} retries on Ray: {first}") from None
@@ -125,17 +202,19 @@ class RayExecutor:
                 self.kernel_s += kernel_s
                 self.runs_per_node[node] += chunk.runs
                 self.kernel_s_per_node[node] += kernel_s
+                self.devices_per_node[node].add(devices)
                 self.task_s.append(time.perf_counter() - started[ref])
                 yield chunk, metrics
 
     def describe(self) -> dict:
         nodes = {
             node[:12]: {"runs": runs, "kernel_s": round(self.kernel_s_per_node[node], 3),
-                        "runs_per_s": round(runs / self.kernel_s_per_node[node], 1) if self.kernel_s_per_node[node] else None}
+                        "runs_per_s": round(runs / self.kernel_s_per_node[node], 1) if self.kernel_s_per_node[node] else None,
+                        "devices": sorted(self.devices_per_node[node])}
             for node, runs in self.runs_per_node.items()
         }
         return {"executor": "ray", "nodes": nodes, "retries": self.retries, "ray_init_s": round(self.init_s, 3),
-                "cluster_cpus": self.cluster_cpus}
+                "cluster_cpus": self.cluster_cpus, "worker_cpu_devices": self.devices}
 
     def close(self) -> None:
         if self.started_here:

@@ -1,40 +1,48 @@
 """Running a sweep into a folder: chunk by chunk, resumable, then the tables and heatmaps.
 
-Folder layout (SPEC section 4): ``results.parquet``, ``summary.csv``, ``heatmaps/``,
-``trajectories.rrd``, ``sweep.toml`` (the resolved sweep), ``manifest.json`` (versions,
-devices, timings, which chunks are done), and ``chunks/`` (one Parquet file per finished
-chunk, kept so that ``--resume`` and other executors can pick up where a run stopped).
-Every file is written to a temporary name and renamed, so an interrupted run never
-leaves a half-written file under a final name.
+Folder layout: ``results.parquet``, ``summary.csv``, ``heatmaps/``, ``trajectories.rrd``,
+``sweep.toml`` (the resolved sweep), ``manifest.json`` (format marker, versions,
+devices, timings, the files apfjax writes here, every finished chunk with its checksum),
+``chunks/`` (one Parquet file per finished chunk, kept so that ``--resume`` and other
+executors pick up where a run stopped) and ``.apfjax.lock``.
+
+The phases, each a function: :func:`size_sweep` (refuse what is too large or what the
+dtype cannot compute, before anything is written), :func:`open_folder` (lock, ownership,
+``--force`` / ``--resume``, the write-ahead manifest), :func:`run_chunks` (compute and
+record the missing chunks), :func:`write_outputs` (verified chunks into the tables,
+heatmaps, recording and resolved sweep).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import platform
-import shutil
 import sys
 import time
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
-from apfjax.errors import InputError
-from apfjax.files import atomic_write
+from apfjax import limits as sizing
+from apfjax.errors import InputError, SweepError
+from apfjax.files import atomic_write, make_folder, sha256_bytes, write_bytes
+from apfjax.limits import Limits
+from apfjax.params import NUMERIC_FIELDS
+from apfjax.scenarios import Scenarios
 from apfjax.sweep import chunks as chunking
+from apfjax.sweep import folder as runfolder
 from apfjax.sweep import outputs
+from apfjax.sweep.folder import FolderLock, chunk_file
 from apfjax.sweep.spec import SweepSpec
 
-MANIFEST = "manifest.json"
-OWNED = ("chunks", "heatmaps", "results.parquet", "summary.csv", "trajectories.rrd", "sweep.toml", MANIFEST)
+MANIFEST = runfolder.MANIFEST
+OUTPUT_FILES = ("sweep.toml", "results.parquet", "summary.csv", "trajectories.rrd")
 
-
-class SweepError(RuntimeError):
-    """A sweep that could not finish for a reason other than bad input (non-finite
-    numbers in a chunk, say). The message is one line."""
+__all__ = ["SweepError", "SweepOutcome", "run_sweep"]
 
 
 @dataclasses.dataclass
@@ -48,13 +56,21 @@ class SweepOutcome:
     manifest: dict
 
 
+@dataclasses.dataclass
+class SweepRun:
+    """What the phases share: the sweep, its scenarios and chunk plan, the folder."""
+
+    spec: SweepSpec
+    scenarios: Scenarios
+    plan: chunking.ChunkPlan
+    out: Path
+    manifest: dict
+    done: dict  # chunk index -> record {index, sha256, rows, grid, scenarios}
+    log: Callable[[str], None]
+
+
 def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-
-
-def _write_json(path: Path, data: dict) -> None:
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=1) + "\n")
 
 
 def _versions() -> dict:
@@ -77,37 +93,269 @@ def _devices() -> list[str]:
     return [f"{d.platform}:{d.id} {d.device_kind}" for d in jax.devices()]
 
 
-def prepare_folder(out: Path, *, resume: bool, force: bool, fingerprint: str) -> dict | None:
-    """Check ``out`` before anything is written. Returns the manifest to resume from, or
-    None for a fresh start (after clearing a previous sweep when ``force``)."""
-    manifest_path = out / MANIFEST
+# ----------------------------------------------------------------------------- sizing
+
+
+def check_sweep_shape(spec: SweepSpec, limits: Limits) -> None:
+    """What the sweep file alone decides: grid points, headings and generated scenarios
+    (checked before any scenario is generated)."""
+    source = spec.path
+    sizing.check_grid(spec.grid_size, limits, source)
+    K = next((a.values for a in spec.grid if a.name == "K"), (spec.params.get("K", 120),))
+    sizing.check_headings(K, limits, source, "grid.K" if any(a.name == "K" for a in spec.grid) else "params.K")
+    generated = sum(s.args.get("count", 3) for s in spec.sources if s.generator is not None)
+    sizing.check_scenario_count(generated, limits, source)
+    sizing.check_work(spec.grid_size * generated, spec.max_steps, limits, source)  # before generating them
+
+
+def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: Limits, logged_runs: int = 0) -> chunking.ChunkPlan:
+    """Refuse the sweep (InputError, one line) if it exceeds ``limits`` or holds values its
+    dtype cannot compute faithfully; else its chunk plan."""
+    source = spec.path
+    sizing.check_scenarios(len(scenarios), scenarios.capacity, limits, source)
+    runs = spec.grid_size * len(scenarios)
+    sizing.check_work(runs, spec.max_steps, limits, source)
+    swept = {a.name: a.values for a in spec.grid}
+    values = {f: np.array(swept.get(f, (spec.grid_point(0)[f],)), dtype=np.float64) for f in NUMERIC_FIELDS}
+    try:
+        sizing.check_numerics(scenarios, values, spec.dtype, source)
+    except InputError as exc:
+        field = exc.field
+        if field in swept:
+            field = f"grid.{field}"
+        elif field in spec.params:
+            field = f"params.{field}"
+        raise InputError(exc.detail, source=source, field=field) from None
+    if logged_runs:
+        sizing.check_trajectories(logged_runs, spec.max_steps, limits, source, "--trajectories",
+                                  "log fewer runs per grid point (--trajectories N)")
+    plan = chunking.plan_chunks(spec, len(scenarios), chunk_runs)
+    if sizing._over(len(plan), limits.chunks):
+        raise InputError(f"{chunk_runs:,} runs per chunk make {len(plan):,} chunks, above the limit {limits.chunks:,}; "
+                         f"use larger chunks ({sizing.LIFT})", source=source, field="chunk size")
+    return plan
+
+
+# ----------------------------------------------------------------------------- folder
+
+
+def _refusal(out: Path, manifest: dict, resume: bool, force: bool, fingerprint: str, dtype: str,
+             chunk_runs: int | None) -> InputError | None:
+    if force:
+        return None
+    if not resume:
+        if manifest["complete"]:
+            return InputError("holds a finished sweep; use --force to overwrite it", source=str(out), field="--out")
+        return InputError("holds an unfinished sweep; use --resume to continue it or --force to start over",
+                          source=str(out), field="--out")
+    if manifest["fingerprint"] != fingerprint:
+        return InputError("holds a different sweep (sweep file or scenario files changed); use --force to start over",
+                          source=str(out), field="--resume")
+    if manifest["dtype"] != dtype:
+        return InputError(f"the sweep there runs in {manifest['dtype']}; resume it in the same dtype"
+                          + (" (--x64)" if manifest["dtype"] == "float64" else " (without --x64)"), source=str(out), field="--resume")
+    started = manifest["chunks"]["runs_per_chunk"]
+    if chunk_runs is not None and chunk_runs != started:
+        return InputError(f"the sweep there was started with {started:,} runs per chunk, not {chunk_runs:,}; resume it "
+                          f"with the same chunk size (--chunk-size {started}, or leave --chunk-size and --memory-mb out)",
+                          source=str(out), field="--chunk-size")
+    return None
+
+
+def inspect_folder(out: Path) -> dict | None:
+    """Check ``out`` before anything is written: the manifest of the apfjax sweep there,
+    None for an empty or new folder. A folder that is not apfjax's is refused."""
     if out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder", source=str(out), field="--out")
-    if not out.exists() or not any(out.iterdir()):
+    if not out.exists() or runfolder.is_empty_for_us(out):
         return None
-    if not manifest_path.exists():
-        raise InputError("is not empty and holds no apfjax sweep; choose another --out", source=str(out), field="--out")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except (OSError, json.JSONDecodeError):
-        manifest = None
-    if force:
-        for name in OWNED:
-            p = out / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
-        return None
+    manifest = runfolder.read_manifest(out)
     if manifest is None:
-        raise InputError("manifest.json is unreadable; rerun with --force to start over", source=str(out), field="--out")
-    if manifest.get("complete") and not resume:
-        raise InputError("holds a finished sweep; use --force to overwrite it", source=str(out), field="--out")
-    if not resume:
-        raise InputError("holds an unfinished sweep; use --resume to continue it or --force to start over", source=str(out), field="--out")
-    if manifest.get("fingerprint") != fingerprint:
-        raise InputError("holds a different sweep (sweep file, scenario files or dtype changed); use --force to start over", source=str(out), field="--resume")
+        raise InputError("is not empty and holds no apfjax sweep; choose another --out", source=str(out), field="--out")
     return manifest
+
+
+def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype: str, chunk_runs: int | None,
+                log: Callable[[str], None]) -> tuple[FolderLock, dict | None]:
+    """Lock ``out`` and decide how to start. Returns (the lock, the manifest to resume
+    from or None for a fresh start). With ``force`` the previous sweep's own files are
+    removed (and nothing else). Raises InputError before writing anything when the
+    folder is not apfjax's, is in use, or holds a sweep that cannot be resumed as asked."""
+    previous = inspect_folder(out)
+    if previous is not None:
+        refusal = _refusal(out, previous, resume, force, fingerprint, dtype, chunk_runs)
+        if refusal is not None:
+            raise refusal
+    make_folder(out)
+    lock = FolderLock(out)
+    try:
+        previous = inspect_folder(out)  # again, under the lock: another process may have written it
+        if previous is None:
+            return lock, None
+        refusal = _refusal(out, previous, resume, force, fingerprint, dtype, chunk_runs)
+        if refusal is not None:
+            raise refusal
+        if force:
+            n = runfolder.remove_owned(out, previous)
+            if n:
+                log(f"--force: removed the {n} files of the previous sweep in {out} (nothing else)")
+            return lock, None
+        return lock, previous
+    except BaseException:
+        lock.release()
+        raise
+
+
+def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkPlan, fingerprint: str,
+                 previous: dict | None, heatmaps: list[str]) -> dict:
+    """The write-ahead manifest: everything apfjax will write here is listed before it is."""
+    files = [MANIFEST, runfolder.LOCK, *OUTPUT_FILES, *(f"heatmaps/{h}" for h in heatmaps)]
+    if previous:  # keep claiming what an earlier session listed (a resumed sweep writes the same names)
+        files = list(dict.fromkeys([*previous["files"], *files]))
+    return {
+        "format": runfolder.FORMAT,
+        "format_version": runfolder.FORMAT_VERSION,
+        "sweep": spec.name,
+        "fingerprint": fingerprint,
+        "dtype": spec.dtype,
+        "complete": False,
+        "started": previous.get("started", _now()) if previous else _now(),
+        "versions": _versions(),
+        "devices": _devices(),
+        "scenarios": len(scenarios),
+        "grid_points": spec.grid_size,
+        "runs": spec.grid_size * len(scenarios),
+        "max_steps": spec.max_steps,
+        "files": files,
+        "chunks": {"total": len(plan), "runs_per_chunk": plan.chunk_runs, "shape": list(plan.chunks[0].shape),
+                   "file_pattern": runfolder.CHUNK_PATTERN, "done": []},
+        "timings": {},
+    }
+
+
+def verified_done(run_out: Path, previous: dict | None, plan: chunking.ChunkPlan, log) -> dict:
+    """The previous session's chunk records whose files are intact (checksum, range); a
+    chunk that fails is said and computed again, never used."""
+    if not previous:
+        return {}
+    good = {}
+    for rec in previous["chunks"]["done"]:
+        chunk = plan.chunks[rec["index"]] if rec["index"] < len(plan) else None
+        if chunk is None or tuple(rec["grid"]) != chunk.grid or tuple(rec["scenarios"]) != chunk.scenarios:
+            log(f"chunk {rec['index']}: its record does not match this sweep's chunk plan; computing it again")
+        elif runfolder.verify_chunk(run_out, rec) is None:
+            log(f"chunk {rec['index']}: {chunk_file(rec['index'])} is missing or changed since it was written "
+                "(checksum); computing it again")
+        else:
+            good[rec["index"]] = rec
+    return good
+
+
+def _record(out: Path, manifest: dict, done: dict) -> None:
+    manifest["chunks"]["done"] = [done[i] for i in sorted(done)]
+    runfolder.write_manifest(out, manifest)
+
+
+# ----------------------------------------------------------------------------- chunks
+
+
+def run_chunks(run: SweepRun, executor, progress: bool) -> dict:
+    """Compute every chunk not yet done; each is written, checksummed and recorded in the
+    manifest before the next one is. Returns timings."""
+    from tqdm import tqdm
+
+    plan, out, done, manifest = run.plan, run.out, run.done, run.manifest
+    total_runs = sum(c.runs for c in plan.chunks)
+    done_runs = sum(plan.chunks[i].runs for i in done)
+    pending = [c for c in plan.chunks if c.index not in done]
+    make_folder(out / "chunks")
+    write_s = 0.0
+    bar = tqdm(total=total_runs, initial=done_runs, unit="run", unit_scale=True, disable=not progress,
+               desc=run.spec.name, dynamic_ncols=True, file=sys.stderr, smoothing=0.1)
+    try:
+        for chunk, metrics in executor.run(run.spec, run.scenarios, pending):
+            bad = chunking.non_finite(metrics)
+            if bad:
+                raise SweepError(
+                    f"chunk {chunk.index} (grid points {chunk.grid[0]}..{chunk.grid[1] - 1}, scenarios "
+                    f"{chunk.scenarios[0]}..{chunk.scenarios[1] - 1}) gave non-finite {bad}; it was not written"
+                )
+            t = time.perf_counter()
+            sink = pa.BufferOutputStream()
+            pq.write_table(chunking.metrics_table(metrics), sink)
+            data = sink.getvalue().to_pybytes()
+            write_bytes(out / chunk_file(chunk.index), data)
+            done[chunk.index] = {"index": chunk.index, "sha256": sha256_bytes(data), "rows": chunk.runs,
+                                 "grid": list(chunk.grid), "scenarios": list(chunk.scenarios)}
+            manifest["timings"] = {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s}
+            _record(out, manifest, done)
+            write_s += time.perf_counter() - t
+            bar.update(chunk.runs)
+    finally:
+        bar.close()
+        executor.close()
+    return {"chunk_write_s": write_s, "runs_computed": total_runs - done_runs}
+
+
+def read_chunk(out: Path, chunk: chunking.Chunk, record: dict) -> pa.Table:
+    """A finished chunk's table, verified: checksum, row count and exactly the chunk's
+    (grid index, scenario index) pairs in order. SweepError if it changed on disk."""
+    data = runfolder.verify_chunk(out, record)
+    table = None
+    if data is not None:
+        try:
+            table = pq.read_table(pa.BufferReader(data))
+        except (pa.ArrowException, OSError):
+            table = None
+    if table is not None and table.num_rows == record["rows"] == chunk.runs:
+        ng, ns = chunk.grid[1] - chunk.grid[0], chunk.scenarios[1] - chunk.scenarios[0]
+        g = np.repeat(np.arange(*chunk.grid), ns)
+        s = np.tile(np.arange(*chunk.scenarios), ng)
+        if (np.array_equal(table.column("grid_index").to_numpy(), g)
+                and np.array_equal(table.column("scenario_index").to_numpy(), s)):
+            return table
+    raise SweepError(f"chunk {chunk.index}: {chunk_file(chunk.index)} changed on disk during the run; "
+                     "run again with --resume to compute it again")
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
+    """results.parquet from the verified chunks, summary.csv, heatmaps, recording and the
+    resolved sweep.toml. Returns (rows, heatmap paths, recording path, timings)."""
+    import tomli_w
+
+    from apfjax.plots import write_heatmaps
+
+    spec, out = run.spec, run.out
+    t = time.perf_counter()
+    results = out / "results.parquet"
+
+    def tables():
+        for chunk in run.plan.chunks:
+            try:
+                yield read_chunk(out, chunk, run.done[chunk.index])
+            except SweepError:
+                run.done.pop(chunk.index, None)
+                _record(out, run.manifest, run.done)
+                raise
+
+    outputs.write_results(results, tables(), spec, run.scenarios)
+    rows = outputs.summarise(results, spec)
+    outputs.write_summary(out / "summary.csv", rows)
+    axes = [(a.name, a.values) for a in spec.grid]
+    heatmaps = write_heatmaps(out / "heatmaps", rows, axes, spec.heatmap_x, spec.heatmap_y, spec.params, spec.name)
+    tables_s = time.perf_counter() - t
+    t = time.perf_counter()
+    recording = record(out, spec, run.scenarios, rows, heatmaps) if record else None
+    record_s = time.perf_counter() - t
+    with atomic_write(out / "sweep.toml") as tmp:
+        tmp.write_text(f"# resolved from {Path(spec.path).name} by apfjax\n" + tomli_w.dumps(spec.resolved()))
+    return rows, heatmaps, recording, {"tables_and_heatmaps_s": tables_s, "recording_s": record_s}
+
+
+# ----------------------------------------------------------------------------- the sweep
 
 
 def run_sweep(
@@ -123,119 +371,72 @@ def run_sweep(
     record: Callable | None = None,
     log: Callable[[str], None] | None = None,
     executor=None,
+    limits: Limits = sizing.DEFAULT,
 ) -> SweepOutcome:
     """Run ``spec`` into folder ``out`` and write every output.
 
-    resume: continue the unfinished sweep in ``out`` (same sweep, same chunking).
-    force: overwrite a previous sweep in ``out``. dtype: override the file's dtype.
-    chunk_runs: runs per chunk (default: what ``memory_mb`` of working memory holds).
-    record: ``record(out, spec, scenarios, summary_rows, heatmap_paths) -> Path | None`` writes the
-    Rerun recording (see :mod:`apfjax.recording`). executor: where chunks run
-    (:mod:`apfjax.sweep.executors`; default this process). Raises :class:`InputError` for bad
-    input before writing anything, :class:`SweepError` if a chunk comes out non-finite.
+    resume: continue the unfinished sweep in ``out`` (same sweep and dtype; its chunk
+    size is taken from the folder unless ``chunk_runs`` is given, which must then match).
+    force: replace a previous sweep in ``out`` (only the files it wrote are removed).
+    dtype: override the file's dtype. chunk_runs: runs per chunk (default: what
+    ``memory_mb`` of working memory holds). record: ``record(out, spec, scenarios,
+    summary_rows, heatmap_paths) -> Path | None`` writes the Rerun recording (see
+    :mod:`apfjax.recording`); its ``logged_runs(G, S)``, if it has one, sizes the
+    recording. executor: where chunks run (:mod:`apfjax.sweep.executors`; default this
+    process). limits: what the sweep may cost (:class:`apfjax.limits.Limits`).
+
+    Raises :class:`InputError` for bad or too large input before writing anything,
+    :class:`~apfjax.errors.OutputError` when a file cannot be written and
+    :class:`SweepError` if a chunk comes out non-finite; a later ``resume`` completes.
     """
     t_start = time.perf_counter()
     out = Path(out)
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if dtype is not None:
         spec = dataclasses.replace(spec, dtype=dtype)
+    if chunk_runs is not None and chunk_runs < 1:
+        raise InputError(f"must be >= 1, got {chunk_runs}", source="run_sweep", field="chunk_runs")
+    check_sweep_shape(spec, limits)
+    previous = inspect_folder(out)
+    if resume and previous is not None:
+        if dtype is None and previous["dtype"] != spec.dtype:
+            spec = dataclasses.replace(spec, dtype=previous["dtype"])  # resume as it was started
     t = time.perf_counter()
     scenarios = spec.load_scenarios()
     scenarios_s = time.perf_counter() - t
     K = max(next((a.values for a in spec.grid if a.name == "K"), (spec.grid_point(0)["K"],)))
+    asked = chunk_runs
     if chunk_runs is None:
-        chunk_runs = chunking.default_chunk_runs(K, scenarios.capacity, memory_mb)
-    if chunk_runs < 1:
-        raise InputError(f"must be >= 1, got {chunk_runs}", source="command line", field="--chunk-size")
-    plan = chunking.plan_chunks(spec, len(scenarios), chunk_runs)
-    fingerprint = spec.fingerprint() + f":{spec.dtype}:{chunk_runs}"
-    previous = prepare_folder(out, resume=resume, force=force, fingerprint=fingerprint)
-
-    chunk_dir = out / "chunks"
-    chunk_dir.mkdir(parents=True, exist_ok=True)
-    chunk_path = lambda c: chunk_dir / f"chunk-{c.index:06d}.parquet"  # noqa: E731
-    done = set(previous["chunks"]["done"]) if previous else set()
-    done = {i for i in done if i < len(plan) and chunk_path(plan.chunks[i]).exists()}
-    manifest = {
-        "sweep": spec.name,
-        "fingerprint": fingerprint,
-        "complete": False,
-        "started": previous.get("started") if previous else _now(),
-        "versions": _versions(),
-        "devices": _devices(),
-        "dtype": spec.dtype,
-        "scenarios": len(scenarios),
-        "grid_points": spec.grid_size,
-        "runs": spec.grid_size * len(scenarios),
-        "max_steps": spec.max_steps,
-        "chunks": {"total": len(plan), "runs_per_chunk": chunk_runs, "shape": list(plan.chunks[0].shape), "done": sorted(done)},
-        "timings": {},
-    }
-    _write_json(out / MANIFEST, manifest)
-    if done:
-        log(f"resuming: {len(done)} of {len(plan)} chunks already done")
-
-    from apfjax.sweep.executors import LocalExecutor
-
-    executor = executor or LocalExecutor()
-    total_runs = sum(c.runs for c in plan.chunks)
-    done_runs = sum(plan.chunks[i].runs for i in done)
-    write_s = 0.0
-    from tqdm import tqdm
-
-    bar = tqdm(total=total_runs, initial=done_runs, unit="run", unit_scale=True, disable=not progress,
-               desc=spec.name, dynamic_ncols=True, file=sys.stderr, smoothing=0.1)
-    pending = [c for c in plan.chunks if c.index not in done]
+        chunk_runs = (previous["chunks"]["runs_per_chunk"] if resume and previous is not None
+                      else chunking.default_chunk_runs(K, scenarios.capacity, memory_mb))
+    logged = record.logged_runs(spec.grid_size, len(scenarios)) if hasattr(record, "logged_runs") else 0
+    plan = size_sweep(spec, scenarios, chunk_runs, limits, logged)
+    fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()  # the dtype is checked on its own
+    lock, previous = open_folder(out, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype,
+                                 chunk_runs=asked, log=log)
     try:
-        for chunk, metrics in executor.run(spec, scenarios, pending):
-            bad = chunking.non_finite(metrics)
-            if bad:
-                raise SweepError(
-                    f"chunk {chunk.index} (grid points {chunk.grid[0]}..{chunk.grid[1] - 1}, scenarios "
-                    f"{chunk.scenarios[0]}..{chunk.scenarios[1] - 1}) gave non-finite {bad}; it was not written"
-                )
-            t = time.perf_counter()
-            table = chunking.metrics_table(metrics)
-            with atomic_write(chunk_path(chunk)) as tmp:
-                pq.write_table(table, tmp)
-            done.add(chunk.index)
-            manifest["chunks"]["done"] = sorted(done)
-            manifest["timings"] = {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s}
-            _write_json(out / MANIFEST, manifest)
-            write_s += time.perf_counter() - t
-            bar.update(chunk.runs)
+        from apfjax.plots import heatmap_names
+
+        heatmaps = heatmap_names([(a.name, a.values) for a in spec.grid], spec.heatmap_x, spec.heatmap_y)
+        manifest = new_manifest(spec, scenarios, plan, fingerprint, previous, heatmaps)
+        done = verified_done(out, previous, plan, log)
+        _record(out, manifest, done)
+        if done:
+            log(f"resuming: {len(done)} of {len(plan)} chunks already done")
+        run = SweepRun(spec, scenarios, plan, out, manifest, done, log)
+
+        from apfjax.sweep.executors import LocalExecutor
+
+        executor = executor or LocalExecutor()
+        chunk_timings = run_chunks(run, executor, progress)
+        rows, heatmap_paths, recording, output_timings = write_outputs(run, record)
+        manifest.update(complete=True, finished=_now(), execution=executor.describe())
+        manifest["timings"] = {
+            "scenarios_s": scenarios_s, "compile_s": executor.compile_s, "kernel_s": executor.kernel_s,
+            **chunk_timings, **output_timings, "total_s": time.perf_counter() - t_start,
+        }
+        manifest["timings"] = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in manifest["timings"].items()}
+        _record(out, manifest, done)
     finally:
-        bar.close()
-        executor.close()
-
-    t = time.perf_counter()
-    results = out / "results.parquet"
-    outputs.write_results(results, (pq.read_table(chunk_path(c)) for c in plan.chunks), spec, scenarios)
-    rows = outputs.summarise(results, spec)
-    summary_csv = out / "summary.csv"
-    outputs.write_summary(summary_csv, rows)
-    from apfjax.plots import write_heatmaps
-
-    axes = [(a.name, a.values) for a in spec.grid]
-    heatmaps = write_heatmaps(out / "heatmaps", rows, axes, spec.heatmap_x, spec.heatmap_y, spec.params, spec.name)
-    tables_s = time.perf_counter() - t
-    t = time.perf_counter()
-    recording = record(out, spec, scenarios, rows, heatmaps) if record else None
-    record_s = time.perf_counter() - t
-    import tomli_w
-
-    with atomic_write(out / "sweep.toml") as tmp:
-        tmp.write_text(f"# resolved from {Path(spec.path).name} by apfjax\n" + tomli_w.dumps(spec.resolved()))
-    manifest.update(complete=True, finished=_now(), execution=executor.describe())
-    manifest["timings"] = {
-        "scenarios_s": round(scenarios_s, 4),
-        "compile_s": round(executor.compile_s, 4),
-        "kernel_s": round(executor.kernel_s, 4),
-        "chunk_write_s": round(write_s, 4),
-        "tables_and_heatmaps_s": round(tables_s, 4),
-        "recording_s": round(record_s, 4),
-        "total_s": round(time.perf_counter() - t_start, 4),
-        "runs_computed": total_runs - done_runs,
-    }
-    _write_json(out / MANIFEST, manifest)
-    return SweepOutcome(out, rows, results, summary_csv, heatmaps, recording, manifest)
+        lock.release()
+    return SweepOutcome(out, rows, out / "results.parquet", out / "summary.csv", heatmap_paths, recording, manifest)

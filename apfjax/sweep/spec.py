@@ -33,20 +33,24 @@ import hashlib
 import itertools
 import math
 import numbers
+import re
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from apfjax.errors import InputError
+from apfjax.errors import InputError, short
 from apfjax.generators import GENERATORS, check_args, generate
+from apfjax.limits import MAX_STEPS, finite_float
 from apfjax.params import NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params
-from apfjax.scenarios import Scenarios, load_scenarios
+from apfjax.scenarios import Scenarios, load_scenarios, read_text_file
 
 TOP_KEYS = ("name", "description", "max_steps", "dtype", "scenarios", "params", "grid", "heatmap")
 CATEGORICAL = ("variant", "restore", "K")  # change the compiled program
 ALL_PARAMS = NUMERIC_FIELDS + STATIC_FIELDS
-MAX_STEPS_LIMIT = 1_000_000
+MAX_STEPS_LIMIT = MAX_STEPS
+MAX_AXIS_VALUES = 100_000  # values of one range axis (the grid's size is a sweep limit)
+NAME_PATTERN = re.compile(r"[^\W_][\w.-]{0,99}")  # letters and digits (any script), _ - .
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,16 +159,15 @@ def _is_number(v) -> bool:
 def load_sweep(path: str | Path) -> SweepSpec:
     """Read and validate a sweep file; raises :class:`InputError` naming the key."""
     path = Path(path)
+    text = read_text_file(path, "sweep file")
     try:
-        text = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError("no such sweep file", source=str(path)) from None
-    except OSError as exc:
-        raise InputError(f"cannot be read ({exc.strerror})", source=str(path)) from None
-    try:
-        data = tomllib.loads(text.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML ({exc})", source=str(path)) from None
+    except RecursionError:
+        raise InputError("not a sweep file: nested too deeply", source=str(path)) from None
+    except ValueError as exc:  # integers of more than 4300 digits
+        raise InputError(f"not valid TOML ({str(exc).split(';')[0]})", source=str(path)) from None
     return parse_sweep(data, path)
 
 
@@ -175,8 +178,9 @@ def parse_sweep(data: dict, path: str | Path) -> SweepSpec:
         raise _fail(path, unknown[0], f"unknown key (a sweep file takes {', '.join(TOP_KEYS)})")
 
     name = data.get("name", path.stem)
-    if not isinstance(name, str) or not name:
-        raise _fail(path, "name", f"must be a non-empty string, got {name!r}")
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise _fail(path, "name", "must be 1 to 100 letters, digits, '_', '-' or '.', starting with a letter or digit "
+                                  f"(it names the default output folder runs/NAME), got {short(name)}")
     description = data.get("description", "")
     if not isinstance(description, str):
         raise _fail(path, "description", "must be a string")
@@ -184,33 +188,16 @@ def parse_sweep(data: dict, path: str | Path) -> SweepSpec:
         raise _fail(path, "max_steps", "missing key")
     max_steps = data["max_steps"]
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or not 1 <= max_steps <= MAX_STEPS_LIMIT:
-        raise _fail(path, "max_steps", f"must be an integer in [1, {MAX_STEPS_LIMIT}], got {max_steps!r}")
+        raise _fail(path, "max_steps", f"must be an integer in [1, {MAX_STEPS_LIMIT:,}], got {short(max_steps)}")
     dtype = data.get("dtype", "float32")
     if dtype not in ("float32", "float64"):
-        raise _fail(path, "dtype", f"must be 'float32' or 'float64', got {dtype!r}")
+        raise _fail(path, "dtype", f"must be 'float32' or 'float64', got {short(dtype)}")
 
     sources = _parse_sources(data.get("scenarios"), path)
     params = _parse_params(data.get("params", {}), path)
     grid = _parse_grid(data.get("grid", {}), params, path)
     hx, hy = _parse_heatmap(data.get("heatmap"), grid, path)
-    spec = SweepSpec(str(path), name, description, max_steps, dtype, tuple(sources), params, tuple(grid), hx, hy)
-    # Every grid value against the parameter ranges, all at once.
-    try:
-        _grid_params(spec).validate(source=str(path))
-    except InputError as exc:
-        key = exc.field if exc.field in params else f"grid.{exc.field}"
-        raise _fail(path, key if exc.field else None, exc.detail) from None
-    return spec
-
-
-def _grid_params(spec: SweepSpec) -> Params:
-    points = spec.grid_points()
-    values = {f: np.array([p[f] for p in points], dtype=np.float64) for f in NUMERIC_FIELDS}
-    statics = {f: points[0][f] for f in STATIC_FIELDS}
-    for f in STATIC_FIELDS:
-        for p in points:
-            Params(**{f: p[f]}).validate()
-    return Params(**values, **statics)
+    return SweepSpec(str(path), name, description, max_steps, dtype, tuple(sources), params, tuple(grid), hx, hy)
 
 
 def _parse_sources(raw, path) -> list[Source]:
@@ -238,7 +225,7 @@ def _parse_sources(raw, path) -> list[Source]:
             continue
         gen = entry["generator"]
         if gen not in GENERATORS:
-            raise _fail(path, f"{key}.generator", f"unknown generator {gen!r}; one of {', '.join(sorted(GENERATORS))}")
+            raise _fail(path, f"{key}.generator", f"unknown generator {short(gen)}; one of {', '.join(sorted(GENERATORS))}")
         args = {k: v for k, v in entry.items() if k != "generator"}
         try:
             full = check_args(gen, args)
@@ -251,19 +238,20 @@ def _parse_sources(raw, path) -> list[Source]:
 def _check_param_value(name, value, path, key):
     if name == "K":
         if isinstance(value, bool) or not isinstance(value, int):
-            raise _fail(path, key, f"must be an integer, got {value!r}")
+            raise _fail(path, key, f"must be an integer, got {short(value)}")
     elif name == "restore":
         if value not in RESTORES:
-            raise _fail(path, key, f"must be one of {', '.join(RESTORES)}, got {value!r}")
+            raise _fail(path, key, f"must be one of {', '.join(RESTORES)}, got {short(value)}")
     elif name == "variant":
         if value not in VARIANTS:
-            raise _fail(path, key, f"must be one of {', '.join(VARIANTS)}, got {value!r}")
+            raise _fail(path, key, f"must be one of {', '.join(VARIANTS)}, got {short(value)}")
     else:
         if not _is_number(value):
-            raise _fail(path, key, f"must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise _fail(path, key, f"must be finite, got {value!r}")
-        value = float(value)
+            raise _fail(path, key, f"must be a number, got {short(value)}")
+        number = finite_float(value)
+        if number is None:
+            raise _fail(path, key, f"must be finite, got {short(value)}")
+        value = number
     return value
 
 
@@ -305,6 +293,16 @@ def _parse_grid(raw, params, path) -> list[Axis]:
             raise _fail(path, key, "must be a list of values or {start, stop, num, scale}")
         if len(set(values)) != len(values):
             raise _fail(path, key, "repeats a value")
+        # Each axis against its parameter's range (ranges are per parameter, so this is
+        # every grid point's check without expanding the grid).
+        try:
+            if name in NUMERIC_FIELDS:
+                Params(**{name: np.asarray(values, dtype=np.float64)}).validate()
+            else:
+                for v in values:
+                    Params(**{name: v}).validate()
+        except InputError as exc:
+            raise _fail(path, key, exc.detail) from None
         axes.append(Axis(name, tuple(values)))
     # Categorical axes outermost: each (variant, restore, K) is one contiguous block.
     return [a for a in axes if a.categorical] + [a for a in axes if not a.categorical]
@@ -321,18 +319,21 @@ def _expand_range(value, path, key) -> list[float]:
     start, stop, num = value["start"], value["stop"], value["num"]
     scale = value.get("scale", "linear")
     for k, v in (("start", start), ("stop", stop)):
-        if not _is_number(v) or not math.isfinite(v):
-            raise _fail(path, f"{key}.{k}", f"must be a finite number, got {v!r}")
+        if finite_float(v) is None:
+            raise _fail(path, f"{key}.{k}", f"must be a finite number, got {short(v)}")
+    start, stop = float(start), float(stop)
     if isinstance(num, bool) or not isinstance(num, int):
-        raise _fail(path, f"{key}.num", f"must be an integer, got {num!r}")
+        raise _fail(path, f"{key}.num", f"must be an integer, got {short(num)}")
     if num < 1:
         raise _fail(path, f"{key}.num", f"range is empty (num = {num})")
+    if num > MAX_AXIS_VALUES:
+        raise _fail(path, f"{key}.num", f"must be at most {MAX_AXIS_VALUES:,} values per axis, got {short(num)}")
     if stop < start:
         raise _fail(path, key, f"range is reversed (start {start:g} > stop {stop:g})")
     if num > 1 and start == stop:
         raise _fail(path, key, f"range is empty (start = stop = {start:g} with num = {num})")
     if scale not in ("linear", "log"):
-        raise _fail(path, f"{key}.scale", f"must be 'linear' or 'log', got {scale!r}")
+        raise _fail(path, f"{key}.scale", f"must be 'linear' or 'log', got {short(scale)}")
     if scale == "log":
         if start <= 0:
             raise _fail(path, f"{key}.start", f"a log range needs start > 0, got {start:g}")
@@ -358,7 +359,7 @@ def _parse_heatmap(raw, grid, path):
     x, y = raw.get("x"), raw.get("y")
     for k, v in (("x", x), ("y", y)):
         if v is not None and v not in names:
-            raise _fail(path, f"heatmap.{k}", f"{v!r} is not a grid axis (the grid has {', '.join(names) or 'none'})")
+            raise _fail(path, f"heatmap.{k}", f"{short(v)} is not a grid axis (the grid has {', '.join(names) or 'none'})")
     if x is None:
         raise _fail(path, "heatmap.x", "missing key")
     if y == x:

@@ -1,0 +1,201 @@
+"""Inputs that would hang, exhaust memory or be computed wrong are refused at once, in
+one line, with exit status 2, and nothing is written."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+import apfjax
+from apfjax import limits
+from apfjax.errors import InputError
+from apfjax.sweep import load_sweep, run_sweep
+from tests.test_sweep import cli
+
+BASE = 'name = "x"\nmax_steps = 50\n[[scenarios]]\ngenerator = "paper"\n'
+HUGE = "1" + "0" * 400
+
+
+def _scenario_file(tmp_path, start, goal, name="s", obstacles=()):
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps({"scenarios": [{"name": name, "start": start, "goal": goal, "robot_radius": 0.5,
+                                               "obstacles": list(obstacles)}]}))
+    return path
+
+
+SWEEPS = [
+    (BASE + "[grid]\nsigma = {start = 0.1, stop = 2, num = 1000}\nw2 = {start = 1, stop = 2, num = 1000}\n"
+            "lam = {start = 0.1, stop = 1, num = 1000}\n", "grid", "1,000,000,000 points"),
+    (BASE + "[grid]\nsigma = {start = 0.1, stop = 2, num = 1000000000}\n", "grid.sigma.num", "at most"),
+    (BASE + "[params]\nK = 100000000\n", "params.K", "100,000"),
+    (BASE + "[params]\nK = 5000\n", "params.K", "--allow-large"),
+    (BASE + f"[params]\nK = {HUGE}\n", "params.K", "400 digits"),
+    (BASE.replace("max_steps = 50", f"max_steps = {HUGE}"), "max_steps", "400 digits"),
+    (BASE.replace('"paper"', '"random"\ncount = 1000000000'), "scenarios[0].count", "1,000,000"),
+    (BASE.replace('"paper"', '"trap"\nobstacle_radius = 1e-7'), "obstacle_radius", "discs"),
+    (BASE.replace('"paper"', '"trap"\nobstacle_radius = 0'), "obstacle_radius", "> 0"),
+    (BASE.replace('"paper"', '"corridor"\nobstacle_radius = 0'), "obstacle_radius", "> 0"),
+    (BASE.replace('"paper"', '"random"\nobstacles = [5, 1000000000]'), "obstacles", "4,096"),
+    (BASE.replace("max_steps = 50", "max_steps = 1000000").replace('"paper"', '"random"\ncount = 100000')
+     + "[grid]\nsigma = [1.0, 2.0]\n", "max_steps", "scenario-steps"),
+    (BASE + "[params]\nw2 = 1e300\n", "params.w2", "float32"),
+    (BASE + "[params]\nlam = 1e-6\n", "scenario 'case1' (#0)", "too coarse for steps of lam = 1e-06"),
+    (BASE.replace('name = "x"', 'name = "../../x"'), "name", "letters"),
+    (BASE.replace('name = "x"', 'name = "/tmp/x"'), "name", "letters"),
+    (BASE.replace('name = "x"', 'name = "a\\u202eb"'), "name", "letters"),
+]
+
+
+@pytest.mark.parametrize("text,key,words", SWEEPS)
+def test_oversized_or_unfaithful_sweeps_are_refused_at_once(tmp_path, text, key, words):
+    path = tmp_path / "big.toml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    t = time.time()
+    done = cli("sweep", str(path), "--out", str(out), "--quiet", "--trajectories", "none")
+    assert time.time() - t < 30
+    assert done.returncode == 2, done.stderr
+    line = done.stderr.strip()
+    assert len(line.splitlines()) == 1 and "big.toml" in line and key in line and words in line, line
+    assert not out.exists()
+
+
+def test_allow_large_lifts_the_soft_limits_only():
+    spec_text = BASE + "[params]\nK = 5000\n"
+    import tempfile
+    from pathlib import Path
+
+    path = Path(tempfile.mkdtemp()) / "k.toml"
+    path.write_text(spec_text)
+    from apfjax.sweep.runner import check_sweep_shape
+
+    with pytest.raises(InputError, match="K = 5,000"):
+        check_sweep_shape(load_sweep(path), limits.DEFAULT)
+    check_sweep_shape(load_sweep(path), limits.Limits.lifted())
+    path.write_text(BASE + "[params]\nK = 100001\n")
+    with pytest.raises(InputError, match="100,000"):
+        load_sweep(path)  # a hard limit: K is unrolled into the compiled program
+
+
+def test_recording_memory_is_sized_before_the_sweep(tmp_path):
+    path = tmp_path / "rec.toml"
+    path.write_text(BASE.replace("max_steps = 50", "max_steps = 1000000").replace('"paper"', '"random"\ncount = 3000'))
+    from apfjax.recording import sweep_recorder
+
+    with pytest.raises(InputError, match="trajectories"):
+        run_sweep(load_sweep(path), tmp_path / "out", record=sweep_recorder("all"), progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+PLANS = [
+    (["--paper", "--lam", "1e-6"], "too coarse"),
+    (["--paper", "--lam", "1e-6", "--x64"], "step budget"),
+    (["--paper", "--max-steps", "1000000000"], "--max-steps"),
+    (["--paper", "--max-steps", HUGE], "--max-steps"),
+    (["--paper", "--w2", "1e300"], "--w2"),
+    (["--paper", "--w2", "1e300", "--x64"], "--w2"),
+    (["--paper", "--sigma", "1e-30"], "--sigma"),
+    (["--paper", "--K", "100000000"], "--K"),
+    (["--paper", "--K", "5000"], "--allow-large"),
+    (["--paper", "--budget-ratio", "1e9", "--x64"], "step budget"),
+    (["--paper", "--w2-floor-ratio", "1e-20"], "--w2-floor-ratio"),
+    (["MANY"], "--trajectories none"),  # 200 trajectories of 900,000 steps: 2.7 GB
+]
+
+
+@pytest.mark.parametrize("args,words", PLANS)
+def test_oversized_or_unfaithful_plans_are_refused_at_once(tmp_path, args, words):
+    if args == ["MANY"]:
+        records = [{"start": [0, 0], "goal": [4, i * 0.01], "robot_radius": 0.5, "obstacles": []} for i in range(200)]
+        (tmp_path / "many.json").write_text(json.dumps({"scenarios": records}))
+        args = [str(tmp_path / "many.json"), "--max-steps", "900000"]
+    done = cli("plan", *args, "--out", str(tmp_path / "p"))
+    assert done.returncode == 2, done.stderr
+    line = done.stderr.strip()
+    assert len(line.splitlines()) == 1 and words in line, line
+    assert not (tmp_path / "p").exists() and done.stdout == ""
+
+
+@pytest.mark.parametrize(
+    "start,goal,x64,words",
+    [
+        ([1e6, 0], [1e6, 10], False, "too coarse"),  # a goal at 10^6: steps of 0.2 lost in float32 rounding
+        ([1e39, 0], [0, 0], False, "too coarse"),  # inf in float32
+        ([0, 0], [1e30, 0], False, "too coarse"),
+        ([0, 0], [1e30, 0], True, "too coarse"),
+        ([0, 0], [1e-30, 0], True, "1e-30 apart"),
+        ([3, 3], [3 + 1e-9, 3], False, "apart"),
+    ],
+)
+def test_scenes_the_dtype_cannot_resolve_are_refused(tmp_path, start, goal, x64, words):
+    path = _scenario_file(tmp_path, start, goal)
+    done = cli("plan", str(path), "--trajectories", "none", *(["--x64"] if x64 else []))
+    assert done.returncode == 2, done.stderr
+    line = done.stderr.strip()
+    assert len(line.splitlines()) == 1 and words in line and "s.json" in line and "(#0)" in line, line
+
+
+def test_rollout_refuses_the_same_from_python():
+    far = apfjax.Scenarios.from_records([{"start": [1e6, 0], "goal": [1e6, 10], "robot_radius": 0.5, "obstacles": []}])
+    with pytest.raises(InputError, match="rollout.*too coarse"):
+        apfjax.rollout(far)
+    apfjax.rollout(far, dtype="float64", max_steps=5)  # float64 resolves it
+    with pytest.raises(InputError, match="rollout: w2"):
+        apfjax.rollout(apfjax.paper_cases(), apfjax.Params(w2=np.array([300.0, 1e300])))
+
+
+BAD_FILES = [
+    (b"\xff\xfe{\x00}\x00", "not UTF-8"),
+    ("{}".encode("utf-16"), "not UTF-8"),
+    (bytes(range(256)), "not UTF-8"),
+    (b"[" * 100_000, "nested too deeply"),
+    (json.dumps({"scenarios": [{"start": [int(HUGE), 0], "goal": [1, 1], "robot_radius": 1, "obstacles": []}]}).encode(),
+     "400 digits"),
+    (b'{"scenarios": [{"start": [' + b"9" * 5000 + b", 0]}]}", "4300 digits"),
+    (json.dumps({"scenarios": [{"name": "a\x00b", "start": [0, 0], "goal": [4, 0], "robot_radius": 0.5, "obstacles": []}]}).encode(),
+     "control or format"),
+    (json.dumps({"scenarios": [{"name": "a\nb", "start": [0, 0], "goal": [4, 0], "robot_radius": 0.5, "obstacles": []}]}).encode(),
+     "U+000A"),
+    (json.dumps({"scenarios": [{"name": "evil\u202etxt", "start": [0, 0], "goal": [4, 0], "robot_radius": 0.5,
+                                "obstacles": []}]}).encode(), "U+202E"),
+    (json.dumps({"scenarios": [{"name": "n" * 5_000_000, "start": [0, 0], "goal": [4, 0], "robot_radius": 0.5,
+                                "obstacles": []}]}).encode(), "at most 200 characters"),
+    (json.dumps({"scenarios": [{"start": [0, 0], "goal": [4, 0], "robot_radius": 0.5,
+                                "obstacles": [[1, 2]] * 1_000_000}]}).encode(), "obstacles[0]"),
+    (json.dumps({"scenarios": [{"start": [0, 0], "goal": [4, 0], "robot_radius": 0.5, "obstacles": "x" * 10_000_000}]}).encode(),
+     "obstacles"),
+]
+
+
+@pytest.mark.parametrize("data,words", BAD_FILES, ids=range(len(BAD_FILES)))
+def test_hostile_scenario_files_give_one_short_line(tmp_path, data, words):
+    path = tmp_path / "bad.json"
+    path.write_bytes(data)
+    with pytest.raises(InputError) as info:
+        apfjax.load_scenarios(path)
+    msg = str(info.value)
+    assert "\n" not in msg and len(msg) <= 700 and words in msg and str(path) in msg, msg[:300]
+
+
+def test_hostile_file_on_the_command_line(tmp_path):
+    path = tmp_path / "bin.json"
+    path.write_bytes(bytes(range(256)) * 10)
+    done = cli("plan", str(path))
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1 and "not UTF-8" in done.stderr
+
+
+def test_scenarios_out_must_be_a_file(tmp_path):
+    done = cli("scenarios", "random", "--count", "2", "--out", str(tmp_path))
+    assert done.returncode == 2 and "is a folder" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_quoted_values_are_cut():
+    from apfjax.errors import short
+
+    assert len(short(list(range(10**6)))) <= 80 and "1,000,000 items" in short(list(range(10**6)))
+    assert "characters" in short("x" * 10**6) and len(short("x" * 10**6)) < 100
+    assert short(int(HUGE)) == "an integer of about 400 digits"
+    with pytest.raises(InputError) as info:
+        apfjax.Params(sigma="w" * 10**7).validate()
+    assert len(str(info.value)) < 200
