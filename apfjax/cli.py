@@ -8,6 +8,7 @@ Exit status 0 on success, 2 on bad input (a one-line message naming the file and
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
@@ -381,6 +382,13 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> 
     except (OutputError, SweepError) as exc:
         print(f"apfjax: error: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:  # a path the system refuses before apfjax could name it (too long, a loop)
+        from apfjax.errors import one_line, short
+
+        name = short(str(exc.filename), 120) if exc.filename is not None else "a path"
+        print(f"apfjax: error: {one_line(f'{name}: {exc.strerror or exc}')}", file=sys.stderr)
+        bad_path = exc.errno in (errno.ENAMETOOLONG, errno.ENOENT, errno.ENOTDIR, errno.ELOOP, errno.EISDIR)
+        return 2 if bad_path else 1
     except KeyboardInterrupt:
         print("apfjax: interrupted", file=sys.stderr)
         return 130

@@ -79,10 +79,11 @@ def _rotate(local, origin, angle):
 def _disc_line(p0, p1, radius, spacing):
     """Disc centres from p0 to p1 (both included), no more than ``spacing`` apart."""
     length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
-    n = max(1, math.ceil(length / spacing))
-    if n > MAX_OBSTACLES_GENERATED:  # refuse before building: a tiny radius makes millions of discs
-        raise InputError(f"a wall of discs of radius {radius:.3g} over {length:.3g} needs {n:,} discs, above "
+    ratio = length / spacing if spacing > 0 else math.inf
+    if not ratio <= MAX_OBSTACLES_GENERATED:  # refuse before building: a tiny radius makes millions of discs
+        raise InputError(f"a wall of discs of radius {radius:.3g} over {length:.3g} needs {ratio:.3g} discs, above "
                          f"{MAX_OBSTACLES_GENERATED:,} per scene; use larger discs or a smaller scene", field="obstacle_radius")
+    n = max(1, math.ceil(ratio))
     return [(p0[0] + (p1[0] - p0[0]) * j / n, p0[1] + (p1[1] - p0[1]) * j / n) for j in range(n + 1)]
 
 
@@ -247,7 +248,7 @@ class Generator:
 _ARENA = Arg("box", [0.0, 0.0, 20.0, 20.0], help="xmin ymin xmax ymax")
 _MARGIN = Arg("float", 0.1, help="free space kept around start and goal")
 _COUNT = Arg("count", 100, minimum=1, maximum=MAX_SCENARIOS_GENERATED, help="scenarios to generate")
-_SEED = Arg("int", 0, minimum=-math.inf, help="random seed")
+_SEED = Arg("int", 0, help="random seed (>= 0)")
 _ROBOT = Arg("range", [0.5, 0.5], help="robot radius (a number or [lo, hi])")
 _WALL_RADIUS = Arg("range", [0.4, 0.4], positive=True, help="wall disc radius")
 

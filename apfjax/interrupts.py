@@ -1,17 +1,18 @@
 """Ctrl-C and ``kill`` at any moment: exit at once and cleanly, never mid-teardown.
 
 A ``KeyboardInterrupt`` raised while XLA compiles can leave JAX half-initialised, and
-the interpreter's teardown then crashes (exit 139 was seen 3 s into a sweep). So the
-command line blocks SIGINT and SIGTERM in the main thread before JAX starts (threads
-made later, XLA's among them, inherit the block) and waits for them in a thread of its
-own (a signal that reaches a thread started earlier runs the same code from Python's
-handler in the main thread): on a signal it takes the rename lock (no file is half-renamed), removes the
+the interpreter's teardown then crashes (exit 139 was seen 3 s into a sweep); and
+Python runs its signal handlers only between bytecodes of the main thread, which may sit
+in a long C call (a compile, a kernel, an ``open`` of a FIFO). So the command line has
+Python's C-level handler write each SIGINT / SIGTERM to a pipe (``signal.set_wakeup_fd``;
+it does so in whatever thread the signal lands) and a thread of its own waits on that
+pipe: on a signal it takes the rename lock (no file is half-renamed), removes the
 temporaries of writes in progress, prints one line and ends the process with
 ``os._exit`` (130 for SIGINT, 143 for SIGTERM). Every file apfjax writes is renamed into
 place whole, so what is left is exactly what a kill leaves, which ``--resume`` completes.
 
-Only for work that starts no child processes (they would inherit the block): the Ray
-executor keeps Python's ordinary KeyboardInterrupt.
+Not for the Ray executor, whose driver shuts its Ray instance down on an ordinary
+KeyboardInterrupt.
 """
 
 from __future__ import annotations
@@ -44,28 +45,30 @@ def _finish(sig: int) -> None:
         os._exit(128 + sig)
 
 
-def _wait() -> None:
-    _finish(signal.sigwait(SIGNALS))
+def _wait(fd: int) -> None:
+    while True:
+        data = os.read(fd, 1)
+        if data and data[0] in SIGNALS:
+            _finish(data[0])
 
 
 def _handler(signum, frame) -> None:
-    # A signal delivered to a thread that started before the block (``import jax``
-    # starts one) reaches Python's handler, which runs in the main thread.
-    _finish(signum)
+    _finish(signum)  # the main thread got there first
 
 
 def install() -> bool:
-    """Block SIGINT / SIGTERM in this (the main) thread and handle them in a waiting thread.
-    Call before JAX starts. Returns False where signals cannot be handled so (no
-    ``pthread_sigmask``, or not the main thread)."""
+    """Handle SIGINT / SIGTERM as above. Call from the main thread of the command line.
+    Returns False where signals cannot be handled so (not the main thread)."""
     global _installed
     if _installed:
         return True
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+    if threading.current_thread() is not threading.main_thread():
         return False
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
     for sig in SIGNALS:
         signal.signal(sig, _handler)
-    signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
-    threading.Thread(target=_wait, name="apfjax-interrupt", daemon=True).start()
+    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+    threading.Thread(target=_wait, args=(read_end,), name="apfjax-interrupt", daemon=True).start()
     _installed = True
     return True

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import numbers
+import stat
 import unicodedata
 from pathlib import Path
 from typing import Any, Iterable, NamedTuple, Sequence
@@ -202,16 +203,22 @@ class Scenarios:
 
 def read_text_file(path: Path, what: str) -> str:
     """The UTF-8 text of a user's file, or one-line :class:`InputError` naming it."""
-    source = str(path)
+    source = str(path) if len(str(path)) <= 200 else short(str(path), 200)
     try:
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise InputError(f"is {size / 2**20:,.0f} MB, above the limit of {MAX_FILE_BYTES // 2**20} MB for a {what}", source=source)
-        data = path.read_bytes()
+        info = path.stat()  # before opening: opening a FIFO would block
+        if stat.S_ISDIR(info.st_mode):
+            raise InputError(f"is a folder, not a {what}", source=source)
+        if not stat.S_ISREG(info.st_mode):
+            raise InputError(f"is not a regular file (a device, FIFO or socket), not a {what}", source=source)
+        if info.st_size > MAX_FILE_BYTES:
+            raise InputError(f"is {info.st_size / 2**20:,.0f} MB, above the limit of {MAX_FILE_BYTES // 2**20} MB for a {what}",
+                             source=source)
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:
+            raise InputError(f"is above the limit of {MAX_FILE_BYTES // 2**20} MB for a {what}", source=source)
     except FileNotFoundError:
         raise InputError(f"no such {what}", source=source) from None
-    except IsADirectoryError:
-        raise InputError(f"is a folder, not a {what}", source=source) from None
     except OSError as exc:
         raise InputError(f"cannot be read ({exc.strerror or exc})", source=source) from None
     try:
@@ -227,7 +234,7 @@ def load_scenarios(path: str | Path, *, capacity: int | None = None) -> Scenario
     source = str(path)
     text = read_text_file(path, "scenario file")
     try:
-        data = json.loads(text, parse_constant=_reject_constant)
+        data = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_no_repeated_keys)
     except json.JSONDecodeError as exc:
         raise InputError(f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})", source=source) from None
     except RecursionError:
@@ -248,6 +255,15 @@ def save_scenarios(scenarios: Scenarios, path: str | Path) -> None:
     """Write ``scenarios`` as a scenario file, atomically (a reader never sees half of it)."""
     with atomic_write(Path(path)) as tmp:
         tmp.write_text(json.dumps({"scenarios": scenarios.to_records()}, indent=1) + "\n")
+
+
+def _no_repeated_keys(pairs):
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"key {short(key, 40)} appears twice in one object")
+        out[key] = value
+    return out
 
 
 def _reject_constant(name: str):

@@ -225,3 +225,21 @@ def test_a_second_process_is_refused_with_the_holders_pid(tmp_path):
             first.kill()
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["complete"] and len(manifest["chunks"]["done"]) == manifest["chunks"]["total"]
+
+
+@pytest.mark.parametrize("name", ["chunks", "heatmaps"])
+def test_force_never_writes_or_removes_through_a_linked_folder(tiny, tmp_path, name):
+    path, ref, _ = tiny
+    out = _copy(ref, tmp_path / "linked")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "chunk-000000.parquet").write_text("keep")
+    (mine / "success.png").write_text("keep")
+    import shutil
+
+    shutil.rmtree(out / name)
+    (out / name).symlink_to(mine, target_is_directory=True)
+    with pytest.raises(InputError, match=f"{name} is a symbolic link"):
+        run_sweep(load_sweep(path), out, force=True, chunk_runs=8, progress=False)
+    assert sorted(p.name for p in mine.iterdir()) == ["chunk-000000.parquet", "success.png"]
+    assert (mine / "chunk-000000.parquet").read_text() == "keep"

@@ -199,3 +199,55 @@ def test_quoted_values_are_cut():
     with pytest.raises(InputError) as info:
         apfjax.Params(sigma="w" * 10**7).validate()
     assert len(str(info.value)) < 200
+
+
+def test_devices_fifos_and_folders_are_not_read(tmp_path):
+    import os
+
+    fifo = tmp_path / "pipe.json"
+    os.mkfifo(fifo)
+    for path in (fifo, "/dev/zero", tmp_path):
+        with pytest.raises(InputError, match="not a regular file|is a folder"):
+            apfjax.load_scenarios(path)
+    done = cli("plan", str(fifo), "--trajectories", "none")
+    assert done.returncode == 2 and "not a regular file" in done.stderr
+
+
+@pytest.mark.parametrize(
+    "args,words,status",
+    [
+        (["scenarios", "random", "--seed", "-1", "--out", "OUT/s.json"], "--seed", 2),
+        (["scenarios", "random", "--count", "5", "--out", "OUT/" + "A" * 5000 + ".json"], "File name too long", 2),
+        (["sweep", "--out", "OUT/" + "B" * 300, "--quiet", "--trajectories", "none"], "File name too long", 2),
+    ],
+)
+def test_odd_arguments_give_one_short_line(tmp_path, args, words, status):
+    done = cli(*[a.replace("OUT", str(tmp_path)) for a in args])
+    assert done.returncode == status, done.stderr
+    line = done.stderr.strip()
+    assert len(line.splitlines()) == 1 and words in line and len(line) < 400, line
+
+
+@pytest.mark.parametrize(
+    "extra,words",
+    [
+        ('generator = "trap"\ncount = 3\nobstacle_radius = 1e-300\n', "discs"),
+        ('generator = "trap"\ncount = 3\nobstacle_radius = 1e-320\n', "discs"),
+        ('generator = "random"\nseed = -1\n', ">= 0"),
+        ("file = '" + "A" * 100_000 + "'\n", "file"),
+    ],
+)
+def test_odd_sources_give_one_short_line(tmp_path, extra, words):
+    path = tmp_path / "odd.toml"
+    path.write_text('name = "x"\nmax_steps = 50\n[[scenarios]]\n' + extra)
+    with pytest.raises(InputError) as info:
+        load_sweep(path).load_scenarios()  # generators are checked when parsed and refuse to spin when run
+    msg = str(info.value)
+    assert "\n" not in msg and len(msg) < 400 and words in msg, msg
+
+
+def test_a_repeated_key_is_refused(tmp_path):
+    path = tmp_path / "dup.json"
+    path.write_text('{"scenarios": [{"start": [0, 0], "goal": [5, 0], "robot_radius": 0.5, "obstacles": [], "start": [1, 1]}]}')
+    with pytest.raises(InputError, match="'start' appears twice"):
+        apfjax.load_scenarios(path)

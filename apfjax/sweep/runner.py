@@ -169,6 +169,11 @@ def inspect_folder(out: Path) -> dict | None:
         raise InputError("exists and is not a folder", source=str(out), field="--out")
     if not out.exists() or runfolder.is_empty_for_us(out):
         return None
+    for name in runfolder.FOLDERS:  # never write, nor remove, through a link to somewhere else
+        sub = out / name
+        if sub.is_symlink() or (sub.exists() and not sub.is_dir()):
+            raise InputError(f"{name} is a symbolic link or not a folder; apfjax writes only into folders it made",
+                             source=str(out), field="--out")
     manifest = runfolder.read_manifest(out)
     if manifest is None:
         raise InputError("is not empty and holds no apfjax sweep; choose another --out", source=str(out), field="--out")

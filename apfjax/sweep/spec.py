@@ -218,9 +218,13 @@ def _parse_sources(raw, path) -> list[Source]:
                 raise _fail(path, f"{key}.{extra[0]}", "unknown key (a file source takes only 'file')")
             if not isinstance(entry["file"], str):
                 raise _fail(path, f"{key}.file", "must be a string")
-            file = (path.parent / entry["file"]).resolve()
-            if not file.is_file():
-                raise _fail(path, f"{key}.file", f"no such scenario file: {entry['file']}")
+            try:
+                file = (path.parent / entry["file"]).resolve()
+                found = file.is_file()
+            except (OSError, ValueError) as exc:  # a name too long, a NUL byte
+                raise _fail(path, f"{key}.file", f"cannot be used as a file name ({getattr(exc, 'strerror', None) or exc})") from None
+            if not found:
+                raise _fail(path, f"{key}.file", f"no such scenario file: {short(entry['file'])}")
             sources.append(Source(file=str(file)))
             continue
         gen = entry["generator"]
