@@ -3,9 +3,11 @@ artificial potential field method (and the traditional Khatib field as a baselin
 
 from apfjax.errors import InputError
 from apfjax.generators import paper_cases
+from apfjax.metrics import METRIC_NAMES, STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS, Params
-from apfjax.planner import METRIC_NAMES, STATUS_NAMES, RolloutResult, rollout, simulate, simulate_batch
+from apfjax.planner import simulate, simulate_batch
 from apfjax.potentials import heading_table
+from apfjax.rollouts import RolloutResult, rollout
 from apfjax.scenarios import ScenarioBatch, Scenarios, load_scenarios, save_scenarios
 
 __version__ = "0.1.0"

@@ -8,6 +8,7 @@ Exit status 0 on success, 2 on bad input (a one-line message naming the file and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import json
 import os
@@ -18,7 +19,28 @@ from typing import Sequence
 from apfjax.errors import InputError, OutputError, SweepError
 from apfjax.params import NUMERIC_FIELDS, RESTORES, VARIANTS
 
+MIN_MEMORY_MB = 16  # about what a chunk of 4,096 runs (one per kernel lane) needs: 14 MB at K = 120, 10 obstacles
 PLAN_COLUMNS = ("scenario", "status", "steps", "path_length", "path_ratio", "min_clearance", "stall_events", "final_distance", "turning")
+
+
+# The library names parameters (``force=True``, ``chunk_runs=16``); the command line says
+# the flags that set them.
+_FLAG_WORDS = (
+    (r"\bforce=True\b", "--force"), (r"\bresume=True\b", "--resume"), (r"\bchunk_runs=(\d+)", r"--chunk-size \1"),
+    (r"leave chunk_runs and memory_mb out", "leave --chunk-size and --memory-mb out"),
+    (r"dtype='float64'", "--x64"), (r"dtype='float32'", "without --x64"), (r"limits=Limits\.lifted\(\)", "--allow-large"),
+    (r"sweep_recorder\(N\)", "--trajectories N"), (r"another out folder", "another --out"), (r"^force:", "--force:"),
+)
+_FLAG_FIELDS = {"out": "--out", "resume": "--resume", "force": "--force", "chunk_runs": "--chunk-size", "record": "--trajectories",
+                "figure_format": "--figure-format", "dpi": "--dpi"}
+
+
+def _in_flags(text: str) -> str:
+    import re
+
+    for pattern, flag in _FLAG_WORDS:
+        text = re.sub(pattern, flag, text)
+    return text
 
 
 def _flag(name: str) -> str:
@@ -26,18 +48,30 @@ def _flag(name: str) -> str:
     return f"--{name.replace('_', '-')}"
 
 
-def _flags(name: str) -> list[str]:
-    """Both spellings of a flag, ``--w2-floor-ratio`` and ``--w2_floor_ratio``."""
-    return sorted({f"--{name}", _flag(name)}, key=len, reverse=True)
+@contextlib.contextmanager
+def _as_flags():
+    """An InputError about a parameter or generator argument, attributed to its flag."""
+    try:
+        yield
+    except InputError as exc:
+        raise InputError(exc.detail, source="command line", field=_flag(exc.field) if exc.field else None) from None
+
+
+def _add_flag(parser, name: str, **kwargs) -> None:
+    """``--w2-floor-ratio`` shown in the help; ``--w2_floor_ratio`` accepted too, unlisted,
+    so the help is the same on every run."""
+    parser.add_argument(_flag(name), **kwargs)
+    if "_" in name:
+        parser.add_argument(f"--{name}", **{**kwargs, "help": argparse.SUPPRESS})
 
 
 def _add_param_flags(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_argument_group("planner parameters (SPEC section 1; defaults in brackets)")
+    group = parser.add_argument_group("planner parameters (see docs/method.md; defaults in brackets)")
     from apfjax.params import Params
 
     defaults = Params()
     for name in NUMERIC_FIELDS:
-        group.add_argument(*_flags(name), dest=name, type=float, default=None, metavar="X", help=f"[{getattr(defaults, name):g}]")
+        _add_flag(group, name, dest=name, type=float, default=None, metavar="X", help=f"[{getattr(defaults, name):g}]")
     group.add_argument("--K", dest="K", type=int, default=None, metavar="N", help=f"number of headings [{defaults.K}]")
     group.add_argument("--restore", choices=RESTORES, default=None, help=f"[{defaults.restore}]")
     group.add_argument("--variant", choices=VARIANTS, default=None, help=f"[{defaults.variant}]")
@@ -47,11 +81,8 @@ def _params_from_args(args: argparse.Namespace):
     from apfjax.params import Params
 
     given = {name: getattr(args, name) for name in (*NUMERIC_FIELDS, "K", "restore", "variant") if getattr(args, name) is not None}
-    params = Params(**given)
-    try:
-        return params.validate(source="command line")
-    except InputError as exc:
-        raise InputError(exc.detail, source="command line", field=_flag(exc.field) if exc.field else None) from None
+    with _as_flags():
+        return Params(**given).validate(source="command line")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     plan = sub.add_parser("plan", help="run scenarios at one parameter point and print their metrics")
-    plan.add_argument("scenarios", nargs="?", metavar="SCENARIOS.json", help="scenario file (SPEC section 4)")
+    plan.add_argument("scenarios", nargs="?", metavar="SCENARIOS.json", help="scenario file (JSON; format in the README)")
     plan.add_argument("--paper", action="store_true", help="run the three cases of the paper instead of a file")
     plan.add_argument("--x64", action="store_true", help="compute in float64 (default float32)")
     plan.add_argument("--max-steps", type=int, default=None, metavar="N", help="scan length (default: the largest step budget)")
@@ -69,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", metavar="DIR", default=None, help="folder for trajectories.rrd (default: runs/plan)")
     plan.add_argument("--trajectories", choices=("all", "none"), default="all",
                       help="record every run to DIR/trajectories.rrd (all, the default) or nothing (none)")
+    plan.add_argument("--force", action="store_true", help="overwrite DIR/trajectories.rrd from an earlier plan")
     plan.add_argument("--allow-large", action="store_true", help="lift the size limits (runs, steps, memory; see README)")
     _add_param_flags(plan)
     plan.set_defaults(run=_run_plan)
@@ -84,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--trajectories", default="20", metavar="N|all|none",
                        help="runs per grid point logged to trajectories.rrd, failures first [20]")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar and no final summary")
+    sweep.add_argument("--figure-format", choices=("png", "svg", "pdf"), default="png",
+                       help="format of the heatmaps [png]; the recording shows PNG heatmaps only")
+    sweep.add_argument("--dpi", type=int, default=200, metavar="N", help="resolution of PNG heatmaps [200]")
     sweep.add_argument("--allow-large", action="store_true",
                        help="lift the size limits (grid points, runs, steps, memory, chunks; see README)")
     sweep.add_argument("--executor", choices=("local", "ray"), default="local", help="where chunks run [local]")
@@ -107,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
         for arg_name, arg in gen.args.items():
             kind = {"int": int, "count": int, "float": float, "range": float, "irange": int, "box": float}[arg.kind]
             nargs = {"range": "+", "irange": "+", "box": 4}.get(arg.kind)
-            g.add_argument(*_flags(arg_name), dest=f"gen_{arg_name}", type=kind, nargs=nargs, default=None, metavar="X",
+            _add_flag(g, arg_name, dest=f"gen_{arg_name}", type=kind, nargs=nargs, default=None, metavar="X",
                            help=f"{arg.help} [{arg.default}]")
         g.set_defaults(run=_run_scenarios)
     return parser
@@ -127,10 +162,8 @@ def _run_scenarios(args: argparse.Namespace) -> int:
                 raise InputError("takes one value or two (lo hi)", source="command line", field=_flag(name))
             value = value * 2 if len(value) == 1 else value
         given[name] = value
-    try:
+    with _as_flags():
         scenarios = generate(args.generator, given, source="command line")
-    except InputError as exc:
-        raise InputError(exc.detail, source="command line", field=_flag(exc.field) if exc.field else None) from None
     out = Path(args.out)
     if out.is_dir():
         raise InputError("is a folder; give the scenario file's name", source=str(out), field="--out")
@@ -179,10 +212,10 @@ def _run_sweep(args: argparse.Namespace) -> int:
     from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 
     trajectories = _parse_trajectories(args.trajectories)
-    if args.chunk_size is not None and args.chunk_size < 1:
-        raise InputError(f"must be >= 1, got {args.chunk_size}", source="command line", field="--chunk-size")
-    if args.memory_mb is not None and not args.memory_mb > 0:
-        raise InputError(f"must be > 0, got {args.memory_mb:g}", source="command line", field="--memory-mb")
+    if args.memory_mb is not None and not args.memory_mb >= MIN_MEMORY_MB:
+        raise InputError(f"must be >= {MIN_MEMORY_MB:g} MB (less makes chunks smaller than the kernel's lanes, which "
+                         f"then idle; --chunk-size sets small chunks explicitly), got {args.memory_mb:g}",
+                         source="command line", field="--memory-mb")
     if args.resume and args.force:
         raise InputError("--resume and --force exclude each other", source="command line", field="--resume")
     if args.address is not None and args.executor != "ray":
@@ -206,7 +239,8 @@ def _run_sweep(args: argparse.Namespace) -> int:
         outcome = run_sweep(
             spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
             chunk_runs=args.chunk_size, progress=not args.quiet, record=record, log=_warn,
-            limits=Limits.lifted() if args.allow_large else DEFAULT, **kwargs,
+            limits=Limits.lifted() if args.allow_large else DEFAULT, figure_format=args.figure_format, dpi=args.dpi,
+            **kwargs,
         )
     except KeyboardInterrupt:
         print(hint, file=sys.stderr)
@@ -234,13 +268,20 @@ def _print_sweep_summary(outcome, spec) -> None:
         shown.append(row)
     m = outcome.manifest
     t = m["timings"]
-    print(f"{spec.name}: {m['runs']} runs ({m['scenarios']} scenarios x {m['grid_points']} grid points) in {t['total_s']:.1f} s "
-          f"(compile {t['compile_s']:.1f} s, kernel {t['kernel_s']:.1f} s)")
+    size = f"{m['runs']} runs ({m['scenarios']} scenarios x {m['grid_points']} grid points)"
+    if not outcome.computed:
+        print(f"{spec.name}: {size}, complete; nothing computed or written in this session")
+    else:
+        session = m["sessions"][-1]
+        part = (f"; this session computed {session['chunks_computed']} of {m['chunks']['total']} chunks"
+                if session["resumed"] else "")
+        print(f"{spec.name}: {size} in {t['total_s']:.1f} s (compile {t['compile_s']:.1f} s, kernel {t['kernel_s']:.1f} s{part})")
     print("best grid points by success rate (95% Wilson interval):")
     print(format_table(shown, ["grid", *swept, "success", "runs"]))
     print(f"results:   {outcome.results}")
     print(f"summary:   {outcome.summary_csv}")
-    print(f"heatmaps:  {outcome.out / 'heatmaps'} ({len(outcome.heatmaps)} PNG)")
+    kind = outcome.heatmaps[0].suffix[1:].upper() if outcome.heatmaps else "PNG"
+    print(f"heatmaps:  {outcome.out / 'heatmaps'} ({len(outcome.heatmaps)} {kind})")
     if outcome.recording is not None:
         print(f"recording: {outcome.recording}")
     nodes = m.get("execution", {}).get("nodes")
@@ -251,7 +292,7 @@ def _print_sweep_summary(outcome, spec) -> None:
 
 
 def _warn(message: str) -> None:
-    print(f"apfjax: {message}", file=sys.stderr)
+    print(f"apfjax: {_in_flags(message)}", file=sys.stderr)
 
 
 def _run_plan(args: argparse.Namespace) -> int:
@@ -270,6 +311,9 @@ def _run_plan(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / "plan"
     if record and out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder", source=str(out), field="--out")
+    if record and (out / "trajectories.rrd").exists() and not args.force:
+        raise InputError("holds trajectories.rrd from an earlier plan; use --force to overwrite it or choose another --out",
+                         source=str(out), field="--out")
     dtype = "float64" if args.x64 else "float32"
     max_steps = _size_plan(args, scenarios, params, dtype, record)
     if record:
@@ -291,6 +335,7 @@ def _run_plan(args: argparse.Namespace) -> int:
         from apfjax.report import format_table
 
         print(format_table(rows, PLAN_COLUMNS))
+        print(_plan_total(result))
     if record:
         from apfjax import recording
 
@@ -303,6 +348,14 @@ def _run_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plan_total(result) -> str:
+    """``17/20 reached, 3 timeout``: the outcomes of a plan in one line."""
+    names = result.status_names.ravel()
+    counts = {name: int((names == name).sum()) for name in ("reached", "collided", "timeout")}
+    rest = [f"{counts[n]} {n}" for n in ("collided", "timeout") if counts[n]]
+    return ", ".join([f"{counts['reached']}/{len(names)} reached", *rest])
+
+
 def _size_plan(args: argparse.Namespace, scenarios, params, dtype: str, record: bool) -> int:
     """The plan's scan length, after refusing what is too large or what ``dtype`` cannot
     compute faithfully (before any work)."""
@@ -313,10 +366,8 @@ def _size_plan(args: argparse.Namespace, scenarios, params, dtype: str, record: 
     source = args.scenarios or "--paper"
     limits.check_scenarios(len(scenarios), scenarios.capacity, bounds, source)
     limits.check_headings([params.K], bounds, "command line", "--K")
-    try:
+    with _as_flags():
         limits.check_parameters({f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, "command line")
-    except InputError as exc:
-        raise InputError(exc.detail, source="command line", field=_flag(exc.field)) from None
     limits.check_scene_numerics(scenarios, float(params.lam), dtype, source)
     if args.max_steps is not None:
         max_steps = args.max_steps
@@ -340,6 +391,10 @@ def _run_view(args: argparse.Namespace) -> int:
     rrd = path / "trajectories.rrd" if path.is_dir() else path
     if not rrd.is_file():
         raise InputError("holds no trajectories.rrd", source=str(path), field="view")
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise InputError(f"the Rerun viewer needs a display, and none is set (DISPLAY, WAYLAND_DISPLAY); open the file "
+                         f"on a machine with one (rerun {rrd}) or in a browser (rerun --web-viewer {rrd})",
+                         source=str(rrd), field="view")
     return subprocess.call([sys.executable, "-m", "rerun", str(rrd)])
 
 
@@ -377,6 +432,7 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> 
     try:
         return args.run(args)
     except InputError as exc:
+        exc = InputError(_in_flags(exc.detail), source=exc.source, field=_FLAG_FIELDS.get(exc.field, exc.field))
         print(f"apfjax: error: {exc}", file=sys.stderr)
         return 2
     except (OutputError, SweepError) as exc:

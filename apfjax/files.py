@@ -86,7 +86,7 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def make_folder(path: Path, what: str = "--out") -> None:
+def make_folder(path: Path, what: str = "out") -> None:
     """Create folder ``path`` (and its parents). An existing file there is an
     :class:`InputError`; a folder that cannot be made, an :class:`OutputError`."""
     path = Path(path)

@@ -21,12 +21,12 @@ from apfjax.errors import InputError, short
 from apfjax.limits import MAX_OBSTACLES_GENERATED, MAX_SCENARIOS_GENERATED, finite_float
 from apfjax.scenarios import Scenarios
 
-PAPER_RADIUS = 0.5  # the paper gives no radii; SPEC section 2 fixes R = r = 0.5
+PAPER_RADIUS = 0.5  # the paper gives no radii; apfjax uses R = r = 0.5
 MAX_TRIES = 10_000
 
 
 def paper_cases() -> Scenarios:
-    """The three cases of the paper (SPEC section 2), named case1, case2, case3.
+    """The three cases of the paper (docs/method.md), named case1, case2, case3.
 
     Start (2, 6), R = r = 0.5. Case 1: goal (14, 6), obstacle (9, 6). Case 2: goal
     (14, 6), obstacles (9, 4) and (9, 7). Case 3: goal (10.8, 6), obstacle (12, 6) with
@@ -67,6 +67,19 @@ def _record(name, start, goal, robot_radius, obstacles):
         "robot_radius": float(robot_radius),
         "obstacles": [[float(v) for v in ob] for ob in obstacles],
     }
+
+
+def _origin_inside(rng, arena, extent, angle, what: str):
+    """A uniform origin such that the local box ``extent`` = (xmin, ymin, xmax, ymax),
+    turned by ``angle``, lies inside ``arena``: every generated point stays in the arena."""
+    xs, ys = zip(*(_rotate(c, (0.0, 0.0), angle) for c in
+                   ((extent[0], extent[1]), (extent[0], extent[3]), (extent[2], extent[1]), (extent[2], extent[3]))))
+    lo = (arena[0] - min(xs), arena[1] - min(ys))
+    hi = (arena[2] - max(xs), arena[3] - max(ys))
+    if lo[0] > hi[0] or lo[1] > hi[1]:
+        raise InputError(f"a {what} of {extent[2] - extent[0]:.3g} x {extent[3] - extent[1]:.3g} does not fit in the arena "
+                         f"{list(arena)}; enlarge the arena", field="arena")
+    return (float(rng.uniform(lo[0], hi[0])), float(rng.uniform(lo[1], hi[1])))
 
 
 def _rotate(local, origin, angle):
@@ -132,20 +145,21 @@ def trap_scenes(*, count, seed, width, depth, obstacle_radius, robot_radius, goa
     The robot starts inside the U; the U's closed bottom lies between it and the goal, so
     the opening faces away from the goal. ``width`` is the free space between the arms,
     ``depth`` the free length from the opening to the bottom, ``goal_distance`` the free
-    space between the bottom's outer surface and the goal. Position and orientation are
-    random (the U's origin uniform in ``arena``).
+    space between the bottom's outer surface and the goal. Orientation is random and the
+    position uniform among those that keep the whole scene (discs, start, goal and the
+    robot there) inside ``arena``.
     """
     rng = np.random.default_rng(seed)
-    xmin, ymin, xmax, ymax = arena
     records = []
     for i in range(count):
         w, d = _uniform(rng, width), _uniform(rng, depth)
         r, R = _uniform(rng, obstacle_radius), _uniform(rng, robot_radius)
         g = _uniform(rng, goal_distance)
         angle = float(rng.uniform(0.0, 2.0 * math.pi))
-        origin = (float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax)))
-        spacing = 1.5 * r  # neighbouring discs overlap: the wall has no hole
         half = w / 2 + r  # arm centre line, across
+        reach = d + 2 * r + 2 * R + g  # the goal's far side, along
+        origin = _origin_inside(rng, arena, (-r, -half - r, reach, half + r), angle, "trap")
+        spacing = 1.5 * r  # neighbouring discs overlap: the wall has no hole
         local = _disc_line((d + r, -half), (d + r, half), r, spacing)  # bottom
         local += _disc_line((0.0, half), (d + r, half), r, spacing)[:-1]  # arms, corners once
         local += _disc_line((0.0, -half), (d + r, -half), r, spacing)[:-1]
@@ -163,17 +177,18 @@ def corridor_scenes(*, count, seed, gap, wall_length, obstacle_radius, robot_rad
 
     ``gap`` is the free space between the surfaces of the two discs bordering it (the
     robot fits through when it exceeds ``2 * robot_radius``); the wall is
-    ``wall_length`` long, centred between start and goal, which are ``distance`` apart.
+    ``wall_length`` long, centred between start and goal, which are ``distance`` apart;
+    the whole scene lies inside ``arena`` (orientation random, position uniform).
     """
     rng = np.random.default_rng(seed)
-    xmin, ymin, xmax, ymax = arena
     records = []
     for i in range(count):
         w = _uniform(rng, gap)
         r, R = _uniform(rng, obstacle_radius), _uniform(rng, robot_radius)
         L = _uniform(rng, wall_length)
         angle = float(rng.uniform(0.0, 2.0 * math.pi))
-        origin = (float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax)))
+        side = max(distance / 2 + R, r)
+        origin = _origin_inside(rng, arena, (-side, -L / 2 - r, side, L / 2 + r), angle, "corridor")
         spacing = 1.5 * r
         room = max(L / 2 - w / 2 - 2 * r, 0.0)
         centre = float(rng.uniform(-room, room))  # gap centre along the wall

@@ -57,7 +57,7 @@ class Limits:
 
 
 DEFAULT = Limits()
-LIFT = "--allow-large lifts this limit"
+LIFT = "limits=Limits.lifted() lifts this limit"
 
 
 def finite_float(value) -> float | None:
@@ -140,7 +140,7 @@ def check_parameters(values: Mapping[str, np.ndarray], dtype: str, source: str) 
         bad = a[(a > hi) | ((a > 0) & (a < lo))]
         if bad.size:
             raise InputError(f"{float(bad[0]):g} is beyond what {dtype} computes faithfully here (non-zero values "
-                             f"need {lo:g} <= |value| <= {hi:g})" + ("; use --x64 for a wider range" if dtype == "float32" else ""),
+                             f"need {lo:g} <= |value| <= {hi:g})" + ("; use dtype='float64' for a wider range" if dtype == "float32" else ""),
                              source=source, field=name)
 
 
@@ -162,7 +162,7 @@ def check_scene_numerics(scenarios, lam_min: float, dtype: str, source: str) -> 
         need = STEP_RESOLUTION * lam_min / eps
         raise InputError(f"coordinates up to {big[i]:.3g} are resolved to {ulp[i]:.2g} in {dtype}, too coarse for steps of "
                          f"lam = {lam_min:g} (keep coordinates within {need:.3g} of the origin"
-                         + (", or use --x64)" if dtype == "float32" else ")"),
+                         + (", or use dtype='float64')" if dtype == "float32" else ")"),
                          source=source, field=f"scenario {_name(scenarios, i)} (#{i})")
     dist = np.hypot(*(scenarios.goal - scenarios.start).T)
     close = np.flatnonzero(dist < 1e3 * ulp)

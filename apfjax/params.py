@@ -1,4 +1,4 @@
-"""Planner parameters (SPEC section 1): a pytree whose numbers are leaves and whose
+"""Planner parameters (docs/method.md): a pytree whose numbers are leaves and whose
 program-changing choices (``K``, ``restore``, ``variant``) are static.
 
 Every numeric field may be a scalar or a 1-D array over a leading grid axis; all
@@ -106,7 +106,7 @@ class Params:
         return sizes.pop()
 
     def validate(self, source: str = "Params") -> "Params":
-        """Check every value against SPEC section 1; raises :class:`InputError`."""
+        """Check every value against its range (docs/method.md); raises :class:`InputError`."""
         if isinstance(self.K, bool) or not isinstance(self.K, (int, np.integer)) or not 3 <= self.K <= MAX_HEADINGS:
             raise InputError(f"must be an integer in [3, {MAX_HEADINGS:,}], got {short(self.K)}", source=source, field="K")
         if self.restore not in RESTORES:
@@ -132,7 +132,7 @@ class Params:
             if not np.all(ok):
                 bad = arr[~ok].ravel()[0] if arr.ndim else arr
                 raise InputError(f"must be in {_range_text(name)}, got {float(bad):g}", source=source, field=name)
-        self.grid_size  # raises on mismatched grid lengths
+        _ = self.grid_size  # raises on mismatched grid lengths
         return self
 
     def as_arrays(self, dtype) -> "Params":
@@ -146,6 +146,18 @@ class Params:
         }
         return dataclasses.replace(self, **values)
 
+    @classmethod
+    def stack(cls, points) -> "Params":
+        """Grid points (dicts of every parameter, as a sweep's ``grid_point`` gives them)
+        as one Params whose numeric fields are ``(G,)`` float64 arrays. The points must
+        share ``K``, ``restore`` and ``variant`` (one compiled program)."""
+        points = list(points)
+        statics = {f: points[0][f] for f in STATIC_FIELDS}
+        if any(p[f] != statics[f] for p in points for f in STATIC_FIELDS):
+            raise ValueError("grid points of one Params must share K, restore and variant")
+        numeric = {f: np.array([p[f] for p in points], dtype=np.float64) for f in NUMERIC_FIELDS}
+        return cls(**numeric, **statics)
+
     def point(self, index: int) -> "Params":
         """The scalar parameters of grid point ``index``."""
         values = {
@@ -154,8 +166,6 @@ class Params:
         }
         return dataclasses.replace(self, **values)
 
-    def numeric_dict(self) -> dict[str, Any]:
-        return {name: getattr(self, name) for name in NUMERIC_FIELDS}
 
 
 jax.tree_util.register_dataclass(Params, data_fields=list(NUMERIC_FIELDS), meta_fields=list(STATIC_FIELDS))

@@ -1,7 +1,12 @@
 """The planner: one step as a pure function, a rollout as a ``lax.scan`` of it, and the
 batched, ``jit``-compiled rollout over scenarios and parameter grid points.
 
-Per scenario and parameter point (SPEC section 1): pick the heading of least total
+Everything here is a pure function of explicit pytrees (:class:`ScenarioBatch`,
+:class:`Params`, :class:`PlanState`); the host-side entry point (validation, dtype,
+NumPy results) is :func:`apfjax.rollouts.rollout`, the sweep's work-queue kernel is
+:mod:`apfjax.sweep_kernel`, and the metrics are defined in :mod:`apfjax.metrics`.
+
+Per scenario and parameter point (docs/method.md): pick the heading of least total
 potential (ties to the lowest index), step, test collision then arrival, count a stall
 when the step undoes the previous one, adapt ``w2cur``. A finished run is frozen.
 Nothing raises inside ``jit``; statuses come back as integer codes.
@@ -9,67 +14,48 @@ Nothing raises inside ``jit``; statuses come back as integer codes.
 
 from __future__ import annotations
 
-import dataclasses
+import importlib
 import math
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from apfjax import limits, potentials
-from apfjax.params import NUMERIC_FIELDS, Params
-from apfjax.scenarios import ScenarioBatch, Scenarios
+from apfjax import potentials
+from apfjax.metrics import COLLIDED, METRIC_NAMES, REACHED, STATUS_NAMES, TIMEOUT, Metrics
+from apfjax.params import Params
+from apfjax.scenarios import ScenarioBatch
 
-STATUS_NAMES = ("reached", "collided", "timeout")
-REACHED, COLLIDED, TIMEOUT = 0, 1, 2
 RUNNING = -1  # internal: still stepping
-METRIC_NAMES = (
-    "status",
-    "steps",
-    "path_length",
-    "path_ratio",
-    "min_clearance",
-    "stall_events",
-    "final_distance",
-    "turning",
-)
+
+__all__ = [  # with the names that moved to apfjax.rollouts and apfjax.sweep_kernel (see __getattr__)
+    "COLLIDED", "METRIC_NAMES", "Metrics", "PlanState", "REACHED", "RUNNING", "STATUS_NAMES", "StepRecord", "TIMEOUT",
+    "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate", "simulate_batch",
+    "simulate_batch_jit", "simulate_runs", "simulate_runs_jit", "step_budget", "total_potential",
+]
 
 
 class PlanState(NamedTuple):
     """The scan carry of one run."""
 
-    p: Any  # (2,) position
-    p_prev: Any  # (2,) position one step earlier (== p before the first step)
-    w2cur: Any  # () obstacle scale for the next step
-    status: Any  # () int32, RUNNING or a final code
-    steps: Any  # () int32 steps taken
-    stall_events: Any  # () int32
-    path_length: Any  # ()
-    turning: Any  # () radians
-    last_heading: Any  # () int32, -1 before the first step
-    min_clearance: Any  # () over visited positions; +inf without obstacles
+    p: jax.Array  # (2,) position
+    p_prev: jax.Array  # (2,) position one step earlier (== p before the first step)
+    w2cur: jax.Array  # () obstacle scale for the next step
+    status: jax.Array  # () int32, RUNNING or a final code
+    steps: jax.Array  # () int32 steps taken
+    stall_events: jax.Array  # () int32
+    path_length: jax.Array  # ()
+    turning: jax.Array  # () radians
+    last_heading: jax.Array  # () int32, -1 before the first step
+    min_clearance: jax.Array  # () over visited positions; +inf without obstacles
 
 
 class StepRecord(NamedTuple):
     """What one step leaves in the trajectory."""
 
-    position: Any  # (2,) position after the step (repeats once finished)
-    w2cur: Any  # () the w2cur this step used (unchanged once finished)
-    heading: Any  # () int32 chosen heading index, -1 when no step was taken
-
-
-class Metrics(NamedTuple):
-    """The per-run metrics of SPEC section 1; shapes ``(...)`` of the batch."""
-
-    status: Any  # int32 code into STATUS_NAMES
-    steps: Any  # int32
-    path_length: Any
-    path_ratio: Any
-    min_clearance: Any
-    stall_events: Any  # int32
-    final_distance: Any
-    turning: Any
+    position: jax.Array  # (2,) position after the step (repeats once finished)
+    w2cur: jax.Array  # () the w2cur this step used (unchanged once finished)
+    heading: jax.Array  # () int32 chosen heading index, -1 when no step was taken
 
 
 def step_budget(scenario: ScenarioBatch, params: Params, max_steps: int):
@@ -90,7 +76,7 @@ def heading_constant(K: int, dtype):
 def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
     """The state before the first step of one run (one scenario, one parameter point)."""
     dtype = scenario.start.dtype
-    clear = _min_clearance(potentials.obstacle_distances(scenario.start, scenario.obstacle_xy), scenario)
+    clear = _min_clearance(potentials.obstacle_distances(scenario.start, scenario), scenario)
     return PlanState(
         p=scenario.start,
         p_prev=scenario.start,
@@ -110,18 +96,11 @@ def total_potential(p, w2cur, scenario: ScenarioBatch, params: Params, headings)
 
     p: (2,), w2cur: (), headings: (K, 2); ``params.variant`` picks the obstacle term.
     """
-    u_a = potentials.attractive(p, scenario.goal, headings, params.lam, params.w_a)
+    u_a = potentials.attractive(p, scenario, params, headings)
     if params.variant == "adaptive":
-        x = potentials.adaptive_exponent(
-            p, headings, params.lam, params.sigma, scenario.robot_radius,
-            scenario.obstacle_xy, scenario.obstacle_radius, scenario.obstacle_influence, scenario.obstacle_mask,
-        )
+        x = potentials.adaptive_exponent(p, scenario, params, headings)
         return u_a + potentials.adaptive_obstacle(x, w2cur)
-    return u_a + potentials.traditional_obstacle(
-        p, headings, params.lam, scenario.robot_radius,
-        scenario.obstacle_xy, scenario.obstacle_radius, scenario.obstacle_influence, scenario.obstacle_mask,
-        params.eta, params.rho0,
-    )
+    return u_a + potentials.traditional_obstacle(p, scenario, params, headings)
 
 
 def first_argmin(u):
@@ -160,7 +139,7 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
     k = chosen[2].astype(jnp.int32)
     p_next = state.p + params.lam * chosen[:2]
 
-    dist = potentials.obstacle_distances(p_next, scenario.obstacle_xy)
+    dist = potentials.obstacle_distances(p_next, scenario)
     collided = jnp.any(scenario.obstacle_mask & (dist < scenario.robot_radius + scenario.obstacle_radius))
     reached = _norm(p_next - scenario.goal) <= params.goal_ratio * params.lam
     status = jnp.where(collided, COLLIDED, jnp.where(reached, REACHED, RUNNING)).astype(jnp.int32)
@@ -216,14 +195,17 @@ def simulate(scenario: ScenarioBatch, params: Params, *, max_steps: int, traject
 
     state0 = init_state(scenario, params)
     final, recs = jax.lax.scan(body, state0, jnp.arange(max_steps, dtype=jnp.int32))
-    metrics = _metrics(final, scenario)
+    metrics = run_metrics(final, scenario)
     if not trajectories:
         return metrics, None
     positions = jnp.concatenate([scenario.start[None, :], recs.position], axis=0)
     return metrics, StepRecord(position=positions, w2cur=recs.w2cur, heading=recs.heading)
 
 
-def _metrics(state: PlanState, scenario: ScenarioBatch) -> Metrics:
+def run_metrics(state: PlanState, scenario: ScenarioBatch) -> Metrics:
+    """:class:`Metrics` with () leaves: one run's, from its final (or current) state; a run
+    still stepping counts as a timeout. Each metric's dtype is its kind's (int32 or the state's
+    float dtype; :func:`apfjax.metrics.check_dtypes` tells a mismatch)."""
     straight = _norm(scenario.goal - scenario.start)
     return Metrics(
         status=jnp.where(state.status == RUNNING, TIMEOUT, state.status).astype(jnp.int32),
@@ -273,213 +255,21 @@ def simulate_runs(batch: ScenarioBatch, params: Params, *, max_steps: int, traje
 simulate_runs_jit = jax.jit(simulate_runs, static_argnames=("max_steps", "trajectories"))
 
 
-@dataclasses.dataclass(frozen=True)
-class RolloutResult:
-    """What :func:`rollout` returns, as NumPy arrays; ``...`` is ``(G,)`` with a grid, else ``()``.
-
-    positions: (..., S, max_steps + 1, 2)   p_0 .. p_max_steps (frozen once finished)
-    w2cur: (..., S, max_steps)               the w2cur each step used
-    heading: (..., S, max_steps)             chosen heading index, -1 once finished
-    status: (..., S) int codes into ``STATUS_NAMES``; ``status_names`` gives strings
-    steps, stall_events: (..., S) ints; path_length, path_ratio, min_clearance,
-    final_distance, turning: (..., S) floats.
-    """
-
-    names: tuple[str, ...]
-    params: Params
-    max_steps: int
-    positions: np.ndarray | None
-    w2cur: np.ndarray | None
-    heading: np.ndarray | None
-    status: np.ndarray
-    steps: np.ndarray
-    path_length: np.ndarray
-    path_ratio: np.ndarray
-    min_clearance: np.ndarray
-    stall_events: np.ndarray
-    final_distance: np.ndarray
-    turning: np.ndarray
-
-    STATUS_NAMES = STATUS_NAMES
-
-    @property
-    def status_names(self) -> np.ndarray:
-        """(..., S) status strings."""
-        return np.asarray(STATUS_NAMES, dtype=object)[self.status]
-
-    def metrics(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name) for name in METRIC_NAMES}
+# Names that moved out of this module, still importable from it (``from apfjax.planner
+# import rollout``). Imported on first use: those modules import this one.
+_MOVED = {
+    "RolloutResult": "apfjax.rollouts",
+    "largest_budget": "apfjax.rollouts",
+    "rollout": "apfjax.rollouts",
+    "simulate_queue": "apfjax.sweep_kernel",
+    "simulate_queue_jit": "apfjax.sweep_kernel",
+    "simulate_queue_sharded": "apfjax.sweep_kernel",
+    "simulate_queue_sharded_jit": "apfjax.sweep_kernel",
+}
+__all__ += sorted(_MOVED)
 
 
-def largest_budget(scenarios: Scenarios, params: Params) -> int:
-    """The largest step budget over scenarios and grid points (float64, host)."""
-    dist = np.hypot(*(scenarios.goal - scenarios.start).T)
-    lam = np.atleast_1d(np.asarray(params.lam, np.float64))
-    ratio = np.atleast_1d(np.asarray(params.budget_ratio, np.float64))
-    return int(np.max(np.ceil(ratio[:, None] * dist[None, :] / lam[:, None])))
-
-
-def rollout(
-    scenarios: Scenarios,
-    params: Params | None = None,
-    *,
-    max_steps: int | None = None,
-    dtype: str = "float32",
-    trajectories: bool = True,
-) -> RolloutResult:
-    """Roll out every scenario at every parameter point.
-
-    scenarios: ``S`` scenarios; params: scalars, or ``(G,)`` grid axes.
-    max_steps: the static scan length (default: the largest step budget, so that the
-    budget decides). dtype: "float32" or "float64" (float64 is enabled for this call
-    only). trajectories: keep positions / w2cur / headings (set ``False`` for metrics
-    only, which needs far less memory).
-    """
-    params = (params or Params()).validate()
-    if dtype not in ("float32", "float64"):
-        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
-    limits.check_numerics(scenarios, {f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, source="rollout")
-    if max_steps is None:
-        max_steps = largest_budget(scenarios, params)
-    max_steps = int(max_steps)
-    limits.check_max_steps(max_steps, "rollout")
-    grid = params.grid_size is not None
-    with jax.enable_x64(dtype == "float64"):
-        metrics, recs = simulate_batch_jit(
-            scenarios.batch(dtype), params.as_arrays(dtype),
-            max_steps=max_steps, trajectories=trajectories, grid=grid,
-        )
-        metrics = jax.tree.map(np.asarray, metrics)
-        recs = jax.tree.map(np.asarray, recs) if recs is not None else None
-    return RolloutResult(
-        names=scenarios.names,
-        params=params,
-        max_steps=max_steps,
-        positions=recs.position if recs is not None else None,
-        w2cur=recs.w2cur if recs is not None else None,
-        heading=recs.heading if recs is not None else None,
-        **metrics._asdict(),
-    )
-
-
-class _Queue(NamedTuple):
-    """Carry of :func:`simulate_queue`: ``B`` lanes working through ``N`` runs."""
-
-    run: Any  # (B,) int32 run held by each lane; N when idle
-    state: PlanState  # (B,) leaves
-    scenario: ScenarioBatch  # (B,) leaves: each lane's scenario
-    params: Params  # (B,) numeric leaves: each lane's parameter point
-    budget: Any  # (B,) int32
-    next_run: Any  # () int32 first run not yet started
-    out: Metrics  # (N,) leaves
-
-
-def _take(tree, index):
-    return jax.tree.map(lambda a: a[index], tree)
-
-
-def _select(mask, new, old):
-    return jax.tree.map(lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o), new, old)
-
-
-def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, *, max_steps: int, lanes: int,
-                   refill_every: int = 8):
-    """Metrics of every (grid point, scenario) run, computed by ``lanes`` lanes that each
-    take the next pending run as soon as theirs finishes (a work queue).
-
-    batch: ``S`` scenarios; params: numeric leaves of shape ``(G,)``; run ``r`` is grid
-    point ``r // S`` with scenario ``r % S``. Only runs ``first_run <= r < n_runs`` are
-    computed (the rest is padding, or another device's share; their metrics are zeros);
-    default all ``G * S``.
-    Returns Metrics with leaves ``(G, S)``. Unlike a fixed-length scan over the whole batch, finished
-    runs cost nothing: the loop ends when the last run does, and a lane never idles
-    while runs are pending. Each run follows exactly the steps of :func:`simulate`.
-    """
-    S = batch.start.shape[0]
-    G = params.w2.shape[0]
-    N = G * S
-    B = min(lanes, N)
-
-    def load(run):
-        """(B,) runs -> their scenarios, parameters, initial states and budgets."""
-        safe = jnp.minimum(run, N - 1)
-        sc = _take(batch, safe % S)
-        pa = _take(params, safe // S)
-        state = jax.vmap(init_state)(sc, pa)
-        budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(sc, pa)
-        return sc, pa, state, budget
-
-    n_runs = jnp.asarray(N if n_runs is None else n_runs, jnp.int32)
-    first_run = jnp.asarray(first_run, jnp.int32)
-    run0 = first_run + jnp.arange(B, dtype=jnp.int32)
-    run0 = jnp.where(run0 < n_runs, run0, N)
-    sc0, pa0, st0, bu0 = load(run0)
-    metric_dtypes = Metrics(*(jnp.int32, jnp.int32) + (batch.start.dtype,) * 3 + (jnp.int32,) + (batch.start.dtype,) * 2)
-    out0 = Metrics(*(jnp.zeros((N,), d) for d in metric_dtypes))
-    carry = _Queue(run0, st0, sc0, pa0, bu0, first_run + B, out0)
-
-    headings = heading_constant(params.K, batch.start.dtype)
-    step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu)[0])
-
-    def cond(q: _Queue):
-        return jnp.any(q.run < N)
-
-    def body(q: _Queue):
-        # Several steps between refills: a finished run idles at most refill_every - 1
-        # steps, and the gathers and scatters of a refill are paid once per block.
-        state = jax.lax.fori_loop(0, refill_every, lambda _, st: step(st, q.scenario, q.params, q.budget), q.state)
-        holding = q.run < N
-        finished = holding & ((state.status != RUNNING) | (state.steps >= q.budget))
-        metrics = jax.vmap(_metrics)(state, q.scenario)
-        out = jax.tree.map(lambda o, m: o.at[jnp.where(finished, q.run, N)].set(m, mode="drop"), q.out, metrics)
-        rank = (jnp.cumsum(finished.astype(jnp.int32)) - 1).astype(jnp.int32)
-        candidate = q.next_run + rank
-        new_run = jnp.where(finished, jnp.where(candidate < n_runs, candidate, N), q.run)
-        refill = finished & (new_run < N)
-        sc_new, pa_new, st_new, bu_new = load(new_run)
-        return _Queue(
-            run=new_run,
-            state=_select(refill, st_new, state),
-            scenario=_select(refill, sc_new, q.scenario),
-            params=_select(refill, pa_new, q.params),
-            budget=jnp.where(refill, bu_new, q.budget),
-            next_run=(q.next_run + jnp.sum(finished.astype(jnp.int32))).astype(jnp.int32),
-            out=out,
-        )
-
-    final = jax.lax.while_loop(cond, body, carry)
-    return jax.tree.map(lambda a: a.reshape(G, S), final.out)
-
-
-simulate_queue_jit = jax.jit(simulate_queue, static_argnames=("max_steps", "lanes", "refill_every"))
-
-
-def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, *, max_steps: int, lanes: int,
-                           devices, refill_every: int = 8):
-    """:func:`simulate_queue` with the runs split over ``devices`` (for example the host
-    CPU devices that ``jax_num_cpu_devices`` makes, one per core): each device works
-    through a contiguous share with its own lanes, so every core stays busy, small
-    operations included. Returns Metrics (G, S) like ``simulate_queue``."""
-    from jax.sharding import Mesh, PartitionSpec as P
-
-    mesh = Mesh(np.array(devices), ("d",))
-    D = len(devices)
-
-    def share(batch, params, n_runs):
-        d = jax.lax.axis_index("d")
-        per = (n_runs + D - 1) // D
-        lo = jnp.minimum(d * per, n_runs)
-        hi = jnp.minimum(lo + per, n_runs)
-        m = simulate_queue(batch, params, hi, lo, max_steps=max_steps, lanes=lanes, refill_every=refill_every)
-        return jax.tree.map(lambda a: a[None], m)
-
-    parts = jax.shard_map(share, mesh=mesh, in_specs=(P(), P(), P()), out_specs=P("d"), check_vma=False)(
-        batch, params, n_runs
-    )
-    per = (n_runs + D - 1) // D
-    owner = jnp.minimum(jnp.arange(parts.status.shape[1] * parts.status.shape[2]) // jnp.maximum(per, 1), D - 1)
-    owner = owner.reshape(parts.status.shape[1:])
-    return jax.tree.map(lambda a: jnp.take_along_axis(a, owner[None], axis=0)[0], parts)
-
-
-simulate_queue_sharded_jit = jax.jit(simulate_queue_sharded, static_argnames=("max_steps", "lanes", "devices", "refill_every"))
+def __getattr__(name: str):
+    if name in _MOVED:
+        return getattr(importlib.import_module(_MOVED[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

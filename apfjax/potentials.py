@@ -1,22 +1,30 @@
-"""The heading table and the potentials of SPEC section 1, for one robot position.
+"""The heading table and the potentials of docs/method.md, for one robot position.
 
-Pure functions of one scenario; ``vmap`` batches them. ``K`` headings, ``M`` obstacle
-slots. The obstacle reductions are unrolled elementwise expressions over the slots (a
-balanced tree of compare-select mins for the adaptive term, an ordered sum for the
-traditional one), not ``jnp.min`` / ``jnp.sum`` over an obstacle axis: XLA:CPU fuses them
-into one vectorised loop over headings, several times faster than its reduction kernels.
+Pure functions of one scenario (a :class:`~apfjax.scenarios.ScenarioBatch` without its
+batch axis: start, goal (2,), robot_radius (), obstacle fields (M, ...)) and one parameter
+point (:class:`~apfjax.params.Params` with scalar leaves); ``vmap`` batches them. ``K``
+headings, ``M`` obstacle slots. The obstacle reductions are unrolled elementwise
+expressions over the slots (a balanced tree of compare-select mins for the adaptive term,
+an ordered sum for the traditional one), not ``jnp.min`` / ``jnp.sum`` over an obstacle
+axis: XLA:CPU fuses them into one vectorised loop over headings, several times faster
+than its reduction kernels.
 Capacities above ``GROUP`` slots are folded over groups (:func:`fold_obstacles`).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-RHO_MIN = 1e-9  # traditional variant: distances are clamped here (SPEC section 1)
+if TYPE_CHECKING:
+    from apfjax.params import Params
+    from apfjax.scenarios import ScenarioBatch
+
+RHO_MIN = 1e-9  # traditional variant: distances are clamped here (docs/method.md)
 
 
 def heading_table(K: int = 120) -> np.ndarray:
@@ -46,27 +54,32 @@ def heading_table(K: int = 120) -> np.ndarray:
     return u
 
 
-def attractive(p, goal, headings, lam, w_a):
+def attractive(p, scenario: ScenarioBatch, params: Params, headings):
     """(K,) ``w_a * |goal - c_k|^2`` at the candidates ``c_k = p + lam u_k``.
 
     Expanded as ``w_a (|g - p|^2 + lam^2) - 2 w_a lam u_k.(g - p)``: two multiply-adds
-    per heading instead of forming the (K, 2) candidates. p, goal: (2,), headings: (K, 2).
+    per heading instead of forming the (K, 2) candidates. p: (2,), headings: (K, 2).
     """
-    d = goal - p
+    lam, w_a = params.lam, params.w_a
+    d = scenario.goal - p
     offset = w_a * (d[0] * d[0] + d[1] * d[1] + lam * lam)
     slope = (-2.0 * w_a * lam) * d
     return offset + slope[0] * headings[:, 0] + slope[1] * headings[:, 1]
 
 
-def adaptive_exponent(p, headings, lam, sigma, robot_radius, obstacle_xy, obstacle_radius, obstacle_influence, obstacle_mask):
+def adaptive_exponent(p, scenario: ScenarioBatch, params: Params, headings):
     """(K,) ``min_i (|c_k - o_i|^2 - R^2 - r_i^2) / (sigma s_i)^2`` over present obstacles.
 
     ``+inf`` where no obstacle is present, so ``exp(-x)`` is then 0. Uses
     ``|c_k - o_i|^2 = |p - o_i|^2 + 2 lam u_k.(p - o_i) + lam^2`` so that each
-    (heading, obstacle) pair costs two multiply-adds and a min (SPEC section 3).
+    (heading, obstacle) pair costs two multiply-adds and a min (docs/method.md, numerics).
 
-    p: (2,), headings: (K, 2), obstacle_xy: (M, 2), the other obstacle fields: (M,).
+    p: (2,), headings: (K, 2); the scenario's obstacle_xy: (M, 2), its other obstacle
+    fields: (M,).
     """
+    lam, sigma = params.lam, params.sigma
+    robot_radius, obstacle_xy, obstacle_radius = scenario.robot_radius, scenario.obstacle_xy, scenario.obstacle_radius
+    obstacle_influence, obstacle_mask = scenario.obstacle_influence, scenario.obstacle_mask
     K = headings.shape[0]
     M = obstacle_xy.shape[0]
     dtype = headings.dtype
@@ -147,12 +160,15 @@ def adaptive_obstacle(exponent, w2cur):
     return jnp.where(w2cur > 0, w2cur * jnp.exp(-exponent), 0.0)
 
 
-def traditional_obstacle(p, headings, lam, robot_radius, obstacle_xy, obstacle_radius, obstacle_influence, obstacle_mask, eta, rho0):
+def traditional_obstacle(p, scenario: ScenarioBatch, params: Params, headings):
     """(K,) Khatib potential ``sum_i 1/2 eta (1/rho_i - 1/rho0_i)^2`` where ``rho_i <= rho0_i``.
 
     ``rho_i = max(|c_k - o_i| - r_i - R, 1e-9)``, ``rho0_i = rho0 * s_i``. Shapes as
     :func:`adaptive_exponent`.
     """
+    lam, eta, rho0 = params.lam, params.eta, params.rho0
+    robot_radius, obstacle_xy, obstacle_radius = scenario.robot_radius, scenario.obstacle_xy, scenario.obstacle_radius
+    obstacle_influence, obstacle_mask = scenario.obstacle_influence, scenario.obstacle_mask
     K = headings.shape[0]
     M = obstacle_xy.shape[0]
     dtype = headings.dtype
@@ -179,21 +195,24 @@ def traditional_obstacle(p, headings, lam, robot_radius, obstacle_xy, obstacle_r
     return fold_obstacles(group_sum, total, columns, (0.0, 0.0, 0.0, 0.0, 1.0, False))
 
 
-def obstacle_distances(p, obstacle_xy):
-    """(M,) ``|p - o_i|``. p: (2,), obstacle_xy: (M, 2)."""
-    d = p - obstacle_xy
+def obstacle_distances(p, scenario: ScenarioBatch):
+    """(M,) ``|p - o_i|`` to the scenario's obstacle slots (present or not). p: (2,)."""
+    d = p - scenario.obstacle_xy
     return jnp.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
 
 
-def field(points, goal, w_a, w2cur, sigma, robot_radius, obstacle_xy, obstacle_radius, obstacle_influence, obstacle_mask,
-          *, variant="adaptive", eta=10.0, rho0=2.0):
-    """(N,) the total potential at arbitrary ``points`` (N, 2) of one scenario, for
-    pictures of the field. Direct forms (no heading expansion)."""
-    d = goal - points
+def field(points, scenario: ScenarioBatch, params: Params, w2cur):
+    """(N,) the total potential at arbitrary ``points`` (N, 2) of one scenario at one
+    parameter point (``params.variant`` picks the obstacle term), with obstacle scale
+    ``w2cur`` (), for pictures of the field. Direct forms (no heading expansion)."""
+    w_a, sigma, eta, rho0 = params.w_a, params.sigma, params.eta, params.rho0
+    robot_radius, obstacle_xy, obstacle_radius = scenario.robot_radius, scenario.obstacle_xy, scenario.obstacle_radius
+    obstacle_influence, obstacle_mask = scenario.obstacle_influence, scenario.obstacle_mask
+    d = scenario.goal - points
     total = w_a * (d[:, 0] ** 2 + d[:, 1] ** 2)
     rel = points[:, None, :] - obstacle_xy[None]  # (N, M, 2)
     dist2 = rel[..., 0] ** 2 + rel[..., 1] ** 2
-    if variant == "adaptive":
+    if params.variant == "adaptive":
         x = (dist2 - robot_radius**2 - obstacle_radius**2) / (sigma * obstacle_influence) ** 2
         x = jnp.where(obstacle_mask, x, jnp.inf)
         best = jnp.min(x, axis=1, initial=jnp.inf)

@@ -30,15 +30,15 @@ from typing import Callable
 
 import numpy as np
 
-from apfjax import files, planner, potentials
+from apfjax import files, potentials
 from apfjax.errors import OutputError
-from apfjax.params import NUMERIC_FIELDS, STATIC_FIELDS, Params
-from apfjax.planner import COLLIDED, REACHED, STATUS_NAMES, TIMEOUT
-from apfjax.scenarios import Scenarios
+from apfjax.metrics import COLLIDED, REACHED, STATUS_NAMES, TIMEOUT
+from apfjax.params import Params
+from apfjax.scenarios import ScenarioBatch, Scenarios
+from apfjax.sweep_kernel import replay
 
 OUTCOME_COLORS = {REACHED: (46, 160, 67), COLLIDED: (220, 50, 47), TIMEOUT: (255, 153, 0)}
 FAILURE_FIRST = {COLLIDED: 0, TIMEOUT: 1, REACHED: 2}  # order in which runs are picked
-REPLAY_BATCH = 1024  # runs per replay call (padded, so one compile per program)
 POTENTIAL_PICTURES = 16  # plans: potential pictures for at most this many scenarios
 POTENTIAL_RESOLUTION = 128
 
@@ -68,45 +68,6 @@ def select_runs(grid_index: np.ndarray, scenario_index: np.ndarray, status: np.n
         rank = np.arange(len(g)) - np.repeat(first, np.diff(np.r_[first, len(g)]))
         chosen = order[rank < int(per_point)]
     return chosen[np.lexsort((scenario_index[chosen], grid_index[chosen]))]
-
-
-def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray, grid_index: np.ndarray,
-           *, max_steps: int, dtype: str = "float32"):
-    """Roll out the chosen runs again, keeping their trajectories.
-
-    Runs are grouped by program (``K``, ``restore``, ``variant``) and replayed in padded
-    batches of REPLAY_BATCH. Returns (positions (R, max_steps + 1, 2), w2cur (R,
-    max_steps), status (R,), steps (R,)) in the order given.
-    """
-    import jax
-
-    R = len(scenario_index)
-    positions = np.zeros((R, max_steps + 1, 2), dtype=dtype)
-    w2cur = np.zeros((R, max_steps), dtype=dtype)
-    status = np.zeros(R, dtype=np.int32)
-    steps = np.zeros(R, dtype=np.int32)
-    programs = {}
-    for r, g in enumerate(grid_index):
-        p = points[g]
-        programs.setdefault(tuple(p[f] for f in STATIC_FIELDS), []).append(r)
-    for statics, rows in programs.items():
-        rows = np.asarray(rows)
-        size = min(REPLAY_BATCH, 1 << (len(rows) - 1).bit_length())  # one padded shape per program
-        for b0 in range(0, len(rows), size):
-            part = rows[b0 : b0 + size]
-            pad = np.concatenate([part, np.full(size - len(part), part[-1])])
-            numeric = {f: np.array([points[grid_index[r]][f] for r in pad], dtype=np.float64) for f in NUMERIC_FIELDS}
-            params = Params(**numeric, **dict(zip(STATIC_FIELDS, statics)))
-            with jax.enable_x64(dtype == "float64"):
-                metrics, recs = planner.simulate_runs_jit(
-                    scenarios.subset(scenario_index[pad]).batch(dtype), params.as_arrays(dtype), max_steps=max_steps,
-                )
-                n = len(part)
-                positions[part] = np.asarray(recs.position)[:n]
-                w2cur[part] = np.asarray(recs.w2cur)[:n]
-                status[part] = np.asarray(metrics.status)[:n]
-                steps[part] = np.asarray(metrics.steps)[:n]
-    return positions, w2cur, status, steps
 
 
 def _circle_batch(centres, radii):
@@ -207,7 +168,16 @@ class Recorder:
         )
 
     def heatmap(self, png: Path) -> None:
-        key = f"heatmaps/{_entity_name(png.stem)}"
+        """Log a heatmap PNG at ``heatmaps/NAME`` (NAME from the file name, readable in
+        the viewer and unique in this recording). An SVG or PDF heatmap is not logged:
+        the viewer shows encoded PNG / JPEG images only."""
+        png = Path(png)
+        if png.suffix.lower() != ".png":
+            return
+        name = _entity_name(png.stem)
+        key, n = f"heatmaps/{name}", 2
+        while key in self.heatmaps:
+            key, n = f"heatmaps/{name}-{n}", n + 1
         self.rec.log(key, self.rr.EncodedImage(path=png, media_type="image/png"), static=True)
         self.heatmaps.append(key)
 
@@ -253,7 +223,15 @@ class Recorder:
 
 
 def _entity_name(text: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "._-=" else "_" for ch in text)
+    """``text`` as one entity path part that Rerun shows as it is: Rerun escapes every
+    character but ASCII letters, digits and ``-._`` (``=`` shows as ``\\=``), so a
+    heatmap's ``variant=adaptive_lam=0.2`` becomes ``variant-adaptive_lam-0.2``
+    (``=`` -> ``-``, any other character -> ``_``); a leading ``success_`` is dropped
+    (every heatmap is a success rate). Never empty, never ``.`` or ``..``."""
+    if text.startswith("success_"):
+        text = text[len("success_"):]
+    name = "".join(ch if ch.isascii() and (ch.isalnum() or ch in "._-") else "-" if ch == "=" else "_" for ch in text)
+    return name if name.strip(".") else f"_{name}"
 
 
 def _point_label(point: dict, swept: list[str]) -> str:
@@ -279,7 +257,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
                                                max_steps=spec.max_steps, dtype=spec.dtype)
     steps_table = table.column("steps").to_numpy()[rows]
     # In float32 a replay is a different compiled program, and a near-tie can go the other
-    # way (SPEC section 3); such runs are logged as replayed and labelled with both.
+    # way (docs/method.md, numerics); such runs are logged as replayed and labelled with both.
     differs = (rstatus != status[rows]) | (rsteps != steps_table)
     path = out / "trajectories.rrd"
     with Recorder(path) as rec:
@@ -355,12 +333,13 @@ def potential_picture(scenarios: Scenarios, index: int, params: Params, resoluti
     ys = np.linspace(lo[1], hi[1], resolution)
     X, Y = np.meshgrid(xs, ys)
     grid = np.column_stack([X.ravel(), Y.ravel()])
-    u = np.asarray(potentials.field(
-        jnp.asarray(grid, jnp.float32), jnp.asarray(scenarios.goal[index], jnp.float32), float(params.w_a), float(params.w2),
-        float(params.sigma), float(scenarios.robot_radius[index]), jnp.asarray(scenarios.obstacle_xy[index], jnp.float32),
-        jnp.asarray(scenarios.obstacle_radius[index], jnp.float32), jnp.asarray(scenarios.obstacle_influence[index], jnp.float32),
-        jnp.asarray(m), variant=params.variant, eta=float(params.eta), rho0=float(params.rho0),
-    ))
+    scenario = ScenarioBatch(  # one scenario, float32 (the robot radius a Python float, as it always was here)
+        start=jnp.asarray(scenarios.start[index], jnp.float32), goal=jnp.asarray(scenarios.goal[index], jnp.float32),
+        robot_radius=float(scenarios.robot_radius[index]), obstacle_xy=jnp.asarray(scenarios.obstacle_xy[index], jnp.float32),
+        obstacle_radius=jnp.asarray(scenarios.obstacle_radius[index], jnp.float32),
+        obstacle_influence=jnp.asarray(scenarios.obstacle_influence[index], jnp.float32), obstacle_mask=jnp.asarray(m),
+    )
+    u = np.asarray(potentials.field(jnp.asarray(grid, jnp.float32), scenario, params, float(params.w2)))
     cap = float(np.percentile(u, 90))
     z = np.minimum(u, cap)
     unit = (z - z.min()) / max(z.max() - z.min(), 1e-12)

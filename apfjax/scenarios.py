@@ -14,9 +14,12 @@ import numbers
 import stat
 import unicodedata
 from pathlib import Path
-from typing import Any, Iterable, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, NamedTuple, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:  # annotations only: the host-side scenarios never need JAX
+    import jax
 
 from apfjax.errors import InputError, short
 from apfjax.files import atomic_write
@@ -30,13 +33,13 @@ MAX_NAME = 200  # characters of a scenario name
 class ScenarioBatch(NamedTuple):
     """The core's scenario input (a pytree of arrays), ``S`` scenarios, capacity ``M``."""
 
-    start: Any  # (S, 2)
-    goal: Any  # (S, 2)
-    robot_radius: Any  # (S,)
-    obstacle_xy: Any  # (S, M, 2)
-    obstacle_radius: Any  # (S, M)
-    obstacle_influence: Any  # (S, M)   s_i, widens obstacle i's field
-    obstacle_mask: Any  # (S, M)   bool, True where an obstacle is present
+    start: jax.Array  # (S, 2)
+    goal: jax.Array  # (S, 2)
+    robot_radius: jax.Array  # (S,)
+    obstacle_xy: jax.Array  # (S, M, 2)
+    obstacle_radius: jax.Array  # (S, M)
+    obstacle_influence: jax.Array  # (S, M)   s_i, widens obstacle i's field
+    obstacle_mask: jax.Array  # (S, M)   bool, True where an obstacle is present
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

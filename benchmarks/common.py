@@ -99,7 +99,7 @@ def write(name: str, payload: dict) -> Path:
 
 
 def numpy_loop(sc, params: dict, steps: int):
-    """A per-scenario NumPy port of SPEC section 1 (float64, one scenario at a time,
+    """A per-scenario NumPy port of the method (docs/method.md) (float64, one scenario at a time,
     each step vectorised over headings and obstacles), as a port of the paper's MATLAB
     code runs. Returns (status codes, steps taken) per scenario; every run takes all
     ``steps`` steps (fixed workload) unless it collides or arrives."""
@@ -161,7 +161,7 @@ def numpy_batched(sc, params: dict, steps: int, dtype=np.float32):
     inv = 1.0 / (sigma * infl) ** 2  # (S, M)
     ux, uy = u[:, 0], u[:, 1]
     for t in range(steps):
-        # The same algebra as apfjax (SPEC section 3): |c - o|^2 expanded, one exp per heading.
+        # The same algebra as apfjax (docs/method.md, numerics): |c - o|^2 expanded, one exp per heading.
         gd = g - p  # (S, 2)
         ua = w_a * ((gd**2).sum(axis=1) + lam * lam)[:, None] - (2 * w_a * lam) * (gd[:, 0:1] * ux + gd[:, 1:2] * uy)
         d = p[:, None, :] - o  # (S, M, 2)

@@ -23,7 +23,6 @@ common.setup()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
 from throughput import K_FLOPS, apfjax_runner  # noqa: E402
 
 WIDE = {"xla_cpu_prefer_vector_width": 512}

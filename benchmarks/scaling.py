@@ -15,10 +15,10 @@ common.setup()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from throughput import apfjax_runner  # noqa: E402
 
 import apfjax  # noqa: E402
 from apfjax import planner  # noqa: E402
-from throughput import apfjax_runner  # noqa: E402
 
 
 def grid_runner(sc, points: int, steps: int):

@@ -28,3 +28,13 @@ def make_random_records(n: int, seed: int, max_obstacles: int = 8) -> list[dict]
 @pytest.fixture(scope="session")
 def random_scenarios() -> apfjax.Scenarios:
     return apfjax.Scenarios.from_records(make_random_records(120, seed=7), source="random")
+
+
+@pytest.fixture()
+def small_sweep(tmp_path):
+    """tests/helpers.SMALL written to a sweep file."""
+    from tests.helpers import SMALL
+
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    return path

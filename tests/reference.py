@@ -1,6 +1,6 @@
-"""An independent plain-NumPy float64 implementation of SPEC section 1, one run at a time.
+"""An independent plain-NumPy float64 implementation of the method (docs/method.md), one run at a time.
 
-Written straight from the SPEC text, without importing apfjax, so that the tests compare
+Written straight from the method's text (docs/method.md), without importing apfjax, so that the tests compare
 two implementations rather than one with itself. Direct forms throughout: candidates
 ``c = p + lam u``, ``|c - o|`` from coordinates, the max over obstacles of the ``exp``
 values (not the one-``exp`` shortcut).

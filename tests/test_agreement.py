@@ -66,7 +66,7 @@ def test_float64_matches_numpy_reference(random_scenarios, reference_runs, which
 
 
 def _replay_check(result, scenarios, point, i):
-    """SPEC section 3: every step is a heading step within 1e-5 (relative) of the best
+    """docs/method.md, numerics: every step is a heading step within 1e-5 (relative) of the best
     potential at its position, w2cur and status follow the rules. Evaluated in float64
     on the float32 trajectory."""
     prm = {**reference.DEFAULTS, **point}
@@ -102,6 +102,7 @@ def _replay_check(result, scenarios, point, i):
         assert n == min(MAX_STEPS, budget) or abs(n - min(MAX_STEPS, budget)) <= 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", range(len(POINTS)))
 def test_float32_replay(random_scenarios, which):
     point = POINTS[which]
@@ -118,6 +119,7 @@ def test_float32_mostly_agrees_with_float64(random_scenarios, reference_runs):
     assert np.mean(same) >= 0.9
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", [POINTS[1], POINTS[5]], ids=["adaptive", "traditional"])
 def test_float64_matches_reference_above_one_obstacle_group(point):
     """Capacities above ``potentials.GROUP`` fold the obstacles in groups (the last one

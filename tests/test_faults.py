@@ -20,8 +20,9 @@ import pytest
 
 from apfjax.errors import OutputError
 from apfjax.sweep import load_sweep, run_sweep
-from tests.test_folder import TINY
-from tests.test_sweep import SMALL, cli
+from tests.helpers import SMALL, TINY, cli
+
+pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 ARGS = ("--chunk-size", "16", "--quiet")

@@ -11,26 +11,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from apfjax.errors import InputError
-from apfjax.sweep import load_sweep, run_sweep
 from apfjax.sweep import folder as runfolder
-from tests.test_sweep import SMALL, cli
+from apfjax.sweep import load_sweep, run_sweep
+from tests.helpers import SMALL, TINY, cli
 
-TINY = """
-name = "tiny"
-max_steps = 120
-[[scenarios]]
-generator = "paper"
-[[scenarios]]
-generator = "random"
-count = 5
-seed = 4
-obstacles = [2, 5]
-arena = [0, 0, 12, 12]
-min_distance = 6.0
-[grid]
-sigma = [0.5, 1.0]
-w2 = [100.0, 300.0, 900.0]
-"""
+pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
 
 @pytest.fixture(scope="module")

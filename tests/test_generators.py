@@ -114,3 +114,19 @@ def test_bad_generator_arguments(name, args, field):
     with pytest.raises(InputError) as info:
         generate(name, args, source="x.toml")
     assert info.value.field == field and "x.toml" in str(info.value)
+
+
+@pytest.mark.parametrize("name", ["trap", "corridor"])
+def test_every_generated_point_lies_inside_the_arena(name):
+    arena = [0.0, 0.0, 20.0, 20.0]
+    sc = generate(name, {"count": 300, "seed": 5, "arena": arena})
+    for i in range(len(sc)):
+        m = sc.obstacle_mask[i]
+        xy, r, R = sc.obstacle_xy[i][m], sc.obstacle_radius[i][m], sc.robot_radius[i]
+        for p, extra in ((xy, r[:, None]), (sc.start[i][None], R), (sc.goal[i][None], R)):
+            assert (p - extra >= np.array(arena[:2]) - 1e-9).all() and (p + extra <= np.array(arena[2:]) + 1e-9).all(), i
+
+
+def test_a_scene_larger_than_the_arena_is_refused():
+    with pytest.raises(InputError, match="does not fit in the arena"):
+        generate("corridor", {"count": 2, "arena": [0, 0, 5, 5]})

@@ -20,6 +20,7 @@ def _same(a, b):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("variant", ["adaptive", "traditional"])
 def test_masked_obstacles_change_nothing(scenarios, dtype, variant):
@@ -88,6 +89,7 @@ def test_outputs_are_finite(scenarios):
     assert np.isposinf(result.min_clearance[~has]).all()
 
 
+@pytest.mark.slow
 def test_zero_obstacles_go_straight():
     records = [{"name": "free", "start": [0, 0], "goal": [3, 4], "robot_radius": 0.3, "obstacles": []}]
     for variant in ("adaptive", "traditional"):
@@ -100,6 +102,7 @@ def test_zero_obstacles_go_straight():
         assert np.isposinf(result.min_clearance[0])
 
 
+@pytest.mark.slow
 def test_w2_adaptation_rules():
     """On the trap of case 3, reset returns to w2 after every non-stall, gradual divides by kappa."""
     sc = apfjax.paper_cases().subset([2])
@@ -114,22 +117,37 @@ def test_w2_adaptation_rules():
             assert all(x == 0.5 or np.isclose(b, 300.0) for x, b in zip(w[1:] / w[:-1], w[1:]))
 
 
+@pytest.mark.slow
 def test_no_recompile_for_new_values_or_contents(scenarios, random_scenarios):
-    # Warm up one shape, then change only values and contents.
-    base = apfjax.Params(sigma=np.array([0.5, 1.0]), w2=np.array([100.0, 200.0]))
-    apfjax.rollout(scenarios, base, max_steps=50, trajectories=False)
-    size = planner.simulate_batch_jit._cache_size()
-    other = random_scenarios.subset(range(40, 80)).padded(scenarios.capacity) if random_scenarios.subset(range(40, 80)).capacity <= scenarios.capacity else None
-    apfjax.rollout(scenarios, apfjax.Params(sigma=np.array([0.3, 2.0]), w2=np.array([50.0, 900.0]), lam=0.3, kappa=0.9, eta=5.0), max_steps=50, trajectories=False)
-    if other is not None:
-        apfjax.rollout(other, base.replace(budget_ratio=3.0, goal_ratio=0.5), max_steps=50, trajectories=False)
-    assert planner.simulate_batch_jit._cache_size() == size
-    # A categorical change does compile (once).
-    apfjax.rollout(scenarios, base.replace(restore="gradual"), max_steps=50, trajectories=False)
-    apfjax.rollout(scenarios, base.replace(restore="gradual", sigma=np.array([0.9, 0.1])), max_steps=50, trajectories=False)
-    assert planner.simulate_batch_jit._cache_size() == size + 1
+    """New numeric values and new scenario contents of the same shapes reuse the one
+    compiled program; a categorical change compiles once more (chex counts the traces)."""
+    import chex
+    import jax
+
+    statics = ("max_steps", "trajectories", "grid")
+    chex.clear_trace_counter()
+    once = jax.jit(chex.assert_max_traces(planner.simulate_batch, n=1), static_argnames=statics)
+    other = random_scenarios.subset(range(40, 80))
+    assert other.capacity <= scenarios.capacity
+    other = other.padded(scenarios.capacity)  # same shapes, other contents
+    runs = [
+        (scenarios, apfjax.Params(sigma=np.array([0.5, 1.0]), w2=np.array([100.0, 200.0]))),
+        (scenarios, apfjax.Params(sigma=np.array([0.3, 2.0]), w2=np.array([50.0, 900.0]), lam=0.3, kappa=0.9, eta=5.0)),
+        (other, apfjax.Params(sigma=np.array([0.5, 1.0]), w2=np.array([100.0, 200.0]), budget_ratio=3.0, goal_ratio=0.5)),
+    ]
+    for sc, params in runs:  # a second trace would raise
+        jax.block_until_ready(once(sc.batch("float32"), params.as_arrays("float32"), max_steps=50, trajectories=False, grid=True))
+    chex.clear_trace_counter()
+    twice = jax.jit(chex.assert_max_traces(planner.simulate_batch, n=2), static_argnames=statics)
+    for restore, sigma in (("reset", [0.5, 1.0]), ("gradual", [0.5, 1.0]), ("gradual", [0.9, 0.1])):
+        params = apfjax.Params(sigma=np.array(sigma), w2=np.array([100.0, 200.0]), restore=restore)
+        twice(scenarios.batch("float32"), params.as_arrays("float32"), max_steps=50, trajectories=False, grid=True)
+    with pytest.raises(AssertionError):  # the counter does count: a third program is refused
+        twice(scenarios.batch("float32"), params.replace(variant="traditional").as_arrays("float32"), max_steps=50,
+              trajectories=False, grid=True)
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_of_simulate_directly(scenarios):
     """The core composes: simulate under jax.jit and jax.vmap by hand matches rollout."""
     import jax

@@ -11,7 +11,7 @@ import apfjax
 from apfjax import limits
 from apfjax.errors import InputError
 from apfjax.sweep import load_sweep, run_sweep
-from tests.test_sweep import cli
+from tests.helpers import cli
 
 BASE = 'name = "x"\nmax_steps = 50\n[[scenarios]]\ngenerator = "paper"\n'
 HUGE = "1" + "0" * 400
@@ -47,6 +47,7 @@ SWEEPS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("text,key,words", SWEEPS)
 def test_oversized_or_unfaithful_sweeps_are_refused_at_once(tmp_path, text, key, words):
     path = tmp_path / "big.toml"
@@ -104,6 +105,7 @@ PLANS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args,words", PLANS)
 def test_oversized_or_unfaithful_plans_are_refused_at_once(tmp_path, args, words):
     if args == ["MANY"]:
@@ -117,6 +119,7 @@ def test_oversized_or_unfaithful_plans_are_refused_at_once(tmp_path, args, words
     assert not (tmp_path / "p").exists() and done.stdout == ""
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "start,goal,x64,words",
     [
@@ -178,6 +181,7 @@ def test_hostile_scenario_files_give_one_short_line(tmp_path, data, words):
     assert "\n" not in msg and len(msg) <= 700 and words in msg and str(path) in msg, msg[:300]
 
 
+@pytest.mark.slow
 def test_hostile_file_on_the_command_line(tmp_path):
     path = tmp_path / "bin.json"
     path.write_bytes(bytes(range(256)) * 10)
@@ -185,6 +189,7 @@ def test_hostile_file_on_the_command_line(tmp_path):
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1 and "not UTF-8" in done.stderr
 
 
+@pytest.mark.slow
 def test_scenarios_out_must_be_a_file(tmp_path):
     done = cli("scenarios", "random", "--count", "2", "--out", str(tmp_path))
     assert done.returncode == 2 and "is a folder" in done.stderr and len(done.stderr.strip().splitlines()) == 1
@@ -201,6 +206,7 @@ def test_quoted_values_are_cut():
     assert len(str(info.value)) < 200
 
 
+@pytest.mark.slow
 def test_devices_fifos_and_folders_are_not_read(tmp_path):
     import os
 
@@ -213,6 +219,7 @@ def test_devices_fifos_and_folders_are_not_read(tmp_path):
     assert done.returncode == 2 and "not a regular file" in done.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "args,words,status",
     [

@@ -1,4 +1,4 @@
-"""SPEC section 2: the paper's three cases give the measured outcomes, in both dtypes."""
+"""the paper's cases (docs/method.md): the paper's three cases give the measured outcomes, in both dtypes."""
 
 import pytest
 
@@ -35,7 +35,7 @@ def test_paper_table(point, expected, dtype):
 
 
 def test_case1_is_a_saddle_not_a_trap():
-    """Without adaptation the robot still steps off the axis by itself (SPEC section 2)."""
+    """Without adaptation the robot still steps off the axis by itself (the paper's cases (docs/method.md))."""
     result = apfjax.rollout(apfjax.paper_cases().subset([0]), apfjax.Params(kappa=1.0), dtype="float64")
     assert result.status_names[0] == "reached"
     assert abs(result.positions[0, :, 1] - 6.0).max() > 0.5

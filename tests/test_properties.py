@@ -116,7 +116,7 @@ def test_sweep_tables_parse_or_fail_in_one_line(data):
     except InputError as exc:
         one_line_error(exc)
         return
-    assert spec.grid_size >= 1 and 1 <= spec.max_steps
+    assert spec.grid_size >= 1 and (spec.max_steps is None or 1 <= spec.max_steps)
 
 
 def _toml_bytes(data) -> bytes:

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 import apfjax
-from apfjax import planner
+from apfjax import planner, sweep_kernel
 from apfjax.generators import generate
+
+pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
 GRID = apfjax.Params(sigma=np.array([0.4, 0.8, 1.6, 0.8]), w2=np.array([80.0, 300.0, 900.0, 300.0]),
                      lam=np.array([0.2, 0.2, 0.3, 0.25]), restore="gradual")
@@ -17,7 +19,7 @@ def _both(scenarios, params, dtype, lanes, max_steps=150, n_runs=None):
     with jax.enable_x64(dtype == "float64"):
         args = (scenarios.batch(dtype), params.as_arrays(dtype))
         plain, _ = planner.simulate_batch_jit(*args, max_steps=max_steps, trajectories=False, grid=True)
-        queued = planner.simulate_queue_jit(*args, n_runs, max_steps=max_steps, lanes=lanes, refill_every=5)
+        queued = sweep_kernel.simulate_queue_jit(*args, n_runs, max_steps=max_steps, lanes=lanes, refill_every=5)
         return jax.tree.map(np.asarray, plain), jax.tree.map(np.asarray, queued)
 
 
@@ -37,7 +39,7 @@ def test_queue_equals_scan_in_float64(random_scenarios, lanes, variant):
 def test_queue_agrees_in_float32(random_scenarios):
     plain, queued = _both(random_scenarios.subset(range(60)), GRID, "float32", 64)
     same = (plain.status == queued.status) & (plain.steps == queued.steps)
-    assert same.mean() >= 0.97  # near-ties may legitimately go the other way (SPEC section 3)
+    assert same.mean() >= 0.97  # near-ties may legitimately go the other way (docs/method.md, numerics)
 
 
 def test_queue_skips_padding_and_stops_early():

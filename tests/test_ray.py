@@ -15,7 +15,9 @@ import pytest
 
 pytest.importorskip("ray")
 
-from tests.test_sweep import SMALL as SWEEP  # noqa: E402  (the same small sweep as the local tests)
+from tests.helpers import SMALL as SWEEP  # noqa: E402  (the same small sweep as the local tests)
+
+pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
 CHUNK = "16"
 

@@ -7,6 +7,8 @@ import os
 
 import pytest
 
+pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
+
 ray = pytest.importorskip("ray")
 psutil = pytest.importorskip("psutil")
 

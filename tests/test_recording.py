@@ -14,6 +14,8 @@ import apfjax.sweep
 from apfjax import recording
 from apfjax.planner import STATUS_NAMES
 
+pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
+
 rr = pytest.importorskip("rerun")
 
 

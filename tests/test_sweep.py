@@ -17,39 +17,9 @@ import apfjax
 from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep.runner import SweepError
+from tests.helpers import SMALL, cli
 
-SMALL = """
-name = "small"
-max_steps = 150
-[[scenarios]]
-generator = "paper"
-[[scenarios]]
-generator = "random"
-count = 13
-seed = 2
-obstacles = [3, 8]
-arena = [0, 0, 12, 12]
-min_distance = 6.0
-[params]
-kappa = 0.5
-[grid]
-variant = ["adaptive", "traditional"]
-sigma = [0.5, 1.0, 2.0]
-w2 = {start = 50, stop = 800, num = 3, scale = "log"}
-lam = [0.2, 0.3]
-"""
-
-
-def cli(*args, **kw):
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.run([sys.executable, "-m", "apfjax", *args], capture_output=True, text=True, timeout=600, env=env, **kw)
-
-
-@pytest.fixture()
-def small_sweep(tmp_path):
-    path = tmp_path / "small.toml"
-    path.write_text(SMALL)
-    return path
+pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
 
 @pytest.fixture(scope="module")
@@ -296,7 +266,6 @@ def test_bad_sweep_files_exit_2_and_write_nothing(tmp_path, extra, key, words):
     [
         ('name = "x"\nmax_steps = 50\n[[scenarios]]\nfile = "missing.json"\n', "scenarios[0].file"),
         ('name = "x"\nmax_steps = "many"\n[[scenarios]]\ngenerator = "paper"\n', "max_steps"),
-        ('name = "x"\n[[scenarios]]\ngenerator = "paper"\n', "max_steps"),
         ('name = "x"\nmax_steps = 50\n', "scenarios"),
         ('name = "x"\nmax_steps = 50\n[[scenarios]]\ngenerator = "random"\ncount = -3\n', "scenarios[0].count"),
         ('name = "x"\nmax_steps = 50\n[[scenarios]]\ngenerator = "random"\nobstacles = [9, 2]\n', "scenarios[0].obstacles"),
@@ -342,3 +311,18 @@ def test_grid_point_matches_the_full_grid():
     # categorical axes outermost: each (variant, restore) is one contiguous block
     blocks = [(p["variant"], p["restore"]) for p in points]
     assert blocks == sorted(blocks, key=lambda b: (["adaptive", "traditional"].index(b[0]), ["reset", "gradual"].index(b[1])))
+
+
+def test_max_steps_defaults_to_the_largest_step_budget(tmp_path):
+    path = tmp_path / "nomax.toml"
+    path.write_text('name = "nomax"\n[[scenarios]]\ngenerator = "paper"\n[grid]\nlam = [0.2, 0.4]\n')
+    spec = load_sweep(path)
+    assert spec.max_steps is None
+    outcome = run_sweep(spec, tmp_path / "o", progress=False)
+    assert outcome.manifest["max_steps"] == 600  # ceil(10 * 12 / 0.2): cases 1 and 2 are 12 apart
+    assert load_sweep(tmp_path / "o" / "sweep.toml").max_steps == 600  # the resolved sweep reruns as it ran
+    steps = pq.read_table(outcome.results).to_pydict()
+    budgets = {0.2: [600, 600, 440], 0.4: [300, 300, 220]}
+    for lam, scenario, status, n in zip(steps["lam"], steps["scenario_index"], steps["status"], steps["steps"]):
+        if status == "timeout":
+            assert n == budgets[lam][scenario]  # the budget ended the run, not the scan

@@ -17,8 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 
-from apfjax import planner
-from apfjax.params import NUMERIC_FIELDS, STATIC_FIELDS, Params
+from apfjax import sweep_kernel
+from apfjax.metrics import METRIC_KINDS, STATUS_NAMES
+from apfjax.params import Params
 from apfjax.scenarios import Scenarios
 from apfjax.sweep.spec import SweepSpec
 
@@ -98,16 +99,14 @@ def chunk_inputs(spec: SweepSpec, chunk: Chunk, scenarios: Scenarios, dtype: str
     g = np.concatenate([g, np.full(gb - len(g), g[-1])])  # pad by repeating the last point
     s = np.arange(chunk.scenarios[0], chunk.scenarios[1])
     s = np.concatenate([s, np.full(sb - len(s), s[-1])])
-    points = [spec.grid_point(i) for i in g]
-    numeric = {f: np.array([p[f] for p in points], dtype=np.float64) for f in NUMERIC_FIELDS}
-    static = {f: points[0][f] for f in STATIC_FIELDS}
-    return ChunkInputs(chunk, scenarios.subset(s), Params(**numeric, **static), dtype or spec.dtype, spec.max_steps)
+    params = Params.stack(spec.grid_point(i) for i in g)
+    return ChunkInputs(chunk, scenarios.subset(s), params, dtype or spec.dtype, spec.max_steps)
 
 
 class Kernel:
     """Compiles and runs chunks; one compiled program per (categorical block, shape).
 
-    A chunk runs as a work queue (:func:`apfjax.planner.simulate_queue`): ``lanes``
+    A chunk runs as a work queue (:func:`apfjax.sweep_kernel.simulate_queue`): ``lanes``
     runs step together and a finished run's lane takes the next pending run, so a
     chunk costs the steps its runs take, not ``max_steps`` for every run, and it ends
     when its last run does.
@@ -132,10 +131,10 @@ class Kernel:
                 t = time.perf_counter()
                 devices = tuple(jax.devices())
                 if len(devices) > 1:
-                    lowered = planner.simulate_queue_sharded_jit.lower(
+                    lowered = sweep_kernel.simulate_queue_sharded_jit.lower(
                         *args, jnp.asarray(0, jnp.int32), max_steps=inputs.max_steps, lanes=self.lanes, devices=devices)
                 else:
-                    lowered = planner.simulate_queue_jit.lower(
+                    lowered = sweep_kernel.simulate_queue_jit.lower(
                         *args, jnp.asarray(0, jnp.int32), max_steps=inputs.max_steps, lanes=self.lanes)
                 self._compiled[key] = lowered.compile()
                 self.compile_s += time.perf_counter() - t
@@ -154,26 +153,23 @@ class Kernel:
         return out
 
 
+MAY_BE_INFINITE = ("min_clearance",)  # +inf without obstacles
+
+
 def non_finite(metrics: dict[str, np.ndarray]) -> str | None:
-    """Name of the first metric with a NaN (or an infinity where none can be), else None."""
-    for name in ("path_length", "path_ratio", "final_distance", "turning"):
-        if not np.isfinite(metrics[name]).all():
+    """Name of the first real metric with a NaN (or an infinity where none can be), else None."""
+    reals = [name for name, kind in METRIC_KINDS.items() if kind == "real"]
+    for name in reals:
+        if name not in MAY_BE_INFINITE and not np.isfinite(metrics[name]).all():
             return name
-    if np.isnan(metrics["min_clearance"]).any():
-        return "min_clearance"
+    for name in reals:
+        if name in MAY_BE_INFINITE and np.isnan(metrics[name]).any():
+            return name
     return None
 
 
-METRIC_TYPES = {
-    "status": pa.string(),
-    "steps": pa.int32(),
-    "path_length": pa.float64(),
-    "path_ratio": pa.float64(),
-    "min_clearance": pa.float64(),
-    "stall_events": pa.int32(),
-    "final_distance": pa.float64(),
-    "turning": pa.float64(),
-}
+COLUMN_TYPES = {"code": pa.string(), "count": pa.int32(), "real": pa.float64()}  # a metric's kind -> its column
+METRIC_TYPES = {name: COLUMN_TYPES[kind] for name, kind in METRIC_KINDS.items()}  # in apfjax.metrics.Metrics order
 
 
 def metrics_table(metrics: dict[str, np.ndarray]) -> pa.Table:
@@ -182,9 +178,9 @@ def metrics_table(metrics: dict[str, np.ndarray]) -> pa.Table:
         "grid_index": pa.array(metrics["grid_index"], pa.int32()),
         "scenario_index": pa.array(metrics["scenario_index"], pa.int32()),
     }
-    names = np.asarray(planner.STATUS_NAMES, dtype=object)
+    names = np.asarray(STATUS_NAMES, dtype=object)
     for name, typ in METRIC_TYPES.items():
-        if name == "status":
+        if METRIC_KINDS[name] == "code":
             cols[name] = pa.array(names[metrics[name]], typ)
         else:
             cols[name] = pa.array(np.asarray(metrics[name]).astype(typ.to_pandas_dtype()), typ)

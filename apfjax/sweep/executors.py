@@ -7,7 +7,7 @@ way whatever the executor.
   "apfjax[ray]"``). A worker rebuilds nothing but the chunk's inputs, from the sweep and
   the chunk, and runs the same compiled code as the local executor: it gives its JAX as
   many CPU devices as the local executor has on the driver's machine, because the program
-  depends on the device count (one device: :func:`apfjax.planner.simulate_queue`; several:
+  depends on the device count (one device: :func:`apfjax.sweep_kernel.simulate_queue`; several:
   its sharded form), and in float32 the two can round a run differently (in the one-device
   program the runs in a chunk's last few lanes take the scalar remainder of XLA's
   vectorised loops, which rounds differently from the vector body).

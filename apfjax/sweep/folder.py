@@ -41,7 +41,7 @@ def chunk_file(index: int) -> str:
 
 def _damaged(out: Path, field: str, why: str) -> InputError:
     return InputError(f"is damaged ({field}: {why}); apfjax will not guess which files are its own: "
-                      "remove the folder yourself or choose another --out", source=str(out / MANIFEST))
+                      "remove the folder yourself or choose another out folder", source=str(out / MANIFEST))
 
 
 def _int(value, lo: int = 0, hi: int | None = None) -> bool:
@@ -63,7 +63,7 @@ def validate_manifest(data, out: Path) -> dict:
     """
     source = str(out / MANIFEST)
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise InputError("is not an apfjax sweep manifest, so the folder is not apfjax's; choose another --out",
+        raise InputError("is not an apfjax sweep manifest, so the folder is not apfjax's; choose another out folder",
                          source=source)
     version = data.get("format_version")
     if not _int(version, 1):
@@ -77,8 +77,10 @@ def validate_manifest(data, out: Path) -> dict:
         if not _safe_relative(name):
             raise _damaged(out, f"files[{i}]", f"not a path inside the folder: {short(name)}")
     chunks = data["chunks"]
-    if not _int(chunks.get("total"), 0) or not _int(chunks.get("runs_per_chunk"), 1):
-        raise _damaged(out, "chunks", "needs integer 'total' >= 0 and 'runs_per_chunk' >= 1")
+    if not _int(chunks.get("total"), 0) or not _int(chunks.get("chunk_size"), 1):
+        raise _damaged(out, "chunks", "needs integer 'total' >= 0 and 'chunk_size' >= 1")
+    if not isinstance(data.get("sessions", []), list) or not isinstance(data.get("outputs", {}), dict):
+        raise _damaged(out, "sessions", "must be a list (and outputs a table)")
     done = chunks.get("done")
     if not isinstance(done, list):
         raise _damaged(out, "chunks.done", "must be a list of chunk records")
@@ -198,7 +200,7 @@ class FolderLock:
             holder = holder if holder.isdigit() else "unknown"
             os.close(self.fd)
             raise InputError(f"is in use by another apfjax process (PID {holder}); wait for it to finish "
-                             "or stop it", source=str(out), field="--out") from None
+                             "or stop it", source=str(out), field="out") from None
         except OSError as exc:
             os.close(self.fd)
             raise OutputError(self.path, exc, action="cannot lock") from None

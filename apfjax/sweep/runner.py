@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from apfjax import limits as sizing
-from apfjax.errors import InputError, SweepError
+from apfjax.errors import InputError, SweepError, short
 from apfjax.files import atomic_write, make_folder, sha256_bytes, write_bytes
 from apfjax.limits import Limits
 from apfjax.params import NUMERIC_FIELDS
@@ -54,6 +54,7 @@ class SweepOutcome:
     heatmaps: list[Path]
     recording: Path | None
     manifest: dict
+    computed: bool = True  # False when a resumed folder was complete and nothing was done
 
 
 @dataclasses.dataclass
@@ -67,6 +68,8 @@ class SweepRun:
     manifest: dict
     done: dict  # chunk index -> record {index, sha256, rows, grid, scenarios}
     log: Callable[[str], None]
+    figure_format: str = "png"
+    dpi: int = 200
 
 
 def _now() -> str:
@@ -105,7 +108,8 @@ def check_sweep_shape(spec: SweepSpec, limits: Limits) -> None:
     sizing.check_headings(K, limits, source, "grid.K" if any(a.name == "K" for a in spec.grid) else "params.K")
     generated = sum(s.args.get("count", 3) for s in spec.sources if s.generator is not None)
     sizing.check_scenario_count(generated, limits, source)
-    sizing.check_work(spec.grid_size * generated, spec.max_steps, limits, source)  # before generating them
+    if spec.max_steps is not None:
+        sizing.check_work(spec.grid_size * generated, spec.max_steps, limits, source)  # before generating them
 
 
 def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: Limits, logged_runs: int = 0) -> chunking.ChunkPlan:
@@ -127,8 +131,8 @@ def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: L
             field = f"params.{field}"
         raise InputError(exc.detail, source=source, field=field) from None
     if logged_runs:
-        sizing.check_trajectories(logged_runs, spec.max_steps, limits, source, "--trajectories",
-                                  "log fewer runs per grid point (--trajectories N)")
+        sizing.check_trajectories(logged_runs, spec.max_steps, limits, source, "record",
+                                  "log fewer runs per grid point (sweep_recorder(N))")
     plan = chunking.plan_chunks(spec, len(scenarios), chunk_runs)
     if sizing._over(len(plan), limits.chunks):
         raise InputError(f"{chunk_runs:,} runs per chunk make {len(plan):,} chunks, above the limit {limits.chunks:,}; "
@@ -145,20 +149,21 @@ def _refusal(out: Path, manifest: dict, resume: bool, force: bool, fingerprint: 
         return None
     if not resume:
         if manifest["complete"]:
-            return InputError("holds a finished sweep; use --force to overwrite it", source=str(out), field="--out")
-        return InputError("holds an unfinished sweep; use --resume to continue it or --force to start over",
-                          source=str(out), field="--out")
+            return InputError("holds a finished sweep; use force=True to overwrite it", source=str(out), field="out")
+        return InputError("holds an unfinished sweep; use resume=True to continue it or force=True to start over",
+                          source=str(out), field="out")
     if manifest["fingerprint"] != fingerprint:
-        return InputError("holds a different sweep (sweep file or scenario files changed); use --force to start over",
-                          source=str(out), field="--resume")
+        return InputError("holds a different sweep (sweep file or scenario files changed); use force=True to start over",
+                          source=str(out), field="resume")
     if manifest["dtype"] != dtype:
         return InputError(f"the sweep there runs in {manifest['dtype']}; resume it in the same dtype"
-                          + (" (--x64)" if manifest["dtype"] == "float64" else " (without --x64)"), source=str(out), field="--resume")
-    started = manifest["chunks"]["runs_per_chunk"]
+                          + (" (dtype='float64')" if manifest["dtype"] == "float64" else " (dtype='float32')"), source=str(out),
+                          field="resume")
+    started = manifest["chunks"]["chunk_size"]
     if chunk_runs is not None and chunk_runs != started:
         return InputError(f"the sweep there was started with {started:,} runs per chunk, not {chunk_runs:,}; resume it "
-                          f"with the same chunk size (--chunk-size {started}, or leave --chunk-size and --memory-mb out)",
-                          source=str(out), field="--chunk-size")
+                          f"with the same chunk size (chunk_runs={started}, or leave chunk_runs and memory_mb out)",
+                          source=str(out), field="chunk_runs")
     return None
 
 
@@ -166,17 +171,17 @@ def inspect_folder(out: Path) -> dict | None:
     """Check ``out`` before anything is written: the manifest of the apfjax sweep there,
     None for an empty or new folder. A folder that is not apfjax's is refused."""
     if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", source=str(out), field="--out")
+        raise InputError("exists and is not a folder", source=str(out), field="out")
     if not out.exists() or runfolder.is_empty_for_us(out):
         return None
     for name in runfolder.FOLDERS:  # never write, nor remove, through a link to somewhere else
         sub = out / name
         if sub.is_symlink() or (sub.exists() and not sub.is_dir()):
             raise InputError(f"{name} is a symbolic link or not a folder; apfjax writes only into folders it made",
-                             source=str(out), field="--out")
+                             source=str(out), field="out")
     manifest = runfolder.read_manifest(out)
     if manifest is None:
-        raise InputError("is not empty and holds no apfjax sweep; choose another --out", source=str(out), field="--out")
+        raise InputError("is not empty and holds no apfjax sweep; choose another out folder", source=str(out), field="out")
     return manifest
 
 
@@ -203,7 +208,7 @@ def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype
         if force:
             n = runfolder.remove_owned(out, previous)
             if n:
-                log(f"--force: removed the {n} files of the previous sweep in {out} (nothing else)")
+                log(f"force: removed the {n} files of the previous sweep in {out} (nothing else)")
             return lock, None
         return lock, previous
     except BaseException:
@@ -232,8 +237,10 @@ def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkPlan
         "runs": spec.grid_size * len(scenarios),
         "max_steps": spec.max_steps,
         "files": files,
-        "chunks": {"total": len(plan), "runs_per_chunk": plan.chunk_runs, "shape": list(plan.chunks[0].shape),
-                   "file_pattern": runfolder.CHUNK_PATTERN, "done": []},
+        "chunks": {"total": len(plan), "chunk_size": plan.chunk_runs, "runs_per_chunk": max(c.runs for c in plan.chunks),
+                   "shape": list(plan.chunks[0].shape), "file_pattern": runfolder.CHUNK_PATTERN, "done": []},
+        "sessions": list(previous.get("sessions", [])) if previous else [],
+        "outputs": {},
         "timings": {},
     }
 
@@ -254,6 +261,23 @@ def verified_done(run_out: Path, previous: dict | None, plan: chunking.ChunkPlan
         else:
             good[rec["index"]] = rec
     return good
+
+
+def output_checksums(out: Path, names: list[str]) -> dict:
+    """{name: SHA-256} of the outputs of ``names`` that exist."""
+    return {n: sha256_bytes((out / n).read_bytes()) for n in names if (out / n).is_file()}
+
+
+def stale_outputs(out: Path, manifest: dict) -> list[str]:
+    """The outputs of a finished sweep that are missing or differ from their checksum."""
+    recorded = manifest.get("outputs") or {}
+    if not recorded:
+        return ["the outputs (no checksums recorded)"]
+    return [n for n, sha in recorded.items() if not (out / n).is_file() or sha256_bytes((out / n).read_bytes()) != sha]
+
+
+def _existing(path: Path) -> Path | None:
+    return path if path.is_file() else None
 
 
 def _record(out: Path, manifest: dict, done: dict) -> None:
@@ -320,7 +344,7 @@ def read_chunk(out: Path, chunk: chunking.Chunk, record: dict) -> pa.Table:
                 and np.array_equal(table.column("scenario_index").to_numpy(), s)):
             return table
     raise SweepError(f"chunk {chunk.index}: {chunk_file(chunk.index)} changed on disk during the run; "
-                     "run again with --resume to compute it again")
+                     "run again with resume=True to compute it again")
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -350,7 +374,8 @@ def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
     rows = outputs.summarise(results, spec)
     outputs.write_summary(out / "summary.csv", rows)
     axes = [(a.name, a.values) for a in spec.grid]
-    heatmaps = write_heatmaps(out / "heatmaps", rows, axes, spec.heatmap_x, spec.heatmap_y, spec.params, spec.name)
+    heatmaps = write_heatmaps(out / "heatmaps", rows, axes, spec.heatmap_x, spec.heatmap_y, spec.params, spec.name,
+                              fmt=run.figure_format, dpi=run.dpi)
     tables_s = time.perf_counter() - t
     t = time.perf_counter()
     recording = record(out, spec, run.scenarios, rows, heatmaps) if record else None
@@ -377,6 +402,8 @@ def run_sweep(
     log: Callable[[str], None] | None = None,
     executor=None,
     limits: Limits = sizing.DEFAULT,
+    figure_format: str = "png",
+    dpi: int = 200,
 ) -> SweepOutcome:
     """Run ``spec`` into folder ``out`` and write every output.
 
@@ -389,6 +416,8 @@ def run_sweep(
     :mod:`apfjax.recording`); its ``logged_runs(G, S)``, if it has one, sizes the
     recording. executor: where chunks run (:mod:`apfjax.sweep.executors`; default this
     process). limits: what the sweep may cost (:class:`apfjax.limits.Limits`).
+    figure_format, dpi: the heatmaps' format ("png", "svg" or "pdf"; the recording shows
+    PNG heatmaps only) and resolution.
 
     Raises :class:`InputError` for bad or too large input before writing anything,
     :class:`~apfjax.errors.OutputError` when a file cannot be written and
@@ -399,8 +428,12 @@ def run_sweep(
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if dtype is not None:
         spec = dataclasses.replace(spec, dtype=dtype)
+    if figure_format not in ("png", "svg", "pdf"):
+        raise InputError(f"must be png, svg or pdf, got {short(figure_format)}", field="figure_format")
+    if not 10 <= dpi <= 2000:
+        raise InputError(f"must be in [10, 2000], got {short(dpi)}", field="dpi")
     if chunk_runs is not None and chunk_runs < 1:
-        raise InputError(f"must be >= 1, got {chunk_runs}", source="run_sweep", field="chunk_runs")
+        raise InputError(f"must be >= 1, got {chunk_runs}", field="chunk_runs")
     check_sweep_shape(spec, limits)
     previous = inspect_folder(out)
     if resume and previous is not None:
@@ -408,40 +441,56 @@ def run_sweep(
             spec = dataclasses.replace(spec, dtype=previous["dtype"])  # resume as it was started
     t = time.perf_counter()
     scenarios = spec.load_scenarios()
+    spec = spec.with_max_steps(scenarios)
     scenarios_s = time.perf_counter() - t
     K = max(next((a.values for a in spec.grid if a.name == "K"), (spec.grid_point(0)["K"],)))
     asked = chunk_runs
     if chunk_runs is None:
-        chunk_runs = (previous["chunks"]["runs_per_chunk"] if resume and previous is not None
+        chunk_runs = (previous["chunks"]["chunk_size"] if resume and previous is not None
                       else chunking.default_chunk_runs(K, scenarios.capacity, memory_mb))
     logged = record.logged_runs(spec.grid_size, len(scenarios)) if hasattr(record, "logged_runs") else 0
     plan = size_sweep(spec, scenarios, chunk_runs, limits, logged)
     fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()  # the dtype is checked on its own
     lock, previous = open_folder(out, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype,
                                  chunk_runs=asked, log=log)
+    session = {"started": _now(), "resumed": previous is not None}
     try:
         from apfjax.plots import heatmap_names
 
-        heatmaps = heatmap_names([(a.name, a.values) for a in spec.grid], spec.heatmap_x, spec.heatmap_y)
-        manifest = new_manifest(spec, scenarios, plan, fingerprint, previous, heatmaps)
+        heatmaps = heatmap_names([(a.name, a.values) for a in spec.grid], spec.heatmap_x, spec.heatmap_y, fmt=figure_format)
         done = verified_done(out, previous, plan, log)
+        if previous is not None and previous["complete"] and len(done) == len(plan):
+            stale = stale_outputs(out, previous)
+            if not stale:
+                log(f"{out}: the sweep is complete and every file checks out against the manifest; nothing to do")
+                rows = outputs.summarise(out / "results.parquet", spec)
+                return SweepOutcome(out, rows, out / "results.parquet", out / "summary.csv",
+                                    [out / "heatmaps" / h for h in heatmaps], _existing(out / "trajectories.rrd"),
+                                    previous, computed=False)
+            log(f"{out}: {', '.join(stale)} changed or missing since the sweep finished; writing the outputs again")
+        manifest = new_manifest(spec, scenarios, plan, fingerprint, previous, heatmaps)
         _record(out, manifest, done)
         if done:
             log(f"resuming: {len(done)} of {len(plan)} chunks already done")
-        run = SweepRun(spec, scenarios, plan, out, manifest, done, log)
+        run = SweepRun(spec, scenarios, plan, out, manifest, done, log, figure_format, dpi)
 
         from apfjax.sweep.executors import LocalExecutor
 
         executor = executor or LocalExecutor()
+        chunks_before = len(done)
         chunk_timings = run_chunks(run, executor, progress)
         rows, heatmap_paths, recording, output_timings = write_outputs(run, record)
-        manifest.update(complete=True, finished=_now(), execution=executor.describe())
-        manifest["timings"] = {
+        timings = {
             "scenarios_s": scenarios_s, "compile_s": executor.compile_s, "kernel_s": executor.kernel_s,
             **chunk_timings, **output_timings, "total_s": time.perf_counter() - t_start,
         }
-        manifest["timings"] = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in manifest["timings"].items()}
+        timings = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in timings.items()}
+        session.update(finished=_now(), chunks_computed=len(done) - chunks_before, timings=timings)
+        manifest.update(complete=True, finished=session["finished"], execution=executor.describe(), timings=timings,
+                        outputs=output_checksums(out, [*OUTPUT_FILES, *(f"heatmaps/{h}" for h in heatmaps)]))
+        manifest["sessions"].append(session)
         _record(out, manifest, done)
     finally:
         lock.release()
-    return SweepOutcome(out, rows, out / "results.parquet", out / "summary.csv", heatmap_paths, recording, manifest)
+    return SweepOutcome(out, rows, out / "results.parquet", out / "summary.csv", heatmap_paths, recording, manifest,
+                        computed=True)

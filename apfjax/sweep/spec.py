@@ -1,4 +1,4 @@
-"""Sweep files (TOML, SPEC section 4): parsing, validation, the resolved form.
+"""Sweep files (TOML; format in the README): parsing, validation, the resolved form.
 
 ```toml
 name = "paper"
@@ -46,7 +46,6 @@ from apfjax.params import NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Par
 from apfjax.scenarios import Scenarios, load_scenarios, read_text_file
 
 TOP_KEYS = ("name", "description", "max_steps", "dtype", "scenarios", "params", "grid", "heatmap")
-CATEGORICAL = ("variant", "restore", "K")  # change the compiled program
 ALL_PARAMS = NUMERIC_FIELDS + STATIC_FIELDS
 MAX_STEPS_LIMIT = MAX_STEPS
 MAX_AXIS_VALUES = 100_000  # values of one range axis (the grid's size is a sweep limit)
@@ -77,7 +76,7 @@ class Axis:
 
     @property
     def categorical(self) -> bool:
-        return self.name in CATEGORICAL
+        return self.name in STATIC_FIELDS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +88,7 @@ class SweepSpec:
     path: str
     name: str
     description: str
-    max_steps: int
+    max_steps: int | None  # None until resolved: the largest step budget of the sweep (see with_max_steps)
     dtype: str
     sources: tuple[Source, ...]
     params: dict  # fixed parameter values (only those given)
@@ -118,6 +117,25 @@ class SweepSpec:
         elif index != 0:
             raise IndexError(index)
         return base
+
+    def with_max_steps(self, scenarios: Scenarios) -> "SweepSpec":
+        """The sweep with ``max_steps`` set: as given, or the largest step budget
+        ``ceil(budget_ratio * |goal - start| / lam)`` over its scenarios and grid (float64),
+        so that the budget, not the scan length, ends every run. InputError above the limit."""
+        if self.max_steps is not None:
+            return self
+        from apfjax.limits import check_max_steps
+
+        swept = {a.name: a.values for a in self.grid}
+        base = self.grid_point(0)
+        lam = min(float(v) for v in swept.get("lam", (base["lam"],)))
+        ratio = max(float(v) for v in swept.get("budget_ratio", (base["budget_ratio"],)))
+        dist = float(np.hypot(*(scenarios.goal - scenarios.start).T).max())
+        steps = ratio * dist / lam
+        steps = math.ceil(steps) if math.isfinite(steps) and steps < 1e18 else 10**18
+        check_max_steps(steps, self.path, "max_steps", " (the default, the largest step budget ceil(budget_ratio * "
+                        "|goal - start| / lam) of the sweep)")
+        return dataclasses.replace(self, max_steps=steps)
 
     def load_scenarios(self) -> Scenarios:
         """All scenarios of all sources, in order, deterministic for the file."""
@@ -184,10 +202,9 @@ def parse_sweep(data: dict, path: str | Path) -> SweepSpec:
     description = data.get("description", "")
     if not isinstance(description, str):
         raise _fail(path, "description", "must be a string")
-    if "max_steps" not in data:
-        raise _fail(path, "max_steps", "missing key")
-    max_steps = data["max_steps"]
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or not 1 <= max_steps <= MAX_STEPS_LIMIT:
+    max_steps = data.get("max_steps")  # None: the largest step budget, fixed once the scenarios are built
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int)
+                                  or not 1 <= max_steps <= MAX_STEPS_LIMIT):
         raise _fail(path, "max_steps", f"must be an integer in [1, {MAX_STEPS_LIMIT:,}], got {short(max_steps)}")
     dtype = data.get("dtype", "float32")
     if dtype not in ("float32", "float64"):
@@ -286,7 +303,7 @@ def _parse_grid(raw, params, path) -> list[Axis]:
         if name in params:
             raise _fail(path, key, "is both fixed in [params] and swept in [grid]")
         if isinstance(value, dict):
-            if name in CATEGORICAL:
+            if name in STATIC_FIELDS:
                 raise _fail(path, key, "a categorical axis takes a list of values")
             values = _expand_range(value, path, key)
         elif isinstance(value, list):
@@ -353,7 +370,7 @@ def _parse_heatmap(raw, grid, path):
     if raw is None:
         x = "sigma" if "sigma" in names else (names[0] if names else None)
         rest = [n for n in names if n != x]
-        y = "w2" if "w2" in rest else (next((n for n in rest if n not in CATEGORICAL), rest[0] if rest else None))
+        y = "w2" if "w2" in rest else (next((n for n in rest if n not in STATIC_FIELDS), rest[0] if rest else None))
         return x, y
     if not isinstance(raw, dict):
         raise _fail(path, "heatmap", "must be a table {x = ..., y = ...}")

@@ -1,0 +1,110 @@
+"""The host-side rollout: validated NumPy in, NumPy out, over scenarios and a parameter grid.
+
+:func:`rollout` is the library's entry point (``apfjax.rollout``): it checks the
+parameters and what the dtype can compute (:mod:`apfjax.limits`), picks the scan length,
+runs the compiled :func:`apfjax.planner.simulate_batch` in the requested dtype and
+returns a :class:`RolloutResult` of NumPy arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from apfjax import limits
+from apfjax.metrics import METRIC_NAMES, STATUS_NAMES
+from apfjax.params import NUMERIC_FIELDS, Params
+from apfjax.planner import simulate_batch_jit
+from apfjax.scenarios import Scenarios
+
+
+def _with_metric_fields(cls):
+    """``cls`` as a frozen dataclass with one ``np.ndarray`` field per metric of
+    :class:`apfjax.metrics.Metrics`, after the fields it declares, in the metrics' order."""
+    for name in METRIC_NAMES:
+        cls.__annotations__[name] = "np.ndarray"
+    return dataclasses.dataclass(frozen=True)(cls)
+
+
+@_with_metric_fields
+class RolloutResult:
+    """What :func:`rollout` returns, as NumPy arrays; ``...`` is ``(G,)`` with a grid, else ``()``.
+
+    positions: (..., S, max_steps + 1, 2)   p_0 .. p_max_steps (frozen once finished)
+    w2cur: (..., S, max_steps)               the w2cur each step used
+    heading: (..., S, max_steps)             chosen heading index, -1 once finished
+    and one (..., S) field per metric of :class:`apfjax.metrics.Metrics`, in its order:
+    status: int codes into ``STATUS_NAMES`` (``status_names`` gives strings);
+    steps, stall_events: ints; path_length, path_ratio, min_clearance, final_distance,
+    turning: floats.
+    """
+
+    names: tuple[str, ...]
+    params: Params
+    max_steps: int
+    positions: np.ndarray | None
+    w2cur: np.ndarray | None
+    heading: np.ndarray | None
+
+    STATUS_NAMES = STATUS_NAMES
+
+    @property
+    def status_names(self) -> np.ndarray:
+        """(..., S) status strings."""
+        return np.asarray(STATUS_NAMES, dtype=object)[self.status]
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in METRIC_NAMES}
+
+
+def largest_budget(scenarios: Scenarios, params: Params) -> int:
+    """The largest step budget over scenarios and grid points (float64, host)."""
+    dist = np.hypot(*(scenarios.goal - scenarios.start).T)
+    lam = np.atleast_1d(np.asarray(params.lam, np.float64))
+    ratio = np.atleast_1d(np.asarray(params.budget_ratio, np.float64))
+    return int(np.max(np.ceil(ratio[:, None] * dist[None, :] / lam[:, None])))
+
+
+def rollout(
+    scenarios: Scenarios,
+    params: Params | None = None,
+    *,
+    max_steps: int | None = None,
+    dtype: str = "float32",
+    trajectories: bool = True,
+) -> RolloutResult:
+    """Roll out every scenario at every parameter point.
+
+    scenarios: ``S`` scenarios; params: scalars, or ``(G,)`` grid axes.
+    max_steps: the static scan length (default: the largest step budget, so that the
+    budget decides). dtype: "float32" or "float64" (float64 is enabled for this call
+    only). trajectories: keep positions / w2cur / headings (set ``False`` for metrics
+    only, which needs far less memory).
+    """
+    params = (params or Params()).validate()
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    limits.check_numerics(scenarios, {f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, source="rollout")
+    if max_steps is None:
+        max_steps = largest_budget(scenarios, params)
+    max_steps = int(max_steps)
+    limits.check_max_steps(max_steps, "rollout")
+    grid = params.grid_size is not None
+    with jax.enable_x64(dtype == "float64"):
+        metrics, recs = simulate_batch_jit(
+            scenarios.batch(dtype), params.as_arrays(dtype),
+            max_steps=max_steps, trajectories=trajectories, grid=grid,
+        )
+        metrics = jax.tree.map(np.asarray, metrics)
+        recs = jax.tree.map(np.asarray, recs) if recs is not None else None
+    return RolloutResult(
+        names=scenarios.names,
+        params=params,
+        max_steps=max_steps,
+        positions=recs.position if recs is not None else None,
+        w2cur=recs.w2cur if recs is not None else None,
+        heading=recs.heading if recs is not None else None,
+        **metrics._asdict(),
+    )

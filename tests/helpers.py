@@ -1,0 +1,51 @@
+"""What several test modules share: the small sweeps and the command line run as a user runs it."""
+
+import os
+import subprocess
+import sys
+
+# 16 scenarios x 36 grid points (2 variants), about 10 s from the command line.
+SMALL = """
+name = "small"
+max_steps = 150
+[[scenarios]]
+generator = "paper"
+[[scenarios]]
+generator = "random"
+count = 13
+seed = 2
+obstacles = [3, 8]
+arena = [0, 0, 12, 12]
+min_distance = 6.0
+[params]
+kappa = 0.5
+[grid]
+variant = ["adaptive", "traditional"]
+sigma = [0.5, 1.0, 2.0]
+w2 = {start = 50, stop = 800, num = 3, scale = "log"}
+lam = [0.2, 0.3]
+"""
+
+# 8 scenarios x 6 grid points in 6 chunks of 8 runs: a finished folder to tamper with.
+TINY = """
+name = "tiny"
+max_steps = 120
+[[scenarios]]
+generator = "paper"
+[[scenarios]]
+generator = "random"
+count = 5
+seed = 4
+obstacles = [2, 5]
+arena = [0, 0, 12, 12]
+min_distance = 6.0
+[grid]
+sigma = [0.5, 1.0]
+w2 = [100.0, 300.0, 900.0]
+"""
+
+
+def cli(*args, **kw):
+    """``python -m apfjax ARGS`` in a subprocess, as a user runs it."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run([sys.executable, "-m", "apfjax", *args], capture_output=True, text=True, timeout=600, env=env, **kw)

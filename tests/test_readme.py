@@ -1,0 +1,73 @@
+"""Numbers in the README are checked here, not typed and left: every cell of the table of
+the paper's cases is run as it is written."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import apfjax
+
+pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+def paper_table():
+    """[(row parameters, column, eta/rho0 or None, [(status, steps)] * 3)] from the README."""
+    text = README.read_text()
+    block = text[text.index("### The paper's cases, as apfjax prints them"):]
+    table = block[block.index("\n|"):].split("\n\n")[0].strip().splitlines()
+    lines = table[2:]  # after the header and the rule
+    cells = []
+    for line in lines:
+        parts = [p.strip() for p in line.strip().strip("|").split("|")]
+        head, columns = parts[0], parts[1:]
+        row = {
+            "w2": float(re.search(r"w2 ([\d.]+)", head).group(1)),
+            "sigma": float(re.search(r"σ ([\d.]+)", head).group(1)),
+            "lam": float(re.search(r"λ ([\d.]+)", head).group(1)),
+            "restore": re.search(r"(reset|gradual)", head).group(1),
+        }
+        for column, cell in zip(("adaptive", "kappa1", "traditional"), columns):
+            main, _, note = cell.partition("(")
+            gains = re.match(r"η ([\d.]+), ρ0 ([\d.]+)", note)
+            cells.append((row, column, (float(gains.group(1)), float(gains.group(2))) if gains else None, _outcomes(main)))
+            other = re.search(r"with η ([\d.]+), ρ0 ([\d.]+): ([^)]*)", note)
+            if other:
+                cells.append((row, column, (float(other.group(1)), float(other.group(2))), _outcomes(other.group(3))))
+    return cells
+
+
+def _outcomes(text):
+    out, status = [], None
+    for part in text.split("/"):
+        words = part.split()
+        if len(words) == 2:
+            status = words[0]
+        out.append((status, int(words[-1])))
+    assert len(out) == 3, text
+    return out
+
+
+CELLS = paper_table()
+
+
+def test_the_table_is_parsed_whole():
+    assert len(CELLS) >= 9
+    assert {c[1] for c in CELLS} == {"adaptive", "kappa1", "traditional"}
+
+
+@pytest.mark.parametrize("row,column,gains,expected", CELLS, ids=[f"{c[0]['restore']}-{c[0]['lam']}-{c[1]}-{c[2]}" for c in CELLS])
+def test_every_cell_of_the_readme_paper_table(row, column, gains, expected):
+    params = apfjax.Params(**row)
+    if column == "kappa1":
+        params = params.replace(kappa=1.0)
+    if column == "traditional":
+        eta, rho0 = gains
+        params = params.replace(variant="traditional", eta=eta, rho0=rho0)
+    result = apfjax.rollout(apfjax.paper_cases(), params, dtype="float64", trajectories=False)
+    got = [(str(s), int(n)) for s, n in zip(result.status_names, result.steps)]
+    assert got == expected
+    assert np.all(result.steps >= 1)
