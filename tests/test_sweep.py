@@ -217,6 +217,14 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
         if steps:
             assert [got[c][1] for c in ("case1", "case2", "case3")] == steps, point
     assert len(outcome.heatmaps) == 16
+    # The counts that docs/method.md and sweeps/paper.toml quote: case 3 escaped at how many of
+    # the 36 sigma x w2 points (adaptive, kappa 0.5).
+    escaped = {}
+    for i in range(len(table["scenario"])):
+        if table["scenario"][i] == "case3" and table["variant"][i] == "adaptive" and table["kappa"][i] == 0.5:
+            key = (table["restore"][i], table["lam"][i])
+            escaped[key] = escaped.get(key, 0) + (table["status"][i] == "reached")
+    assert escaped == {("reset", 0.2): 10, ("reset", 0.1): 0, ("gradual", 0.2): 32, ("gradual", 0.1): 28}
 
 
 def test_scenarios_command_writes_a_shareable_file(tmp_path):
