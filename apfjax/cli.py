@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     plan = sub.add_parser("plan", help="run scenarios at one parameter point and print their metrics")
-    plan.add_argument("scenarios", nargs="?", metavar="SCENARIOS.json", help="scenario file (JSON; format in the README)")
+    plan.add_argument("scenarios", nargs="?", metavar="SCENARIOS.json", help="scenario file (JSON; format in docs/method.md)")
     plan.add_argument("--paper", action="store_true", help="run the three cases of the paper instead of a file")
     plan.add_argument("--x64", action="store_true", help="compute in float64 (default float32)")
     plan.add_argument("--max-steps", type=int, default=None, metavar="N", help="scan length (default: the largest step budget)")
@@ -224,7 +224,7 @@ def _run_sweep(args: argparse.Namespace) -> int:
     spec = load_sweep(path)
     out = Path(args.out) if args.out else Path("runs") / spec.name
     hint = f"apfjax: interrupted; finished chunks are kept. Continue with: {_resume_hint(args, out)}"
-    interrupts.set_message(hint)
+    interrupts.set_message(("" if args.quiet else "\n") + hint)  # after the progress bar's line
     record = None
     if trajectories != "none":
         from apfjax import recording
@@ -273,9 +273,12 @@ def _print_sweep_summary(outcome, spec) -> None:
         print(f"{spec.name}: {size}, complete; nothing computed or written in this session")
     else:
         session = m["sessions"][-1]
-        part = (f"; this session computed {session['chunks_computed']} of {m['chunks']['total']} chunks"
-                if session["resumed"] else "")
-        print(f"{spec.name}: {size} in {t['total_s']:.1f} s (compile {t['compile_s']:.1f} s, kernel {t['kernel_s']:.1f} s{part})")
+        timing = f"{t['total_s']:.1f} s (compile {t['compile_s']:.1f} s, kernel {t['kernel_s']:.1f} s)"
+        if session["resumed"]:
+            print(f"{spec.name}: {size}; this session computed {session['chunks_computed']} of {m['chunks']['total']} chunks "
+                  f"({t['runs_computed']} runs) and wrote the outputs in {timing}")
+        else:
+            print(f"{spec.name}: {size} in {timing}")
     print("best grid points by success rate (95% Wilson interval):")
     print(format_table(shown, ["grid", *swept, "success", "runs"]))
     print(f"results:   {outcome.results}")
@@ -389,6 +392,8 @@ def _run_view(args: argparse.Namespace) -> int:
 
     path = Path(args.folder)
     rrd = path / "trajectories.rrd" if path.is_dir() else path
+    if not path.exists():
+        raise InputError("does not exist", source=str(path), field="view")
     if not rrd.is_file():
         raise InputError("holds no trajectories.rrd", source=str(path), field="view")
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):

@@ -125,6 +125,10 @@ def test_killed_sweep_resumes_to_the_same_table(small_run, tmp_path):
     a = pq.read_table(full / "results.parquet")
     b = pq.read_table(out / "results.parquet")
     assert a.equals(b)
+    first, second = json.loads(manifest.read_text())["sessions"]  # the killed session stays in the history
+    assert first["finished"] is None and first["chunks_computed"] >= 3 and not first["resumed"]
+    assert second["resumed"] and second["finished"] and first["chunks_computed"] + second["chunks_computed"] == state["chunks"]["total"]
+    assert "this session computed" in resumed.stdout
     assert (full / "summary.csv").read_text() == (out / "summary.csv").read_text()
 
 

@@ -317,6 +317,8 @@ def run_chunks(run: SweepRun, executor, progress: bool) -> dict:
             done[chunk.index] = {"index": chunk.index, "sha256": sha256_bytes(data), "rows": chunk.runs,
                                  "grid": list(chunk.grid), "scenarios": list(chunk.scenarios)}
             manifest["timings"] = {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s}
+            if manifest["sessions"]:
+                manifest["sessions"][-1]["chunks_computed"] += 1
             _record(out, manifest, done)
             write_s += time.perf_counter() - t
             bar.update(chunk.runs)
@@ -469,6 +471,8 @@ def run_sweep(
                                     previous, computed=False)
             log(f"{out}: {', '.join(stale)} changed or missing since the sweep finished; writing the outputs again")
         manifest = new_manifest(spec, scenarios, plan, fingerprint, previous, heatmaps)
+        session.update(finished=None, chunks_computed=0)
+        manifest["sessions"].append(session)  # recorded as it goes: an interrupted session stays in the history
         _record(out, manifest, done)
         if done:
             log(f"resuming: {len(done)} of {len(plan)} chunks already done")
@@ -488,7 +492,6 @@ def run_sweep(
         session.update(finished=_now(), chunks_computed=len(done) - chunks_before, timings=timings)
         manifest.update(complete=True, finished=session["finished"], execution=executor.describe(), timings=timings,
                         outputs=output_checksums(out, [*OUTPUT_FILES, *(f"heatmaps/{h}" for h in heatmaps)]))
-        manifest["sessions"].append(session)
         _record(out, manifest, done)
     finally:
         lock.release()
