@@ -42,7 +42,7 @@ SWEEPS = [
     (BASE + "[params]\nw2 = 1e300\n", "params.w2", "float32"),
     (BASE + "[params]\nlam = 1e-6\n", "scenario 'case1' (#0)", "too coarse for steps of lam = 1e-06"),
     (BASE.replace('name = "x"', 'name = "../../x"'), "name", "letters"),
-    (BASE.replace('name = "x"', 'name = "/tmp/x"'), "name", "letters"),
+    (BASE.replace('name = "x"', 'name = "/abs/x"'), "name", "letters"),
     (BASE.replace('name = "x"', 'name = "a\\u202eb"'), "name", "letters"),
 ]
 
