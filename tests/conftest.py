@@ -30,6 +30,38 @@ def random_scenarios() -> apfjax.Scenarios:
     return apfjax.Scenarios.from_records(make_random_records(120, seed=7), source="random")
 
 
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """tests/helpers.SMALL run from the command line in 16-run chunks, no recording:
+    (sweep file, output folder, the finished process)."""
+    from tests.helpers import SMALL, cli
+
+    folder = tmp_path_factory.mktemp("small")
+    path = folder / "small.toml"
+    path.write_text(SMALL)
+    out = folder / "out"
+    done = cli("sweep", str(path), "--out", str(out), "--trajectories", "none", "--chunk-size", "16")
+    assert done.returncode == 0, done.stderr
+    return path, out, done
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """tests/helpers.TINY, a finished 48-run sweep in 6 chunks of 8 (library call, this
+    process): (sweep file, output folder, its results table)."""
+    import pyarrow.parquet as pq
+
+    from apfjax.sweep import load_sweep, run_sweep
+    from tests.helpers import TINY
+
+    folder = tmp_path_factory.mktemp("tiny")
+    path = folder / "tiny.toml"
+    path.write_text(TINY)
+    out = folder / "ref"
+    run_sweep(load_sweep(path), out, chunk_runs=8, progress=False)
+    return path, out, pq.read_table(out / "results.parquet")
+
+
 @pytest.fixture()
 def small_sweep(tmp_path):
     """tests/helpers.SMALL written to a sweep file."""

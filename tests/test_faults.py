@@ -20,7 +20,7 @@ import pytest
 
 from apfjax.errors import OutputError
 from apfjax.sweep import load_sweep, run_sweep
-from tests.helpers import SMALL, TINY, cli
+from tests.helpers import cli
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
@@ -29,13 +29,9 @@ ARGS = ("--chunk-size", "16", "--quiet")
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("faults")
-    path = folder / "small.toml"
-    path.write_text(SMALL)
-    out = folder / "ref"
-    done = cli("sweep", str(path), "--out", str(out), "--trajectories", "none", *ARGS)
-    assert done.returncode == 0, done.stderr
+def reference(small_run):
+    """The uninterrupted run every interrupted one must end equal to: (sweep file, table, summary)."""
+    path, out, _ = small_run
     return path, pq.read_table(out / "results.parquet"), (out / "summary.csv").read_text()
 
 
@@ -165,20 +161,11 @@ def test_a_read_only_folder_gives_one_line_for_every_command(tmp_path):
 # ----------------------------------------------------------------------------- injected errors (no root needed)
 
 
-@pytest.fixture(scope="module")
-def tiny_reference(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("tiny-faults")
-    path = folder / "tiny.toml"
-    path.write_text(TINY)
-    run_sweep(load_sweep(path), folder / "ref", chunk_runs=8, progress=False)
-    return path, pq.read_table(folder / "ref" / "results.parquet")
-
-
 @pytest.mark.parametrize("nth", [1, 4, 9, 15, 17])  # manifest, a chunk, a later chunk, results / heatmaps, the last files
-def test_an_injected_write_error_leaves_a_resumable_folder(tiny_reference, tmp_path, monkeypatch, nth):
+def test_an_injected_write_error_leaves_a_resumable_folder(tiny, tmp_path, monkeypatch, nth):
     from apfjax import files
 
-    path, table = tiny_reference
+    path, _, table = tiny
     out = tmp_path / "out"
     real = files._fsync
     calls = {"n": 0}

@@ -13,20 +13,9 @@ import pytest
 from apfjax.errors import InputError
 from apfjax.sweep import folder as runfolder
 from apfjax.sweep import load_sweep, run_sweep
-from tests.helpers import SMALL, TINY, cli
+from tests.helpers import SMALL, cli
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """A finished 48-run sweep in 6 chunks (library call, this process) and its table."""
-    folder = tmp_path_factory.mktemp("tiny")
-    path = folder / "tiny.toml"
-    path.write_text(TINY)
-    out = folder / "ref"
-    run_sweep(load_sweep(path), out, chunk_runs=8, progress=False)
-    return path, out, pq.read_table(out / "results.parquet")
 
 
 def _copy(src, dst):

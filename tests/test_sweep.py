@@ -22,17 +22,6 @@ from tests.helpers import SMALL, cli
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
 
-@pytest.fixture(scope="module")
-def small_run(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("small")
-    path = folder / "small.toml"
-    path.write_text(SMALL)
-    out = folder / "out"
-    done = cli("sweep", str(path), "--out", str(out), "--trajectories", "none", "--chunk-size", "16")
-    assert done.returncode == 0, done.stderr
-    return path, out, done
-
-
 def test_outputs_read_back(small_run):
     path, out, done = small_run
     spec = load_sweep(path)
