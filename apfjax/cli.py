@@ -18,6 +18,7 @@ from typing import Sequence
 
 from apfjax.errors import InputError, OutputError, SweepError
 from apfjax.params import NUMERIC_FIELDS, RESTORES, VARIANTS
+from apfjax.plots import FORMATS as FIGURE_FORMATS
 
 MIN_MEMORY_MB = 16  # about what a chunk of 4,096 runs (one per kernel lane) needs: 14 MB at K = 120, 10 obstacles
 PLAN_COLUMNS = ("scenario", "status", "steps", "path_length", "path_ratio", "min_clearance", "stall_events", "final_distance", "turning")
@@ -116,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--trajectories", default="20", metavar="N|all|none",
                        help="runs per grid point logged to trajectories.rrd, failures first [20]")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar and no final summary")
-    sweep.add_argument("--figure-format", choices=("png", "svg", "pdf"), default="png",
+    sweep.add_argument("--figure-format", choices=FIGURE_FORMATS, default="png",
                        help="format of the heatmaps [png]; the recording shows PNG heatmaps only")
     sweep.add_argument("--dpi", type=int, default=200, metavar="N", help="resolution of PNG heatmaps [200]")
     sweep.add_argument("--allow-large", action="store_true",
@@ -414,7 +415,9 @@ def use_all_cores() -> None:
     (set here, in the entry point, before JAX starts; never at import)."""
     import jax
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    from apfjax.sweep.executors import host_cores
+
+    cores = host_cores()
     if cores > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         try:
             jax.config.update("jax_num_cpu_devices", cores)
@@ -431,7 +434,7 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> 
     if handle_signals and local:
         from apfjax import interrupts
 
-        interrupts.install()  # before JAX starts its threads
+        interrupts.install()
     if args.command == "sweep" and args.executor == "local":
         use_all_cores()
     try:

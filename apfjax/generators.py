@@ -365,14 +365,14 @@ def _convert(key: str, arg: Arg, value: Any):
         in_range(number, f"{number:g}")
         return number
     if arg.kind in ("range", "irange"):
-        pair = [value, value] if finite_float(value) is not None or isinstance(value, numbers.Real) else value
+        pair = [value, value] if isinstance(value, numbers.Real) else value
         if not isinstance(pair, (list, tuple)) or len(pair) != 2:
             raise bad(f"must be a number or [lo, hi], got {short(value)}")
         numbers_ = [finite_float(v) for v in pair]
         if any(v is None for v in numbers_):
             raise bad(f"must be finite numbers, got {short(value)}")
         if arg.kind == "irange":
-            if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) or float(v).is_integer() for v in pair):
+            if not all(v.is_integer() for v in numbers_):
                 raise bad(f"must be integers, got {short(value)}")
             lo, hi = (int(v) for v in numbers_)
         else:

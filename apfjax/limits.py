@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Mapping
 
 import numpy as np
 
-from apfjax.errors import InputError
+from apfjax.errors import InputError, short
 
 MAX_STEPS = 1_000_000  # hard: the scan length of a sweep or a plan
 MAX_HEADINGS = 100_000  # hard: K (the heading scan is unrolled at compile time)
@@ -60,12 +61,15 @@ DEFAULT = Limits()
 LIFT = "limits=Limits.lifted() lifts this limit"
 
 
+def is_number(value) -> bool:
+    """A real number, not a bool (numpy's numbers included, numpy's bools not)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 def finite_float(value) -> float | None:
     """``value`` as a float if it is a real number (not a bool) with a finite float
     value, else None (a 400-digit integer is not finite as a float)."""
-    import numbers
-
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+    if not is_number(value):
         return None
     try:
         out = float(value)
@@ -173,8 +177,6 @@ def check_scene_numerics(scenarios, lam_min: float, dtype: str, source: str) -> 
 
 
 def _name(scenarios, i: int) -> str:
-    from apfjax.errors import short
-
     return short(scenarios.names[i], 40)
 
 

@@ -33,6 +33,12 @@ NUMERIC_FIELDS = (
 )
 STATIC_FIELDS = ("K", "restore", "variant")
 VARIANTS = ("adaptive", "traditional")
+# Parameters a variant never reads (docs/method.md; stall_ratio only counts stalls in the
+# traditional variant): its heatmap titles leave them out.
+UNUSED_BY_VARIANT = {
+    "traditional": ("w2", "sigma", "kappa", "restore", "stall_ratio", "w2_floor_ratio"),
+    "adaptive": ("eta", "rho0"),
+}
 RESTORES = ("reset", "gradual")
 
 # (lower, lower_inclusive, upper, upper_inclusive) for each numeric field.

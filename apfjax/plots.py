@@ -19,17 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from apfjax.files import atomic_write
+from apfjax.limits import is_number
+from apfjax.params import UNUSED_BY_VARIANT
 from apfjax.report import format_value
 
 FORMATS = ("png", "svg", "pdf")
 HEATMAP_DPI = 200
 COLORBAR_LABEL = "success rate"
 DEFAULT_VARIANT = "adaptive"
-# Parameters a variant never reads (docs/method.md); left out of its maps' titles.
-UNUSED_BY_VARIANT = {
-    "traditional": ("w2", "sigma", "kappa", "restore", "stall_ratio", "w2_floor_ratio"),
-    "adaptive": ("eta", "rho0"),
-}
 SPACING_NOTE = {"log": "log-spaced", "uneven": "uneven spacing"}
 FONT_SIZE = 8  # points: ticks, cell text, title and labels
 # Written figures do not depend on when they were written (SVG ids, PDF dates), and
@@ -52,10 +49,6 @@ def _check_format(fmt: str) -> str:
     return fmt
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
-
-
 def tick_labels(values) -> list[str]:
     """The axis values as the terminal table prints them (:func:`apfjax.report.format_value`:
     4 significant digits), with more digits only where 4 would print two values alike."""
@@ -71,7 +64,7 @@ def tick_labels(values) -> list[str]:
 def axis_spacing(values) -> str:
     """``"linear"`` (evenly spaced; also any two values), ``"log"`` (evenly spaced in log)
     or ``"uneven"`` for numeric axis values; ``""`` for categories (variant, restore)."""
-    if not len(values) or not all(_is_number(v) for v in values):
+    if not len(values) or not all(is_number(v) for v in values):
         return ""
     v = np.asarray(values, dtype=float)
     if len(v) < 3:
@@ -217,7 +210,7 @@ def write_heatmaps(folder: Path, rows: list[dict], axes: list[tuple[str, tuple]]
     from matplotlib.figure import Figure
 
     _check_format(fmt)
-    if not _is_number(dpi) or isinstance(dpi, (float, np.floating)) or dpi <= 0:
+    if not is_number(dpi) or isinstance(dpi, (float, np.floating)) or dpi <= 0:
         raise ValueError(f"heatmap dpi {dpi!r}: must be a positive whole number")
     folder.mkdir(parents=True, exist_ok=True)
     values = dict(axes)

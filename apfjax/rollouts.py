@@ -60,11 +60,14 @@ class RolloutResult:
 
 
 def largest_budget(scenarios: Scenarios, params: Params) -> int:
-    """The largest step budget over scenarios and grid points (float64, host)."""
+    """The largest step budget over scenarios and grid points (float64, host); at most
+    2**62 (a budget that overflows is larger than any scan length allowed)."""
     dist = np.hypot(*(scenarios.goal - scenarios.start).T)
     lam = np.atleast_1d(np.asarray(params.lam, np.float64))
     ratio = np.atleast_1d(np.asarray(params.budget_ratio, np.float64))
-    return int(np.max(np.ceil(ratio[:, None] * dist[None, :] / lam[:, None])))
+    with np.errstate(over="ignore"):
+        worst = float(np.max(np.ceil(ratio[:, None] * dist[None, :] / lam[:, None])))
+    return int(worst) if worst < 2**62 else 2**62
 
 
 def rollout(

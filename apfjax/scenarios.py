@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import numbers
 import stat
 import unicodedata
 from pathlib import Path
@@ -23,7 +22,7 @@ if TYPE_CHECKING:  # annotations only: the host-side scenarios never need JAX
 
 from apfjax.errors import InputError, short
 from apfjax.files import atomic_write
-from apfjax.limits import MAX_FILE_BYTES, finite_float
+from apfjax.limits import MAX_FILE_BYTES, finite_float, is_number
 
 SCENARIO_KEYS = ("name", "start", "goal", "robot_radius", "obstacles")
 REQUIRED_KEYS = ("start", "goal", "robot_radius", "obstacles")
@@ -274,7 +273,7 @@ def _reject_constant(name: str):
 
 
 def _number(value: Any, where: str, label: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+    if not is_number(value):
         raise InputError(f"{label} must be a number, got {short(value)}", field=where)
     out = finite_float(value)
     if out is None:

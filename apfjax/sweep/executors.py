@@ -55,6 +55,11 @@ class LocalExecutor:
         pass
 
 
+def host_cores() -> int:
+    """The CPU cores this process may run on (its affinity, where the system tells)."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
 def local_device_count() -> int:
     """The JAX CPU devices ``apfjax sweep`` gives the local executor on this machine
     (:func:`apfjax.cli.use_all_cores`): ``jax_num_cpu_devices`` where this process set
@@ -67,8 +72,7 @@ def local_device_count() -> int:
     forced = re.search(r"--xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
     if forced:
         return max(1, int(forced.group(1)))
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores)
+    return host_cores()
 
 
 _WORKER_KERNEL = None

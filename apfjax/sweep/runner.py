@@ -28,6 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from apfjax import limits as sizing
+from apfjax import plots
 from apfjax.errors import InputError, SweepError, short
 from apfjax.files import atomic_write, make_folder, sha256_bytes, write_bytes
 from apfjax.limits import Limits
@@ -104,8 +105,7 @@ def check_sweep_shape(spec: SweepSpec, limits: Limits) -> None:
     (checked before any scenario is generated)."""
     source = spec.path
     sizing.check_grid(spec.grid_size, limits, source)
-    K = next((a.values for a in spec.grid if a.name == "K"), (spec.params.get("K", 120),))
-    sizing.check_headings(K, limits, source, "grid.K" if any(a.name == "K" for a in spec.grid) else "params.K")
+    sizing.check_headings(spec.values("K"), limits, source, "grid.K" if any(a.name == "K" for a in spec.grid) else "params.K")
     generated = sum(s.args.get("count", 3) for s in spec.sources if s.generator is not None)
     sizing.check_scenario_count(generated, limits, source)
     if spec.max_steps is not None:
@@ -119,13 +119,12 @@ def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: L
     sizing.check_scenarios(len(scenarios), scenarios.capacity, limits, source)
     runs = spec.grid_size * len(scenarios)
     sizing.check_work(runs, spec.max_steps, limits, source)
-    swept = {a.name: a.values for a in spec.grid}
-    values = {f: np.array(swept.get(f, (spec.grid_point(0)[f],)), dtype=np.float64) for f in NUMERIC_FIELDS}
+    values = {f: np.array(spec.values(f), dtype=np.float64) for f in NUMERIC_FIELDS}
     try:
         sizing.check_numerics(scenarios, values, spec.dtype, source)
     except InputError as exc:
         field = exc.field
-        if field in swept:
+        if any(a.name == field for a in spec.grid):
             field = f"grid.{field}"
         elif field in spec.params:
             field = f"params.{field}"
@@ -143,28 +142,29 @@ def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: L
 # ----------------------------------------------------------------------------- folder
 
 
-def _refusal(out: Path, manifest: dict, resume: bool, force: bool, fingerprint: str, dtype: str,
-             chunk_runs: int | None) -> InputError | None:
+def check_folder(out: Path, manifest: dict, *, resume: bool, force: bool, fingerprint: str, dtype: str,
+                 chunk_runs: int | None) -> None:
+    """Refuse (InputError) to start in a folder holding the apfjax sweep ``manifest``
+    unless ``force``, or ``resume`` of the same sweep in the same dtype and chunk size."""
     if force:
-        return None
+        return
     if not resume:
         if manifest["complete"]:
-            return InputError("holds a finished sweep; use force=True to overwrite it", source=str(out), field="out")
-        return InputError("holds an unfinished sweep; use resume=True to continue it or force=True to start over",
-                          source=str(out), field="out")
+            raise InputError("holds a finished sweep; use force=True to overwrite it", source=str(out), field="out")
+        raise InputError("holds an unfinished sweep; use resume=True to continue it or force=True to start over",
+                         source=str(out), field="out")
     if manifest["fingerprint"] != fingerprint:
-        return InputError("holds a different sweep (sweep file or scenario files changed); use force=True to start over",
-                          source=str(out), field="resume")
+        raise InputError("holds a different sweep (sweep file or scenario files changed); use force=True to start over",
+                         source=str(out), field="resume")
     if manifest["dtype"] != dtype:
-        return InputError(f"the sweep there runs in {manifest['dtype']}; resume it in the same dtype"
-                          + (" (dtype='float64')" if manifest["dtype"] == "float64" else " (dtype='float32')"), source=str(out),
-                          field="resume")
+        raise InputError(f"the sweep there runs in {manifest['dtype']}; resume it in the same dtype"
+                         + (" (dtype='float64')" if manifest["dtype"] == "float64" else " (dtype='float32')"), source=str(out),
+                         field="resume")
     started = manifest["chunks"]["chunk_size"]
     if chunk_runs is not None and chunk_runs != started:
-        return InputError(f"the sweep there was started with {started:,} runs per chunk, not {chunk_runs:,}; resume it "
-                          f"with the same chunk size (chunk_runs={started}, or leave chunk_runs and memory_mb out)",
-                          source=str(out), field="chunk_runs")
-    return None
+        raise InputError(f"the sweep there was started with {started:,} runs per chunk, not {chunk_runs:,}; resume it "
+                         f"with the same chunk size (chunk_runs={started}, or leave chunk_runs and memory_mb out)",
+                         source=str(out), field="chunk_runs")
 
 
 def inspect_folder(out: Path) -> dict | None:
@@ -187,24 +187,17 @@ def inspect_folder(out: Path) -> dict | None:
 
 def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype: str, chunk_runs: int | None,
                 log: Callable[[str], None]) -> tuple[FolderLock, dict | None]:
-    """Lock ``out`` and decide how to start. Returns (the lock, the manifest to resume
-    from or None for a fresh start). With ``force`` the previous sweep's own files are
-    removed (and nothing else). Raises InputError before writing anything when the
-    folder is not apfjax's, is in use, or holds a sweep that cannot be resumed as asked."""
-    previous = inspect_folder(out)
-    if previous is not None:
-        refusal = _refusal(out, previous, resume, force, fingerprint, dtype, chunk_runs)
-        if refusal is not None:
-            raise refusal
+    """Lock ``out`` and decide how to start (the caller has already refused, with
+    :func:`inspect_folder` and :func:`check_folder`, what it could before the lock).
+    Returns (the lock, the manifest to resume from or None for a fresh start). With
+    ``force`` the previous sweep's own files are removed (and nothing else)."""
     make_folder(out)
     lock = FolderLock(out)
     try:
         previous = inspect_folder(out)  # again, under the lock: another process may have written it
         if previous is None:
             return lock, None
-        refusal = _refusal(out, previous, resume, force, fingerprint, dtype, chunk_runs)
-        if refusal is not None:
-            raise refusal
+        check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=dtype, chunk_runs=chunk_runs)
         if force:
             n = runfolder.remove_owned(out, previous)
             if n:
@@ -219,7 +212,7 @@ def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype
 def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkPlan, fingerprint: str,
                  previous: dict | None, heatmaps: list[str]) -> dict:
     """The write-ahead manifest: everything apfjax will write here is listed before it is."""
-    files = [MANIFEST, runfolder.LOCK, *OUTPUT_FILES, *(f"heatmaps/{h}" for h in heatmaps)]
+    files = [MANIFEST, runfolder.LOCK, *_output_names(heatmaps)]
     if previous:  # keep claiming what an earlier session listed (a resumed sweep writes the same names)
         files = list(dict.fromkeys([*previous["files"], *files]))
     return {
@@ -261,6 +254,11 @@ def verified_done(run_out: Path, previous: dict | None, plan: chunking.ChunkPlan
         else:
             good[rec["index"]] = rec
     return good
+
+
+def _output_names(heatmaps: list[str]) -> list[str]:
+    """The outputs of a finished sweep, relative to its folder (``heatmaps``: file names)."""
+    return [*OUTPUT_FILES, *(f"heatmaps/{h}" for h in heatmaps)]
 
 
 def output_checksums(out: Path, names: list[str]) -> dict:
@@ -317,8 +315,7 @@ def run_chunks(run: SweepRun, executor, progress: bool) -> dict:
             done[chunk.index] = {"index": chunk.index, "sha256": sha256_bytes(data), "rows": chunk.runs,
                                  "grid": list(chunk.grid), "scenarios": list(chunk.scenarios)}
             manifest["timings"] = {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s}
-            if manifest["sessions"]:
-                manifest["sessions"][-1]["chunks_computed"] += 1
+            manifest["sessions"][-1]["chunks_computed"] += 1
             _record(out, manifest, done)
             write_s += time.perf_counter() - t
             bar.update(chunk.runs)
@@ -357,7 +354,6 @@ def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
     resolved sweep.toml. Returns (rows, heatmap paths, recording path, timings)."""
     import tomli_w
 
-    from apfjax.plots import write_heatmaps
 
     spec, out = run.spec, run.out
     t = time.perf_counter()
@@ -376,7 +372,7 @@ def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
     rows = outputs.summarise(results, spec)
     outputs.write_summary(out / "summary.csv", rows)
     axes = [(a.name, a.values) for a in spec.grid]
-    heatmaps = write_heatmaps(out / "heatmaps", rows, axes, spec.heatmap_x, spec.heatmap_y, spec.params, spec.name,
+    heatmaps = plots.write_heatmaps(out / "heatmaps", rows, axes, spec.heatmap_x, spec.heatmap_y, spec.params, spec.name,
                               fmt=run.figure_format, dpi=run.dpi)
     tables_s = time.perf_counter() - t
     t = time.perf_counter()
@@ -430,8 +426,8 @@ def run_sweep(
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if dtype is not None:
         spec = dataclasses.replace(spec, dtype=dtype)
-    if figure_format not in ("png", "svg", "pdf"):
-        raise InputError(f"must be png, svg or pdf, got {short(figure_format)}", field="figure_format")
+    if figure_format not in plots.FORMATS:
+        raise InputError(f"must be one of {', '.join(plots.FORMATS)}, got {short(figure_format)}", field="figure_format")
     if not 10 <= dpi <= 2000:
         raise InputError(f"must be in [10, 2000], got {short(dpi)}", field="dpi")
     if chunk_runs is not None and chunk_runs < 1:
@@ -441,25 +437,26 @@ def run_sweep(
     if resume and previous is not None:
         if dtype is None and previous["dtype"] != spec.dtype:
             spec = dataclasses.replace(spec, dtype=previous["dtype"])  # resume as it was started
+    # The sweep as written (before max_steps is resolved, which follows from it); the dtype is checked on its own.
+    fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()
+    if previous is not None:  # refused before any scenario is generated and before the lock file is made
+        check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype, chunk_runs=chunk_runs)
     t = time.perf_counter()
     scenarios = spec.load_scenarios()
     spec = spec.with_max_steps(scenarios)
     scenarios_s = time.perf_counter() - t
-    K = max(next((a.values for a in spec.grid if a.name == "K"), (spec.grid_point(0)["K"],)))
+    K = max(spec.values("K"))
     asked = chunk_runs
     if chunk_runs is None:
         chunk_runs = (previous["chunks"]["chunk_size"] if resume and previous is not None
                       else chunking.default_chunk_runs(K, scenarios.capacity, memory_mb))
     logged = record.logged_runs(spec.grid_size, len(scenarios)) if hasattr(record, "logged_runs") else 0
     plan = size_sweep(spec, scenarios, chunk_runs, limits, logged)
-    fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()  # the dtype is checked on its own
     lock, previous = open_folder(out, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype,
                                  chunk_runs=asked, log=log)
     session = {"started": _now(), "resumed": previous is not None}
     try:
-        from apfjax.plots import heatmap_names
-
-        heatmaps = heatmap_names([(a.name, a.values) for a in spec.grid], spec.heatmap_x, spec.heatmap_y, fmt=figure_format)
+        heatmaps = plots.heatmap_names([(a.name, a.values) for a in spec.grid], spec.heatmap_x, spec.heatmap_y, fmt=figure_format)
         done = verified_done(out, previous, plan, log)
         if previous is not None and previous["complete"] and len(done) == len(plan):
             stale = stale_outputs(out, previous)
@@ -481,7 +478,6 @@ def run_sweep(
         from apfjax.sweep.executors import LocalExecutor
 
         executor = executor or LocalExecutor()
-        chunks_before = len(done)
         chunk_timings = run_chunks(run, executor, progress)
         rows, heatmap_paths, recording, output_timings = write_outputs(run, record)
         timings = {
@@ -489,9 +485,9 @@ def run_sweep(
             **chunk_timings, **output_timings, "total_s": time.perf_counter() - t_start,
         }
         timings = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in timings.items()}
-        session.update(finished=_now(), chunks_computed=len(done) - chunks_before, timings=timings)
+        session.update(finished=_now(), timings=timings)  # chunks_computed was counted chunk by chunk
         manifest.update(complete=True, finished=session["finished"], execution=executor.describe(), timings=timings,
-                        outputs=output_checksums(out, [*OUTPUT_FILES, *(f"heatmaps/{h}" for h in heatmaps)]))
+                        outputs=output_checksums(out, _output_names(heatmaps)))
         _record(out, manifest, done)
     finally:
         lock.release()

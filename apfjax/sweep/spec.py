@@ -32,7 +32,6 @@ import dataclasses
 import hashlib
 import itertools
 import math
-import numbers
 import re
 import tomllib
 from pathlib import Path
@@ -41,7 +40,7 @@ import numpy as np
 
 from apfjax.errors import InputError, short
 from apfjax.generators import GENERATORS, check_args, generate
-from apfjax.limits import MAX_STEPS, finite_float
+from apfjax.limits import MAX_STEPS, finite_float, is_number
 from apfjax.params import NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params
 from apfjax.scenarios import Scenarios, load_scenarios, read_text_file
 
@@ -118,6 +117,12 @@ class SweepSpec:
             raise IndexError(index)
         return base
 
+    def values(self, name: str) -> tuple:
+        """Every value parameter ``name`` takes in the sweep: its axis, or the one fixed
+        (or default) value."""
+        axis = next((a.values for a in self.grid if a.name == name), None)
+        return axis if axis is not None else (self.params.get(name, getattr(Params(), name)),)
+
     def with_max_steps(self, scenarios: Scenarios) -> "SweepSpec":
         """The sweep with ``max_steps`` set: as given, or the largest step budget
         ``ceil(budget_ratio * |goal - start| / lam)`` over its scenarios and grid (float64),
@@ -125,14 +130,11 @@ class SweepSpec:
         if self.max_steps is not None:
             return self
         from apfjax.limits import check_max_steps
+        from apfjax.rollouts import largest_budget
 
-        swept = {a.name: a.values for a in self.grid}
-        base = self.grid_point(0)
-        lam = min(float(v) for v in swept.get("lam", (base["lam"],)))
-        ratio = max(float(v) for v in swept.get("budget_ratio", (base["budget_ratio"],)))
-        dist = float(np.hypot(*(scenarios.goal - scenarios.start).T).max())
-        steps = ratio * dist / lam
-        steps = math.ceil(steps) if math.isfinite(steps) and steps < 1e18 else 10**18
+        # The grid is a full product, so its largest budget is at the largest ratio and smallest lam.
+        extreme = Params(lam=min(self.values("lam")), budget_ratio=max(self.values("budget_ratio")))
+        steps = largest_budget(scenarios, extreme)
         check_max_steps(steps, self.path, "max_steps", " (the default, the largest step budget ceil(budget_ratio * "
                         "|goal - start| / lam) of the sweep)")
         return dataclasses.replace(self, max_steps=steps)
@@ -168,10 +170,6 @@ class SweepSpec:
 
 def _fail(path, key, why):
     return InputError(why, source=str(path), field=key)
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -267,7 +265,7 @@ def _check_param_value(name, value, path, key):
         if value not in VARIANTS:
             raise _fail(path, key, f"must be one of {', '.join(VARIANTS)}, got {short(value)}")
     else:
-        if not _is_number(value):
+        if not is_number(value):
             raise _fail(path, key, f"must be a number, got {short(value)}")
         number = finite_float(value)
         if number is None:
