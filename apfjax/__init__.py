@@ -9,6 +9,7 @@ from apfjax.planner import simulate, simulate_batch
 from apfjax.potentials import heading_table
 from apfjax.rollouts import RolloutResult, rollout
 from apfjax.scenarios import ScenarioBatch, Scenarios, load_scenarios, save_scenarios
+from apfjax.tangent_graph import ShortestPaths, shortest_paths
 
 __version__ = "0.1.0"
 
@@ -21,11 +22,13 @@ __all__ = [
     "STATUS_NAMES",
     "ScenarioBatch",
     "Scenarios",
+    "ShortestPaths",
     "heading_table",
     "load_scenarios",
     "paper_cases",
     "rollout",
     "save_scenarios",
+    "shortest_paths",
     "simulate",
     "simulate_batch",
 ]

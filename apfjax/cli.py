@@ -11,6 +11,7 @@ import argparse
 import contextlib
 import errno
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -21,7 +22,8 @@ from apfjax.params import NUMERIC_FIELDS, RESTORES, VARIANTS
 from apfjax.plots import FORMATS as FIGURE_FORMATS
 
 MIN_MEMORY_MB = 16  # about what a chunk of 4,096 runs (one per kernel lane) needs: 14 MB at K = 120, 10 obstacles
-PLAN_COLUMNS = ("scenario", "status", "steps", "path_length", "path_ratio", "min_clearance", "stall_events", "final_distance", "turning")
+PLAN_COLUMNS = ("scenario", "status", "steps", "path_length", "path_ratio", "feasible", "shortest_length", "optimality", "min_clearance",
+                "stall_events", "final_distance", "turning")
 
 
 # The library names parameters (``force=True``, ``chunk_runs=16``); the command line says
@@ -141,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
         g = gens.add_parser(name, help=gen.help)
         g.add_argument("--out", required=True, metavar="FILE.json", help="scenario file to write")
         for arg_name, arg in gen.args.items():
+            if arg.kind == "bool":
+                _add_flag(g, arg_name, dest=f"gen_{arg_name}", action="store_true", default=None, help=arg.help)
+                continue
             kind = {"int": int, "count": int, "float": float, "range": float, "irange": int, "box": float}[arg.kind]
             nargs = {"range": "+", "irange": "+", "box": 4}.get(arg.kind)
             _add_flag(g, arg_name, dest=f"gen_{arg_name}", type=kind, nargs=nargs, default=None, metavar="X",
@@ -325,28 +330,46 @@ def _run_plan(args: argparse.Namespace) -> int:
 
         make_folder(out)  # before the work: a folder that cannot be made fails now
     result = rollout(scenarios, params, max_steps=max_steps, dtype=dtype, trajectories=record)
+
+    import numpy as np
+
+    from apfjax.sweep.outputs import below_reference, reference_columns
+    from apfjax.tangent_graph import shortest_paths
+
+    reference = shortest_paths(scenarios)
+    metrics = result.metrics()
+    status = np.array(result.status_names).ravel()
+    extra = {k: v.to_numpy(zero_copy_only=False) for k, v in reference_columns(
+        np.arange(len(scenarios)), status, np.asarray(metrics["path_length"], np.float64), reference).items()}
     rows = []
     for i, name in enumerate(scenarios.names):
         row = {"scenario": name}
-        for metric, values in result.metrics().items():
+        for metric, values in metrics.items():
             value = values[i]
             row[metric] = result.STATUS_NAMES[int(value)] if metric == "status" else value.item()
+        row.update({k: v[i].item() for k, v in extra.items()})
         rows.append(row)
+    below = below_reference(status == "reached", np.asarray(metrics["path_length"], np.float64),
+                            np.asarray(metrics["final_distance"], np.float64), reference.length, dtype)
     if args.json:
-        for row in rows:
-            print(json.dumps(row))
+        for row in rows:  # strict JSON: an infinite shortest length or a NaN optimality is null
+            print(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}))
     else:
         from apfjax.report import format_table
 
         print(format_table(rows, PLAN_COLUMNS))
-        print(_plan_total(result))
+        print(_plan_total(result) + f"; {int(reference.feasible.sum())}/{len(scenarios)} feasible")
+    if below.any():
+        _warn(f"{int(below.sum())} reached runs ({', '.join(np.asarray(scenarios.names)[below][:5])}) are shorter than the "
+              "shortest free path: their steps cut across an obstacle between step positions (the planner tests "
+              "collisions at step positions only)")
     if record:
         from apfjax import recording
 
         if recording.rerun_disabled():
             _warn(recording.RERUN_OFF_MESSAGE)
         else:
-            path = recording.write_plan_recording(out / "trajectories.rrd", scenarios, params, result)
+            path = recording.write_plan_recording(out / "trajectories.rrd", scenarios, params, result, reference)
             if not args.json:
                 print(f"recording: {path}")
     return 0

@@ -23,6 +23,7 @@ from apfjax.scenarios import Scenarios
 
 PAPER_RADIUS = 0.5  # the paper gives no radii; apfjax uses R = r = 0.5
 MAX_TRIES = 10_000
+MAX_REDRAWS = 1_000  # draws of one scene under require_feasible
 
 
 def paper_cases() -> Scenarios:
@@ -114,17 +115,40 @@ def _random_clutter(rng, n, arena, radius, keep_clear, robot_radius, margin):
     raise InputError(f"could not place {n} obstacles clear of start and goal; enlarge the arena or shrink the obstacles", field="obstacles")
 
 
+def _feasible(record: dict) -> bool:
+    """A free path joins the scene's start and goal (the shortest-path reference)."""
+    from apfjax.tangent_graph import shortest_paths
+
+    return bool(shortest_paths(Scenarios.from_records([record], source="generator")).feasible[0])
+
+
+def _draw_all(draw: Callable[[int], dict], count: int, require_feasible: bool) -> list[dict]:
+    """``count`` scenes ``draw(i)``; with ``require_feasible`` an infeasible scene is drawn
+    again (from the same generator stream, so the result stays deterministic for the seed)."""
+    records = []
+    for i in range(count):
+        for _ in range(MAX_REDRAWS):
+            record = draw(i)
+            if not require_feasible or _feasible(record):
+                break
+        else:
+            raise InputError(f"no feasible scene in {MAX_REDRAWS} draws for scene {i}; these arguments make the goal unreachable "
+                             "(widen gaps, fewer or smaller obstacles)", field="require_feasible")
+        records.append(record)
+    return records
+
+
 # ----------------------------------------------------------------------------- generators
 
 
-def random_scenes(*, count, seed, obstacles, radius, arena, robot_radius, min_distance, margin):
+def random_scenes(*, count, seed, obstacles, radius, arena, robot_radius, min_distance, margin, require_feasible=False):
     """Uniform clutter: start and goal anywhere in ``arena`` at least ``min_distance``
     apart, then ``obstacles`` discs (a count or an inclusive [lo, hi] range) of radius in
     ``radius``, each placed uniformly and kept clear of start and goal."""
     rng = np.random.default_rng(seed)
     xmin, ymin, xmax, ymax = arena
-    records = []
-    for i in range(count):
+
+    def draw(i):
         R = _uniform(rng, robot_radius)
         for _ in range(MAX_TRIES):
             start = rng.uniform([xmin, ymin], [xmax, ymax])
@@ -135,11 +159,12 @@ def random_scenes(*, count, seed, obstacles, radius, arena, robot_radius, min_di
             raise InputError(f"no start and goal {min_distance:g} apart fit in the arena {list(arena)}", field="min_distance")
         n = _integer(rng, obstacles)
         obs = _random_clutter(rng, n, arena, radius, (start, goal), R, margin)
-        records.append(_record(f"random-s{seed}-{i:05d}", start, goal, R, obs))
-    return records
+        return _record(f"random-s{seed}-{i:05d}", start, goal, R, obs)
+
+    return _draw_all(draw, count, require_feasible)
 
 
-def trap_scenes(*, count, seed, width, depth, obstacle_radius, robot_radius, goal_distance, arena, margin):
+def trap_scenes(*, count, seed, width, depth, obstacle_radius, robot_radius, goal_distance, arena, margin, require_feasible=False):
     """Concave U-shaped traps of discs, the classic local minimum.
 
     The robot starts inside the U; the U's closed bottom lies between it and the goal, so
@@ -150,8 +175,8 @@ def trap_scenes(*, count, seed, width, depth, obstacle_radius, robot_radius, goa
     robot there) inside ``arena``.
     """
     rng = np.random.default_rng(seed)
-    records = []
-    for i in range(count):
+
+    def draw(i):
         w, d = _uniform(rng, width), _uniform(rng, depth)
         r, R = _uniform(rng, obstacle_radius), _uniform(rng, robot_radius)
         g = _uniform(rng, goal_distance)
@@ -168,11 +193,12 @@ def trap_scenes(*, count, seed, width, depth, obstacle_radius, robot_radius, goa
         goal = _rotate((d + 2 * r + R + g, float(rng.uniform(-w / 4, w / 4))), origin, angle)
         if not (_clear(start, obs, R, margin) and _clear(goal, obs, R, margin)):
             raise InputError(f"a trap of width {w:.3g} and depth {d:.3g} cannot hold a robot of radius {R:.3g}", field="width")
-        records.append(_record(f"trap-s{seed}-{i:05d}", start, goal, R, obs))
-    return records
+        return _record(f"trap-s{seed}-{i:05d}", start, goal, R, obs)
+
+    return _draw_all(draw, count, require_feasible)
 
 
-def corridor_scenes(*, count, seed, gap, wall_length, obstacle_radius, robot_radius, distance, arena, margin):
+def corridor_scenes(*, count, seed, gap, wall_length, obstacle_radius, robot_radius, distance, arena, margin, require_feasible=False):
     """A straight wall of discs across the way from start to goal, with one gap.
 
     ``gap`` is the free space between the surfaces of the two discs bordering it (the
@@ -181,8 +207,8 @@ def corridor_scenes(*, count, seed, gap, wall_length, obstacle_radius, robot_rad
     the whole scene lies inside ``arena`` (orientation random, position uniform).
     """
     rng = np.random.default_rng(seed)
-    records = []
-    for i in range(count):
+
+    def draw(i):
         w = _uniform(rng, gap)
         r, R = _uniform(rng, obstacle_radius), _uniform(rng, robot_radius)
         L = _uniform(rng, wall_length)
@@ -203,11 +229,13 @@ def corridor_scenes(*, count, seed, gap, wall_length, obstacle_radius, robot_rad
         goal = _rotate((distance / 2, float(rng.uniform(-L / 4, L / 4))), origin, angle)
         if not (_clear(start, obs, R, margin) and _clear(goal, obs, R, margin)):
             raise InputError(f"start or goal {distance:g} apart touches the wall; increase distance", field="distance")
-        records.append(_record(f"corridor-s{seed}-{i:05d}", start, goal, R, obs))
-    return records
+        return _record(f"corridor-s{seed}-{i:05d}", start, goal, R, obs)
+
+    return _draw_all(draw, count, require_feasible)
 
 
-def goal_near_obstacle_scenes(*, count, seed, clearance, obstacle_radius, robot_radius, distance, influence, obstacles, radius, arena, margin):
+def goal_near_obstacle_scenes(*, count, seed, clearance, obstacle_radius, robot_radius, distance, influence, obstacles, radius, arena, margin,
+                              require_feasible=False):
     """The goal inside an obstacle's field (goals non-reachable with obstacles nearby).
 
     One obstacle lies beyond the goal, within 90 degrees of the direction of approach,
@@ -217,8 +245,8 @@ def goal_near_obstacle_scenes(*, count, seed, clearance, obstacle_radius, robot_
     """
     rng = np.random.default_rng(seed)
     xmin, ymin, xmax, ymax = arena
-    records = []
-    for i in range(count):
+
+    def draw(i):
         R, r = _uniform(rng, robot_radius), _uniform(rng, obstacle_radius)
         c, s = _uniform(rng, clearance), _uniform(rng, influence)
         approach = float(rng.uniform(0.0, 2.0 * math.pi))
@@ -229,8 +257,9 @@ def goal_near_obstacle_scenes(*, count, seed, clearance, obstacle_radius, robot_
         if not _clear(start, [near], R, margin):
             raise InputError("start touches the obstacle near the goal; increase distance", field="distance")
         clutter = _random_clutter(rng, _integer(rng, obstacles), arena, radius, (start, goal), R, margin)
-        records.append(_record(f"goal_near_obstacle-s{seed}-{i:05d}", start, goal, R, [near, *clutter]))
-    return records
+        return _record(f"goal_near_obstacle-s{seed}-{i:05d}", start, goal, R, [near, *clutter])
+
+    return _draw_all(draw, count, require_feasible)
 
 
 def paper_scenes():
@@ -242,8 +271,8 @@ def paper_scenes():
 
 @dataclasses.dataclass(frozen=True)
 class Arg:
-    """One generator argument. kind: "int", "count", "float", "range" ([lo, hi] floats;
-    a number means lo = hi), "irange" (the same, integers), "box" ([xmin, ymin, xmax, ymax])."""
+    """One generator argument. kind: "bool", "int", "count", "float", "range" ([lo, hi]
+    floats; a number means lo = hi), "irange" (the same, integers), "box" ([xmin, ymin, xmax, ymax])."""
 
     kind: str
     default: Any
@@ -266,6 +295,7 @@ _COUNT = Arg("count", 100, minimum=1, maximum=MAX_SCENARIOS_GENERATED, help="sce
 _SEED = Arg("int", 0, help="random seed (>= 0)")
 _ROBOT = Arg("range", [0.5, 0.5], help="robot radius (a number or [lo, hi])")
 _WALL_RADIUS = Arg("range", [0.4, 0.4], positive=True, help="wall disc radius")
+_FEASIBLE = Arg("bool", False, help="redraw each scene until a free path joins start and goal")
 
 GENERATORS: dict[str, Generator] = {
     "paper": Generator(paper_scenes, {}, "the three cases of the paper"),
@@ -277,7 +307,7 @@ GENERATORS: dict[str, Generator] = {
             "radius": Arg("range", [0.3, 1.0], positive=True, help="obstacle radius range"),
             "arena": _ARENA, "robot_radius": _ROBOT,
             "min_distance": Arg("float", 10.0, help="least start-goal distance"),
-            "margin": _MARGIN,
+            "margin": _MARGIN, "require_feasible": _FEASIBLE,
         },
         "uniform random clutter",
     ),
@@ -290,7 +320,7 @@ GENERATORS: dict[str, Generator] = {
             "obstacle_radius": _WALL_RADIUS,
             "robot_radius": _ROBOT,
             "goal_distance": Arg("range", [1.0, 4.0], help="free space from the bottom to the goal"),
-            "arena": _ARENA, "margin": _MARGIN,
+            "arena": _ARENA, "margin": _MARGIN, "require_feasible": _FEASIBLE,
         },
         "U-shaped traps opening away from the goal",
     ),
@@ -303,7 +333,7 @@ GENERATORS: dict[str, Generator] = {
             "obstacle_radius": _WALL_RADIUS,
             "robot_radius": _ROBOT,
             "distance": Arg("float", 12.0, help="start-goal distance across the wall"),
-            "arena": _ARENA, "margin": _MARGIN,
+            "arena": _ARENA, "margin": _MARGIN, "require_feasible": _FEASIBLE,
         },
         "a wall of discs with one gap (the narrow passage)",
     ),
@@ -318,7 +348,7 @@ GENERATORS: dict[str, Generator] = {
             "influence": Arg("range", [1.0, 1.5], positive=True, help="influence multiplier of the near obstacle"),
             "obstacles": Arg("irange", [0, 3], maximum=MAX_OBSTACLES_GENERATED, help="extra random obstacles"),
             "radius": Arg("range", [0.3, 1.0], positive=True, help="extra obstacle radius range"),
-            "arena": _ARENA, "margin": _MARGIN,
+            "arena": _ARENA, "margin": _MARGIN, "require_feasible": _FEASIBLE,
         },
         "goals inside an obstacle's field",
     ),
@@ -353,6 +383,10 @@ def _convert(key: str, arg: Arg, value: Any):
         if v > arg.maximum:
             raise bad(f"must be <= {int(arg.maximum):,}, got {shown}")
 
+    if arg.kind == "bool":
+        if not isinstance(value, (bool, np.bool_)):
+            raise bad(f"must be true or false, got {short(value)}")
+        return bool(value)
     if arg.kind in ("int", "count"):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise bad(f"must be an integer, got {short(value)}")

@@ -5,6 +5,9 @@ What a recording holds (entity paths):
 * ``scenes/sNNNNNN``: one scenario, static: obstacles as circles of their true radii,
   the goal's tolerance circle (``goal_ratio * lam``), start and goal points labelled
   with the scenario name.
+* ``scenes/sNNNNNN/shortest_path``: the scenario's shortest free path (the reference,
+  :mod:`apfjax.tangent_graph`) as a thin line of its own colour, labelled with its
+  length; an entity of its own, so the viewer can hide it.
 * ``grid/gNNNNNN/paths``: every logged run of grid point ``NNNNNN`` as one batch of
   line strips, coloured by outcome (class ids of the ``/`` annotation context:
   reached, collided, timeout) and labelled ``name #index: status``.
@@ -38,6 +41,7 @@ from apfjax.scenarios import ScenarioBatch, Scenarios
 from apfjax.sweep_kernel import replay
 
 OUTCOME_COLORS = {REACHED: (46, 160, 67), COLLIDED: (220, 50, 47), TIMEOUT: (255, 153, 0)}
+SHORTEST_PATH_COLOR = (150, 80, 210)
 FAILURE_FIRST = {COLLIDED: 0, TIMEOUT: 1, REACHED: 2}  # order in which runs are picked
 POTENTIAL_PICTURES = 16  # plans: potential pictures for at most this many scenarios
 POTENTIAL_RESOLUTION = 128
@@ -104,14 +108,17 @@ class Recorder:
         rr = self.rr
         self.rec.log("/", rr.AnnotationContext([(code, name, OUTCOME_COLORS[code]) for code, name in enumerate(STATUS_NAMES)]), static=True)
         legend = "\n".join(
-            f"* <span style='color:rgb{OUTCOME_COLORS[c]}'>&#9632;</span> **{STATUS_NAMES[c]}**" for c in (REACHED, COLLIDED, TIMEOUT)
+            [f"* <span style='color:rgb{OUTCOME_COLORS[c]}'>&#9632;</span> **{STATUS_NAMES[c]}**" for c in (REACHED, COLLIDED, TIMEOUT)]
+            + [f"* <span style='color:rgb{SHORTEST_PATH_COLOR}'>&#9632;</span> **shortest free path** (thin; "
+               "`scenes/*/shortest_path`)"]
         )
         self.rec.log("legend", rr.TextDocument(f"### Outcome colours\n{legend}\n\nPaths and robots are coloured by outcome; "
                                                "hover a path for its scenario name, index and status.", media_type="text/markdown"), static=True)
         return self
 
-    def scene(self, scenarios: Scenarios, index: int, tolerance: float) -> None:
-        """Log scenario ``index`` once (static)."""
+    def scene(self, scenarios: Scenarios, index: int, tolerance: float, reference=None) -> None:
+        """Log scenario ``index`` once (static), with its shortest path when ``reference``
+        (:class:`~apfjax.tangent_graph.ShortestPaths` of ``scenarios``) is given."""
         if index in self._scenes:
             return
         self._scenes.add(index)
@@ -135,6 +142,10 @@ class Recorder:
             ),
             static=True,
         )
+        if reference is not None and reference.feasible[index]:
+            self.rec.log(f"{path}/shortest_path", rr.LineStrips2D(
+                [reference.paths[index].astype(np.float32)], colors=[SHORTEST_PATH_COLOR], radii=rr.Radius.ui_points(1.0),
+                labels=[f"{name} shortest free path: {reference.length[index]:.4g}"], show_labels=False), static=True)
 
     def runs(self, key: str, positions, w2cur, status, steps, labels, robot_radius) -> None:
         """Log a batch of runs of one grid point: paths (static), robots and w2 over ``step``.
@@ -239,9 +250,10 @@ def _point_label(point: dict, swept: list[str]) -> str:
 
 
 def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, results: Path | None = None,
-                          heatmaps: list[Path] | None = None) -> Path:
-    """``out/trajectories.rrd`` for a finished sweep: the chosen runs replayed, scenes,
-    heatmaps and the blueprint. ``per_point``: an int, ``"all"`` or ``"none"``."""
+                          heatmaps: list[Path] | None = None, reference=None) -> Path:
+    """``out/trajectories.rrd`` for a finished sweep: the chosen runs replayed, scenes
+    (with their shortest paths from ``reference``, if given), heatmaps and the blueprint.
+    ``per_point``: an int, ``"all"`` or ``"none"``."""
     import pyarrow.parquet as pq
 
     results = results or out / "results.parquet"
@@ -273,7 +285,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
             sel = scenario_index[rows[a:b]]
             p = points[g]
             for s in sel:
-                rec.scene(scenarios, int(s), p["goal_ratio"] * p["lam"])
+                rec.scene(scenarios, int(s), p["goal_ratio"] * p["lam"], reference)
             point_label = _point_label(p, swept)
             labels = [
                 f"{scenarios.names[s]} #{s}: {STATUS_NAMES[st]} ({point_label})"
@@ -301,11 +313,11 @@ class SweepRecorder:
         per = scenarios if self.per_point == "all" else min(int(self.per_point), scenarios)
         return grid_points * per
 
-    def __call__(self, out, spec, scenarios, rows, heatmaps=None):
+    def __call__(self, out, spec, scenarios, rows, heatmaps=None, reference=None):
         if rerun_disabled():
             self.log(RERUN_OFF_MESSAGE)
             return None
-        return write_sweep_recording(Path(out), spec, scenarios, self.per_point, heatmaps=heatmaps)
+        return write_sweep_recording(Path(out), spec, scenarios, self.per_point, heatmaps=heatmaps, reference=reference)
 
 
 def sweep_recorder(per_point, log: Callable[[str], None] = print) -> SweepRecorder:
@@ -353,14 +365,15 @@ def potential_picture(scenarios: Scenarios, index: int, params: Params, resoluti
     return image, vertices, tri.astype(np.uint32), rgb
 
 
-def write_plan_recording(path: Path, scenarios: Scenarios, params: Params, result) -> Path:
+def write_plan_recording(path: Path, scenarios: Scenarios, params: Params, result, reference=None) -> Path:
     """``trajectories.rrd`` for ``apfjax plan``: every scenario's run at one parameter
-    point, its scene, and the potential pictures of the first POTENTIAL_PICTURES."""
+    point, its scene (and shortest path, from ``reference``), and the potential pictures
+    of the first POTENTIAL_PICTURES."""
     with Recorder(Path(path)) as rec:
         n = len(scenarios)
         tolerance = float(params.goal_ratio) * float(params.lam)
         for s in range(n):
-            rec.scene(scenarios, s, tolerance)
+            rec.scene(scenarios, s, tolerance, reference)
         labels = [f"{scenarios.names[s]} #{s}: {result.status_names[s]}" for s in range(n)]
         rec.runs("grid/g000000", result.positions, result.w2cur, result.status, result.steps, labels, scenarios.robot_radius)
         for s in range(min(n, POTENTIAL_PICTURES)):

@@ -49,3 +49,21 @@ def cli(*args, **kw):
     """``python -m apfjax ARGS`` in a subprocess, as a user runs it."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run([sys.executable, "-m", "apfjax", *args], capture_output=True, text=True, timeout=600, env=env, **kw)
+
+
+def tables_equal(a, b) -> bool:
+    """Arrow tables equal in schema and values, NaN equal to NaN (``optimality`` is NaN
+    where it does not apply, and ``Table.equals`` counts NaN != NaN)."""
+    import numpy as np
+    import pyarrow as pa
+
+    if a.schema != b.schema or a.num_rows != b.num_rows:
+        return False
+    for name in a.column_names:
+        x, y = a.column(name), b.column(name)
+        if pa.types.is_floating(x.type):
+            if not np.array_equal(x.to_numpy(), y.to_numpy(), equal_nan=True):
+                return False
+        elif not x.equals(y):
+            return False
+    return True

@@ -20,7 +20,7 @@ import pytest
 
 from apfjax.errors import OutputError
 from apfjax.sweep import load_sweep, run_sweep
-from tests.helpers import cli
+from tests.helpers import cli, tables_equal
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
@@ -42,7 +42,7 @@ def temporaries(folder: Path) -> list[Path]:
 def assert_completes(path, out, table, summary, *extra):
     resumed = cli("sweep", str(path), "--out", str(out), "--resume", "--trajectories", "2", *extra)
     assert resumed.returncode == 0, resumed.stderr
-    assert pq.read_table(out / "results.parquet").equals(table)
+    assert tables_equal(pq.read_table(out / "results.parquet"), table)
     assert (out / "summary.csv").read_text() == summary
     from rerun.chunk import RrdReader
 
@@ -184,5 +184,5 @@ def test_an_injected_write_error_leaves_a_resumable_folder(tiny, tmp_path, monke
     monkeypatch.setattr(files, "_fsync", real)
     resume = bool(list(out.glob("manifest.json")))
     run_sweep(load_sweep(path), out, chunk_runs=8, progress=False, resume=resume)
-    assert pq.read_table(out / "results.parquet").equals(table)
+    assert tables_equal(pq.read_table(out / "results.parquet"), table)
     assert not temporaries(out)

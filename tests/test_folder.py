@@ -13,7 +13,7 @@ import pytest
 from apfjax.errors import InputError
 from apfjax.sweep import folder as runfolder
 from apfjax.sweep import load_sweep, run_sweep
-from tests.helpers import SMALL, cli
+from tests.helpers import SMALL, cli, tables_equal
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
@@ -60,7 +60,7 @@ def test_force_removes_only_what_apfjax_wrote(tiny, tmp_path):
     assert (out / "notes.txt").read_text() == "keep me"
     assert (out / "heatmaps" / "user_figure.png").read_bytes() == b"keep me too"
     assert (out / "chunks" / "bundle.js").read_text() == "and me"
-    assert pq.read_table(out / "results.parquet").equals(table)
+    assert tables_equal(pq.read_table(out / "results.parquet"), table)
 
 
 def test_a_non_empty_folder_without_manifest_is_refused(tiny, tmp_path):
@@ -132,7 +132,7 @@ def test_tampered_chunks_are_recomputed_never_used(tiny, tmp_path):
     redone = sorted(int(m.split()[1].rstrip(":")) for m in messages if "computing it again" in m)
     assert redone == [1, 2, 3, 4, 5], messages
     assert any("resuming: 1 of 6" in m for m in messages)
-    assert pq.read_table(out / "results.parquet").equals(table)
+    assert tables_equal(pq.read_table(out / "results.parquet"), table)
     m = json.loads((out / "manifest.json").read_text())
     for rec in m["chunks"]["done"]:
         assert hashlib.sha256(_chunk(out, rec["index"]).read_bytes()).hexdigest() == rec["sha256"]
@@ -160,7 +160,7 @@ def test_a_chunk_changed_during_the_run_is_refused_at_assembly(tiny, tmp_path, m
     assert 2 not in [r["index"] for r in json.loads((out / "manifest.json").read_text())["chunks"]["done"]]
     monkeypatch.setattr(runner, "run_chunks", real)
     run_sweep(load_sweep(path), out, resume=True, progress=False)
-    assert pq.read_table(out / "results.parquet").equals(table)
+    assert tables_equal(pq.read_table(out / "results.parquet"), table)
 
 
 def test_resume_takes_the_folders_chunk_size_and_names_a_changed_one(tiny, tmp_path):
@@ -173,7 +173,7 @@ def test_resume_takes_the_folders_chunk_size_and_names_a_changed_one(tiny, tmp_p
     messages = []
     run_sweep(load_sweep(path), out, resume=True, progress=False, log=messages.append)  # no chunk size given: the folder's
     assert any("resuming: 6 of 6" in m for m in messages)
-    assert pq.read_table(out / "results.parquet").equals(table)
+    assert tables_equal(pq.read_table(out / "results.parquet"), table)
 
 
 def test_a_second_process_is_refused_with_the_holders_pid(tmp_path):

@@ -16,6 +16,7 @@ import pytest
 pytest.importorskip("ray")
 
 from tests.helpers import SMALL as SWEEP  # noqa: E402  (the same small sweep as the local tests)
+from tests.helpers import tables_equal  # noqa: E402
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
@@ -50,7 +51,7 @@ def sweep_file(tmp_path_factory):
 
 
 def same_outputs(a, b):
-    assert pq.read_table(a / "results.parquet").equals(pq.read_table(b / "results.parquet"))
+    assert tables_equal(pq.read_table(a / "results.parquet"), pq.read_table(b / "results.parquet"))
     assert (a / "summary.csv").read_text() == (b / "summary.csv").read_text()
     from matplotlib.image import imread
 

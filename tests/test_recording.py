@@ -71,7 +71,7 @@ def test_plan_recording(tmp_path):
     entities, blueprints = read(path)
     assert blueprints, "no blueprint"
     for name in ("/scenes/s000000", "/scenes/s000002", "/grid/g000000/paths", "/grid/g000000/robot", "/grid/g000000/w2",
-                 "/potential/s000000/image", "/potential/s000002/surface", "/legend", "/"):
+                 "/potential/s000000/image", "/potential/s000002/surface", "/legend", "/", "/scenes/s000001/shortest_path"):
         assert name in entities, name
     result = apfjax.rollout(apfjax.paper_cases(), apfjax.Params())
     robot = robot_positions(entities["/grid/g000000/robot"])  # (T, 3, 2)
@@ -144,6 +144,16 @@ def test_sweep_recording_matches_results_and_sampling(tmp_path):
             assert abs(np.hypot(*(np.array(strip[-1]) - goal)) - table["final_distance"][r]) < 1e-5
         for r in rows:
             assert f"/scenes/s{s[r]:06d}" in entities
+    # each logged scene carries its shortest free path, as the reference file has it
+    reference = apfjax.shortest_paths(scenarios)
+    logged = {int(s[r]) for r in chosen}
+    for i in logged:
+        batches = entities[f"/scenes/s{i:06d}/shortest_path"]
+        strip = np.array(column(batches, "LineStrips2D:strips")[0][0].as_py()[0])
+        np.testing.assert_array_equal(strip, reference.paths[i].astype(np.float32))
+        label = column(batches, "LineStrips2D:labels")[0][0].as_py()[0]
+        assert label == f"{scenarios.names[i]} shortest free path: {reference.length[i]:.4g}"
+    assert not any(e.endswith("/shortest_path") and int(e.split("/")[2][1:]) not in logged for e in entities)
     heatmaps = [e for e in entities if e.startswith("/heatmaps/")]
     assert len(heatmaps) == 2  # one per restore rule
     verify(out / "trajectories.rrd")

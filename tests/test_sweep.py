@@ -17,7 +17,7 @@ import apfjax
 from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep.runner import SweepError
-from tests.helpers import SMALL, cli
+from tests.helpers import SMALL, cli, tables_equal
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
@@ -113,7 +113,7 @@ def test_killed_sweep_resumes_to_the_same_table(small_run, tmp_path):
     assert "resuming" in resumed.stderr
     a = pq.read_table(full / "results.parquet")
     b = pq.read_table(out / "results.parquet")
-    assert a.equals(b)
+    assert tables_equal(a, b)
     first, second = json.loads(manifest.read_text())["sessions"]  # the killed session stays in the history
     assert first["finished"] is None and first["chunks_computed"] >= 3 and not first["resumed"]
     assert second["resumed"] and second["finished"] and first["chunks_computed"] + second["chunks_computed"] == state["chunks"]["total"]

@@ -81,6 +81,10 @@ def validate_manifest(data, out: Path) -> dict:
         raise _damaged(out, "chunks", "needs integer 'total' >= 0 and 'chunk_size' >= 1")
     if not isinstance(data.get("sessions", []), list) or not isinstance(data.get("outputs", {}), dict):
         raise _damaged(out, "sessions", "must be a list (and outputs a table)")
+    ref = data.get("reference")
+    if ref is not None and not (isinstance(ref, dict) and isinstance(ref.get("sha256"), str) and _SHA.fullmatch(ref["sha256"])
+                                and _int(ref.get("rows"), 0)):
+        raise _damaged(out, "reference", "must be a record {sha256, rows}")
     done = chunks.get("done")
     if not isinstance(done, list):
         raise _damaged(out, "chunks.done", "must be a list of chunk records")

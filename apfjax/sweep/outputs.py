@@ -22,7 +22,20 @@ Z95 = 1.959963984540054  # two-sided 95% normal quantile
 SUMMARY_COLUMNS = (
     "runs", "success_rate", "collision_rate", "timeout_rate", "success_ci_low", "success_ci_high",
     "median_steps_success", "median_path_ratio_success",
+    "feasible_runs", "success_rate_feasible", "success_feasible_ci_low", "success_feasible_ci_high", "median_optimality_success",
+    "below_reference_runs",
 )
+# A reached run whose path plus its final distance to the goal is shorter than the
+# shortest free path (by more than this relative margin, the dtype's rounding of a path
+# length summed step by step) crossed an obstacle between two step positions.
+BELOW_REFERENCE = {"float32": 1e-4, "float64": 1e-9}
+
+
+def below_reference(reached: np.ndarray, path_length: np.ndarray, final_distance: np.ndarray, shortest: np.ndarray,
+                    dtype: str) -> np.ndarray:
+    """(R,) reached runs shorter than any free path allows (every reached run of an
+    infeasible scenario included): arrays of R."""
+    return reached & ~(path_length + final_distance >= shortest * (1.0 - BELOW_REFERENCE[dtype]))
 
 
 def param_types() -> dict[str, pa.DataType]:
@@ -40,8 +53,22 @@ def grid_table(spec: SweepSpec) -> pa.Table:
     return pa.table(cols)
 
 
-def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec, scenarios: Scenarios) -> int:
-    """Stream chunk tables (in grid-index order) into ``results.parquet``; returns rows."""
+def reference_columns(scenario_index: np.ndarray, status: np.ndarray, path_length: np.ndarray, reference) -> dict:
+    """Per run (arrays of R): ``feasible`` and ``shortest_length`` of its scenario, and
+    ``optimality = path_length / shortest_length`` for reached runs of feasible
+    scenarios (NaN otherwise). status: (R,) the status names."""
+    feasible = reference.feasible[scenario_index]
+    shortest = reference.length[scenario_index]
+    ok = (status == "reached") & feasible
+    with np.errstate(divide="ignore", invalid="ignore"):
+        optimality = np.where(ok, path_length / np.where(ok, shortest, 1.0), np.nan)
+    return {"feasible": pa.array(feasible), "shortest_length": pa.array(shortest, pa.float64()),
+            "optimality": pa.array(optimality, pa.float64())}
+
+
+def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec, scenarios: Scenarios, reference) -> int:
+    """Stream chunk tables (in grid-index order) into ``results.parquet``, joined with the
+    grid's parameters and the scenarios' reference (:func:`reference_columns`); returns rows."""
     grid = grid_table(spec)
     names = pa.array(scenarios.names, pa.string())
     writer = None
@@ -60,6 +87,9 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
                 for name in table.column_names:
                     if name not in cols:
                         cols[name] = table.column(name)
+                status = np.asarray(table.column("status").to_pylist(), dtype=object)
+                cols.update(reference_columns(table.column("scenario_index").to_numpy(), status,
+                                              table.column("path_length").to_numpy(), reference))
                 out = pa.table(cols)
                 if writer is None:
                     writer = pq.ParquetWriter(tmp, out.schema, compression="zstd")
@@ -87,18 +117,24 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     a grid point are contiguous), so memory stays bounded by one grid point's runs."""
     points = spec.grid_points()
     rows: list[dict] = []
-    state = {"g": None, "status": [], "steps": [], "ratio": []}
+    columns = ["grid_index", "status", "steps", "path_ratio", "path_length", "final_distance", "feasible", "shortest_length",
+               "optimality"]
+    state: dict = {"g": None}
 
     def flush():
         if state["g"] is None:
             return
-        status = np.concatenate(state["status"])
-        steps = np.concatenate(state["steps"])
-        ratio = np.concatenate(state["ratio"])
+        c = {k: np.concatenate(state[k]) for k in columns[1:]}
+        status = c["status"]
         n = len(status)
         ok = status == "reached"
         k = int(ok.sum())
         lo, hi = wilson_interval(k, n)
+        feasible = c["feasible"].astype(bool)
+        nf, kf = int(feasible.sum()), int((ok & feasible).sum())
+        flo, fhi = wilson_interval(kf, nf)
+        below = below_reference(ok, c["path_length"], c["final_distance"], c["shortest_length"], spec.dtype)
+        optimal = c["optimality"][ok & feasible]
         row = {"grid_index": state["g"], **{f: points[state["g"]][f] for f in ALL_PARAMS}}
         row.update(
             runs=n,
@@ -107,25 +143,29 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
             timeout_rate=float((status == "timeout").mean()),
             success_ci_low=lo,
             success_ci_high=hi,
-            median_steps_success=float(np.median(steps[ok])) if k else math.nan,
-            median_path_ratio_success=float(np.median(ratio[ok])) if k else math.nan,
+            median_steps_success=float(np.median(c["steps"][ok])) if k else math.nan,
+            median_path_ratio_success=float(np.median(c["path_ratio"][ok])) if k else math.nan,
+            feasible_runs=nf,
+            success_rate_feasible=kf / nf if nf else math.nan,
+            success_feasible_ci_low=flo,
+            success_feasible_ci_high=fhi,
+            median_optimality_success=float(np.median(optimal)) if len(optimal) else math.nan,
+            below_reference_runs=int(below.sum()),
         )
         rows.append(row)
 
     pf = pq.ParquetFile(results_path)
-    for batch in pf.iter_batches(columns=["grid_index", "status", "steps", "path_ratio"], batch_size=65536):
+    for batch in pf.iter_batches(columns=columns, batch_size=65536):
         g = batch.column("grid_index").to_numpy()
-        status = np.asarray(batch.column("status").to_pylist(), dtype=object)
-        steps = batch.column("steps").to_numpy()
-        ratio = batch.column("path_ratio").to_numpy()
+        arrays = {k: (np.asarray(batch.column(k).to_pylist(), dtype=object) if k == "status"
+                      else batch.column(k).to_numpy(zero_copy_only=False)) for k in columns[1:]}
         cuts = np.flatnonzero(np.diff(g)) + 1
         for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(g)]):
             if g[a] != state["g"]:
                 flush()
-                state.update(g=int(g[a]), status=[], steps=[], ratio=[])
-            state["status"].append(status[a:b])
-            state["steps"].append(steps[a:b])
-            state["ratio"].append(ratio[a:b])
+                state.update({"g": int(g[a]), **{k: [] for k in columns[1:]}})
+            for k in columns[1:]:
+                state[k].append(arrays[k][a:b])
     flush()
     return rows
 

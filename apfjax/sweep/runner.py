@@ -1,6 +1,7 @@
 """Running a sweep into a folder: chunk by chunk, resumable, then the tables and heatmaps.
 
 Folder layout: ``results.parquet``, ``summary.csv``, ``heatmaps/``, ``trajectories.rrd``,
+``reference.parquet`` (the shortest-path reference of every scenario),
 ``sweep.toml`` (the resolved sweep), ``manifest.json`` (format marker, versions,
 devices, timings, the files apfjax writes here, every finished chunk with its checksum),
 ``chunks/`` (one Parquet file per finished chunk, kept so that ``--resume`` and other
@@ -37,6 +38,7 @@ from apfjax.scenarios import Scenarios
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep import folder as runfolder
 from apfjax.sweep import outputs
+from apfjax.sweep import reference as stored_reference
 from apfjax.sweep.folder import FolderLock, chunk_file
 from apfjax.sweep.spec import SweepSpec
 
@@ -71,6 +73,7 @@ class SweepRun:
     log: Callable[[str], None]
     figure_format: str = "png"
     dpi: int = 200
+    reference: object = None  # apfjax.tangent_graph.ShortestPaths of the scenarios
 
 
 def _now() -> str:
@@ -212,7 +215,7 @@ def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype
 def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkPlan, fingerprint: str,
                  previous: dict | None, heatmaps: list[str]) -> dict:
     """The write-ahead manifest: everything apfjax will write here is listed before it is."""
-    files = [MANIFEST, runfolder.LOCK, *_output_names(heatmaps)]
+    files = [MANIFEST, runfolder.LOCK, stored_reference.FILE, *_output_names(heatmaps)]
     if previous:  # keep claiming what an earlier session listed (a resumed sweep writes the same names)
         files = list(dict.fromkeys([*previous["files"], *files]))
     return {
@@ -268,10 +271,27 @@ def output_checksums(out: Path, names: list[str]) -> dict:
 
 def stale_outputs(out: Path, manifest: dict) -> list[str]:
     """The outputs of a finished sweep that are missing or differ from their checksum."""
-    recorded = manifest.get("outputs") or {}
+    recorded = dict(manifest.get("outputs") or {})
     if not recorded:
         return ["the outputs (no checksums recorded)"]
+    recorded[stored_reference.FILE] = (manifest.get("reference") or {}).get("sha256")
     return [n for n, sha in recorded.items() if not (out / n).is_file() or sha256_bytes((out / n).read_bytes()) != sha]
+
+
+def reference_for(out: Path, previous: dict | None, scenarios: Scenarios, log: Callable[[str], None]) -> tuple:
+    """The scenarios' shortest-path reference and its manifest record: read back from an
+    earlier session's ``reference.parquet`` when its checksum holds, else computed and
+    written (before any chunk runs)."""
+    from apfjax.tangent_graph import shortest_paths
+
+    record = (previous or {}).get("reference")
+    reference = stored_reference.read(out, record, scenarios) if record else None
+    if reference is None:
+        if record:
+            log(f"{stored_reference.FILE} is missing or changed since it was written (checksum); computing it again")
+        reference = shortest_paths(scenarios)
+        record = stored_reference.write(out, reference, scenarios)
+    return reference, record
 
 
 def _existing(path: Path) -> Path | None:
@@ -368,7 +388,7 @@ def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
                 _record(out, run.manifest, run.done)
                 raise
 
-    outputs.write_results(results, tables(), spec, run.scenarios)
+    outputs.write_results(results, tables(), spec, run.scenarios, run.reference)
     rows = outputs.summarise(results, spec)
     outputs.write_summary(out / "summary.csv", rows)
     axes = [(a.name, a.values) for a in spec.grid]
@@ -376,7 +396,7 @@ def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
                               fmt=run.figure_format, dpi=run.dpi)
     tables_s = time.perf_counter() - t
     t = time.perf_counter()
-    recording = record(out, spec, run.scenarios, rows, heatmaps) if record else None
+    recording = record(out, spec, run.scenarios, rows, heatmaps, reference=run.reference) if record else None
     record_s = time.perf_counter() - t
     with atomic_write(out / "sweep.toml") as tmp:
         tmp.write_text(f"# resolved from {Path(spec.path).name} by apfjax\n" + tomli_w.dumps(spec.resolved()))
@@ -473,7 +493,11 @@ def run_sweep(
         _record(out, manifest, done)
         if done:
             log(f"resuming: {len(done)} of {len(plan)} chunks already done")
-        run = SweepRun(spec, scenarios, plan, out, manifest, done, log, figure_format, dpi)
+        t = time.perf_counter()
+        reference, manifest["reference"] = reference_for(out, previous, scenarios, log)
+        _record(out, manifest, done)
+        reference_s = time.perf_counter() - t
+        run = SweepRun(spec, scenarios, plan, out, manifest, done, log, figure_format, dpi, reference)
 
         from apfjax.sweep.executors import LocalExecutor
 
@@ -481,7 +505,7 @@ def run_sweep(
         chunk_timings = run_chunks(run, executor, progress)
         rows, heatmap_paths, recording, output_timings = write_outputs(run, record)
         timings = {
-            "scenarios_s": scenarios_s, "compile_s": executor.compile_s, "kernel_s": executor.kernel_s,
+            "scenarios_s": scenarios_s, "reference_s": reference_s, "compile_s": executor.compile_s, "kernel_s": executor.kernel_s,
             **chunk_timings, **output_timings, "total_s": time.perf_counter() - t_start,
         }
         timings = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in timings.items()}
