@@ -34,7 +34,7 @@ import numpy as np
 
 from apfjax.scenarios import Scenarios
 
-TOLERANCE = 1e-9  # relative to max(1, the scene's largest coordinate or radius)
+TOLERANCE = 1e-12  # relative to max(1, the scene's largest coordinate or radius)
 ARC_STEP = math.radians(2.0)  # the drawn polyline samples arcs at least this finely
 BLOCK_ELEMENTS = 4_000_000  # (segments x discs) per vectorised step: bounds temporary memory
 NEAR = 8  # nearest discs of each end a segment is tested against first
@@ -210,6 +210,8 @@ def _solve_block(scenarios: Scenarios, idx: np.ndarray):
                                        np.abs(c).max(axis=(1, 2), initial=0.0) + rho.max(axis=1, initial=0.0)))
     tol = TOLERANCE * scale  # (B,)
     tol3 = tol[:, None, None]
+    present = present & (rho > tol[:, None])  # a disc of radius 0 (point robot, point obstacle) blocks nothing
+    rho = np.where(present, rho, 0.0)
 
     # Nodes: per scenario [start, goal, then P tangent slots on each of the M discs]:
     # slot 0/1 the start's tangents (+/-), 2/3 the goal's, 4 + 4j + q the bitangents with disc j
@@ -234,8 +236,9 @@ def _solve_block(scenarios: Scenarios, idx: np.ndarray):
     ri, rj = rho[:, :, None], rho[:, None, :]
     pair = present[:, :, None] & present[:, None, :] & ~np.eye(M, dtype=bool)
     safe = np.maximum(dij, tiny)
-    a_out = np.arccos(np.clip((ri - rj) / safe, -1.0, 1.0))
-    a_in = np.arccos(np.clip((ri + rj) / safe, -1.0, 1.0))
+    with np.errstate(over="ignore"):  # coincident centres: the ratios overflow to inf, clipped (and masked below)
+        a_out = np.arccos(np.clip((ri - rj) / safe, -1.0, 1.0))
+        a_in = np.arccos(np.clip((ri + rj) / safe, -1.0, 1.0))
     outer = pair & (dij > np.abs(ri - rj))
     inner = pair & (dij >= ri + rj - tol3)
     bt = np.stack([gamma + a_out, gamma - a_out, gamma + a_in, gamma - a_in], axis=-1)  # (B, M, M, 4)
