@@ -134,6 +134,17 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("folder", metavar="DIR", help="a run folder (or an .rrd file)")
     view.set_defaults(run=_run_view)
 
+    compare = sub.add_parser("compare", help="paired comparison of success: two settings of one sweep, or two sweeps")
+    compare.add_argument("dirs", nargs="+", metavar="DIR",
+                         help="a finished sweep folder (with --axis), or two (DIR_A DIR_B) over the same scenarios")
+    compare.add_argument("--axis", default=None, metavar="AXIS", help="the swept parameter whose two values are A and B")
+    compare.add_argument("--values", nargs=2, default=None, metavar=("A", "B"),
+                         help="the two values of AXIS to compare (needed when it has more than two)")
+    compare.add_argument("--out", default=None, metavar="OUT",
+                         help="folder for compare.csv and the difference heatmaps (default with --axis: DIR/compare/AXIS; "
+                              "needed with two folders)")
+    compare.set_defaults(run=_run_compare)
+
     scen = sub.add_parser("scenarios", help="write generated scenarios to a scenario file")
     gens = scen.add_subparsers(dest="generator", metavar="GENERATOR")
     gens.required = True
@@ -263,12 +274,13 @@ def _run_sweep(args: argparse.Namespace) -> int:
 
 def _print_sweep_summary(outcome, spec) -> None:
     from apfjax.report import format_table
+    from apfjax.sweep.outputs import by_source, pooled
 
-    rows = sorted(outcome.summary, key=lambda r: (-r["success_rate"], -r["success_ci_low"], r["grid_index"]))
+    rows = sorted(pooled(outcome.summary), key=lambda r: (-r["success_rate"], -r["success_ci_low"], r["grid_index"]))
     swept = [a.name for a in spec.grid]
     shown = []
     for r in rows[:5]:
-        row = {"grid": r["grid_index"], **{n: r[n] for n in swept}}
+        row = {"grid": r["grid_index"], **{n: ("-" if r[n] is None else r[n]) for n in swept}}
         row["success"] = f"{r['success_rate']:.3f} [{r['success_ci_low']:.3f}, {r['success_ci_high']:.3f}]"
         row["runs"] = r["runs"]
         shown.append(row)
@@ -285,8 +297,10 @@ def _print_sweep_summary(outcome, spec) -> None:
                   f"({t['runs_computed']} runs) and wrote the outputs in {timing}")
         else:
             print(f"{spec.name}: {size} in {timing}")
-    print("best grid points by success rate (95% Wilson interval):")
+    print("best grid points by success rate (95% Wilson interval; - : not read by the variant):")
     print(format_table(shown, ["grid", *swept, "success", "runs"]))
+    print("by scenario source, over the whole grid:")
+    print(format_table(by_source(outcome.summary), ["source", "runs", "success", "collided", "timeout", "feasible"]))
     print(f"results:   {outcome.results}")
     print(f"summary:   {outcome.summary_csv}")
     kind = outcome.heatmaps[0].suffix[1:].upper() if outcome.heatmaps else "PNG"
@@ -425,6 +439,14 @@ def _run_view(args: argparse.Namespace) -> int:
                          f"on a machine with one (rerun {rrd}) or in a browser (rerun --web-viewer {rrd})",
                          source=str(rrd), field="view")
     return subprocess.call([sys.executable, "-m", "rerun", str(rrd)])
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    from apfjax.compare import format_report, run_compare
+
+    comparison, written = run_compare(args.dirs, axis=args.axis, values=args.values, out=args.out)
+    print(format_report(comparison, written))
+    return 0
 
 
 def _version() -> str:

@@ -33,12 +33,19 @@ NUMERIC_FIELDS = (
 )
 STATIC_FIELDS = ("K", "restore", "variant")
 VARIANTS = ("adaptive", "traditional")
-# Parameters a variant never reads (docs/method.md; stall_ratio only counts stalls in the
-# traditional variant): its heatmap titles leave them out.
+# Parameters a variant never reads (the method's definition, docs/method.md): a sweep does
+# not sweep them for that variant, its tables leave them empty and its heatmap titles leave
+# them out. stall_ratio is read by both: the traditional variant only counts stalls with it,
+# but that count (stall_events) is one of its results.
 UNUSED_BY_VARIANT = {
-    "traditional": ("w2", "sigma", "kappa", "restore", "stall_ratio", "w2_floor_ratio"),
+    "traditional": ("w2", "sigma", "kappa", "restore", "w2_floor_ratio"),
     "adaptive": ("eta", "rho0"),
 }
+
+
+def reads(variant: str, name: str) -> bool:
+    """Whether ``variant`` reads parameter ``name``."""
+    return name not in UNUSED_BY_VARIANT[variant]
 RESTORES = ("reset", "gradual")
 
 # (lower, lower_inclusive, upper, upper_inclusive) for each numeric field.

@@ -1,17 +1,24 @@
-"""Success-rate heatmaps over two grid axes, one figure per combination of the others.
+"""Heatmaps of any summary metric over two grid axes, one figure per combination of the others.
 
 A figure is a PNG, SVG or PDF (``fmt``; PNG at ``dpi`` dots per inch, default 200).
-Each cell shows its success rate; the colour bar is labelled; tick values are printed
-as the terminal table prints them (4 significant digits: 472.9, not 472.871); an axis
-whose values are not evenly spaced says so in its label ("w2 (log-spaced)", "sigma
-(uneven spacing)"), since the cells are drawn evenly whatever the values; the title
-names the sweep, the values the figure holds fixed (leaving out the parameters the
-map's variant does not read) and the runs per cell.
+What is drawn is planned first (:func:`plan_maps`, a :class:`Map` per figure: metric,
+scenario source, variant, plotted and fixed axes), so that the file names are known
+before anything is drawn. Each variant is drawn over the axes it reads (a map's x or y
+axis that its variant ignores is replaced by its own swept axes). Each cell shows its
+value (rates on a fixed 0-1 scale, other metrics on one scale shared by all of that
+metric's maps); the colour bar is labelled; tick values are printed as the terminal table
+prints them (4 significant digits: 472.9, not 472.871); an axis whose values are not
+evenly spaced says so in its label ("w2 (log-spaced)", "sigma (uneven spacing)"), since
+the cells are drawn evenly whatever the values; the title names the sweep, the metric,
+the source, the values the figure holds fixed (leaving out the parameters the map's
+variant does not read) and the runs per cell.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import math
 import re
 import textwrap
 from pathlib import Path
@@ -25,7 +32,7 @@ from apfjax.report import format_value
 
 FORMATS = ("png", "svg", "pdf")
 HEATMAP_DPI = 200
-COLORBAR_LABEL = "success rate"
+DEFAULT_METRICS = ("success_rate", "collision_rate", "timeout_rate", "success_rate_feasible")
 DEFAULT_VARIANT = "adaptive"
 SPACING_NOTE = {"log": "log-spaced", "uneven": "uneven spacing"}
 FONT_SIZE = 8  # points: ticks, cell text, title and labels
@@ -93,11 +100,23 @@ def map_variant(fixed: dict, fixed_params: dict, x: str | None, y: str | None) -
     return fixed.get("variant", fixed_params.get("variant", DEFAULT_VARIANT))
 
 
+def is_rate(metric: str) -> bool:
+    """Rates and their interval bounds lie in [0, 1] and are drawn on that fixed scale."""
+    return metric.endswith(("_rate", "_rate_feasible", "_ci_low", "_ci_high"))
+
+
+def metric_label(metric: str) -> str:
+    """``success_rate_feasible`` -> ``success rate feasible`` (colour bars and titles)."""
+    return metric.replace("_", " ")
+
+
 def heatmap_title(title: str, fixed: dict, fixed_params: dict, x: str | None, y: str | None, runs: np.ndarray,
-                  axes: list[tuple[str, tuple]] | None = None, width: int = 80) -> str:
-    """The figure's title lines: the sweep, the values held fixed (grid axes first, then
-    ``fixed_params``; not the parameters the map's variant does not read), the runs per
-    cell. No empty line when nothing is fixed; lines wrapped at ``width`` characters."""
+                  axes: list[tuple[str, tuple]] | None = None, width: int = 80, metric: str = "success_rate",
+                  source: str | None = None) -> str:
+    """The figure's title lines: the sweep and metric (and scenario source), the values
+    held fixed (grid axes first, then ``fixed_params``; not the parameters the map's
+    variant does not read), the runs per cell. No empty line when nothing is fixed; lines
+    wrapped at ``width`` characters."""
     values = dict(axes or ())
     variant = map_variant(fixed, fixed_params, x, y)
     unused = set(UNUSED_BY_VARIANT.get(variant, ()))
@@ -111,7 +130,8 @@ def heatmap_title(title: str, fixed: dict, fixed_params: dict, x: str | None, y:
         else:
             text = format_value(v)
         parts.append(f"{k}={text}")
-    lines = [f"{title}: success rate" if title else "success rate"]
+    what = metric_label(metric) + (f", source {source}" if source else "")
+    lines = [f"{title}: {what}" if title else what]
     if parts:
         lines += textwrap.wrap(", ".join(parts), width=width, break_on_hyphens=False)
     counts = runs[runs > 0]
@@ -124,55 +144,99 @@ def heatmap_title(title: str, fixed: dict, fixed_params: dict, x: str | None, y:
     return "\n".join(lines)
 
 
-def heatmap_groups(rows: list[dict], axes: list[tuple[str, tuple]], x: str | None, y: str | None):
-    """Yield (fixed {axis: value}, grid (ny, nx) of success rates, runs (ny, nx)) per
-    combination of the axes other than ``x`` and ``y``. ``rows``: summary rows."""
-    by_point = {tuple(r[name] for name, _ in axes): r for r in rows}
-    names = [n for n, _ in axes]
-    values = dict(axes)
-    others = [n for n in names if n not in (x, y)]
-    xs = values[x] if x else (None,)
-    ys = values[y] if y else (None,)
-    for combo in itertools.product(*(values[n] for n in others)):
-        fixed = dict(zip(others, combo))
-        rate = np.full((len(ys), len(xs)), np.nan)
-        runs = np.zeros((len(ys), len(xs)), dtype=int)
-        for i, yv in enumerate(ys):
-            for j, xv in enumerate(xs):
-                point = {**fixed, **({x: xv} if x else {}), **({y: yv} if y else {})}
-                r = by_point.get(tuple(point[n] for n in names))
-                if r is not None:
-                    rate[i, j] = r["success_rate"]
-                    runs[i, j] = r["runs"]
-        yield fixed, rate, runs
+@dataclasses.dataclass(frozen=True)
+class Map:
+    """One figure: ``metric`` over ``x`` (columns) and ``y`` (rows) at the ``fixed`` axis
+    values (``variant`` included when swept), for scenario ``source`` (None: every source
+    pooled, in a sweep of one source; else a label or "all")."""
+
+    metric: str
+    source: str | None
+    variant: str
+    fixed: dict
+    axes: tuple  # ((name, values), ...) every axis swept for this map's variant
+    x: str | None
+    y: str | None
+
+    def name(self, fmt: str = "png") -> str:
+        _check_format(fmt)
+        parts = [self.metric] + ([f"source={self.source}"] if self.source else []) + [f"{k}={_label(v)}" for k, v in self.fixed.items()]
+        return _slug("_".join(parts) + f".{fmt}")
 
 
-def heatmap_name(fixed: dict, fmt: str = "png") -> str:
-    """File name of the heatmap that holds the axes in ``fixed`` at those values."""
-    _check_format(fmt)
-    return _slug("success" + ("_" + "_".join(f"{k}={_label(v)}" for k, v in fixed.items()) if fixed else "") + f".{fmt}")
+def plan_maps(groups: list[tuple[str, dict, list]], x: str | None, y: str | None, metrics=DEFAULT_METRICS,
+              sources: list[str] | None = None, pooled: str = "all") -> list[Map]:
+    """Every figure to draw, in order: per variant group, metric, source, then combination
+    of the non-plotted axes.
+
+    groups: (variant, fixed {axis: value} naming it ("variant" when swept, else empty),
+    axes [(name, values)] swept for it). A variant that does not read ``x`` or ``y`` is
+    drawn over its own swept numeric axes instead; a variant with no swept axis gets no
+    map. sources: the scenario sources' labels (two or more: a map per source and one
+    pooling them, labelled ``pooled``).
+    """
+    out = []
+    labels = [pooled, *sources] if sources and len(sources) > 1 else [None]
+    for variant, named, axes in groups:
+        names = [n for n, _ in axes]
+        own = [n for n, v in axes if all(is_number(e) for e in v) and n != "K"] or names
+        mx = x if x in names else None
+        my = y if y in names else None
+        spare = [n for n in own if n not in (mx, my)]
+        if mx is None and spare:
+            mx = spare.pop(0)
+        if my is None and y is not None and spare and len(dict(axes)[spare[0]]) > 1:  # y ignored by this variant
+            my = spare.pop(0)
+        if mx is None and my is None:
+            continue
+        others = [(n, v) for n, v in axes if n not in (mx, my)]
+        for metric in metrics:
+            for source in labels:
+                for combo in itertools.product(*(v for _, v in others)):
+                    fixed = {**named, **dict(zip((n for n, _ in others), combo))}
+                    out.append(Map(metric, source, variant, fixed, tuple(axes), mx, my))
+    return out
 
 
-def heatmap_names(axes: list[tuple[str, tuple]], x: str | None, y: str | None, fmt: str = "png") -> list[str]:
-    """The file names :func:`write_heatmaps` writes (same ``fmt``), in order, without drawing anything."""
-    _check_format(fmt)
-    others = [(n, v) for n, v in axes if n not in (x, y)]
-    return [heatmap_name(dict(zip((n for n, _ in others), combo)), fmt) for combo in itertools.product(*(v for _, v in others))]
+def map_cells(rows: list[dict], m: Map):
+    """(values (ny, nx), runs (ny, nx)) of map ``m`` from summary ``rows`` (NaN: no run)."""
+    values = dict(m.axes)
+    xs = values[m.x] if m.x else (None,)
+    ys = values[m.y] if m.y else (None,)
+    keys = [n for n, _ in m.axes]
+    wanted = m.source or "all"
+    by_point = {tuple(r[k] for k in keys): r for r in rows
+                if r.get("source", "all") == wanted and r.get("variant", m.variant) == m.variant}
+    grid = np.full((len(ys), len(xs)), np.nan)
+    runs = np.zeros((len(ys), len(xs)), dtype=int)
+    for i, yv in enumerate(ys):
+        for j, xv in enumerate(xs):
+            point = {**m.fixed, **({m.x: xv} if m.x else {}), **({m.y: yv} if m.y else {})}
+            r = by_point.get(tuple(point[k] for k in keys))
+            if r is not None:
+                value = r.get(m.metric)
+                grid[i, j] = math.nan if value is None else float(value)
+                runs[i, j] = r["feasible_runs"] if m.metric.endswith("_feasible") and "feasible_runs" in r else r["runs"]
+    return grid, runs
 
 
-def _draw(fig, rate, xs, ys, x, y, title_text, xlabel, ylabel):
+def _draw(fig, grid, xs, ys, x, y, title_text, xlabel, ylabel, metric, scale):
     from matplotlib import colormaps
 
     ax = fig.add_subplot()
     cmap = colormaps["viridis"].with_extremes(bad="lightgrey")
-    im = ax.imshow(rate, origin="lower", cmap=cmap, vmin=0.0, vmax=1.0, aspect="auto")
-    for i in range(rate.shape[0]):
-        for j in range(rate.shape[1]):
-            if np.isfinite(rate[i, j]):
-                ax.text(j, i, f"{rate[i, j]:.2f}", ha="center", va="center", fontsize=FONT_SIZE,
-                        color="black" if rate[i, j] > 0.6 else "white")
+    lo, hi = scale
+    im = ax.imshow(grid, origin="lower", cmap=cmap, vmin=lo, vmax=hi, aspect="auto")
+    rate = is_rate(metric)
+    for i in range(grid.shape[0]):
+        for j in range(grid.shape[1]):
+            v = grid[i, j]
+            if np.isfinite(v):
+                light = (v - lo) / (hi - lo) > 0.6 if hi > lo else False
+                ax.text(j, i, f"{v:.2f}" if rate else format_value(v), ha="center", va="center", fontsize=FONT_SIZE,
+                        color="black" if light else "white")
             else:
-                ax.text(j, i, "no runs", ha="center", va="center", fontsize=FONT_SIZE - 1, color="black")
+                ax.text(j, i, "no value", ha="center", va="center", fontsize=FONT_SIZE - 1, color="black")
     ax.tick_params(labelsize=FONT_SIZE)
     if x:
         labels = tick_labels(xs)
@@ -192,16 +256,30 @@ def _draw(fig, rate, xs, ys, x, y, title_text, xlabel, ylabel):
     # As tall as the map and about 0.15 inch wide: the bar's length over width is its aspect.
     map_height = fig.get_figheight() - 0.75 - 0.16 * (title_text.count("\n") + 1)
     cb = fig.colorbar(im, ax=ax, aspect=max(4.0, map_height / 0.15), pad=0.02)
-    cb.set_label(COLORBAR_LABEL, fontsize=FONT_SIZE)
+    cb.set_label(metric_label(metric), fontsize=FONT_SIZE)
     cb.ax.tick_params(labelsize=FONT_SIZE - 1)
-    if len(ys) == 1:
+    if len(ys) == 1 and rate:
         cb.set_ticks([0.0, 0.5, 1.0])
 
 
-def write_heatmaps(folder: Path, rows: list[dict], axes: list[tuple[str, tuple]], x: str | None, y: str | None,
-                   fixed_params: dict, title: str, *, fmt: str = "png", dpi: int = HEATMAP_DPI) -> list[Path]:
-    """Write one figure per combination of the non-plotted axes; returns the paths, named
-    as :func:`heatmap_names` (same ``fmt``) lists them.
+def metric_scales(rows: list[dict], metrics) -> dict:
+    """{metric: (lo, hi)}: [0, 1] for rates, else the finite range over ``rows``."""
+    out = {}
+    for metric in metrics:
+        if is_rate(metric):
+            out[metric] = (0.0, 1.0)
+            continue
+        v = np.array([r.get(metric) for r in rows if r.get(metric) is not None], dtype=float)
+        v = v[np.isfinite(v)]
+        lo, hi = (float(v.min()), float(v.max())) if v.size else (0.0, 1.0)
+        out[metric] = (lo, hi) if hi > lo else (lo - 0.5, hi + 0.5)
+    return out
+
+
+def write_heatmaps(folder: Path, rows: list[dict], maps: list[Map], fixed_params: dict, title: str, *, fmt: str = "png",
+                   dpi: int = HEATMAP_DPI) -> list[Path]:
+    """Draw every map of ``maps`` (from :func:`plan_maps`) from the summary ``rows``;
+    returns the paths, named by :meth:`Map.name` (same ``fmt``).
 
     ``fmt``: "png", "svg" or "pdf"; ``dpi``: PNG resolution (an SVG or PDF is vector
     graphics, with the same layout). ``fixed_params``: the sweep's constant parameters.
@@ -213,22 +291,24 @@ def write_heatmaps(folder: Path, rows: list[dict], axes: list[tuple[str, tuple]]
     if not is_number(dpi) or isinstance(dpi, (float, np.floating)) or dpi <= 0:
         raise ValueError(f"heatmap dpi {dpi!r}: must be a positive whole number")
     folder.mkdir(parents=True, exist_ok=True)
-    values = dict(axes)
-    xs = values[x] if x else ("",)
-    ys = values[y] if y else ("",)
-    xlabel = axis_label(x, xs) if x else ""
-    ylabel = axis_label(y, ys) if y else ""
-    w = max(4.2, 1.6 + 0.75 * len(xs))
-    width_chars = int((w - 0.3) * 72 / (0.56 * FONT_SIZE))  # title characters that fit the figure's width
+    scales = metric_scales(rows, {m.metric for m in maps})
     paths = []
     with matplotlib.rc_context(_RC):
-        for fixed, rate, runs in heatmap_groups(rows, axes, x, y):
-            title_text = heatmap_title(title, fixed, fixed_params, x, y, runs, axes, width=width_chars)
+        for m in maps:
+            values = dict(m.axes)
+            xs = values[m.x] if m.x else ("",)
+            ys = values[m.y] if m.y else ("",)
+            w = max(4.2, 1.6 + 0.75 * len(xs))
+            width_chars = int((w - 0.3) * 72 / (0.56 * FONT_SIZE))  # title characters that fit the figure's width
+            grid, runs = map_cells(rows, m)
+            title_text = heatmap_title(title, m.fixed, fixed_params, m.x, m.y, runs, list(m.axes), width=width_chars,
+                                       metric=m.metric, source=m.source)
             title_lines = title_text.count("\n") + 1
-            h = max(2.4, 1.0 + 0.45 * len(ys) + 0.16 * title_lines + (0.3 if y or x else 0.0))
+            h = max(2.4, 1.0 + 0.45 * len(ys) + 0.16 * title_lines + 0.3)
             fig = Figure(figsize=(w, h), dpi=dpi, layout="constrained")
-            _draw(fig, rate, xs, ys, x, y, title_text, xlabel, ylabel)
-            path = folder / heatmap_name(fixed, fmt)
+            _draw(fig, grid, xs, ys, m.x, m.y, title_text, axis_label(m.x, xs) if m.x else "",
+                  axis_label(m.y, ys) if m.y else "", m.metric, scales[m.metric])
+            path = folder / m.name(fmt)
             with atomic_write(path) as tmp:
                 fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
             paths.append(path)

@@ -236,17 +236,18 @@ class Recorder:
 def _entity_name(text: str) -> str:
     """``text`` as one entity path part that Rerun shows as it is: Rerun escapes every
     character but ASCII letters, digits and ``-._`` (``=`` shows as ``\\=``), so a
-    heatmap's ``variant=adaptive_lam=0.2`` becomes ``variant-adaptive_lam-0.2``
-    (``=`` -> ``-``, any other character -> ``_``); a leading ``success_`` is dropped
-    (every heatmap is a success rate). Never empty, never ``.`` or ``..``."""
-    if text.startswith("success_"):
-        text = text[len("success_"):]
+    heatmap's ``success_rate_variant=adaptive_lam=0.2`` becomes
+    ``success_rate_variant-adaptive_lam-0.2`` (``=`` -> ``-``, any other character ->
+    ``_``). Never empty, never ``.`` or ``..``."""
     name = "".join(ch if ch.isascii() and (ch.isalnum() or ch in "._-") else "-" if ch == "=" else "_" for ch in text)
     return name if name.strip(".") else f"_{name}"
 
 
 def _point_label(point: dict, swept: list[str]) -> str:
-    return ", ".join(f"{k}={point[k]:g}" if isinstance(point[k], float) else f"{k}={point[k]}" for k in swept)
+    """``sigma=0.5, w2=100``: the swept parameters the point's variant reads (``point``:
+    :func:`apfjax.sweep.outputs.used_params`, None where not read)."""
+    shown = [k for k in swept if point[k] is not None]
+    return ", ".join(f"{k}={point[k]:g}" if isinstance(point[k], float) else f"{k}={point[k]}" for k in shown)
 
 
 def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, results: Path | None = None,
@@ -263,7 +264,10 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
     scenario_index = table.column("scenario_index").to_numpy()
     status = np.array([names[s] for s in table.column("status").to_pylist()], dtype=np.int32)
     rows = select_runs(grid_index, scenario_index, status, per_point)
+    from apfjax.sweep.outputs import used_params
+
     points = spec.grid_points()
+    used = [used_params(p) for p in points]
     swept = [a.name for a in spec.grid]
     positions, w2cur, rstatus, rsteps = replay(scenarios, points, scenario_index[rows], grid_index[rows],
                                                max_steps=spec.max_steps, dtype=spec.dtype)
@@ -275,7 +279,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
     with Recorder(path) as rec:
         index_lines = ["| grid point | " + " | ".join(swept or ["(no swept axes)"]) + " |", "|---" * (1 + max(1, len(swept))) + "|"]
         for g in np.unique(grid_index[rows]):
-            index_lines.append(f"| g{g:06d} | " + " | ".join(str(points[g][k]) for k in swept) + " |")
+            index_lines.append(f"| g{g:06d} | " + " | ".join("-" if used[g][k] is None else str(used[g][k]) for k in swept) + " |")
         rec.text("grid/index", "### Grid points with logged runs\n" + "\n".join(index_lines))
         starts = np.r_[0, np.flatnonzero(np.diff(grid_index[rows])) + 1, len(rows)]
         for a, b in zip(starts[:-1], starts[1:]):
@@ -286,7 +290,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
             p = points[g]
             for s in sel:
                 rec.scene(scenarios, int(s), p["goal_ratio"] * p["lam"], reference)
-            point_label = _point_label(p, swept)
+            point_label = _point_label(used[g], swept)
             labels = [
                 f"{scenarios.names[s]} #{s}: {STATUS_NAMES[st]} ({point_label})"
                 + (f" [replay differs from the table: {STATUS_NAMES[status[rows[a + j]]]} in {steps_table[a + j]} steps]" if differs[a + j] else "")

@@ -26,6 +26,18 @@ def grid(axes, seed=0):
             for combo in itertools.product(*(v for _, v in axes))]
 
 
+def maps(axes, x, y, metrics=("success_rate",)):
+    """The maps of a sweep over ``axes`` (per variant when variant is one of them)."""
+    values = dict(axes)
+    others = [(n, v) for n, v in axes if n != "variant"]
+    groups = [(v, {"variant": v}, others) for v in values["variant"]] if "variant" in values else [("adaptive", {}, others)]
+    return plots.plan_maps(groups, x, y, metrics)
+
+
+def draw(folder, rows, axes, x, y, params, title, **kw):
+    return plots.write_heatmaps(folder, rows, maps(axes, x, y), params, title, **kw)
+
+
 def svg_texts(path, within=None):
     """The text of every <text> element of an SVG (under the group with id ``within``)."""
     root = ET.parse(path).getroot()
@@ -43,7 +55,7 @@ PARAMS = {"eta": 10.0, "rho0": 2.0, "kappa": 0.5}
 @pytest.fixture(scope="module")
 def svgs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("svg")
-    paths = plots.write_heatmaps(folder, grid(AXES), AXES, "sigma", "w2", PARAMS, "paper", fmt="svg")
+    paths = draw(folder, grid(AXES), AXES, "sigma", "w2", PARAMS, "paper", fmt="svg")
     return {p.name: p for p in paths}
 
 
@@ -53,9 +65,9 @@ def test_png_size_follows_dpi(tmp_path):
     axes = [("w2", LOG_W2), ("sigma", SIGMA)]
     rows = grid(axes)
     assert plots.HEATMAP_DPI == 200
-    default = plots.write_heatmaps(tmp_path / "default", rows, axes, "w2", "sigma", {}, "t")
-    high = plots.write_heatmaps(tmp_path / "200", rows, axes, "w2", "sigma", {}, "t", fmt="png", dpi=200)
-    low = plots.write_heatmaps(tmp_path / "100", rows, axes, "w2", "sigma", {}, "t", dpi=100)
+    default = draw(tmp_path / "default", rows, axes, "w2", "sigma", {}, "t")
+    high = draw(tmp_path / "200", rows, axes, "w2", "sigma", {}, "t", fmt="png", dpi=200)
+    low = draw(tmp_path / "100", rows, axes, "w2", "sigma", {}, "t", dpi=100)
     a, b, c = (imread(p[0]) for p in (default, high, low))
     assert a.shape == b.shape
     assert abs(a.shape[0] - 2 * c.shape[0]) <= 1 and abs(a.shape[1] - 2 * c.shape[1]) <= 1
@@ -65,7 +77,7 @@ def test_png_size_follows_dpi(tmp_path):
 
 def test_svg_has_colour_bar_label_ticks_and_cells(svgs):
     texts = svg_texts(next(iter(svgs.values())))
-    assert plots.COLORBAR_LABEL in texts
+    assert "success rate" in texts  # the colour bar's label
     assert {"50", "91.03", "165.7", "301.7", "549.3", "1000"} <= set(texts)  # w2, as the terminal table prints it
     assert "91.0282" not in " ".join(texts)
     assert {"0.5", "0.75", "1", "1.5", "2", "3"} <= set(texts)
@@ -77,28 +89,27 @@ def test_svg_has_colour_bar_label_ticks_and_cells(svgs):
 
 def test_pdf(tmp_path):
     axes = [("w2", LOG_W2), ("sigma", SIGMA)]
-    (path,) = plots.write_heatmaps(tmp_path, grid(axes), axes, "w2", "sigma", {}, "t", fmt="pdf")
+    (path,) = draw(tmp_path, grid(axes), axes, "w2", "sigma", {}, "t", fmt="pdf")
     assert path.suffix == ".pdf"
     assert path.read_bytes().startswith(b"%PDF")
 
 
 @pytest.mark.parametrize("fmt", plots.FORMATS)
 def test_names_are_the_written_names(tmp_path, fmt):
-    names = plots.heatmap_names(AXES, "sigma", "w2", fmt=fmt)
-    paths = plots.write_heatmaps(tmp_path, grid(AXES), AXES, "sigma", "w2", PARAMS, "paper", fmt=fmt, dpi=50)
+    names = [m.name(fmt) for m in maps(AXES, "sigma", "w2")]
+    paths = draw(tmp_path, grid(AXES), AXES, "sigma", "w2", PARAMS, "paper", fmt=fmt, dpi=50)
     assert [p.name for p in paths] == names and len(names) == 4
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)  # no temporaries left
     assert all(n.endswith(f".{fmt}") for n in names)
-    assert plots.heatmap_names(AXES, "sigma", "w2") == plots.heatmap_names(AXES, "sigma", "w2", fmt="png")
 
 
 def test_bad_format_or_dpi(tmp_path):
     with pytest.raises(ValueError, match="png, svg, pdf"):
-        plots.heatmap_names(AXES, "sigma", "w2", fmt="jpg")
+        maps(AXES, "sigma", "w2")[0].name("jpg")
     with pytest.raises(ValueError, match="png, svg, pdf"):
-        plots.write_heatmaps(tmp_path, [], AXES, "sigma", "w2", {}, "t", fmt="eps")
+        draw(tmp_path, [], AXES, "sigma", "w2", {}, "t", fmt="eps")
     with pytest.raises(ValueError, match="dpi"):
-        plots.write_heatmaps(tmp_path, [], AXES, "sigma", "w2", {}, "t", dpi=0)
+        draw(tmp_path, [], AXES, "sigma", "w2", {}, "t", dpi=0)
 
 
 def test_tick_labels_of_a_log_axis():
@@ -121,8 +132,8 @@ def test_axis_labels_say_the_spacing():
 
 
 def test_titles_leave_out_what_the_variant_does_not_read(svgs):
-    trad = " ".join(svg_texts(svgs["success_variant=traditional_lam=0.1.svg"]))
-    adap = " ".join(svg_texts(svgs["success_variant=adaptive_lam=0.1.svg"]))
+    trad = " ".join(svg_texts(svgs["success_rate_variant=traditional_lam=0.1.svg"]))
+    adap = " ".join(svg_texts(svgs["success_rate_variant=adaptive_lam=0.1.svg"]))
     for unused in ("w2=", "sigma=", "kappa=", "restore="):
         assert unused not in trad
     assert "variant=traditional" in trad and "eta=10" in trad and "rho0=2" in trad and "lam=0.1" in trad
@@ -149,7 +160,7 @@ def test_title_has_no_blank_line():
 
 def test_one_row_grid_has_no_y_tick(tmp_path):
     axes = [("w2", LOG_W2)]
-    (path,) = plots.write_heatmaps(tmp_path, grid(axes), axes, "w2", None, {}, "one row", fmt="svg")
+    (path,) = draw(tmp_path, grid(axes), axes, "w2", None, {}, "one row", fmt="svg")
     root = ET.parse(path).getroot()
     main = next(g for g in root.iter(f"{SVG}g") if g.get("id") == "axes_1")
     ticks = [g.get("id") for g in main.iter(f"{SVG}g") if (g.get("id") or "").startswith(("xtick", "ytick"))]
@@ -162,8 +173,8 @@ def test_one_row_grid_has_no_y_tick(tmp_path):
 def test_written_figures_do_not_depend_on_when(tmp_path):
     axes = [("w2", LOG_W2), ("sigma", SIGMA)]
     for fmt in ("svg", "pdf"):
-        a = plots.write_heatmaps(tmp_path / "a", grid(axes), axes, "w2", "sigma", {}, "t", fmt=fmt)[0]
-        b = plots.write_heatmaps(tmp_path / "b", grid(axes), axes, "w2", "sigma", {}, "t", fmt=fmt)[0]
+        a = draw(tmp_path / "a", grid(axes), axes, "w2", "sigma", {}, "t", fmt=fmt)[0]
+        b = draw(tmp_path / "b", grid(axes), axes, "w2", "sigma", {}, "t", fmt=fmt)[0]
         assert a.read_bytes() == b.read_bytes(), fmt
 
 
@@ -175,8 +186,8 @@ def test_recording_entity_paths_are_readable(tmp_path):
 
     rr.set_strict_mode(True)
     axes = [("variant", ("adaptive", "traditional")), ("lam", (0.1, 0.2)), ("sigma", (0.5, 1.0))]
-    pngs = plots.write_heatmaps(tmp_path / "heatmaps", grid(axes), axes, "sigma", None, {}, "t", dpi=30)
-    (svg,) = plots.write_heatmaps(tmp_path / "svg", grid(axes[2:]), axes[2:], "sigma", None, {}, "t", fmt="svg")
+    pngs = draw(tmp_path / "heatmaps", grid(axes), axes, "sigma", None, {}, "t", dpi=30)
+    (svg,) = draw(tmp_path / "svg", grid(axes[2:]), axes[2:], "sigma", None, {}, "t", fmt="svg")
     out = tmp_path / "run" / "trajectories.rrd"
     out.parent.mkdir()
     with Recorder(out) as rec:
@@ -188,7 +199,7 @@ def test_recording_entity_paths_are_readable(tmp_path):
     entities = {chunk.entity_path for chunk in RrdReader(str(out)).store().stream()}
     heatmaps = sorted(e for e in entities if e.startswith("/heatmaps/"))
     assert heatmaps == sorted(f"/{k}" for k in rec.heatmaps) and len(heatmaps) == len(pngs) + 1
-    assert "/heatmaps/variant-adaptive_lam-0.1" in heatmaps and "/heatmaps/variant-adaptive_lam-0.1-2" in heatmaps
+    assert "/heatmaps/success_rate_variant-adaptive_lam-0.1" in heatmaps and "/heatmaps/success_rate_variant-adaptive_lam-0.1-2" in heatmaps
     for e in heatmaps:
         assert "\\" not in e and "=" not in e, e
         assert all(rr.escape_entity_path_part(part) == part for part in e.strip("/").split("/")), e

@@ -155,7 +155,7 @@ def test_sweep_recording_matches_results_and_sampling(tmp_path):
         assert label == f"{scenarios.names[i]} shortest free path: {reference.length[i]:.4g}"
     assert not any(e.endswith("/shortest_path") and int(e.split("/")[2][1:]) not in logged for e in entities)
     heatmaps = [e for e in entities if e.startswith("/heatmaps/")]
-    assert len(heatmaps) == 2  # one per restore rule
+    assert len(heatmaps) == 4 * 3 * 2  # 4 metrics x (pooled + 2 sources) x one per restore rule
     verify(out / "trajectories.rrd")
 
 

@@ -47,7 +47,7 @@ def test_sweep_tables_carry_the_reference(small_run):
     assert np.isnan(optimality[~ok]).all()
     assert ok.any() and (~ok).any()
 
-    rows = _read_csv(out / "summary.csv")
+    rows = [r for r in _read_csv(out / "summary.csv") if r["source"] == "all"]
     g = table.column("grid_index").to_numpy()
     for row in rows:
         here = g == int(row["grid_index"])
@@ -189,7 +189,7 @@ def test_infeasible_scenes_are_counted_in_a_sweep(tmp_path):
     assert done.returncode == 0, done.stderr
     infeasible = int((~apfjax.shortest_paths(generators.generate("random", CLUTTER)).feasible).sum())
     for row in _read_csv(out / "summary.csv"):
-        assert int(row["runs"]) - int(row["feasible_runs"]) == infeasible
+        assert row["source"] == "all" and int(row["runs"]) - int(row["feasible_runs"]) == infeasible  # one source: pooled rows only
     bad = path.read_text().replace("[grid]", "require_feasible = 3\n[grid]")
     path.write_text(bad)
     refused = cli("sweep", str(path), "--out", str(tmp_path / "other"), "--quiet")

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -27,7 +28,8 @@ def test_outputs_read_back(small_run):
     spec = load_sweep(path)
     table = pq.read_table(out / "results.parquet")
     n_scen = 3 + 13
-    assert table.num_rows == spec.grid_size * n_scen == 2 * 3 * 3 * 2 * n_scen
+    # adaptive: sigma x w2 x lam; traditional reads neither sigma nor w2: lam alone
+    assert table.num_rows == spec.grid_size * n_scen == (3 * 3 * 2 + 2) * n_scen
     schema = table.schema
     assert schema.field("scenario").type == pa.string()
     assert schema.field("status").type == pa.string()
@@ -40,13 +42,26 @@ def test_outputs_read_back(small_run):
     # one row per (grid point, scenario), sorted, parameters as swept
     pairs = list(zip(df["grid_index"], df["scenario_index"]))
     assert pairs == sorted(pairs) and len(set(pairs)) == len(pairs)
-    assert set(df["sigma"]) == {0.5, 1.0, 2.0} and set(df["w2"]) == {50.0, 200.0, 800.0}
-    assert set(df["kappa"]) == {0.5} and set(df["variant"]) == {"adaptive", "traditional"}
+    adaptive = np.array(df["variant"]) == "adaptive"
+    assert set(np.array(df["sigma"])[adaptive]) == {0.5, 1.0, 2.0} and set(np.array(df["w2"])[adaptive]) == {50.0, 200.0, 800.0}
+    assert set(np.array(df["kappa"])[adaptive]) == {0.5} and set(df["variant"]) == {"adaptive", "traditional"}
+    for name in ("sigma", "w2", "kappa", "restore", "w2_floor_ratio"):  # not read by the traditional variant: null
+        assert set(np.array(df[name], dtype=object)[~adaptive]) == {None}, name
+    assert set(np.array(df["eta"], dtype=object)[adaptive]) == {None} and None not in np.array(df["eta"], dtype=object)[~adaptive]
+    assert set(df["source"]) == {"paper", "random"} and df["source"][:3] == ["paper"] * 3
     assert df["scenario"][:3] == ["case1", "case2", "case3"]
 
     with open(out / "summary.csv") as fh:
-        summary = list(csv.DictReader(fh))
-    assert len(summary) == spec.grid_size
+        every = list(csv.DictReader(fh))
+    summary = [r for r in every if r["source"] == "all"]
+    assert len(summary) == spec.grid_size and len(every) == 3 * spec.grid_size
+    for row in summary:  # the per-source rows add up to the pooled one
+        parts = [r for r in every if r["grid_index"] == row["grid_index"] and r["source"] != "all"]
+        assert [r["source"] for r in parts] == ["paper", "random"]
+        assert sum(int(r["runs"]) for r in parts) == int(row["runs"])
+        for rate in ("success_rate", "collision_rate", "timeout_rate"):
+            assert sum(float(r[rate]) * int(r["runs"]) for r in parts) == pytest.approx(float(row[rate]) * int(row["runs"]))
+        assert sum(int(r["feasible_runs"]) for r in parts) == int(row["feasible_runs"])
     status = np.array(df["status"])
     grid = np.array(df["grid_index"])
     for row in summary:
@@ -64,11 +79,14 @@ def test_outputs_read_back(small_run):
     from matplotlib.image import imread
 
     pngs = sorted((out / "heatmaps").glob("*.png"))
-    assert len(pngs) == 2 * 2  # one per (variant, lam); sigma x w2 inside
+    # 4 metrics x (pooled + 2 sources) x (adaptive: one per lam, sigma x w2 inside; traditional: one over lam)
+    assert len(pngs) == 4 * 3 * (2 + 1)
     for png in pngs:
         img = imread(png)
         assert img.ndim == 3 and img.shape[0] >= 300 and img.shape[1] >= 400
-    assert "variant=adaptive" in pngs[0].name
+    names = {p.name for p in pngs}
+    assert "success_rate_source=all_variant=adaptive_lam=0.2.png" in names
+    assert "timeout_rate_source=random_variant=traditional.png" in names
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["complete"] and [r["index"] for r in manifest["chunks"]["done"]] == list(range(manifest["chunks"]["total"]))
     assert manifest["format"] == "apfjax-sweep" and manifest["format_version"] == 1
@@ -180,7 +198,7 @@ def test_chunks_cover_every_run_once():
                     assert (g, s) not in seen
                     seen.add((g, s))
             # a chunk stays inside one categorical block
-            assert c.grid[0] // plan.block == (c.grid[1] - 1) // plan.block
+            assert any(b.start <= c.grid[0] and c.grid[1] <= b.start + b.size for b in spec.blocks)
         assert len(seen) == spec.grid_size * 3
 
 
@@ -188,7 +206,7 @@ PAPER_TABLE = [
     # (variant, restore, kappa, lam, w2, sigma) -> statuses of case1..3
     (("adaptive", "reset", 0.5, 0.2, 300.0, 0.75), ["reached"] * 3, [67, 66, 76]),
     (("adaptive", "reset", 1.0, 0.2, 300.0, 0.75), ["reached", "timeout", "timeout"], None),
-    (("traditional", "reset", 0.5, 0.2, 300.0, 0.75), ["reached", "timeout", "timeout"], None),
+    (("traditional", None, None, 0.2, None, None), ["reached", "timeout", "timeout"], None),  # reads none of them
     (("adaptive", "gradual", 0.5, 0.1, 100.0, 2.0), ["reached"] * 3, [161, 151, 127]),
     (("adaptive", "gradual", 1.0, 0.1, 100.0, 2.0), ["timeout"] * 3, None),
     (("adaptive", "reset", 0.5, 0.1, 100.0, 2.0), ["reached", "timeout", "timeout"], None),
@@ -209,7 +227,9 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
         assert [got[c][0] for c in ("case1", "case2", "case3")] == statuses, point
         if steps:
             assert [got[c][1] for c in ("case1", "case2", "case3")] == steps, point
-    assert len(outcome.heatmaps) == 16
+    # 4 metrics: adaptive over sigma x w2 at each (restore, kappa, lam), traditional over lam (all it sweeps)
+    assert len(outcome.heatmaps) == 4 * (2 * 2 * 2 + 1)
+    assert len(table["scenario"]) == 3 * (2 * 2 * 2 * 36 + 2)  # 290 grid points, not the full product's 576
     # The counts that docs/method.md and sweeps/paper.toml quote: case 3 escaped at how many of
     # the 36 sigma x w2 points (adaptive, kappa 0.5).
     escaped = {}
@@ -218,6 +238,15 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
             key = (table["restore"][i], table["lam"][i])
             escaped[key] = escaped.get(key, 0) + (table["status"][i] == "reached")
     assert escaped == {("reset", 0.2): 10, ("reset", 0.1): 0, ("gradual", 0.2): 32, ("gradual", 0.1): 28}
+    # The README's comparison of the restore rules (apfjax compare DIR --axis restore), as it quotes it.
+    from apfjax import compare
+
+    comparison = compare.compare([outcome.out], axis="restore")
+    pooled = comparison.pooled
+    assert len(comparison.rows) == 144 and (pooled["only_a"], pooled["only_b"]) == (1, 107)
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert f"McNemar p {pooled['mcnemar_p']:.3g}" in readme and "**107** (setting, case)" in readme and "reset in **1**" in readme
+    assert f"A − B {pooled['difference']:.3f} [{pooled['diff_ci_low']:.3f}, {pooled['diff_ci_high']:.3f}]".replace("-", "−") in readme
 
 
 def test_scenarios_command_writes_a_shareable_file(tmp_path):

@@ -9,7 +9,6 @@ sweep has the same padded shape ``(grid points, scenarios)``, so each categorica
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 
 import jax
@@ -54,7 +53,7 @@ class Chunk:
 class ChunkPlan:
     chunk_runs: int
     chunks: tuple[Chunk, ...]
-    block: int  # grid points per categorical block
+    block: int  # grid points of the largest categorical block
 
     def __len__(self) -> int:
         return len(self.chunks)
@@ -63,24 +62,27 @@ class ChunkPlan:
 def plan_chunks(spec: SweepSpec, n_scenarios: int, chunk_runs: int) -> ChunkPlan:
     """Chunks covering every (grid point, scenario) once, in grid-index order.
 
-    A chunk never spans two categorical blocks. With ``S >= chunk_runs`` a chunk holds one
-    grid point and a block of scenarios, else several grid points and all scenarios.
-    Either way its real runs come first in run order (grid point major) and the padding
-    after them, so the kernel skips the padding by counting.
+    A chunk never spans two categorical blocks (:attr:`SweepSpec.blocks`; they may differ
+    in size, since each variant sweeps only the axes it reads). With ``S >= chunk_runs`` a
+    chunk holds one grid point and a block of scenarios, else several grid points and all
+    scenarios. Either way its real runs come first in run order (grid point major) and the
+    padding after them, so the kernel skips the padding by counting.
     """
-    S, G = n_scenarios, spec.grid_size
-    block = math.prod(len(a.values) for a in spec.grid if not a.categorical)
+    S = n_scenarios
+    sizes = [b.size for b in spec.blocks]
+    largest = max(sizes)
     if S >= chunk_runs:
         sb, gb = chunk_runs, 1
     else:
-        sb, gb = S, max(1, min(block, chunk_runs // S))
+        sb, gb = S, max(1, min(largest, chunk_runs // S))
     chunks = []
-    for b0 in range(0, G, block):
-        for g0 in range(b0, b0 + block, gb):
-            g1 = min(g0 + gb, b0 + block)
+    for block in spec.blocks:
+        end = block.start + block.size
+        for g0 in range(block.start, end, gb):
+            g1 = min(g0 + gb, end)
             for s0 in range(0, S, sb):
                 chunks.append(Chunk(len(chunks), (g0, g1), (s0, min(s0 + sb, S)), (gb, sb)))
-    return ChunkPlan(chunk_runs=chunk_runs, chunks=tuple(chunks), block=block)
+    return ChunkPlan(chunk_runs=chunk_runs, chunks=tuple(chunks), block=largest)
 
 
 @dataclasses.dataclass(frozen=True)

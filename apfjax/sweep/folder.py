@@ -140,12 +140,24 @@ def is_empty_for_us(out: Path) -> bool:
     return all(p.name == LOCK for p in out.iterdir())
 
 
+def _through_folders(out: Path, name: str) -> bool:
+    """Whether listed file ``name`` lies in ``out`` through real folders (no link on the way)."""
+    where = out
+    for part in name.split("/")[:-1]:
+        where = where / part
+        if where.is_symlink() or not where.is_dir():
+            return False
+    return True
+
+
 def remove_owned(out: Path, manifest: dict) -> int:
     """Remove the files the manifest lists (and stale temporaries of them, which only
-    apfjax names so), then the folders apfjax made if they are left empty. Files apfjax
-    did not write are never touched. Returns the number of files removed."""
+    apfjax names so), then the folders apfjax made and the folders of the listed files
+    (``compare/restore/``, deepest first) if they are left empty. Files apfjax did not
+    write are never touched, nor anything reached through a link. Returns the number of
+    files removed."""
     removed = 0
-    names = [n for n in owned_files(manifest) if n not in (MANIFEST, LOCK)]
+    names = [n for n in owned_files(manifest) if n not in (MANIFEST, LOCK) and _through_folders(out, n)]
     by_folder: dict[Path, set[str]] = {}
     for name in names:
         path = out / name
@@ -159,7 +171,8 @@ def remove_owned(out: Path, manifest: dict) -> int:
         for entry in folder.iterdir():
             if entry.is_file() and any(is_temporary_of(entry.name, f) for f in finals):
                 _unlink(entry)
-    for name in FOLDERS:
+    parents = {"/".join(parts[:i]) for parts in (n.split("/") for n in names) for i in range(1, len(parts))}
+    for name in [*sorted(parents, key=lambda p: -p.count("/")), *FOLDERS]:
         with contextlib.suppress(OSError):
             (out / name).rmdir()  # only if empty
     return removed  # the manifest stays until the next one replaces it: the folder stays ours

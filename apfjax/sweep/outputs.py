@@ -1,5 +1,7 @@
 """The sweep's tables: ``results.parquet`` (one row per run) and ``summary.csv`` (one
-row per grid point), written atomically (a reader never sees half a file)."""
+row per grid point and scenario source, and one pooling the sources), written atomically
+(a reader never sees half a file). A parameter the run's variant does not read is null
+(empty in the CSV): it was not used."""
 
 from __future__ import annotations
 
@@ -13,18 +15,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from apfjax.files import atomic_write
-from apfjax.params import NUMERIC_FIELDS
+from apfjax.params import NUMERIC_FIELDS, UNUSED_BY_VARIANT
 from apfjax.scenarios import Scenarios
-from apfjax.sweep.spec import ALL_PARAMS, SweepSpec
+from apfjax.sweep.spec import ALL_PARAMS, POOLED, SUMMARY_COLUMNS, SweepSpec
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 
-SUMMARY_COLUMNS = (
-    "runs", "success_rate", "collision_rate", "timeout_rate", "success_ci_low", "success_ci_high",
-    "median_steps_success", "median_path_ratio_success",
-    "feasible_runs", "success_rate_feasible", "success_feasible_ci_low", "success_feasible_ci_high", "median_optimality_success",
-    "below_reference_runs",
-)
 # A reached run whose path plus its final distance to the goal is shorter than the
 # shortest free path (by more than this relative margin, the dtype's rounding of a path
 # length summed step by step) crossed an obstacle between two step positions.
@@ -44,9 +40,16 @@ def param_types() -> dict[str, pa.DataType]:
     return {f: types[f] for f in ALL_PARAMS}
 
 
+def used_params(point: dict) -> dict:
+    """``point``'s parameters, None where its variant does not read them."""
+    unused = UNUSED_BY_VARIANT[point["variant"]]
+    return {f: (None if f in unused else point[f]) for f in ALL_PARAMS}
+
+
 def grid_table(spec: SweepSpec) -> pa.Table:
-    """(G rows) grid_index and every parameter's value at that grid point."""
-    points = spec.grid_points()
+    """(G rows) grid_index and every parameter's value at that grid point (null where
+    the point's variant does not read it)."""
+    points = [used_params(p) for p in spec.grid_points()]
     cols = {"grid_index": pa.array(np.arange(len(points), dtype=np.int32))}
     for f, typ in param_types().items():
         cols[f] = pa.array([p[f] for p in points], typ)
@@ -66,11 +69,14 @@ def reference_columns(scenario_index: np.ndarray, status: np.ndarray, path_lengt
             "optimality": pa.array(optimality, pa.float64())}
 
 
-def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec, scenarios: Scenarios, reference) -> int:
+def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec, scenarios: Scenarios, reference,
+                  sources: np.ndarray) -> int:
     """Stream chunk tables (in grid-index order) into ``results.parquet``, joined with the
-    grid's parameters and the scenarios' reference (:func:`reference_columns`); returns rows."""
+    grid's parameters, each scenario's source label (``sources`` (S,)) and the scenarios'
+    reference (:func:`reference_columns`); returns rows."""
     grid = grid_table(spec)
     names = pa.array(scenarios.names, pa.string())
+    labels = pa.array(list(sources), pa.string())
     writer = None
     rows = 0
     with atomic_write(path) as tmp:
@@ -80,6 +86,7 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
                 cols = {
                     "scenario": names.take(table.column("scenario_index")),
                     "scenario_index": table.column("scenario_index"),
+                    "source": labels.take(table.column("scenario_index")),
                     "grid_index": g,
                 }
                 for f in ALL_PARAMS:
@@ -112,52 +119,69 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def _summary_row(c: dict, dtype: str) -> dict:
+    """The summary columns of one group of runs (``c``: column name -> (n,) array)."""
+    status = c["status"]
+    n = len(status)
+    ok = status == "reached"
+    k = int(ok.sum())
+    lo, hi = wilson_interval(k, n)
+    feasible = c["feasible"].astype(bool)
+    nf, kf = int(feasible.sum()), int((ok & feasible).sum())
+    flo, fhi = wilson_interval(kf, nf)
+    below = below_reference(ok, c["path_length"], c["final_distance"], c["shortest_length"], dtype)
+    optimal = c["optimality"][ok & feasible]
+    return dict(
+        runs=n,
+        success_rate=k / n,
+        collision_rate=float((status == "collided").mean()),
+        timeout_rate=float((status == "timeout").mean()),
+        success_ci_low=lo,
+        success_ci_high=hi,
+        median_steps_success=float(np.median(c["steps"][ok])) if k else math.nan,
+        median_path_ratio_success=float(np.median(c["path_ratio"][ok])) if k else math.nan,
+        feasible_runs=nf,
+        success_rate_feasible=kf / nf if nf else math.nan,
+        success_feasible_ci_low=flo,
+        success_feasible_ci_high=fhi,
+        median_optimality_success=float(np.median(optimal)) if len(optimal) else math.nan,
+        below_reference_runs=int(below.sum()),
+    )
+
+
 def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
-    """One dict per grid point from ``results.parquet``, streamed batch by batch (rows of
-    a grid point are contiguous), so memory stays bounded by one grid point's runs."""
+    """Summary rows from ``results.parquet``, streamed batch by batch (rows of a grid point
+    are contiguous), so memory stays bounded by one grid point's runs.
+
+    Per grid point: the row pooling every source (``source = "all"``), then, when the
+    sweep has more than one source, one row per source in the sweep's order. Parameters a
+    point's variant does not read are None.
+    """
     points = spec.grid_points()
+    labels = spec.source_labels
     rows: list[dict] = []
-    columns = ["grid_index", "status", "steps", "path_ratio", "path_length", "final_distance", "feasible", "shortest_length",
-               "optimality"]
+    columns = ["grid_index", "source", "status", "steps", "path_ratio", "path_length", "final_distance", "feasible",
+               "shortest_length", "optimality"]
+    values = columns[2:]
     state: dict = {"g": None}
 
     def flush():
         if state["g"] is None:
             return
-        c = {k: np.concatenate(state[k]) for k in columns[1:]}
-        status = c["status"]
-        n = len(status)
-        ok = status == "reached"
-        k = int(ok.sum())
-        lo, hi = wilson_interval(k, n)
-        feasible = c["feasible"].astype(bool)
-        nf, kf = int(feasible.sum()), int((ok & feasible).sum())
-        flo, fhi = wilson_interval(kf, nf)
-        below = below_reference(ok, c["path_length"], c["final_distance"], c["shortest_length"], spec.dtype)
-        optimal = c["optimality"][ok & feasible]
-        row = {"grid_index": state["g"], **{f: points[state["g"]][f] for f in ALL_PARAMS}}
-        row.update(
-            runs=n,
-            success_rate=k / n,
-            collision_rate=float((status == "collided").mean()),
-            timeout_rate=float((status == "timeout").mean()),
-            success_ci_low=lo,
-            success_ci_high=hi,
-            median_steps_success=float(np.median(c["steps"][ok])) if k else math.nan,
-            median_path_ratio_success=float(np.median(c["path_ratio"][ok])) if k else math.nan,
-            feasible_runs=nf,
-            success_rate_feasible=kf / nf if nf else math.nan,
-            success_feasible_ci_low=flo,
-            success_feasible_ci_high=fhi,
-            median_optimality_success=float(np.median(optimal)) if len(optimal) else math.nan,
-            below_reference_runs=int(below.sum()),
-        )
-        rows.append(row)
+        c = {k: np.concatenate(state[k]) for k in ["source", *values]}
+        params = used_params(points[state["g"]])
+        rows.append({"grid_index": state["g"], **params, "source": POOLED, **_summary_row(c, spec.dtype)})
+        if len(labels) > 1:
+            for label in labels:
+                mine = c["source"] == label
+                if mine.any():
+                    rows.append({"grid_index": state["g"], **params, "source": label,
+                                 **_summary_row({k: v[mine] for k, v in c.items()}, spec.dtype)})
 
     pf = pq.ParquetFile(results_path)
     for batch in pf.iter_batches(columns=columns, batch_size=65536):
         g = batch.column("grid_index").to_numpy()
-        arrays = {k: (np.asarray(batch.column(k).to_pylist(), dtype=object) if k == "status"
+        arrays = {k: (np.asarray(batch.column(k).to_pylist(), dtype=object) if k in ("status", "source")
                       else batch.column(k).to_numpy(zero_copy_only=False)) for k in columns[1:]}
         cuts = np.flatnonzero(np.diff(g)) + 1
         for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(g)]):
@@ -170,8 +194,29 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     return rows
 
 
+def pooled(rows: list[dict]) -> list[dict]:
+    """The summary rows that pool every source (one per grid point)."""
+    return [r for r in rows if r["source"] == POOLED]
+
+
+def by_source(rows: list[dict]) -> list[dict]:
+    """Per scenario source (then ``all``), over every grid point: runs, and the share of
+    them reached ("success"), collided, timed out, and whose scenario is feasible."""
+    labels = list(dict.fromkeys(r["source"] for r in rows if r["source"] != POOLED)) + [POOLED]
+    out = []
+    for label in labels:
+        mine = [r for r in rows if r["source"] == label]
+        n = sum(r["runs"] for r in mine)
+        if not n:
+            continue
+        share = {k: sum(r[f"{k}_rate"] * r["runs"] for r in mine) / n for k in ("success", "collision", "timeout")}
+        out.append({"source": label, "runs": n, "success": round(share["success"], 4), "collided": round(share["collision"], 4),
+                    "timeout": round(share["timeout"], 4), "feasible": round(sum(r["feasible_runs"] for r in mine) / n, 4)})
+    return out
+
+
 def write_summary(path: Path, rows: list[dict]) -> None:
-    columns = ["grid_index", *ALL_PARAMS, *SUMMARY_COLUMNS]
+    columns = ["grid_index", *ALL_PARAMS, "source", *SUMMARY_COLUMNS]
     with atomic_write(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, columns)
         writer.writeheader()

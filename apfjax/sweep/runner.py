@@ -74,6 +74,7 @@ class SweepRun:
     figure_format: str = "png"
     dpi: int = 200
     reference: object = None  # apfjax.tangent_graph.ShortestPaths of the scenarios
+    sources: np.ndarray | None = None  # (S,) each scenario's source label
 
 
 def _now() -> str:
@@ -388,12 +389,11 @@ def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
                 _record(out, run.manifest, run.done)
                 raise
 
-    outputs.write_results(results, tables(), spec, run.scenarios, run.reference)
+    outputs.write_results(results, tables(), spec, run.scenarios, run.reference, run.sources)
     rows = outputs.summarise(results, spec)
     outputs.write_summary(out / "summary.csv", rows)
-    axes = [(a.name, a.values) for a in spec.grid]
-    heatmaps = plots.write_heatmaps(out / "heatmaps", rows, axes, spec.heatmap_x, spec.heatmap_y, spec.params, spec.name,
-                              fmt=run.figure_format, dpi=run.dpi)
+    heatmaps = plots.write_heatmaps(out / "heatmaps", rows, spec.heatmaps(), spec.params, spec.name, fmt=run.figure_format,
+                                    dpi=run.dpi)
     tables_s = time.perf_counter() - t
     t = time.perf_counter()
     recording = record(out, spec, run.scenarios, rows, heatmaps, reference=run.reference) if record else None
@@ -462,7 +462,7 @@ def run_sweep(
     if previous is not None:  # refused before any scenario is generated and before the lock file is made
         check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype, chunk_runs=chunk_runs)
     t = time.perf_counter()
-    scenarios = spec.load_scenarios()
+    scenarios, sources = spec.load_sources()
     spec = spec.with_max_steps(scenarios)
     scenarios_s = time.perf_counter() - t
     K = max(spec.values("K"))
@@ -476,7 +476,7 @@ def run_sweep(
                                  chunk_runs=asked, log=log)
     session = {"started": _now(), "resumed": previous is not None}
     try:
-        heatmaps = plots.heatmap_names([(a.name, a.values) for a in spec.grid], spec.heatmap_x, spec.heatmap_y, fmt=figure_format)
+        heatmaps = [m.name(figure_format) for m in spec.heatmaps()]
         done = verified_done(out, previous, plan, log)
         if previous is not None and previous["complete"] and len(done) == len(plan):
             stale = stale_outputs(out, previous)
@@ -497,7 +497,7 @@ def run_sweep(
         reference, manifest["reference"] = reference_for(out, previous, scenarios, log)
         _record(out, manifest, done)
         reference_s = time.perf_counter() - t
-        run = SweepRun(spec, scenarios, plan, out, manifest, done, log, figure_format, dpi, reference)
+        run = SweepRun(spec, scenarios, plan, out, manifest, done, log, figure_format, dpi, reference, sources)
 
         from apfjax.sweep.executors import LocalExecutor
 

@@ -13,8 +13,8 @@ seed = 1
 obstacles = [5, 15]
 [params]                               # fixed values
 kappa = 0.5
-[grid]                                 # swept axes, crossed as a full product
-sigma = [0.5, 1.0, 2.0]
+[grid]                                 # swept axes, crossed as a full product per variant
+sigma = [0.5, 1.0, 2.0]                # (of the axes that variant reads)
 w2 = {start = 50, stop = 800, num = 5, scale = "log"}
 restore = ["reset", "gradual"]
 [heatmap]                              # optional: the two axes of the heatmaps
@@ -41,11 +41,19 @@ import numpy as np
 from apfjax.errors import InputError, short
 from apfjax.generators import GENERATORS, check_args, generate
 from apfjax.limits import MAX_STEPS, finite_float, is_number
-from apfjax.params import NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params
+from apfjax.params import NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params, reads
 from apfjax.scenarios import Scenarios, load_scenarios, read_text_file
 
 TOP_KEYS = ("name", "description", "max_steps", "dtype", "scenarios", "params", "grid", "heatmap")
 ALL_PARAMS = NUMERIC_FIELDS + STATIC_FIELDS
+POOLED = "all"  # the source label of the rows and heatmaps that pool every source
+SUMMARY_COLUMNS = (  # summary.csv's metrics per grid point and source (any of them, "runs" aside, can be a heatmap)
+    "runs", "success_rate", "collision_rate", "timeout_rate", "success_ci_low", "success_ci_high",
+    "median_steps_success", "median_path_ratio_success",
+    "feasible_runs", "success_rate_feasible", "success_feasible_ci_low", "success_feasible_ci_high", "median_optimality_success",
+    "below_reference_runs",
+)
+DEFAULT_HEATMAP_METRICS = ("success_rate", "collision_rate", "timeout_rate", "success_rate_feasible")
 MAX_STEPS_LIMIT = MAX_STEPS
 MAX_AXIS_VALUES = 100_000  # values of one range axis (the grid's size is a sweep limit)
 NAME_PATTERN = re.compile(r"[^\W_][\w.-]{0,99}")  # letters and digits (any script), _ - .
@@ -58,6 +66,7 @@ class Source:
     file: str | None = None  # absolute path of a scenario file
     generator: str | None = None
     args: dict = dataclasses.field(default_factory=dict)  # every argument, defaults filled
+    label: str = ""  # names the source in the tables and heatmaps (default: the generator or the file's stem)
 
     def load(self, where: str) -> Scenarios:
         if self.file is not None:
@@ -65,7 +74,8 @@ class Source:
         return generate(self.generator, self.args, source=where)
 
     def as_toml(self) -> dict:
-        return {"file": self.file} if self.file is not None else {"generator": self.generator, **self.args}
+        what = {"file": self.file} if self.file is not None else {"generator": self.generator, **self.args}
+        return {"label": self.label, **what}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,10 +89,38 @@ class Axis:
 
 
 @dataclasses.dataclass(frozen=True)
+class Block:
+    """The grid points of one categorical combination: grid indices [start, start + size).
+
+    variant: the block's variant; categories: its values of the swept categorical axes it
+    reads (``variant`` included when swept); axes: the swept numeric axes it reads, whose
+    product (last axis fastest) are its points.
+    """
+
+    start: int
+    variant: str
+    categories: dict
+    axes: tuple[Axis, ...]
+
+    @property
+    def size(self) -> int:
+        return math.prod(len(a.values) for a in self.axes)
+
+    @property
+    def swept(self) -> list[tuple[str, tuple]]:
+        """(name, values) of every axis swept in this block, categorical first (variant excepted)."""
+        cats = [(k, (v,)) for k, v in self.categories.items() if k != "variant"]
+        return cats + [(a.name, a.values) for a in self.axes]
+
+
+@dataclasses.dataclass(frozen=True)
 class SweepSpec:
     """A validated sweep. ``grid`` axes are ordered categorical first, then numeric, each
-    group in file order; ``grid_index`` enumerates their product with the last axis
-    fastest, so every categorical combination is one contiguous block of grid points."""
+    group in file order. The grid is, for each variant, the product of the axes that
+    variant reads (a parameter a variant ignores is not swept for it: every run appears
+    once): ``grid_index`` enumerates :attr:`blocks` in order, variant outermost, then the
+    other categorical axes, each block's numeric axes with the last fastest, so every
+    categorical combination is one contiguous block of grid points."""
 
     path: str
     name: str
@@ -94,28 +132,68 @@ class SweepSpec:
     grid: tuple[Axis, ...]
     heatmap_x: str | None
     heatmap_y: str | None
+    heatmap_metrics: tuple[str, ...] = DEFAULT_HEATMAP_METRICS
+
+    @property
+    def blocks(self) -> tuple[Block, ...]:
+        """The grid's categorical blocks, in grid-index order (see the class docstring)."""
+        categorical = [a for a in self.grid if a.categorical and a.name != "variant"]
+        numeric = [a for a in self.grid if not a.categorical]
+        swept = next((a for a in self.grid if a.name == "variant"), None)
+        variants = swept.values if swept else (self.params.get("variant", Params().variant),)
+        out, start = [], 0
+        for v in variants:
+            cats = [a for a in categorical if reads(v, a.name)]
+            axes = tuple(a for a in numeric if reads(v, a.name))
+            for combo in itertools.product(*(a.values for a in cats)):
+                block = Block(start, v, {**({"variant": v} if swept else {}), **{a.name: c for a, c in zip(cats, combo)}}, axes)
+                out.append(block)
+                start += block.size
+        return tuple(out)
+
+    def heatmap_groups(self) -> list[tuple[str, dict, list]]:
+        """Per variant: (variant, {"variant": v} when swept else {}, [(axis, values)] swept
+        for it, categorical first): what :func:`apfjax.plots.plan_maps` draws over."""
+        out = []
+        for v in dict.fromkeys(b.variant for b in self.blocks):
+            mine = [b for b in self.blocks if b.variant == v]
+            cats = {k: tuple(dict.fromkeys(b.categories[k] for b in mine)) for k in mine[0].categories if k != "variant"}
+            named = {"variant": v} if "variant" in mine[0].categories else {}
+            out.append((v, named, [*cats.items(), *((a.name, a.values) for a in mine[0].axes)]))
+        return out
+
+    def heatmaps(self, fmt: str = "png") -> list:
+        """The sweep's heatmaps (:class:`apfjax.plots.Map`), in the order they are drawn."""
+        from apfjax import plots
+
+        return plots.plan_maps(self.heatmap_groups(), self.heatmap_x, self.heatmap_y, self.heatmap_metrics,
+                               self.source_labels, POOLED)
 
     @property
     def grid_size(self) -> int:
-        return math.prod(len(a.values) for a in self.grid)
+        return sum(b.size for b in self.blocks)
+
+    def _point(self, block: Block, coords) -> dict:
+        point = {f: getattr(Params(), f) for f in ALL_PARAMS}
+        point.update(self.params)
+        point["variant"] = block.variant
+        point.update(block.categories)
+        point.update({a.name: a.values[int(c)] for a, c in zip(block.axes, coords)})
+        return point
 
     def grid_points(self) -> list[dict]:
-        """Every grid point's full parameter dict (fixed values, defaults, swept values)."""
-        base = {f: getattr(Params(), f) for f in ALL_PARAMS}
-        base.update(self.params)
-        names = [a.name for a in self.grid]
-        return [{**base, **dict(zip(names, combo))} for combo in itertools.product(*(a.values for a in self.grid))]
+        """Every grid point's full parameter dict (fixed values, defaults, swept values;
+        a parameter the point's variant does not read keeps its fixed or default value,
+        which nothing uses: :func:`unread` names them)."""
+        return [self._point(b, coords) for b in self.blocks for coords in itertools.product(*(range(len(a.values)) for a in b.axes))]
 
     def grid_point(self, index: int) -> dict:
         """Grid point ``index``'s full parameter dict, without building the whole grid."""
-        base = {f: getattr(Params(), f) for f in ALL_PARAMS}
-        base.update(self.params)
-        if self.grid:
-            coords = np.unravel_index(int(index), [len(a.values) for a in self.grid])
-            base.update({a.name: a.values[int(c)] for a, c in zip(self.grid, coords)})
-        elif index != 0:
-            raise IndexError(index)
-        return base
+        for block in self.blocks:
+            if block.start <= index < block.start + block.size:
+                coords = np.unravel_index(int(index) - block.start, [len(a.values) for a in block.axes]) if block.axes else ()
+                return self._point(block, coords)
+        raise IndexError(index)
 
     def values(self, name: str) -> tuple:
         """Every value parameter ``name`` takes in the sweep: its axis, or the one fixed
@@ -141,8 +219,17 @@ class SweepSpec:
 
     def load_scenarios(self) -> Scenarios:
         """All scenarios of all sources, in order, deterministic for the file."""
+        return self.load_sources()[0]
+
+    def load_sources(self) -> tuple[Scenarios, np.ndarray]:
+        """All scenarios of all sources, in order, and (S,) the label of each one's source."""
         parts = [src.load(f"{self.path}: scenarios[{i}]") for i, src in enumerate(self.sources)]
-        return Scenarios.concatenate(parts)
+        labels = np.repeat(np.array([src.label for src in self.sources], dtype=object), [len(p) for p in parts])
+        return Scenarios.concatenate(parts), labels
+
+    @property
+    def source_labels(self) -> list[str]:
+        return [src.label for src in self.sources]
 
     def resolved(self) -> dict:
         """The sweep as a TOML-ready dict with every default filled in and every range
@@ -154,7 +241,8 @@ class SweepSpec:
         out["params"] = {f: (v if not isinstance(v, float) else float(v)) for f, v in self.params.items()}
         out["grid"] = {a.name: list(a.values) for a in self.grid}
         if self.heatmap_x:
-            out["heatmap"] = {"x": self.heatmap_x, **({"y": self.heatmap_y} if self.heatmap_y else {})}
+            out["heatmap"] = {"x": self.heatmap_x, **({"y": self.heatmap_y} if self.heatmap_y else {}),
+                              "metrics": list(self.heatmap_metrics)}
         return out
 
     def fingerprint(self) -> str:
@@ -212,7 +300,22 @@ def parse_sweep(data: dict, path: str | Path) -> SweepSpec:
     params = _parse_params(data.get("params", {}), path)
     grid = _parse_grid(data.get("grid", {}), params, path)
     hx, hy = _parse_heatmap(data.get("heatmap"), grid, path)
-    return SweepSpec(str(path), name, description, max_steps, dtype, tuple(sources), params, tuple(grid), hx, hy)
+    metrics = _parse_metrics((data.get("heatmap") or {}).get("metrics") if isinstance(data.get("heatmap"), dict) else None, path)
+    return SweepSpec(str(path), name, description, max_steps, dtype, tuple(sources), params, tuple(grid), hx, hy, metrics)
+
+
+def _parse_metrics(raw, path) -> tuple[str, ...]:
+    if raw is None:
+        return DEFAULT_HEATMAP_METRICS
+    drawable = [c for c in SUMMARY_COLUMNS if c != "runs"]
+    if not isinstance(raw, list) or not raw:
+        raise _fail(path, "heatmap.metrics", f"must be a list of summary columns ({', '.join(drawable)})")
+    for j, m in enumerate(raw):
+        if m not in drawable:
+            raise _fail(path, f"heatmap.metrics[{j}]", f"{short(m)} is not a summary column (one of {', '.join(drawable)})")
+    if len(set(raw)) != len(raw):
+        raise _fail(path, "heatmap.metrics", "repeats a metric")
+    return tuple(raw)
 
 
 def _parse_sources(raw, path) -> list[Source]:
@@ -221,10 +324,27 @@ def _parse_sources(raw, path) -> list[Source]:
     if not isinstance(raw, list) or not raw:
         raise _fail(path, "scenarios", "must be one or more [[scenarios]] tables")
     sources = []
+    labels: dict[str, int] = {}
     for i, entry in enumerate(raw):
         key = f"scenarios[{i}]"
         if not isinstance(entry, dict):
             raise _fail(path, key, "must be a table")
+        label = entry.get("label")
+        if label is not None:
+            entry = {k: v for k, v in entry.items() if k != "label"}
+            if not isinstance(label, str) or not NAME_PATTERN.fullmatch(label) or label == POOLED:
+                raise _fail(path, f"{key}.label", f"must be 1 to 100 letters, digits, _ - or . (starting with a letter or digit; "
+                                                  f"not {POOLED!r}, the pooled rows' label), got {short(label)}")
+        else:
+            label = entry["generator"] if isinstance(entry.get("generator"), str) else (
+                Path(entry["file"]).stem if isinstance(entry.get("file"), str) else "")
+            if label and not NAME_PATTERN.fullmatch(label):
+                label = re.sub(r"[^\w.-]", "_", label)[:100].lstrip("_-.") or f"source{i}"
+        if label in labels:
+            raise _fail(path, f"{key}.label", f"{label!r} already labels scenarios[{labels[label]}]; give each source its own "
+                                              "label (label = \"...\")")
+        if label:
+            labels[label] = i
         if ("file" in entry) == ("generator" in entry):
             raise _fail(path, key, "needs exactly one of 'file' or 'generator'")
         if "file" in entry:
@@ -240,7 +360,7 @@ def _parse_sources(raw, path) -> list[Source]:
                 raise _fail(path, f"{key}.file", f"cannot be used as a file name ({getattr(exc, 'strerror', None) or exc})") from None
             if not found:
                 raise _fail(path, f"{key}.file", f"no such scenario file: {short(entry['file'])}")
-            sources.append(Source(file=str(file)))
+            sources.append(Source(file=str(file), label=label))
             continue
         gen = entry["generator"]
         if gen not in GENERATORS:
@@ -250,7 +370,7 @@ def _parse_sources(raw, path) -> list[Source]:
             full = check_args(gen, args)
         except InputError as exc:
             raise _fail(path, f"{key}.{exc.field}", exc.detail) from None
-        sources.append(Source(generator=gen, args=full))
+        sources.append(Source(generator=gen, args=full, label=label))
     return sources
 
 
@@ -372,9 +492,9 @@ def _parse_heatmap(raw, grid, path):
         return x, y
     if not isinstance(raw, dict):
         raise _fail(path, "heatmap", "must be a table {x = ..., y = ...}")
-    extra = sorted(set(raw) - {"x", "y"})
+    extra = sorted(set(raw) - {"x", "y", "metrics"})
     if extra:
-        raise _fail(path, f"heatmap.{extra[0]}", "unknown key (heatmap takes x and y)")
+        raise _fail(path, f"heatmap.{extra[0]}", "unknown key (heatmap takes x, y and metrics)")
     x, y = raw.get("x"), raw.get("y")
     for k, v in (("x", x), ("y", y)):
         if v is not None and v not in names:

@@ -1,0 +1,871 @@
+"""Paired comparisons of success between two settings: ``apfjax compare``.
+
+"Does adaptation beat the traditional field, and does the restore rule matter?" is a
+paired question: the same scenes, one setting changed. Two forms:
+
+* ``compare(DIR, axis=AXIS, values=(A, B))``: within one finished sweep, the runs at
+  ``AXIS = A`` against those at ``AXIS = B``;
+* ``compare(DIR_A, DIR_B)``: the runs of one finished sweep against another's over the
+  same scenarios (same names in the same order and, where both folders hold the
+  shortest-path reference, the same scenes).
+
+**Matching.** A run is matched with the run of the same scene (``scenario_index`` and
+name) at the same parameters, except AXIS. A parameter a run's variant does not read is
+null in ``results.parquet`` (and is taken as null here for folders written before it
+was), and is not matched on: a setting of A and one of B match when they agree on
+every parameter but AXIS that both have. Where each side is one variant this is the
+parameters that no run of A and no run of B leaves null, so that with ``AXIS =
+variant`` every adaptive (sigma, w2, ...) setting meets the traditional setting of its
+lam (one B setting, several A settings: intended). Runs of one side whose parameters
+are all equal are one setting (the first by grid index stands for the others, which
+older folders repeat over the parameters a variant does not read). Between two folders
+a parameter with one value in each, not the same, is what the two sweeps change: it is
+not matched on, and it names A and B. Within a matched pair of settings only the scenes
+run at both count.
+
+**Statistics** (:mod:`apfjax.stats`) per matched pair of settings: n paired scenes, the
+success rates of A and B (status "reached"), their difference A - B with Newcombe's
+95% interval for paired proportions, the discordant counts ``only_a`` (A reached, B not)
+and ``only_b``, and the exact McNemar p-value. A pooled row adds up the 2 x 2 tables of
+every matched pair (see :func:`pooled_row`).
+
+**Outputs**: ``compare.csv`` (one row per matched pair of settings, then the pooled
+row), difference heatmaps ``difference_....png`` over the sweep's heatmap axes (one
+per combination of the other parameters that vary), and a printed table
+(:func:`format_report`). In an apfjax run folder (the default
+``DIR/compare/AXIS/``, or any ``--out`` inside one) the folder's lock is held while
+writing and every file is listed in its manifest before it is written, so that a later
+``apfjax sweep --force`` removes exactly these files (and the folders left empty).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import re
+import textwrap
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from apfjax.errors import InputError, short
+from apfjax.params import UNUSED_BY_VARIANT
+from apfjax.report import format_table, format_value
+from apfjax.stats import paired_comparison, paired_counts
+from apfjax.sweep import folder as runfolder
+from apfjax.sweep.spec import ALL_PARAMS
+
+CSV = "compare.csv"
+STAT_COLUMNS = ("n", "success_a", "success_b", "difference", "diff_ci_low", "diff_ci_high", "only_a", "only_b", "mcnemar_p")
+POOLED = "pooled"
+FIGURE_PREFIX = "difference"
+DPI = 200
+TOP = 10
+COLORBAR_LABEL = "success rate A \u2212 B"
+CMAP = "RdBu"  # diverging: red where B succeeds more often, blue where A does; white at 0
+# The names compare writes into a folder: only these are ever replaced or removed there.
+OWN_NAME = re.compile(r"compare\.csv|difference(_[A-Za-z0-9._=-]*)?\.png")
+RESULTS, SWEEP, REFERENCE = "results.parquet", "sweep.toml", "reference.parquet"
+MINUS = "\u2212"
+
+
+# ----------------------------------------------------------------------------- run folders
+
+
+@dataclasses.dataclass
+class Run:
+    """A finished sweep folder, read for comparing."""
+
+    folder: Path
+    name: str  # the sweep's name
+    manifest: dict
+    grid: dict  # swept axes {name: [values]} (sweep.toml)
+    params: dict  # fixed parameters (sweep.toml)
+    heatmap: tuple  # (x, y) of sweep.toml's [heatmap], either may be None
+    points: list  # per grid point, ascending grid index: {parameter: value, None where its variant does not read it}
+    grid_index: np.ndarray  # (G,) the grid index of each point
+    reached: np.ndarray  # (G, S) bool: the run of scene s at point g reached the goal
+    present: np.ndarray  # (G, S) bool: there is such a run
+    scenarios: list  # (S,) scenario names by scenario_index
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest(folder: Path) -> dict | None:
+    """The folder's validated manifest (None without one), refusals worded for compare."""
+    try:
+        return runfolder.read_manifest(folder)
+    except InputError as exc:
+        head, _, tail = exc.detail.rpartition("; ")
+        detail = head if head and "out folder" in tail else exc.detail  # advice about --out of apfjax sweep
+        raise InputError(detail, source=exc.source, field=exc.field) from None
+
+
+def _verified(run_folder: Path, name: str, manifest: dict) -> Path:
+    """``run_folder/name``, which must exist and match its recorded checksum."""
+    path = run_folder / name
+    if not path.is_file():
+        raise InputError("is missing (a finished apfjax sweep folder holds it)", source=str(path))
+    recorded = (manifest.get("reference") or {}).get("sha256") if name == REFERENCE else (manifest.get("outputs") or {}).get(name)
+    if recorded and _sha256_file(path) != recorded:
+        raise InputError("changed since the sweep wrote it (its SHA-256 is not the one in manifest.json); run the sweep "
+                         "again (apfjax sweep SWEEP.toml --out DIR --resume writes it anew)", source=str(path))
+    return path
+
+
+def _read_sweep_file(path: Path) -> dict:
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise InputError(f"cannot be read ({short(str(exc))})", source=str(path)) from None
+    for key in ("grid", "params", "heatmap"):
+        if not isinstance(data.get(key, {}), dict):
+            raise InputError("must be a table", source=str(path), field=key)
+    if not all(isinstance(v, list) for v in data.get("grid", {}).values()):
+        raise InputError("every axis must be a list of values (a resolved sweep.toml)", source=str(path), field="grid")
+    return data
+
+
+def _read_results(path: Path) -> tuple:
+    """(points, grid indices, reached (G, S), present (G, S), scenario names) of a
+    results table, read batch by batch (the parameters once per grid point)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    try:
+        pf = pq.ParquetFile(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise InputError(f"cannot be read as Parquet ({short(str(exc))})", source=str(path)) from None
+    columns = ["grid_index", "scenario_index", "scenario", "status", *ALL_PARAMS]
+    missing = [c for c in columns if c not in pf.schema_arrow.names]
+    if missing:
+        raise InputError("is missing from the results table", source=str(path), field=missing[0])
+    points, names = {}, {}
+    gs, ss, oks = [], [], []
+    try:
+        for batch in pf.iter_batches(columns=columns, batch_size=65536):
+            g = np.asarray(batch.column("grid_index"), dtype=np.int64)
+            s = np.asarray(batch.column("scenario_index"), dtype=np.int64)
+            gs.append(g)
+            ss.append(s)
+            oks.append(np.asarray(pc.fill_null(pc.equal(batch.column("status"), "reached"), False), dtype=bool))
+            for values, store, cols in ((g, points, ALL_PARAMS), (s, names, ["scenario"])):
+                uniq, first = np.unique(values, return_index=True)
+                new = [(int(u), int(i)) for u, i in zip(uniq, first) if int(u) not in store]
+                if new:
+                    rows = batch.select(cols).take(pa.array([i for _, i in new])).to_pylist()
+                    for (u, _), row in zip(new, rows):
+                        store[u] = row if cols is ALL_PARAMS else row["scenario"]
+    except (OSError, pa.ArrowException, TypeError, ValueError) as exc:
+        raise InputError(f"cannot be read ({short(str(exc))})", source=str(path)) from None
+    if not points:
+        raise InputError("holds no runs", source=str(path))
+    g, s, ok = np.concatenate(gs), np.concatenate(ss), np.concatenate(oks)
+    if s.min() < 0:
+        raise InputError("has a negative scenario_index", source=str(path), field="scenario_index")
+    grid_index = np.array(sorted(points), dtype=np.int64)
+    S = int(s.max()) + 1
+    row = np.searchsorted(grid_index, g)
+    reached = np.zeros((len(grid_index), S), dtype=bool)
+    present = np.zeros((len(grid_index), S), dtype=bool)
+    reached[row, s] = ok
+    present[row, s] = True
+    if int(present.sum()) != len(g):
+        raise InputError("holds a (grid_index, scenario_index) pair twice", source=str(path))
+    normalised = []
+    for gi in grid_index:
+        p = dict(points[int(gi)])
+        for f in UNUSED_BY_VARIANT.get(p["variant"], ()):
+            p[f] = None  # not read by the point's variant (null in results written since that rule)
+        normalised.append(p)
+    return normalised, grid_index, reached, present, [names.get(i, "") for i in range(S)]
+
+
+def load_run(folder, field: str = "DIR") -> Run:
+    """Read a finished apfjax sweep folder (its manifest, ``sweep.toml`` and
+    ``results.parquet``, checked against their checksums). InputError (naming the folder
+    or file and the field) for a missing folder, a folder that is not apfjax's, an
+    unfinished sweep, or a file that changed or is missing."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise InputError("does not exist", source=str(folder), field=field)
+    if not folder.is_dir():
+        raise InputError("is not a folder", source=str(folder), field=field)
+    manifest = _manifest(folder)
+    if manifest is None:
+        raise InputError(f"holds no {runfolder.MANIFEST}, so it is not an apfjax sweep folder", source=str(folder), field=field)
+    if not manifest["complete"]:
+        raise InputError("the sweep is unfinished (complete: false); finish it first (apfjax sweep SWEEP.toml --out DIR "
+                         "--resume)", source=str(folder / runfolder.MANIFEST), field="complete")
+    sweep = _read_sweep_file(_verified(folder, SWEEP, manifest))
+    points, grid_index, reached, present, names = _read_results(_verified(folder, RESULTS, manifest))
+    heatmap = sweep.get("heatmap", {})
+    return Run(folder, str(sweep.get("name", folder.name)), manifest, dict(sweep.get("grid", {})), dict(sweep.get("params", {})),
+               (heatmap.get("x"), heatmap.get("y")), points, grid_index, reached, present, names)
+
+
+def _reference(run: Run):
+    """(feasible (S,), shortest_length (S,)) of the run's reference.parquet, or None."""
+    if not (run.folder / REFERENCE).is_file():
+        return None
+    import pyarrow.parquet as pq
+
+    path = _verified(run.folder, REFERENCE, run.manifest)
+    table = pq.read_table(path, columns=["scenario_index", "feasible", "shortest_length"])
+    order = np.argsort(np.asarray(table.column("scenario_index")))
+    return (np.asarray(table.column("feasible"), dtype=bool)[order], np.asarray(table.column("shortest_length"), dtype=float)[order])
+
+
+def check_same_scenarios(a: Run, b: Run) -> None:
+    """Refuse (InputError) two sweeps whose scenarios differ: names and order, and the
+    scenes themselves where both folders hold the shortest-path reference."""
+    where = str(b.folder / RESULTS)
+    if len(a.scenarios) != len(b.scenarios):
+        raise InputError(f"the sweeps run different scenarios: {len(a.scenarios):,} in {a.folder}, {len(b.scenarios):,} here",
+                         source=where, field="scenarios")
+    for i, (x, y) in enumerate(zip(a.scenarios, b.scenarios)):
+        if x != y:
+            raise InputError(f"the sweeps run different scenarios: #{i} is {short(x)} in {a.folder} and {short(y)} here",
+                             source=where, field="scenarios")
+    ra, rb = _reference(a), _reference(b)
+    if ra is None or rb is None or len(ra[0]) != len(rb[0]):
+        return
+    same = (ra[0] == rb[0]) & ((ra[1] == rb[1]) | np.isclose(ra[1], rb[1], rtol=1e-9, atol=0.0))
+    if not same.all():
+        i = int(np.flatnonzero(~same)[0])
+        raise InputError(f"scenario {short(a.scenarios[i])} (#{i}) is not the same scene in both sweeps (its shortest path is "
+                         f"{ra[1][i]:.6g} in {a.folder}, {rb[1][i]:.6g} here)", source=str(b.folder / REFERENCE), field="scenarios")
+
+
+# ----------------------------------------------------------------------------- matching
+
+
+@dataclasses.dataclass
+class Comparison:
+    """What :func:`compare` found: the matched pairs of settings and their statistics."""
+
+    title: str  # the sweep's name (or both)
+    label_a: str  # "restore=reset", or the folder (and what it changes)
+    label_b: str
+    key: list  # the parameters matched on
+    only_a: list  # parameters only A's runs have (B's leave them null)
+    only_b: list
+    columns: list  # the parameter columns of a row
+    rows: list  # one per matched pair of settings: the columns, STAT_COLUMNS, "table" (a, b, c, d)
+    pooled: dict | None  # the pooled row (None with a single pair of settings)
+    named: set  # the parameters the sweeps sweep or fix (shown in titles where constant)
+    heatmap: tuple  # (x, y) preferred axes
+    folder: Path  # where the files go by default (None: --out is needed)
+
+    @property
+    def constants(self) -> dict:
+        """Columns with one value in every row that the sweep sweeps or fixes."""
+        return _constants(self.rows, self.columns, self.named)
+
+
+def _format(value) -> str:
+    return format_value(value) if value is not None else ""
+
+
+def _pick_value(axis: str, text: str, values: list, source: str):
+    """The axis value the command line's ``text`` names (as written, or as printed)."""
+    for v in values:
+        if str(v) == text:
+            return v
+    try:
+        x = float(text)
+    except ValueError:
+        x = None
+    if x is not None and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        exact = [v for v in values if v == x]
+        if exact:
+            return exact[0]
+        printed = [v for v in values if format_value(float(v)) == format_value(x)]
+        if len(printed) == 1:
+            return printed[0]
+    raise InputError(f"{short(text)} is not a value of {axis} (its values: {', '.join(_format(v) for v in values)})",
+                     source=source, field="--values")
+
+
+def _groups(run: Run, idx: list, exclude) -> dict:
+    """{every parameter but ``exclude`` (None where unread): (reached (S,), present (S,))}
+    over the points ``idx`` of ``run``. Points alike in every parameter are one setting
+    (the first run of each scene counts): a folder written before unread parameters were
+    null repeats a variant's runs over the parameters it does not read."""
+    names = [c for c in ALL_PARAMS if c not in exclude]
+    members: dict = {}
+    for i in idx:
+        members.setdefault(tuple(run.points[i][c] for c in names), []).append(i)
+    out = {}
+    for key, ids in members.items():
+        reached = run.reached[ids[0]].copy()
+        present = run.present[ids[0]].copy()
+        for i in ids[1:]:
+            fill = run.present[i] & ~present
+            reached[fill] = run.reached[i][fill]
+            present |= fill
+        out[key] = (reached, present)
+    return out
+
+
+def pooled_row(rows: list) -> dict | None:
+    """The pooled row: the 2 x 2 tables of every matched pair of settings added up, so
+    its n counts (setting, scene) pairs. A scene recurs at every setting, so these pairs
+    are not independent: its interval and McNemar p describe the sweep as a whole and
+    are too narrow as inference. None when fewer than two rows."""
+    if len(rows) < 2:
+        return None
+    a, b, c, d = (sum(r["table"][i] for r in rows) for i in range(4))
+    return {**paired_comparison(a, b, c, d), "table": (a, b, c, d)}
+
+
+def match(run_a: Run, idx_a: list, run_b: Run, idx_b: list, exclude=(), differing=()) -> tuple:
+    """Match the points ``idx_a`` of ``run_a`` with the points ``idx_b`` of ``run_b``.
+
+    A setting of A and one of B match when they agree on every parameter, except
+    ``exclude`` (the axis) and ``differing`` (what two sweeps change), that neither
+    leaves null; the parameters one side's variant does not read are not matched on.
+    Returns (the parameters matched on, those only A's or only B's runs read, the row
+    columns, the rows)."""
+    names = [c for c in ALL_PARAMS if c not in exclude]
+    skip = set(differing)
+    groups_a, groups_b = _groups(run_a, idx_a, exclude), _groups(run_b, idx_b, exclude)
+
+    def read(values) -> frozenset:
+        return frozenset(c for c, v in zip(names, values) if v is not None and c not in skip)
+
+    patterns_b: dict = {}  # the parameters B's settings read -> those settings
+    for gb in groups_b:
+        patterns_b.setdefault(read(gb), []).append(gb)
+    index: dict = {}  # (pattern of B, parameters matched on) -> {their values: B settings}
+
+    def candidates(pattern, common, values_a):
+        table = index.get((pattern, common))
+        if table is None:
+            table = index[(pattern, common)] = {}
+            for gb in patterns_b[pattern]:
+                vb = dict(zip(names, gb))
+                table.setdefault(tuple(vb[c] for c in common), []).append(gb)
+        return table.get(tuple(values_a[c] for c in common), [])
+
+    rows, key, only_a, only_b = [], set(), set(), set()
+    for ga, (reached_a, present_a) in groups_a.items():
+        values_a, read_a = dict(zip(names, ga)), read(ga)
+        for pattern in patterns_b:
+            common = tuple(c for c in names if c in read_a and c in pattern)
+            for gb in candidates(pattern, common, values_a):
+                reached_b, present_b = groups_b[gb]
+                both = present_a & present_b
+                if not both.any():
+                    continue
+                values_b = dict(zip(names, gb))
+                row = {"group": len(rows)}
+                for c in names:
+                    if c in skip:
+                        row[f"{c}_a"], row[f"{c}_b"] = values_a[c], values_b[c]
+                    else:
+                        row[c] = values_a[c] if values_a[c] is not None else values_b[c]
+                row["_only_a"] = read_a - pattern
+                row["_only_b"] = pattern - read_a
+                table = paired_counts(reached_a[both], reached_b[both])
+                row.update(paired_comparison(*table), table=table)
+                rows.append(row)
+                key.update(common)
+                only_a.update(row["_only_a"])
+                only_b.update(row["_only_b"])
+    columns = []
+    for c in names:
+        if c in skip:
+            columns += [f"{c}_a", f"{c}_b"]
+        elif any(r[c] is not None for r in rows):
+            columns.append(c)
+    order = {c: i for i, c in enumerate(ALL_PARAMS)}
+    return ([c for c in names if c in key], sorted(only_a, key=order.get), sorted(only_b, key=order.get), columns, rows)
+
+
+def _named(runs) -> set:
+    """The parameters the sweeps sweep or fix (their values are shown in the titles)."""
+    return {n for run in runs for n in (*run.grid, *run.params)}
+
+
+def _constants(rows: list, columns: list, named: set) -> dict:
+    """Columns with one (non-null) value in every row that a sweep sweeps or fixes."""
+    out = {}
+    for c in columns:
+        values = {r[c] for r in rows}
+        if len(values) == 1 and rows[0][c] is not None and c in named:  # (not NAME_a, NAME_b: they name A and B)
+            out[c] = rows[0][c]
+    return out
+
+
+def compare(dirs, *, axis: str | None = None, values=None) -> Comparison:
+    """Compare two settings of one finished sweep (``dirs`` = [DIR], ``axis`` and, when
+    the axis has more than two values, ``values`` = (A, B)) or two finished sweeps
+    (``dirs`` = [DIR_A, DIR_B]). InputError (one line) for any bad input, before
+    anything is written; see the module docstring for what is matched."""
+    dirs = [Path(d) for d in dirs]
+    if not 1 <= len(dirs) <= 2:
+        raise InputError(f"give one sweep folder (with --axis) or two, got {len(dirs)}", source="command line", field="DIR")
+    if len(dirs) == 1 and axis is None:
+        raise InputError("with one sweep folder, say which swept parameter to compare (--axis AXIS)", source="command line",
+                         field="--axis")
+    if len(dirs) == 2 and axis is not None:
+        raise InputError("compares two settings of one sweep folder; with two folders (A and B) leave it out",
+                         source="command line", field="--axis")
+    if values is not None and axis is None:
+        raise InputError("needs --axis (the values are two of its values)", source="command line", field="--values")
+    if axis is not None:
+        return _compare_axis(dirs[0], axis, values)
+    return _compare_runs(dirs[0], dirs[1])
+
+
+def _no_match(source, why: str) -> InputError:
+    return InputError(f"nothing to compare: {why}", source=str(source), field="matching")
+
+
+def _compare_axis(folder: Path, axis: str, values) -> Comparison:
+    if axis not in ALL_PARAMS:  # before reading the folder: a typo is said at once
+        raise InputError(f"{short(axis)} is not a parameter (one of {', '.join(ALL_PARAMS)})", source="command line", field="--axis")
+    run = load_run(folder, "DIR")
+    sweep_file = str(folder / SWEEP)
+    if axis not in run.grid:
+        swept = ", ".join(run.grid) or "none"
+        raise InputError(f"{axis} is not swept in this sweep (its axes: {swept})", source=sweep_file, field="--axis")
+    axis_values = list(run.grid[axis])
+    if values is None:
+        if len(axis_values) != 2:
+            raise InputError(f"{axis} has {len(axis_values)} values ({', '.join(_format(v) for v in axis_values)}); say which "
+                             f"two to compare (--values A B)", source=sweep_file, field="--values")
+        value_a, value_b = axis_values
+    else:
+        if len(values) != 2:
+            raise InputError(f"takes two values (A B), got {len(values)}", source="command line", field="--values")
+        value_a, value_b = (_pick_value(axis, str(v), axis_values, sweep_file) for v in values)
+        if value_a == value_b:
+            raise InputError(f"A and B must differ, got {axis}={_format(value_a)} twice", source="command line", field="--values")
+    idx_a = [i for i, p in enumerate(run.points) if p[axis] is not None and p[axis] == value_a]
+    idx_b = [i for i, p in enumerate(run.points) if p[axis] is not None and p[axis] == value_b]
+    for value, idx in ((value_a, idx_a), (value_b, idx_b)):
+        if not idx:
+            raise _no_match(folder / RESULTS, f"no run has {axis}={_format(value)} (a variant that does not read {axis} "
+                                              "leaves it empty)")
+    key, only_a, only_b, columns, rows = match(run, idx_a, run, idx_b, exclude={axis})
+    if not rows:
+        raise _no_match(folder / RESULTS, f"no run at {axis}={_format(value_a)} has a run at {axis}={_format(value_b)} of "
+                                          "the same scene and parameters")
+    return Comparison(run.name, f"{axis}={_format(value_a)}", f"{axis}={_format(value_b)}", key, only_a, only_b, columns, rows,
+                      pooled_row(rows), _named([run]), run.heatmap, folder / "compare" / axis)
+
+
+def _compare_runs(folder_a: Path, folder_b: Path) -> Comparison:
+    if os.path.abspath(folder_a) == os.path.abspath(folder_b):
+        raise InputError("is DIR_A itself; to compare two settings of one sweep, give one folder and --axis",
+                         source=str(folder_b), field="DIR_B")
+    run_a, run_b = load_run(folder_a, "DIR_A"), load_run(folder_b, "DIR_B")
+    check_same_scenarios(run_a, run_b)
+    idx_a, idx_b = list(range(len(run_a.points))), list(range(len(run_b.points)))
+    seen_a = {c: {p[c] for p in run_a.points if p[c] is not None} for c in ALL_PARAMS}
+    seen_b = {c: {p[c] for p in run_b.points if p[c] is not None} for c in ALL_PARAMS}
+    # What the two sweeps change: a parameter with one value in each, not the same one.
+    differing = [c for c in ALL_PARAMS if len(seen_a[c]) == 1 and len(seen_b[c]) == 1 and seen_a[c] != seen_b[c]]
+    key, only_a, only_b, columns, rows = match(run_a, idx_a, run_b, idx_b, differing=differing)
+    if not rows:
+        apart = [c for c in ALL_PARAMS if c not in differing and seen_a[c] and seen_b[c] and not seen_a[c] & seen_b[c]]
+
+        def listed(values):
+            return ", ".join(_format(v) for v in _ordered(values))
+
+        why = (f"no value of {apart[0]} is in both sweeps ({listed(seen_a[apart[0]])} in {folder_a}; {listed(seen_b[apart[0]])} "
+               "here)" if apart else f"no setting of {folder_a} has one here with the same parameters")
+        raise _no_match(folder_b / RESULTS, why)
+    extra_a, extra_b = [f"{c}={_format(run_a.points[0][c])}" for c in differing], [f"{c}={_format(run_b.points[0][c])}" for c in differing]
+    for what in ("dtype", "max_steps"):
+        if run_a.manifest.get(what) != run_b.manifest.get(what):
+            extra_a.append(f"{what} {run_a.manifest.get(what)}")
+            extra_b.append(f"{what} {run_b.manifest.get(what)}")
+    name_a, name_b = folder_a.name, folder_b.name
+    if name_a == name_b:
+        name_a, name_b = str(folder_a), str(folder_b)
+    label_a = name_a + (f" ({', '.join(extra_a)})" if extra_a else "")
+    label_b = name_b + (f" ({', '.join(extra_b)})" if extra_b else "")
+    title = run_a.name if run_a.name == run_b.name else f"{run_a.name} vs {run_b.name}"
+    return Comparison(title, label_a, label_b, key, only_a, only_b, columns, rows, pooled_row(rows), _named([run_a, run_b]),
+                      run_a.heatmap, None)
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+@dataclasses.dataclass(frozen=True)
+class Heatmap:
+    """One difference heatmap: x (columns) and y (rows) over the comparison's rows
+    ``rows`` (indices), which share the ``fixed`` values of the other columns."""
+
+    name: str
+    x: str
+    y: str | None
+    xs: tuple
+    ys: tuple
+    fixed: dict
+    rows: tuple
+    constants: dict  # columns with one value in these rows that the sweep sweeps or fixes (titles)
+    unread: tuple  # (x or y axes B does not read, those A does not read)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _ordered(values) -> tuple:
+    values = list(dict.fromkeys(values))
+    return tuple(sorted(values)) if all(_is_number(v) for v in values) else tuple(values)
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._=-]+", "_", text)
+
+
+def _value_name(v) -> str:
+    return f"{v:.6g}" if isinstance(v, float) else str(v)
+
+
+def _varying(rows: list, columns: list) -> list:
+    """The columns with more than one value (not counting null) over ``rows``."""
+    return [c for c in columns if len({r[c] for r in rows if r[c] is not None}) > 1]
+
+
+def plan_figures(comp: Comparison) -> list[Heatmap]:
+    """The difference heatmaps to draw, in order.
+
+    Rows are first split by which parameters they have (a variant's settings lack what
+    it does not read), as the sweep's own heatmaps are drawn per variant. Within a part,
+    x and y are the sweep's heatmap axes where they vary there, else its first numeric
+    columns that vary; one figure per combination of the other columns that vary (as
+    they occur), naming also the columns that tell the parts apart (variant). A part in
+    which nothing varies gets no figure (its rows are in compare.csv and the table)."""
+    everywhere = _varying(comp.rows, comp.columns)
+    parts: dict = {}
+    for i, r in enumerate(comp.rows):
+        parts.setdefault(frozenset(c for c in comp.columns if r[c] is None), []).append(i)
+    out, seen = [], set()
+    for members in parts.values():
+        rows = [comp.rows[i] for i in members]
+        columns = [c for c in comp.columns if rows[0][c] is not None]
+        varying = _varying(rows, columns)
+        if not varying:
+            continue
+        numeric = [c for c in varying if c != "K" and all(_is_number(r[c]) for r in rows)]
+        x, y = (c if c in varying else None for c in comp.heatmap)
+        spare = [c for c in numeric if c not in (x, y)]
+        if x is None and spare:
+            x = spare.pop(0)
+        if y is None and spare:
+            y = spare.pop(0)
+        if x is None and y is not None:
+            x, y = y, None
+        if x is None:  # only categorical columns vary: the first is the x axis
+            x = varying[0]
+        others = [c for c in columns if c not in (x, y) and (c in varying or (c in everywhere and len(parts) > 1))]
+        xs = _ordered(r[x] for r in rows)
+        ys = _ordered(r[y] for r in rows) if y else (None,)
+        unread_b = tuple(c for c in (x, y) if c and all(c in r["_only_a"] for r in rows))
+        unread_a = tuple(c for c in (x, y) if c and all(c in r["_only_b"] for r in rows))
+        combos: dict = {}
+        for i, r in zip(members, rows):
+            combos.setdefault(tuple(r[c] for c in others), []).append(i)
+        for combo, ids in combos.items():
+            fixed = dict(zip(others, combo))
+            mine = [comp.rows[i] for i in ids]
+            constants = {c: v for c, v in _constants(mine, columns, comp.named).items() if c not in fixed and c not in (x, y)}
+            name = _slug(FIGURE_PREFIX + "".join(f"_{c}={_value_name(v)}" for c, v in fixed.items()))
+            while name + ".png" in seen:
+                name += "_"
+            seen.add(name + ".png")
+            out.append(Heatmap(name + ".png", x, y, xs, ys, fixed, tuple(ids), constants, (unread_b, unread_a)))
+    return out
+
+
+def figure_inches(nx: int, ny: int, title_lines: int) -> tuple[float, float]:
+    """(width, height) of a difference heatmap in inches (at :data:`DPI` dots per inch)."""
+    return max(4.2, 1.6 + 0.75 * nx), max(2.4, 1.3 + 0.45 * ny + 0.16 * title_lines)
+
+
+def _cells(comp: Comparison, fig: Heatmap) -> tuple:
+    diff = np.full((len(fig.ys), len(fig.xs)), np.nan)
+    n = np.zeros(diff.shape, dtype=int)
+    for k in fig.rows:
+        r = comp.rows[k]
+        i = fig.ys.index(r[fig.y]) if fig.y else 0
+        j = fig.xs.index(r[fig.x])
+        diff[i, j], n[i, j] = r["difference"], r["n"]
+    return diff, n
+
+
+def figure_title(comp: Comparison, fig: Heatmap, n: np.ndarray, width: int) -> str:
+    """The title lines: the sweep, what A and B are, the values the figure holds, the
+    paired scenes per cell (and a plotted axis one side does not read)."""
+    from apfjax.plots import tick_labels
+
+    lines = [f"{comp.title}: success rate A {MINUS} B", f"A: {comp.label_a}", f"B: {comp.label_b}"]
+    parts = [f"{c}={tick_labels([v])[0] if _is_number(v) else v}" for c, v in {**fig.fixed, **fig.constants}.items()]
+    if parts:
+        lines += textwrap.wrap(", ".join(parts), width=width, break_on_hyphens=False)
+    counts = n[n > 0]
+    lo, hi = int(counts.min()), int(counts.max())
+    per_cell = f"{hi if lo == hi else f'{lo}-{hi}'} paired scenes per cell"
+    for side, unread in zip("BA", fig.unread):
+        if unread:
+            per_cell += f"; {side} does not read {' or '.join(unread)}"
+    lines += textwrap.wrap(per_cell, width=width, break_on_hyphens=False)
+    return "\n".join(lines)
+
+
+def draw_figure(comp: Comparison, fig: Heatmap, path: Path) -> None:
+    """Draw ``fig`` into ``path`` (PNG, written atomically)."""
+    import matplotlib
+    from matplotlib import colormaps
+    from matplotlib.figure import Figure
+
+    from apfjax.files import atomic_write
+    from apfjax.plots import FONT_SIZE, axis_label, tick_labels
+
+    diff, n = _cells(comp, fig)
+    w, _ = figure_inches(len(fig.xs), len(fig.ys), 1)
+    width_chars = int((w - 0.3) * 72 / (0.56 * FONT_SIZE))
+    title = figure_title(comp, fig, n, width_chars)
+    w, h = figure_inches(len(fig.xs), len(fig.ys), title.count("\n") + 1)
+    with matplotlib.rc_context({"axes.unicode_minus": True}):
+        figure = Figure(figsize=(w, h), dpi=DPI, layout="constrained")
+        ax = figure.add_subplot()
+        im = ax.imshow(diff, origin="lower", cmap=colormaps[CMAP].with_extremes(bad="lightgrey"), vmin=-1.0, vmax=1.0, aspect="auto")
+        for i in range(diff.shape[0]):
+            for j in range(diff.shape[1]):
+                v = diff[i, j]
+                if np.isfinite(v):
+                    text = f"{v:+.2f}".replace("-", MINUS) if round(v, 2) != 0 else "0.00"
+                    ax.text(j, i, text, ha="center", va="center", fontsize=FONT_SIZE, color="white" if abs(v) > 0.6 else "black")
+                else:
+                    ax.text(j, i, "no pair", ha="center", va="center", fontsize=FONT_SIZE - 1, color="black")
+        ax.tick_params(labelsize=FONT_SIZE)
+        labels = [str(v) for v in tick_labels(list(fig.xs))] if all(_is_number(v) for v in fig.xs) else [str(v) for v in fig.xs]
+        long = max(map(len, labels)) * 0.6 * FONT_SIZE > 0.85 * 72 * (w - 1.6) / len(fig.xs)
+        ax.set_xticks(range(len(fig.xs)), labels, rotation=30 if long else 0, ha="right" if long else "center",
+                      rotation_mode="anchor" if long else "default")
+        ax.set_xlabel(axis_label(fig.x, list(fig.xs)) if all(_is_number(v) for v in fig.xs) else fig.x, fontsize=FONT_SIZE)
+        if fig.y:
+            numeric = all(_is_number(v) for v in fig.ys)
+            ax.set_yticks(range(len(fig.ys)), tick_labels(list(fig.ys)) if numeric else [str(v) for v in fig.ys])
+            ax.set_ylabel(axis_label(fig.y, list(fig.ys)) if numeric else fig.y, fontsize=FONT_SIZE)
+        else:
+            ax.set_yticks([])
+        ax.set_title(title, fontsize=FONT_SIZE)
+        map_height = h - 0.75 - 0.16 * (title.count("\n") + 1)
+        cb = figure.colorbar(im, ax=ax, aspect=max(4.0, map_height / 0.15), pad=0.02)
+        cb.set_label(COLORBAR_LABEL, fontsize=FONT_SIZE)
+        cb.set_ticks([-1.0, -0.5, 0.0, 0.5, 1.0])
+        cb.ax.tick_params(labelsize=FONT_SIZE - 1)
+        with atomic_write(path) as tmp:
+            figure.savefig(tmp, format="png", dpi=DPI)
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def _csv_value(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return ""
+    return f"{v:.10g}" if isinstance(v, float) else str(v)
+
+
+def write_csv(comp: Comparison, path: Path) -> None:
+    """``compare.csv``: one row per matched pair of settings (``group`` 0, 1, ...), then
+    the pooled row (``group`` = "pooled", parameters empty)."""
+    import csv
+
+    from apfjax.files import atomic_write
+
+    header = ["group", "a", "b", *comp.columns, *STAT_COLUMNS]
+    rows = [*comp.rows, *([{**comp.pooled, "group": POOLED}] if comp.pooled else [])]
+    with atomic_write(path) as tmp, open(tmp, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        for r in rows:
+            writer.writerow([r["group"], comp.label_a, comp.label_b, *(_csv_value(r.get(c)) for c in comp.columns),
+                             *(_csv_value(r[c]) for c in STAT_COLUMNS)])
+
+
+def _claims(folder: Path) -> bool:
+    """Whether ``folder`` holds a manifest that says the folder is apfjax's."""
+    try:
+        data = json.loads((folder / runfolder.MANIFEST).read_bytes().decode("utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(data, dict) and data.get("format") == runfolder.FORMAT
+
+
+def owning_run_folder(out: Path) -> tuple[Path, str] | None:
+    """(the apfjax run folder that ``out`` is in or is, ``out`` relative to it in POSIX
+    form, "" for the folder itself), or None when ``out`` is in none."""
+    path = Path(os.path.abspath(out))
+    for folder in (path, *path.parents):
+        if _claims(folder):
+            rel = path.relative_to(folder).as_posix()
+            return folder, "" if rel == "." else rel
+    return None
+
+
+def _check_destination(out: Path, owner) -> None:
+    """Refuse (before anything is written) an out folder that is a file, or one reached
+    through a link or a file inside an apfjax run folder."""
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a folder", source=str(out), field="--out")
+    if owner is None:
+        return
+    folder, rel = owner
+    if "\\" in rel or "\x00" in rel:
+        raise InputError("a folder inside an apfjax run folder needs a plain name (no backslash)", source=str(out), field="--out")
+    where = folder
+    for part in rel.split("/") if rel else ():
+        where = where / part
+        if where.is_symlink() or (where.exists() and not where.is_dir()):
+            raise InputError(f"{where} is a symbolic link or not a folder; apfjax writes into a run folder only through folders "
+                             "it made", source=str(out), field="--out")
+
+
+@dataclasses.dataclass
+class Written:
+    folder: Path
+    csv: Path
+    figures: list
+    owner: Path | None  # the run folder whose manifest lists the files
+    left: list  # files of an earlier compare in an out folder outside any run folder, not written this time
+
+
+def write(comp: Comparison, out=None) -> Written:
+    """Write ``compare.csv`` and the difference heatmaps into ``out`` (default: the
+    comparison's folder, ``DIR/compare/AXIS``). Inside an apfjax run folder: under its
+    lock, each file listed in its manifest before it is written; files an earlier compare
+    wrote there that this one does not are removed (and unlisted)."""
+    from apfjax.files import make_folder
+
+    if out is None and comp.folder is None:
+        raise InputError("is needed to compare two folders (where compare.csv and the heatmaps go)", source="command line",
+                         field="--out")
+    out = Path(out) if out is not None else comp.folder
+    owner = owning_run_folder(out)
+    _check_destination(out, owner)
+    figures = plan_figures(comp)
+    names = [CSV, *(f.name for f in figures)]
+    if owner is None:
+        make_folder(out, "--out")
+        left = sorted(p.name for p in out.iterdir() if p.is_file() and OWN_NAME.fullmatch(p.name) and p.name not in names)
+        _write_files(comp, out, figures)
+        return Written(out, out / CSV, [out / f.name for f in figures], None, left)
+    folder, rel = owner
+    listed = [f"{rel}/{n}" if rel else n for n in names]
+    try:
+        lock = runfolder.FolderLock(folder)
+    except InputError as exc:
+        raise InputError(exc.detail, source=exc.source) from None
+    try:
+        manifest = _manifest(folder)  # again, under the lock
+        if manifest is None:
+            raise InputError(f"holds no {runfolder.MANIFEST} any more", source=str(folder))
+        earlier = [n for n in manifest["files"] if n.rpartition("/")[0] == rel and OWN_NAME.fullmatch(n.rpartition("/")[2])]
+        manifest["files"] = list(dict.fromkeys([*manifest["files"], *listed]))
+        runfolder.write_manifest(folder, manifest)  # listed before written
+        make_folder(out, "--out")
+        _write_files(comp, out, figures)
+        stale = [n for n in earlier if n not in listed]
+        for name in stale:
+            path = folder / name
+            if path.is_file() and not path.is_symlink():
+                _remove(path)
+        if stale:
+            manifest["files"] = [n for n in manifest["files"] if n not in stale]
+            runfolder.write_manifest(folder, manifest)
+    finally:
+        lock.release()
+    return Written(out, out / CSV, [out / f.name for f in figures], folder, [])
+
+
+def _remove(path: Path) -> None:
+    from apfjax.errors import OutputError
+
+    try:
+        path.unlink(missing_ok=True)
+    except OSError as exc:
+        raise OutputError(path, exc, action="cannot remove") from None
+
+
+def _write_files(comp: Comparison, out: Path, figures: list) -> None:
+    write_csv(comp, out / CSV)
+    for fig in figures:
+        draw_figure(comp, fig, out / fig.name)
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _stat_cells(r: dict) -> dict:
+    return {
+        "n": r["n"], "A": f"{r['success_a']:.3f}", "B": f"{r['success_b']:.3f}",
+        "A-B [95% CI]": f"{r['difference']:+.3f} [{r['diff_ci_low']:+.3f}, {r['diff_ci_high']:+.3f}]",
+        "only_a": r["only_a"], "only_b": r["only_b"], "McNemar p": f"{r['mcnemar_p']:.3g}",
+    }
+
+
+def format_report(comp: Comparison, written: Written | None = None, top: int = TOP) -> str:
+    """The printed summary: what A and B are and what was matched, the settings where
+    they differ most (by |A - B|), the pooled counts, and where the files are."""
+    rows = comp.rows
+    varying = _varying(rows, comp.columns)
+    per = sorted({r["n"] for r in rows})
+    scenes = f"{per[0]}" if len(per) == 1 else f"{per[0]}-{per[-1]}"
+    matched_on = [c for c in comp.key if c in varying]
+    lines = [f"{comp.title}: A = {comp.label_a}, B = {comp.label_b}",
+             f"{len(rows)} matched settings, {scenes} paired scenes each; matched on the scene"
+             + (f" and {', '.join(matched_on)}" if matched_on else "")
+             + (f"; A alone reads {', '.join(comp.only_a)}" if comp.only_a else "")
+             + (f"; B alone reads {', '.join(comp.only_b)}" if comp.only_b else "")]
+    if comp.constants:
+        lines.append("the same in every setting: " + ", ".join(f"{c}={_format(v)}" for c, v in comp.constants.items()))
+    shown = sorted(rows, key=lambda r: (-abs(r["difference"]), r["mcnemar_p"], r["group"]))[:top]
+    lines.append(f"settings where A and B differ most ({len(shown)} of {len(rows)}; 95% Newcombe interval, exact McNemar p):"
+                 if len(rows) > 1 else "the matched setting (95% Newcombe interval, exact McNemar p):")
+    cells = [{**{c: "-" if r[c] is None else r[c] for c in varying}, **_stat_cells(r)} for r in shown]
+    lines.append(format_table(cells, [*varying, "n", "A", "B", "A-B [95% CI]", "only_a", "only_b", "McNemar p"]))
+    p = comp.pooled
+    if p:
+        lines.append(f"pooled over {p['n']:,} pairs ({len(rows)} settings): A {p['success_a']:.3f}, B {p['success_b']:.3f}, "
+                     f"A-B {p['difference']:+.3f} [{p['diff_ci_low']:+.3f}, {p['diff_ci_high']:+.3f}]; only A reached "
+                     f"{p['only_a']:,}, only B {p['only_b']:,}, McNemar p {p['mcnemar_p']:.3g} (a scene recurs in every "
+                     "setting, so pooled pairs are not independent: descriptive)")
+    if written is not None:
+        figs = len(written.figures)
+        lines.append(f"wrote {written.csv} and {figs} difference heatmap{'s' if figs != 1 else ''}"
+                     + (f" in {written.folder}" if figs else ""))
+        if written.left:
+            lines.append(f"note: {written.folder} also holds {len(written.left)} file(s) this compare did not write "
+                         f"({', '.join(written.left[:3])}{', ...' if len(written.left) > 3 else ''}), left as they are")
+    return "\n".join(lines)
+
+
+def run_compare(dirs, *, axis=None, values=None, out=None) -> tuple[Comparison, Written]:
+    """``apfjax compare``: :func:`compare` then :func:`write`."""
+    if out is None and len(dirs) == 2 and axis is None:  # said before reading anything
+        raise InputError("is needed to compare two folders (where compare.csv and the heatmaps go)", source="command line",
+                         field="--out")
+    comp = compare(dirs, axis=axis, values=values)
+    return comp, write(comp, out)

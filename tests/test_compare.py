@@ -1,0 +1,445 @@
+"""Paired comparisons: the statistics (apfjax.stats) and ``apfjax compare`` on small real sweeps."""
+
+import csv
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from apfjax.stats import binomial_half_cdf, mcnemar_exact, newcombe_paired_interval, paired_comparison, paired_counts
+
+Z = 1.959963984540054
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def test_mcnemar_by_hand():
+    # 12 pairs only A, 2 only B: P(X <= 2), X ~ Bin(14, 1/2), is (1 + 14 + 91) / 2^14.
+    assert mcnemar_exact(12, 2) == pytest.approx(2 * 106 / 2**14, rel=1e-15)
+    assert mcnemar_exact(2, 12) == mcnemar_exact(12, 2)
+    assert mcnemar_exact(0, 5) == pytest.approx(2 / 2**5, rel=1e-15)
+    assert mcnemar_exact(3, 4) == 1.0  # 2 * P(X <= 3 | 7) = 2 * 64 / 128
+    assert mcnemar_exact(7, 7) == 1.0
+    assert mcnemar_exact(0, 0) == 1.0  # no discordant pair
+    with pytest.raises(ValueError):
+        mcnemar_exact(-1, 3)
+
+
+def test_mcnemar_agrees_with_scipy():
+    from scipy.stats import binomtest
+
+    for b in range(41):
+        for c in range(41):
+            if b + c:
+                assert mcnemar_exact(b, c) == pytest.approx(binomtest(b, b + c, 0.5).pvalue, rel=1e-12), (b, c)
+    # above the exact-integer limit (2,000 discordant pairs) the tail is summed in floating point
+    for b, c in [(1000, 1001), (1500, 1600), (2400, 2600), (3000, 2900), (10, 5000), (40000, 41000), (120000, 125000)]:
+        assert mcnemar_exact(b, c) == pytest.approx(binomtest(b, b + c, 0.5).pvalue, rel=1e-8, abs=1e-300), (b, c)
+
+
+def test_binomial_tail_edges():
+    assert binomial_half_cdf(-1, 10) == 0.0 and binomial_half_cdf(10, 10) == 1.0 and binomial_half_cdf(0, 0) == 1.0
+    for n in (7, 2500, 9001):  # the two tails add up to one, in both summations
+        for k in (0, n // 3, n // 2 - 1, n // 2):
+            assert binomial_half_cdf(k, n) + binomial_half_cdf(n - k - 1, n) == pytest.approx(1.0, rel=1e-10)
+
+
+def test_newcombe_published_examples():
+    # Newcombe (1998), Statistics in Medicine 17: 2635-2650, Table II, method 10 (the
+    # examples (a, b, c, d) and limits to 4 decimals as the paper prints them).
+    published = {(36, 12, 2, 0): (0.0569, 0.3404), (18, 12, 2, 18): (0.0562, 0.3290), (53, 0, 0, 1): (-0.0729, 0.0729),
+                 (0, 30, 0, 0): (0.8395, 1.0)}
+    for table, (lo, hi) in published.items():
+        got = newcombe_paired_interval(*table)
+        assert got == pytest.approx((lo, hi), abs=5e-5), table
+
+
+def test_newcombe_by_hand():
+    # (36, 12, 2, 0): the marginals are 48/50 and 38/50; ad - bc < 0 so phi is uncorrected.
+    def wilson(k, n):
+        p = k / n
+        centre, half = (p + Z * Z / (2 * n)) / (1 + Z * Z / n), Z / (1 + Z * Z / n) * math.sqrt(p * (1 - p) / n + Z * Z / (4 * n * n))
+        return centre - half, centre + half
+
+    (l1, u1), (l2, u2) = wilson(48, 50), wilson(38, 50)
+    phi = (0 - 24) / math.sqrt(48 * 2 * 38 * 12)
+    theta = 10 / 50
+    lo = theta - math.sqrt((0.96 - l1) ** 2 - 2 * phi * (0.96 - l1) * (u2 - 0.76) + (u2 - 0.76) ** 2)
+    hi = theta + math.sqrt((u1 - 0.96) ** 2 - 2 * phi * (u1 - 0.96) * (0.76 - l2) + (0.76 - l2) ** 2)
+    assert newcombe_paired_interval(36, 12, 2, 0) == pytest.approx((lo, hi), rel=1e-12)
+
+
+def test_newcombe_properties():
+    rng = np.random.default_rng(5)
+    for _ in range(500):
+        table = [int(v) for v in rng.integers(0, 30, size=4)]
+        if not sum(table):
+            continue
+        a, b, c, d = table
+        n = sum(table)
+        lo, hi = newcombe_paired_interval(*table)
+        theta = (b - c) / n
+        assert -1.0 <= lo <= theta <= hi <= 1.0, table
+        lo4, hi4 = newcombe_paired_interval(*(4 * v for v in table))  # the same proportions, four times the pairs
+        assert hi4 - lo4 < hi - lo, table
+    # for many pairs it is the Wald interval theta +- z sqrt(b + c - (b - c)^2 / n) / n
+    for table in [(40, 25, 15, 20), (5, 50, 30, 15), (90, 3, 1, 6)]:
+        a, b, c, d = (20000 * v for v in table)
+        n = a + b + c + d
+        theta, half = (b - c) / n, Z * math.sqrt(b + c - (b - c) ** 2 / n) / n
+        lo, hi = newcombe_paired_interval(a, b, c, d)
+        assert lo == pytest.approx(theta - half, abs=2e-3 * half) and hi == pytest.approx(theta + half, abs=2e-3 * half)
+    assert all(math.isnan(v) for v in newcombe_paired_interval(0, 0, 0, 0))
+
+
+def test_paired_counts_and_row():
+    a_ok = [True, True, False, False, True, False]
+    b_ok = [True, False, True, False, False, False]
+    assert paired_counts(a_ok, b_ok) == (1, 2, 1, 2)
+    row = paired_comparison(1, 2, 1, 2)
+    assert row["n"] == 6 and row["success_a"] == 0.5 and row["success_b"] == pytest.approx(1 / 3)
+    assert row["difference"] == pytest.approx(1 / 6) and (row["only_a"], row["only_b"]) == (2, 1)
+    assert row["mcnemar_p"] == 1.0 and row["diff_ci_low"] < row["difference"] < row["diff_ci_high"]
+
+
+# ----------------------------------------------------------------------------- the command
+
+SCENES = """
+max_steps = 150
+[[scenarios]]
+file = "scenes.json"
+"""
+# Both variants, both restore rules: 12 adaptive points and 1 traditional, 8 scenes.
+SWEEP_A = 'name = "cmp"\n' + SCENES + """
+[params]
+kappa = 0.5
+[grid]
+variant = ["adaptive", "traditional"]
+restore = ["reset", "gradual"]
+sigma = [0.5, 1.0, 2.0]
+w2 = [100.0, 800.0]
+"""
+# The same scenes and adaptive grid with adaptation off (kappa = 1).
+SWEEP_B = 'name = "cmp"\n' + SCENES + """
+[params]
+kappa = 1.0
+[grid]
+restore = ["reset", "gradual"]
+sigma = [0.5, 1.0, 2.0]
+w2 = [100.0, 800.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def jax_cache(tmp_path_factory):
+    """A persistent JAX compilation cache shared by this module's command lines (the
+    sweeps here compile the same programs: the second one and every rerun reuse them)."""
+    return tmp_path_factory.mktemp("jax-cache")
+
+
+def run_cli(jax_cache, *args):
+    """``python -m apfjax ARGS`` in a subprocess, as a user runs it, with the module's compilation cache."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "JAX_COMPILATION_CACHE_DIR": str(jax_cache),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    return subprocess.run([sys.executable, "-m", "apfjax", *args], capture_output=True, text=True, timeout=600, env=env)
+
+
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory, jax_cache):
+    """SWEEP_A and SWEEP_B over one scenario file (the paper's cases and five random
+    scenes) run from the command line: {name: (sweep file, folder)}."""
+    from apfjax.generators import generate
+    from apfjax.scenarios import Scenarios, save_scenarios
+
+    root = tmp_path_factory.mktemp("compare")
+    random = generate("random", {"count": 5, "seed": 4, "obstacles": [2, 5], "arena": [0, 0, 12, 12], "min_distance": 6.0})
+    save_scenarios(Scenarios.concatenate([generate("paper", {}), random]), root / "scenes.json")
+    out = {}
+    for name, text in (("a", SWEEP_A), ("b", SWEEP_B)):
+        path = root / f"{name}.toml"
+        path.write_text(text)
+        done = run_cli(jax_cache, "sweep", str(path), "--out", str(root / name), "--trajectories", "none", "--quiet")
+        assert done.returncode == 0, done.stderr
+        out[name] = (path, root / name)
+    return out
+
+
+def copy_run(folder, to):
+    shutil.copytree(folder, to)
+    return to
+
+
+def tree(folder) -> dict:
+    """Every path under ``folder`` with its size and modification time (what a refused command must leave alone)."""
+    from pathlib import Path
+
+    return {str(p.relative_to(folder)): (p.is_dir(), p.stat().st_size, p.stat().st_mtime_ns) for p in Path(folder).rglob("*")}
+
+
+def rewrite(folder, name, change):
+    """Rewrite ``folder/name`` (a Parquet table) through ``change(table) -> table`` and
+    record its new checksum in the manifest, as if the sweep had written it so."""
+    import hashlib
+
+    import pyarrow.parquet as pq
+
+    path = folder / name
+    pq.write_table(change(pq.read_table(path)), path)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    if name == "reference.parquet":
+        manifest["reference"]["sha256"] = sha
+    else:
+        manifest["outputs"][name] = sha
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def expected(results_a, results_b, axis=None, va=None, vb=None, differing=()):
+    """The compare.csv rows, recomputed from the results tables directly: {(parameters
+    of the pair): (n, only_a, only_b, success_a, success_b)}. A setting is the run's
+    parameters but the axis (those its variant does not read null); settings of A and B
+    match when they agree wherever both have a value (``differing`` aside)."""
+    import pyarrow.parquet as pq
+
+    from apfjax.params import UNUSED_BY_VARIANT
+    from apfjax.sweep.spec import ALL_PARAMS
+
+    def settings(path, value):
+        out = {}
+        for r in pq.read_table(path).to_pylist():
+            if axis is not None and r[axis] != value:
+                continue
+            params = {c: r[c] for c in ALL_PARAMS if c != axis and r[c] is not None and c not in UNUSED_BY_VARIANT[r["variant"]]}
+            out.setdefault(frozenset(params.items()), {}).setdefault(r["scenario_index"], r["status"] == "reached")
+        return out
+
+    got = {}
+    for sa, runs_a in settings(results_a, va).items():
+        for sb, runs_b in settings(results_b, vb).items():
+            da, db = dict(sa), dict(sb)
+            if any(da[c] != db[c] for c in da.keys() & db.keys() if c not in differing):
+                continue
+            scenes = runs_a.keys() & runs_b.keys()
+            oa = sum(runs_a[s] and not runs_b[s] for s in scenes)
+            ob = sum(runs_b[s] and not runs_a[s] for s in scenes)
+            merged = {**{c: v for c, v in db.items() if c not in differing}, **{c: v for c, v in da.items() if c not in differing}}
+            got[frozenset(merged.items())] = (len(scenes), oa, ob, round(sum(runs_a[s] for s in scenes) / len(scenes), 9),
+                                              round(sum(runs_b[s] for s in scenes) / len(scenes), 9))
+    return got
+
+
+def csv_pairs(rows, skip=()):
+    """compare.csv's group rows as {(parameters): (n, only_a, only_b, success_a, success_b)}."""
+    from apfjax.sweep.spec import ALL_PARAMS
+
+    out = {}
+    for r in rows:
+        if r["group"] == "pooled":
+            continue
+        params = {}
+        for c in ALL_PARAMS:
+            if c in r and r[c] != "" and c not in skip:
+                params[c] = r[c] if c in ("restore", "variant") else (int(r[c]) if c == "K" else float(r[c]))
+        out[frozenset(params.items())] = (int(r["n"]), int(r["only_a"]), int(r["only_b"]), round(float(r["success_a"]), 9),
+                                          round(float(r["success_b"]), 9))
+    return out
+
+
+def check_stats(rows):
+    from scipy.stats import binomtest
+
+    for r in rows:
+        n, oa, ob = int(r["n"]), int(r["only_a"]), int(r["only_b"])
+        d, lo, hi = float(r["difference"]), float(r["diff_ci_low"]), float(r["diff_ci_high"])
+        assert d == pytest.approx(float(r["success_a"]) - float(r["success_b"]), abs=1e-9) and d == pytest.approx((oa - ob) / n)
+        assert -1 <= lo <= d <= hi <= 1
+        assert float(r["mcnemar_p"]) == pytest.approx(binomtest(oa, oa + ob, 0.5).pvalue if oa + ob else 1.0, rel=1e-8)
+
+
+def check_figures(folder, comparison):
+    """Every planned heatmap exists and reads back as a PNG of the planned size."""
+    import matplotlib.image as mpimg
+
+    from apfjax import compare
+
+    figures = compare.plan_figures(comparison)
+    assert figures and sorted(p.name for p in folder.glob("*.png")) == sorted(f.name for f in figures)
+    for fig in figures:
+        image = mpimg.imread(folder / fig.name)
+        _, n = compare._cells(comparison, fig)
+        w, _ = compare.figure_inches(len(fig.xs), len(fig.ys), 1)
+        lines = compare.figure_title(comparison, fig, n, int((w - 0.3) * 72 / (0.56 * 8))).count("\n") + 1
+        w, h = compare.figure_inches(len(fig.xs), len(fig.ys), lines)
+        assert image.ndim == 3 and abs(image.shape[1] - w * compare.DPI) <= 1 and abs(image.shape[0] - h * compare.DPI) <= 1
+        assert image[..., :3].std() > 0.05  # drawn, not blank
+    return figures
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("axis,values,a_only", [("restore", ("reset", "gradual"), set()),
+                                                ("variant", ("adaptive", "traditional"), {"w2", "sigma", "restore"})])
+def test_axis_compare_writes_what_the_results_say(sweeps, jax_cache, axis, values, a_only):
+    from apfjax import compare
+
+    _, folder = sweeps["a"]
+    done = run_cli(jax_cache, "compare", str(folder), "--axis", axis)
+    assert done.returncode == 0, done.stderr
+    assert f"A = {axis}={values[0]}, B = {axis}={values[1]}" in done.stdout and "McNemar p" in done.stdout
+    out = folder / "compare" / axis
+    rows = read_csv(out / "compare.csv")
+    pairs = csv_pairs(rows)
+    assert pairs == expected(folder / "results.parquet", folder / "results.parquet", axis, *values)
+    assert len(pairs) == 6 if axis == "restore" else 12  # adaptive (sigma, w2) x restore, each with the one traditional point
+    check_stats(rows)
+    pooled = [r for r in rows if r["group"] == "pooled"]
+    assert len(pooled) == 1 and int(pooled[0]["n"]) == sum(v[0] for v in pairs.values())
+    assert int(pooled[0]["only_a"]) == sum(v[1] for v in pairs.values())
+    comparison = compare.compare([folder], axis=axis)
+    assert a_only <= set(comparison.only_a) and (axis != "variant" or set(comparison.only_b) == {"eta", "rho0"})
+    figures = check_figures(out, comparison)
+    assert all((f.x, f.y) == ("sigma", "w2") for f in figures)  # the sweep's heatmap axes
+    manifest = json.loads((folder / "manifest.json").read_text())
+    written = {f"compare/{axis}/{p.name}" for p in out.iterdir()}
+    assert written <= set(manifest["files"]) and len(written) == 1 + len(figures)
+
+
+@pytest.mark.slow
+def test_two_folders(sweeps, jax_cache, tmp_path):
+    (_, folder_a), (_, folder_b) = sweeps["a"], sweeps["b"]
+    out = tmp_path / "ab"
+    done = run_cli(jax_cache, "compare", str(folder_a), str(folder_b), "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert "A = a (kappa=0.5), B = b (kappa=1)" in done.stdout
+    rows = read_csv(out / "compare.csv")
+    assert {r["kappa_a"] for r in rows if r["group"] != "pooled"} == {"0.5"} and {r["kappa_b"] for r in rows if r["group"] != "pooled"} == {"1"}
+    pairs = csv_pairs(rows, skip=("kappa",))
+    assert len(pairs) == 12  # A's traditional point has no counterpart in B (adaptive only)
+    assert pairs == expected(folder_a / "results.parquet", folder_b / "results.parquet", differing=("kappa",))
+    check_stats(rows)
+    assert len(list(out.glob("difference_*.png"))) == 2  # one per restore rule
+    assert not (folder_b / "compare").exists()  # nothing written into the compared folders
+
+
+@pytest.mark.slow
+def test_force_after_compare_removes_exactly_its_files(sweeps, jax_cache, tmp_path):
+    from apfjax import compare
+
+    path, original = sweeps["b"]
+    folder = copy_run(original, tmp_path / "b")
+    before = set(tree(folder))
+    assert run_cli(jax_cache, "compare", str(folder), "--axis", "restore").returncode == 0
+    assert compare.run_compare([folder], axis="w2", out=folder / "compare" / "w2")[1].owner == folder  # --out inside: listed too
+    # an earlier compare's file that this one does not write again is removed (and unlisted)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    (folder / "compare/restore/difference_old.png").write_bytes(b"old")
+    manifest["files"].append("compare/restore/difference_old.png")
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    compare.run_compare([folder], axis="restore")
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert not (folder / "compare/restore/difference_old.png").exists() and "compare/restore/difference_old.png" not in manifest["files"]
+    written = {str(p.relative_to(folder)) for p in (folder / "compare").rglob("*") if p.is_file()}
+    assert written == {n for n in manifest["files"] if n.startswith("compare/")} and len(written) > 2
+    (folder / "mine.txt").write_text("not apfjax's")  # --force leaves it
+    done = run_cli(jax_cache, "sweep", str(path), "--out", str(folder), "--force", "--trajectories", "none", "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert set(tree(folder)) == before | {"mine.txt"}  # the compare files and their folders are gone: nothing stray
+
+
+def run_main(capsys, *args):
+    from apfjax.cli import main
+
+    rc = main(list(args))
+    return rc, capsys.readouterr()
+
+
+@pytest.mark.slow
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, tmp_path, capsys):
+    (_, folder_a), (_, folder_b) = sweeps["a"], sweeps["b"]
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    (plain / "data.txt").write_text("x")
+    unfinished = copy_run(folder_b, tmp_path / "unfinished")
+    manifest = json.loads((unfinished / "manifest.json").read_text())
+    (unfinished / "manifest.json").write_text(json.dumps({**manifest, "complete": False}))
+    renamed = copy_run(folder_b, tmp_path / "renamed")
+    rewrite(renamed, "results.parquet", lambda t: t.set_column(t.schema.get_field_index("scenario"), "scenario",
+                                                               _replace(t.column("scenario"), "case2", "elsewhere")))
+    moved = copy_run(folder_b, tmp_path / "moved")  # same names, another scene: its shortest path differs
+    rewrite(moved, "reference.parquet", lambda t: t.set_column(t.schema.get_field_index("shortest_length"), "shortest_length",
+                                                               _scale_first(t.column("shortest_length"))))
+    apart = copy_run(folder_b, tmp_path / "apart")  # no sigma value in common with A
+    rewrite(apart, "results.parquet", lambda t: t.set_column(t.schema.get_field_index("sigma"), "sigma", _shift(t.column("sigma"))))
+    linked = copy_run(folder_b, tmp_path / "linked")  # its compare/ leads elsewhere: apfjax writes only through its own folders
+    (tmp_path / "elsewhere").mkdir()
+    (linked / "compare").symlink_to(tmp_path / "elsewhere")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    out = tmp_path / "out"
+    cases = [
+        ([str(tmp_path / "nope"), "--axis", "restore"], "does not exist"),
+        ([str(plain), "--axis", "restore"], "not an apfjax sweep folder"),
+        ([str(unfinished), "--axis", "restore"], "unfinished"),
+        ([str(folder_b), "--axis", "speed"], "--axis: 'speed' is not a parameter"),
+        ([str(folder_b), "--axis", "eta"], "sweep.toml: --axis: eta is not swept"),
+        ([str(folder_b), "--axis", "sigma"], "--values: sigma has 3 values"),
+        ([str(folder_b), "--axis", "sigma", "--values", "0.5", "7"], "--values: '7' is not a value of sigma"),
+        ([str(folder_b), "--axis", "sigma", "--values", "0.5", "0.50"], "--values: A and B must differ"),
+        ([str(folder_b), "--values", "0.5", "1"], "--axis"),
+        ([str(folder_b)], "--axis"),
+        ([str(folder_a), str(folder_b)], "--out: is needed"),
+        ([str(folder_a), str(folder_b), "--axis", "restore", "--out", str(out)], "--axis"),
+        ([str(folder_a), str(folder_a), "--out", str(out)], "DIR_B"),
+        ([str(folder_a), str(renamed), "--out", str(out)], "different scenarios: #1 is 'case2'"),
+        ([str(folder_a), str(moved), "--out", str(out)], "is not the same scene"),
+        ([str(folder_a), str(apart), "--out", str(out)], "nothing to compare: no value of sigma is in both sweeps"),
+        ([str(folder_b), "--axis", "restore", "--out", str(a_file)], "--out: exists and is not a folder"),
+        ([str(linked), "--axis", "restore"], "is a symbolic link or not a folder"),
+    ]
+    folders = [folder_a, folder_b, plain, unfinished, renamed, moved, apart, linked, tmp_path / "elsewhere"]
+    before = {str(f): tree(f) for f in folders}
+    for args, words in cases:
+        rc, captured = run_main(capsys, "compare", *args)
+        assert rc == 2, (args, captured.err)
+        assert captured.err.startswith("apfjax: error: ") and words in captured.err, (args, captured.err)
+        assert len(captured.err.strip().splitlines()) == 1 and not captured.out
+        assert {str(f): tree(f) for f in folders} == before and not out.exists(), args
+    from apfjax.sweep.folder import FolderLock
+
+    with FolderLock(folder_b):  # another apfjax process holds the folder (its lock file now holds our PID)
+        held = tree(folder_b)
+        rc, captured = run_main(capsys, "compare", str(folder_b), "--axis", "restore")
+        assert rc == 2 and "is in use by another apfjax process" in captured.err and len(captured.err.strip().splitlines()) == 1
+        assert tree(folder_b) == held
+    # one of them as a user meets it: a subprocess, one line on standard error
+    done = run_cli(jax_cache, "compare", str(tmp_path / "nope"), "--axis", "restore")
+    assert done.returncode == 2 and done.stderr.strip() == f"apfjax: error: {tmp_path / 'nope'}: DIR: does not exist"
+
+
+def _replace(column, old, new):
+    import pyarrow as pa
+
+    return pa.array([new if v == old else v for v in column.to_pylist()], pa.string())
+
+
+def _scale_first(column):
+    import pyarrow as pa
+
+    values = column.to_pylist()
+    values[0] *= 1.5
+    return pa.array(values, pa.float64())
+
+
+def _shift(column):
+    import pyarrow as pa
+
+    return pa.array([None if v is None else v + 10.0 for v in column.to_pylist()], pa.float64())
