@@ -4,7 +4,7 @@ import os
 import subprocess
 import sys
 
-# 16 scenarios x 36 grid points (2 variants), about 10 s from the command line.
+# 16 scenarios x 20 grid points (adaptive: sigma x w2 x lam; traditional: lam), about 10 s from the command line.
 SMALL = """
 name = "small"
 max_steps = 150
@@ -24,6 +24,10 @@ variant = ["adaptive", "traditional"]
 sigma = [0.5, 1.0, 2.0]
 w2 = {start = 50, stop = 800, num = 3, scale = "log"}
 lam = [0.2, 0.3]
+[heatmap]  # two metrics, not the default four: the tests run this sweep many times
+x = "sigma"
+y = "w2"
+metrics = ["success_rate", "timeout_rate"]
 """
 
 # 8 scenarios x 6 grid points in 6 chunks of 8 runs: a finished folder to tamper with.
@@ -42,6 +46,10 @@ min_distance = 6.0
 [grid]
 sigma = [0.5, 1.0]
 w2 = [100.0, 300.0, 900.0]
+[heatmap]
+x = "sigma"
+y = "w2"
+metrics = ["success_rate"]
 """
 
 

@@ -79,8 +79,8 @@ def test_outputs_read_back(small_run):
     from matplotlib.image import imread
 
     pngs = sorted((out / "heatmaps").glob("*.png"))
-    # 4 metrics x (pooled + 2 sources) x (adaptive: one per lam, sigma x w2 inside; traditional: one over lam)
-    assert len(pngs) == 4 * 3 * (2 + 1)
+    # 2 metrics x (pooled + 2 sources) x (adaptive: one per lam, sigma x w2 inside; traditional: one over lam)
+    assert len(pngs) == 2 * 3 * (2 + 1)
     for png in pngs:
         img = imread(png)
         assert img.ndim == 3 and img.shape[0] >= 300 and img.shape[1] >= 400
