@@ -60,6 +60,8 @@ from apfjax.sweep import folder as runfolder
 from apfjax.sweep.spec import ALL_PARAMS
 
 CSV = "compare.csv"
+MARKER = "compare.json"  # in an --out folder outside any run folder: the files apfjax compare wrote there
+MARKER_FORMAT = "apfjax-compare"
 STAT_COLUMNS = ("n", "success_a", "success_b", "difference", "diff_ci_low", "diff_ci_high", "only_a", "only_b", "mcnemar_p")
 POOLED = "pooled"
 FIGURE_PREFIX = "difference"
@@ -469,7 +471,8 @@ def _compare_axis(folder: Path, axis: str, values) -> Comparison:
 
 
 def _compare_runs(folder_a: Path, folder_b: Path) -> Comparison:
-    if os.path.abspath(folder_a) == os.path.abspath(folder_b):
+    if os.path.abspath(folder_a) == os.path.abspath(folder_b) or (folder_a.is_dir() and folder_b.is_dir()
+                                                                 and os.path.samefile(folder_a, folder_b)):
         raise InputError("is DIR_A itself; to compare two settings of one sweep, give one folder and --axis",
                          source=str(folder_b), field="DIR_B")
     run_a, run_b = load_run(folder_a, "DIR_A"), load_run(folder_b, "DIR_B")
@@ -768,7 +771,13 @@ def write(comp: Comparison, out=None) -> Written:
     figures = plan_figures(comp)
     names = [CSV, *(f.name for f in figures)]
     if owner is None:
+        ours = _marked(out)
+        foreign = sorted(p.name for p in out.iterdir() if p.name in (*names, MARKER) and p.name not in ours) if out.is_dir() else []
+        if foreign:
+            raise InputError(f"holds {', '.join(foreign[:3])}, which apfjax compare did not write there (no {MARKER} lists "
+                             "it); choose another --out", source=str(out), field="--out")
         make_folder(out, "--out")
+        _mark(out, sorted({*ours, *names}))  # listed before written
         left = sorted(p.name for p in out.iterdir() if p.is_file() and OWN_NAME.fullmatch(p.name) and p.name not in names)
         _write_files(comp, out, figures)
         return Written(out, out / CSV, [out / f.name for f in figures], None, left)
@@ -798,6 +807,24 @@ def write(comp: Comparison, out=None) -> Written:
     finally:
         lock.release()
     return Written(out, out / CSV, [out / f.name for f in figures], folder, [])
+
+
+def _marked(out: Path) -> set:
+    """The files ``out/compare.json`` says apfjax compare wrote (empty without a valid one)."""
+    try:
+        data = json.loads((out / MARKER).read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return set()
+    if not isinstance(data, dict) or data.get("format") != MARKER_FORMAT or not isinstance(data.get("files"), list):
+        return set()
+    return {n for n in data["files"] if isinstance(n, str) and OWN_NAME.fullmatch(n)} | {MARKER}
+
+
+def _mark(out: Path, names: list) -> None:
+    from apfjax.files import atomic_write
+
+    with atomic_write(out / MARKER) as tmp:
+        tmp.write_text(json.dumps({"format": MARKER_FORMAT, "files": names}, indent=1) + "\n")
 
 
 def _remove(path: Path) -> None:

@@ -83,6 +83,9 @@ def shortest_paths(scenarios: Scenarios) -> ShortestPaths:
     :class:`ShortestPaths`. Scenarios are grouped by obstacle count so that a block's
     padding stays small; results do not depend on the grouping.
     """
+    if not isinstance(scenarios, Scenarios):
+        raise TypeError(f"shortest_paths takes apfjax.Scenarios (Scenarios.from_records, load_scenarios or a generator), "
+                        f"got {type(scenarios).__name__}")
     S = len(scenarios)
     counts = scenarios.obstacle_counts
     feasible = np.zeros(S, dtype=bool)

@@ -443,3 +443,24 @@ def _shift(column):
     import pyarrow as pa
 
     return pa.array([None if v is None else v + 10.0 for v in column.to_pylist()], pa.float64())
+
+
+@pytest.mark.slow
+def test_an_out_folder_holding_files_compare_did_not_write_is_refused(sweeps, jax_cache, tmp_path):
+    (_, folder_a), (_, folder_b) = sweeps["a"], sweeps["b"]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "compare.csv").write_text("MY DATA")
+    done = run_cli(jax_cache, "compare", str(folder_a), "--axis", "restore", "--out", str(mine))
+    assert done.returncode == 2 and "did not write" in done.stderr and done.stderr.count("\n") == 1, done.stderr
+    assert (mine / "compare.csv").read_text() == "MY DATA" and sorted(p.name for p in mine.iterdir()) == ["compare.csv"]
+    ours = tmp_path / "ours"
+    for _ in range(2):  # its own earlier output (listed in compare.json) is replaced
+        again = run_cli(jax_cache, "compare", str(folder_a), "--axis", "restore", "--out", str(ours))
+        assert again.returncode == 0, again.stderr
+    assert "compare.json" in {p.name for p in ours.iterdir()}
+    # the same folder through a symbolic link is the same folder
+    link = tmp_path / "link"
+    link.symlink_to(folder_b)
+    same = run_cli(jax_cache, "compare", str(folder_b), str(link), "--out", str(tmp_path / "x"))
+    assert same.returncode == 2 and "DIR_A itself" in same.stderr and not (tmp_path / "x").exists()

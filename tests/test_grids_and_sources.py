@@ -120,8 +120,17 @@ def test_heatmaps_of_chosen_metrics_with_their_colour_bars(tmp_path):
 
 BAD = [
     ('[[scenarios]]\ngenerator = "paper"\n[[scenarios]]\ngenerator = "paper"\n', "scenarios[1].label", "already labels"),
+    ('[[scenarios]]\ngenerator = "paper"\nlabel = "a"\n[[scenarios]]\ngenerator = "trap"\nlabel = "A"\n', "scenarios[1].label",
+     "ignoring case"),
+    ('[[scenarios]]\ngenerator = "paper"\nlabel = "ALL"\n', "scenarios[0].label", "pool"),
+    ('[[scenarios]]\ngenerator = "paper"\nlabel = "σ"\n', "scenarios[0].label", "ASCII"),
+    ('[[scenarios]]\ngenerator = "paper"\n[grid]\neta = [1.0, 10.0]\n', "grid.eta", "no variant of this sweep reads eta"),
+    ('[[scenarios]]\ngenerator = "paper"\n[params]\nvariant = "traditional"\n[grid]\nrestore = ["reset", "gradual"]\n',
+     "grid.restore", "no variant"),
+    ('[[scenarios]]\ngenerator = "paper"\n[[scenarios]]\nfile = "s.json"\nrequire_feasible = true\n', "scenarios[1].require_feasible",
+     "'file' and 'label'"),
     ('[[scenarios]]\ngenerator = "paper"\nlabel = "a b"\n', "scenarios[0].label", "letters"),
-    ('[[scenarios]]\ngenerator = "paper"\nlabel = "all"\n', "scenarios[0].label", "pooled"),
+    ('[[scenarios]]\ngenerator = "paper"\nlabel = "all"\n', "scenarios[0].label", "pool every source"),
     ('[[scenarios]]\ngenerator = "paper"\nlabel = 3\n', "scenarios[0].label", "letters"),
     ('[[scenarios]]\ngenerator = "paper"\n[grid]\nsigma = [1.0, 2.0]\n[heatmap]\nx = "sigma"\nmetrics = ["speed"]\n',
      "heatmap.metrics[0]", "not a summary column"),
@@ -134,6 +143,7 @@ BAD = [
 
 @pytest.mark.parametrize("body,field,words", BAD)
 def test_bad_labels_and_metrics_are_one_line_naming_the_field(tmp_path, body, field, words):
+    apfjax.save_scenarios(apfjax.paper_cases(), tmp_path / "s.json")
     path = tmp_path / "bad.toml"
     path.write_text('name = "bad"\nmax_steps = 50\n' + body)
     out = tmp_path / "out"
@@ -151,3 +161,20 @@ def test_labels_default_to_the_generator_or_file_stem(tmp_path):
     spec = load_sweep(path)
     assert spec.source_labels == ["my_cases", "trap"]
     assert load_sweep(path).resolved()["scenarios"][0]["label"] == "my_cases"
+
+
+def test_a_file_named_all_needs_a_label_of_its_own(tmp_path):
+    apfjax.save_scenarios(apfjax.paper_cases(), tmp_path / "all.json")
+    path = tmp_path / "s.toml"
+    path.write_text('name = "s"\n[[scenarios]]\nfile = "all.json"\n[[scenarios]]\ngenerator = "paper"\n')
+    with pytest.raises(apfjax.InputError, match=r"scenarios\[0\]\.label.*the default label 'all', from the file name"):
+        load_sweep(path)
+    path.write_text('name = "s"\n[[scenarios]]\nfile = "all.json"\nlabel = "mine"\n[[scenarios]]\ngenerator = "paper"\n')
+    assert load_sweep(path).source_labels == ["mine", "paper"]
+
+
+def test_heatmap_keys_default_one_by_one():
+    base = '[[scenarios]]\ngenerator = "paper"\n[grid]\nsigma = [1.0, 2.0]\nw2 = [100.0, 300.0]\nlam = [0.1, 0.2]\n'
+    assert (_spec(base + '[heatmap]\nmetrics = ["collision_rate"]\n').heatmap_x, _spec(base + '[heatmap]\nmetrics = ["collision_rate"]\n').heatmap_y) == ("sigma", "w2")
+    only_x = _spec(base + '[heatmap]\nx = "lam"\n')
+    assert (only_x.heatmap_x, only_x.heatmap_y) == ("lam", "w2")

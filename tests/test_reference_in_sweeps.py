@@ -31,6 +31,7 @@ def _num(text):
     return math.nan if text == "" else float(text)
 
 
+@pytest.mark.slow  # the command line or a sweep
 def test_sweep_tables_carry_the_reference(small_run):
     path, out, _ = small_run
     scenarios = load_sweep(path).load_scenarios()
@@ -66,6 +67,7 @@ def test_sweep_tables_carry_the_reference(small_run):
         assert int(row["below_reference_runs"]) >= 0
 
 
+@pytest.mark.slow  # the command line or a sweep
 def test_reference_file_is_recorded_and_reads_back(small_run):
     path, out, _ = small_run
     manifest = json.loads((out / "manifest.json").read_text())
@@ -95,6 +97,7 @@ class _StopAfter(LocalExecutor):
             yield item
 
 
+@pytest.mark.slow  # the command line or a sweep
 def test_resume_reuses_the_stored_reference_and_recomputes_a_changed_one(tmp_path, monkeypatch, tiny):
     _, finished, full = tiny
     path = tmp_path / "tiny.toml"
@@ -180,6 +183,7 @@ def test_require_feasible_that_never_succeeds_is_one_line_naming_the_field(monke
     assert "require_feasible" in str(err.value) and "\n" not in str(err.value)
 
 
+@pytest.mark.slow  # the command line or a sweep
 def test_infeasible_scenes_are_counted_in_a_sweep(tmp_path):
     args = "\n".join(f"{k} = {json.dumps(v)}" for k, v in CLUTTER.items())
     path = tmp_path / "clutter.toml"
@@ -197,6 +201,7 @@ def test_infeasible_scenes_are_counted_in_a_sweep(tmp_path):
     assert not (tmp_path / "other").exists()
 
 
+@pytest.mark.slow  # the command line or a sweep
 def test_scenarios_command_takes_require_feasible(tmp_path):
     out = tmp_path / "s.json"
     flags = ["--count", "24", "--seed", "3", "--obstacles", "30", "--radius", "0.8", "1.4", "--arena", "0", "0", "12", "12",
@@ -206,6 +211,7 @@ def test_scenarios_command_takes_require_feasible(tmp_path):
     assert apfjax.shortest_paths(apfjax.load_scenarios(out)).feasible.all()
 
 
+@pytest.mark.slow  # the command line or a sweep
 def test_plan_prints_the_reference(tmp_path):
     scenarios = generators.generate("random", {**CLUTTER, "count": 6})
     path = tmp_path / "s.json"

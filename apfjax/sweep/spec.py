@@ -47,6 +47,7 @@ from apfjax.scenarios import Scenarios, load_scenarios, read_text_file
 TOP_KEYS = ("name", "description", "max_steps", "dtype", "scenarios", "params", "grid", "heatmap")
 ALL_PARAMS = NUMERIC_FIELDS + STATIC_FIELDS
 POOLED = "all"  # the source label of the rows and heatmaps that pool every source
+LABEL_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")  # ASCII: a label names heatmap files on any file system
 SUMMARY_COLUMNS = (  # summary.csv's metrics per grid point and source (any of them, "runs" aside, can be a heatmap)
     "runs", "success_rate", "collision_rate", "timeout_rate", "success_ci_low", "success_ci_high",
     "median_steps_success", "median_path_ratio_success",
@@ -299,6 +300,11 @@ def parse_sweep(data: dict, path: str | Path) -> SweepSpec:
     sources = _parse_sources(data.get("scenarios"), path)
     params = _parse_params(data.get("params", {}), path)
     grid = _parse_grid(data.get("grid", {}), params, path)
+    variants = next((a.values for a in grid if a.name == "variant"), (params.get("variant", Params().variant),))
+    for a in grid:
+        if not any(reads(v, a.name) for v in variants):
+            raise _fail(path, f"grid.{a.name}", f"no variant of this sweep reads {a.name} (it runs {', '.join(variants)}): "
+                                                "sweeping it would change nothing; remove the axis")
     hx, hy = _parse_heatmap(data.get("heatmap"), grid, path)
     metrics = _parse_metrics((data.get("heatmap") or {}).get("metrics") if isinstance(data.get("heatmap"), dict) else None, path)
     return SweepSpec(str(path), name, description, max_steps, dtype, tuple(sources), params, tuple(grid), hx, hy, metrics)
@@ -332,25 +338,29 @@ def _parse_sources(raw, path) -> list[Source]:
         label = entry.get("label")
         if label is not None:
             entry = {k: v for k, v in entry.items() if k != "label"}
-            if not isinstance(label, str) or not NAME_PATTERN.fullmatch(label) or label == POOLED:
-                raise _fail(path, f"{key}.label", f"must be 1 to 100 letters, digits, _ - or . (starting with a letter or digit; "
-                                                  f"not {POOLED!r}, the pooled rows' label), got {short(label)}")
-        else:
+            if not isinstance(label, str) or not LABEL_PATTERN.fullmatch(label):
+                raise _fail(path, f"{key}.label", "must be 1 to 100 ASCII letters, digits, _ - or . starting with a letter or "
+                                                  f"digit (it names heatmap files), got {short(label)}")
+            given = True
+        else:  # the generator's name, or the file's stem made a label
             label = entry["generator"] if isinstance(entry.get("generator"), str) else (
-                Path(entry["file"]).stem if isinstance(entry.get("file"), str) else "")
-            if label and not NAME_PATTERN.fullmatch(label):
-                label = re.sub(r"[^\w.-]", "_", label)[:100].lstrip("_-.") or f"source{i}"
-        if label in labels:
-            raise _fail(path, f"{key}.label", f"{label!r} already labels scenarios[{labels[label]}]; give each source its own "
-                                              "label (label = \"...\")")
+                re.sub(r"[^A-Za-z0-9_.-]", "_", Path(entry["file"]).stem)[:100].lstrip("_-.") if isinstance(entry.get("file"), str) else "")
+            given = False
         if label:
-            labels[label] = i
+            hint = "" if given else f" (the default label {label!r}, from the {'file name' if 'file' in entry else 'generator'})"
+            if label.lower() == POOLED:
+                raise _fail(path, f"{key}.label", f"{POOLED!r} names the rows and heatmaps that pool every source{hint}; give "
+                                                  "this source another label (label = \"...\")")
+            if label.lower() in labels:
+                raise _fail(path, f"{key}.label", f"{label!r} already labels scenarios[{labels[label.lower()]}] (labels are "
+                                                  f"compared ignoring case){hint}; give each source its own label (label = \"...\")")
+            labels[label.lower()] = i
         if ("file" in entry) == ("generator" in entry):
             raise _fail(path, key, "needs exactly one of 'file' or 'generator'")
         if "file" in entry:
             extra = sorted(set(entry) - {"file"})
             if extra:
-                raise _fail(path, f"{key}.{extra[0]}", "unknown key (a file source takes only 'file')")
+                raise _fail(path, f"{key}.{extra[0]}", "unknown key (a file source takes only 'file' and 'label')")
             if not isinstance(entry["file"], str):
                 raise _fail(path, f"{key}.file", "must be a string")
             try:
@@ -485,11 +495,14 @@ def _expand_range(value, path, key) -> list[float]:
 
 def _parse_heatmap(raw, grid, path):
     names = [a.name for a in grid]
+
+    def default_y(x):
+        rest = [n for n in names if n != x]
+        return "w2" if "w2" in rest else (next((n for n in rest if n not in STATIC_FIELDS), rest[0] if rest else None))
+
     if raw is None:
         x = "sigma" if "sigma" in names else (names[0] if names else None)
-        rest = [n for n in names if n != x]
-        y = "w2" if "w2" in rest else (next((n for n in rest if n not in STATIC_FIELDS), rest[0] if rest else None))
-        return x, y
+        return x, default_y(x)
     if not isinstance(raw, dict):
         raise _fail(path, "heatmap", "must be a table {x = ..., y = ...}")
     extra = sorted(set(raw) - {"x", "y", "metrics"})
@@ -499,8 +512,12 @@ def _parse_heatmap(raw, grid, path):
     for k, v in (("x", x), ("y", y)):
         if v is not None and v not in names:
             raise _fail(path, f"heatmap.{k}", f"{short(v)} is not a grid axis (the grid has {', '.join(names) or 'none'})")
+    if x is None and y is None:
+        return _parse_heatmap(None, grid, path)
     if x is None:
-        raise _fail(path, "heatmap.x", "missing key")
+        raise _fail(path, "heatmap.x", "missing key (heatmap.y is given)")
+    if "y" not in raw:  # the default y beside the given x
+        y = default_y(x)
     if y == x:
         raise _fail(path, "heatmap.y", "must differ from heatmap.x")
     return x, y
