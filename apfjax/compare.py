@@ -41,7 +41,6 @@ writing and every file is listed in its manifest before it is written, so that a
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -53,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from apfjax.errors import InputError, short
+from apfjax.files import sha256_file
 from apfjax.params import UNUSED_BY_VARIANT
 from apfjax.report import format_table, format_value
 from apfjax.stats import paired_comparison, paired_counts
@@ -95,14 +95,6 @@ class Run:
     scenarios: list  # (S,) scenario names by scenario_index
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _manifest(folder: Path) -> dict | None:
     """The folder's validated manifest (None without one), refusals worded for compare."""
     try:
@@ -119,7 +111,7 @@ def _verified(run_folder: Path, name: str, manifest: dict) -> Path:
     if not path.is_file():
         raise InputError("is missing (a finished apfjax sweep folder holds it)", source=str(path))
     recorded = (manifest.get("reference") or {}).get("sha256") if name == REFERENCE else (manifest.get("outputs") or {}).get(name)
-    if recorded and _sha256_file(path) != recorded:
+    if recorded and sha256_file(path) != recorded:
         raise InputError("changed since the sweep wrote it (its SHA-256 is not the one in manifest.json); run the sweep "
                          "again (apfjax sweep SWEEP.toml --out DIR --resume writes it anew)", source=str(path))
     return path

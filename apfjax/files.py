@@ -86,6 +86,15 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def sha256_file(path: Path) -> str:
+    """SHA-256 of a file, read in 1 MiB blocks (a large table never sits in memory whole)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def make_folder(path: Path, what: str = "out") -> None:
     """Create folder ``path`` (and its parents). An existing file there is an
     :class:`InputError`; a folder that cannot be made, an :class:`OutputError`."""

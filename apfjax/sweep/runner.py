@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 from apfjax import limits as sizing
 from apfjax import plots
 from apfjax.errors import InputError, SweepError, short
-from apfjax.files import atomic_write, make_folder, sha256_bytes, write_bytes
+from apfjax.files import atomic_write, make_folder, sha256_bytes, sha256_file, write_bytes
 from apfjax.limits import Limits
 from apfjax.params import NUMERIC_FIELDS
 from apfjax.scenarios import Scenarios
@@ -267,7 +267,7 @@ def _output_names(heatmaps: list[str]) -> list[str]:
 
 def output_checksums(out: Path, names: list[str]) -> dict:
     """{name: SHA-256} of the outputs of ``names`` that exist."""
-    return {n: sha256_bytes((out / n).read_bytes()) for n in names if (out / n).is_file()}
+    return {n: sha256_file(out / n) for n in names if (out / n).is_file()}
 
 
 def stale_outputs(out: Path, manifest: dict) -> list[str]:
@@ -276,7 +276,7 @@ def stale_outputs(out: Path, manifest: dict) -> list[str]:
     if not recorded:
         return ["the outputs (no checksums recorded)"]
     recorded[stored_reference.FILE] = (manifest.get("reference") or {}).get("sha256")
-    return [n for n, sha in recorded.items() if not (out / n).is_file() or sha256_bytes((out / n).read_bytes()) != sha]
+    return [n for n, sha in recorded.items() if not (out / n).is_file() or sha256_file(out / n) != sha]
 
 
 def reference_for(out: Path, previous: dict | None, scenarios: Scenarios, log: Callable[[str], None]) -> tuple:
