@@ -53,7 +53,9 @@ import numpy as np
 
 from apfjax.errors import InputError, short
 from apfjax.files import sha256_file
+from apfjax.limits import is_number
 from apfjax.params import UNUSED_BY_VARIANT
+from apfjax.plots import slug
 from apfjax.report import format_table, format_value
 from apfjax.stats import paired_comparison, paired_counts
 from apfjax.sweep import folder as runfolder
@@ -518,17 +520,9 @@ class Heatmap:
     unread: tuple  # (x or y axes B does not read, those A does not read)
 
 
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def _ordered(values) -> tuple:
     values = list(dict.fromkeys(values))
-    return tuple(sorted(values)) if all(_is_number(v) for v in values) else tuple(values)
-
-
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._=-]+", "_", text)
+    return tuple(sorted(values)) if all(is_number(v) for v in values) else tuple(values)
 
 
 def _value_name(v) -> str:
@@ -560,7 +554,7 @@ def plan_figures(comp: Comparison) -> list[Heatmap]:
         varying = _varying(rows, columns)
         if not varying:
             continue
-        numeric = [c for c in varying if c != "K" and all(_is_number(r[c]) for r in rows)]
+        numeric = [c for c in varying if c != "K" and all(is_number(r[c]) for r in rows)]
         x, y = (c if c in varying else None for c in comp.heatmap)
         spare = [c for c in numeric if c not in (x, y)]
         if x is None and spare:
@@ -583,7 +577,7 @@ def plan_figures(comp: Comparison) -> list[Heatmap]:
             fixed = dict(zip(others, combo))
             mine = [comp.rows[i] for i in ids]
             constants = {c: v for c, v in _constants(mine, columns, comp.named).items() if c not in fixed and c not in (x, y)}
-            name = _slug(FIGURE_PREFIX + "".join(f"_{c}={_value_name(v)}" for c, v in fixed.items()))
+            name = slug(FIGURE_PREFIX + "".join(f"_{c}={_value_name(v)}" for c, v in fixed.items()))
             while name + ".png" in seen:
                 name += "_"
             seen.add(name + ".png")
@@ -613,7 +607,7 @@ def figure_title(comp: Comparison, fig: Heatmap, n: np.ndarray, width: int) -> s
     from apfjax.plots import tick_labels
 
     lines = [f"{comp.title}: success rate A {MINUS} B", f"A: {comp.label_a}", f"B: {comp.label_b}"]
-    parts = [f"{c}={tick_labels([v])[0] if _is_number(v) else v}" for c, v in {**fig.fixed, **fig.constants}.items()]
+    parts = [f"{c}={tick_labels([v])[0] if is_number(v) else v}" for c, v in {**fig.fixed, **fig.constants}.items()]
     if parts:
         lines += textwrap.wrap(", ".join(parts), width=width, break_on_hyphens=False)
     counts = n[n > 0]
@@ -653,13 +647,13 @@ def draw_figure(comp: Comparison, fig: Heatmap, path: Path) -> None:
                 else:
                     ax.text(j, i, "no pair", ha="center", va="center", fontsize=FONT_SIZE - 1, color="black")
         ax.tick_params(labelsize=FONT_SIZE)
-        labels = [str(v) for v in tick_labels(list(fig.xs))] if all(_is_number(v) for v in fig.xs) else [str(v) for v in fig.xs]
+        labels = [str(v) for v in tick_labels(list(fig.xs))] if all(is_number(v) for v in fig.xs) else [str(v) for v in fig.xs]
         long = max(map(len, labels)) * 0.6 * FONT_SIZE > 0.85 * 72 * (w - 1.6) / len(fig.xs)
         ax.set_xticks(range(len(fig.xs)), labels, rotation=30 if long else 0, ha="right" if long else "center",
                       rotation_mode="anchor" if long else "default")
-        ax.set_xlabel(axis_label(fig.x, list(fig.xs)) if all(_is_number(v) for v in fig.xs) else fig.x, fontsize=FONT_SIZE)
+        ax.set_xlabel(axis_label(fig.x, list(fig.xs)) if all(is_number(v) for v in fig.xs) else fig.x, fontsize=FONT_SIZE)
         if fig.y:
-            numeric = all(_is_number(v) for v in fig.ys)
+            numeric = all(is_number(v) for v in fig.ys)
             ax.set_yticks(range(len(fig.ys)), tick_labels(list(fig.ys)) if numeric else [str(v) for v in fig.ys])
             ax.set_ylabel(axis_label(fig.y, list(fig.ys)) if numeric else fig.y, fontsize=FONT_SIZE)
         else:

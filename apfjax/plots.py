@@ -46,7 +46,8 @@ def _label(value) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
-def _slug(text: str) -> str:
+def slug(text: str) -> str:
+    """``text`` as a file name: runs of anything but ASCII letters, digits and ``._=-`` become ``_``."""
     return re.sub(r"[^A-Za-z0-9._=-]+", "_", text)
 
 
@@ -161,7 +162,7 @@ class Map:
     def name(self, fmt: str = "png") -> str:
         _check_format(fmt)
         parts = [self.metric] + ([f"source={self.source}"] if self.source else []) + [f"{k}={_label(v)}" for k, v in self.fixed.items()]
-        return _slug("_".join(parts) + f".{fmt}")
+        return slug("_".join(parts) + f".{fmt}")
 
 
 def plan_maps(groups: list[tuple[str, dict, list]], x: str | None, y: str | None, metrics=DEFAULT_METRICS,
