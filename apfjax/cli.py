@@ -80,6 +80,29 @@ def _add_param_flags(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--variant", choices=VARIANTS, default=None, help=f"[{defaults.variant}]")
 
 
+def _add_cache_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="compile every program in this process instead of loading it from the persistent compile "
+                             "cache (also: APFJAX_COMPILE_CACHE=off; see README)")
+
+
+def _compile_cache(args: argparse.Namespace) -> None:
+    """The persistent compile cache, on unless ``--no-compile-cache`` or APFJAX_COMPILE_CACHE=off."""
+    if getattr(args, "no_compile_cache", False):
+        return
+    import warnings
+
+    from apfjax import compile_cache
+
+    if compile_cache.configured_dir() is None:
+        return
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        compile_cache.enable_compilation_cache()
+    for w in caught:
+        print(str(w.message), file=sys.stderr)
+
+
 def _params_from_args(args: argparse.Namespace):
     from apfjax.params import Params
 
@@ -105,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="record every run to DIR/trajectories.rrd (all, the default) or nothing (none)")
     plan.add_argument("--force", action="store_true", help="overwrite DIR/trajectories.rrd from an earlier plan")
     plan.add_argument("--allow-large", action="store_true", help="lift the size limits (runs, steps, memory; see README)")
+    _add_cache_flag(plan)
     _add_param_flags(plan)
     plan.set_defaults(run=_run_plan)
 
@@ -128,6 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--address", default=None, metavar="ADDRESS",
                        help="with --executor ray: the cluster, as ray.init takes it (auto, ray://host:port); "
                             "default: start a local Ray instance")
+    sweep.add_argument("--dry-run", action="store_true",
+                       help="check the sweep and print what it would run (runs, chunks, programs, memory, an estimated "
+                            "time); write nothing")
+    _add_cache_flag(sweep)
     sweep.set_defaults(run=_run_sweep)
 
     view = sub.add_parser("view", help="open a run folder's trajectories.rrd in the Rerun viewer (needs a display)")
@@ -248,6 +276,14 @@ def _run_sweep(args: argparse.Namespace) -> int:
 
         record = recording.sweep_recorder(trajectories, log=_warn)
     kwargs = {} if args.memory_mb is None else {"memory_mb": args.memory_mb}
+    if args.dry_run:
+        from apfjax.sweep.dry_run import dry_run, format_dry_run
+
+        report = dry_run(spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
+                         chunk_runs=args.chunk_size, record=record, limits=Limits.lifted() if args.allow_large else DEFAULT,
+                         figure_format=args.figure_format, dpi=args.dpi, **kwargs)
+        print(_in_flags(format_dry_run(report)))
+        return 0
     try:
         if args.executor == "ray":
             from apfjax.sweep.executors import RayExecutor
@@ -456,18 +492,11 @@ def _version() -> str:
 
 
 def use_all_cores() -> None:
-    """One JAX CPU device per core, so that sweeps split their runs over every core
-    (set here, in the entry point, before JAX starts; never at import)."""
-    import jax
+    """One JAX CPU device per core (:func:`apfjax.devices.use_all_cores`), set here in the
+    entry point before JAX starts; never at import."""
+    from apfjax.devices import use_all_cores as give_jax_every_core
 
-    from apfjax.sweep.executors import host_cores
-
-    cores = host_cores()
-    if cores > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        try:
-            jax.config.update("jax_num_cpu_devices", cores)
-        except RuntimeError:  # the backend is already running (main() called from Python)
-            pass
+    give_jax_every_core()
 
 
 def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> int:
@@ -482,6 +511,8 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> 
         interrupts.install()
     if args.command == "sweep" and args.executor == "local":
         use_all_cores()
+    if args.command in ("sweep", "plan"):
+        _compile_cache(args)
     try:
         return args.run(args)
     except InputError as exc:

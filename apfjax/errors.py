@@ -74,6 +74,16 @@ class OutputError(RuntimeError):
         reason = cause if isinstance(cause, str) else (getattr(cause, "strerror", None) or str(cause) or type(cause).__name__)
         super().__init__(one_line(f"{path}: {action} ({reason})"))
 
+    def __reduce__(self):  # the same message after a trip through pickle (from a worker process)
+        return _output_error, (self.path, str(self))
+
+
+def _output_error(path: str, message: str) -> "OutputError":
+    exc = OutputError.__new__(OutputError)
+    RuntimeError.__init__(exc, message)
+    exc.path = path
+    return exc
+
 
 class SweepError(RuntimeError):
     """A sweep that could not finish for a reason other than bad input or a failed

@@ -29,8 +29,8 @@ _message = "apfjax: interrupted"
 _installed = False
 
 
-def set_message(text: str) -> None:
-    """The line printed on an interrupt (for example how to resume)."""
+def set_message(text: str | None) -> None:
+    """The line printed on an interrupt (for example how to resume); None prints nothing."""
     global _message
     _message = text
 
@@ -39,8 +39,9 @@ def _finish(sig: int) -> None:
     files.REPLACING.acquire(timeout=10)  # let a rename in progress finish; never released
     try:
         files.remove_live_temporaries()
-        sys.stderr.write(_message + "\n")
-        sys.stderr.flush()
+        if _message is not None:
+            sys.stderr.write(_message + "\n")
+            sys.stderr.flush()
     finally:
         os._exit(128 + sig)
 

@@ -14,17 +14,16 @@ Kinds: ``Code`` an int32 index into ``STATUS_NAMES`` (a string column in the tab
 from __future__ import annotations
 
 import typing
-from typing import Annotated, NamedTuple
-
-import jax
-import jax.numpy as jnp
+from typing import Annotated, Any, NamedTuple
 
 STATUS_NAMES = ("reached", "collided", "timeout")
 REACHED, COLLIDED, TIMEOUT = 0, 1, 2
 
-Code = Annotated[jax.Array, "code"]  # int32 index into STATUS_NAMES
-Count = Annotated[jax.Array, "count"]  # int32
-Real = Annotated[jax.Array, "real"]  # the working dtype
+# The leaves are jax.Array (or NumPy arrays); annotated with Any so that this module, which
+# the command line reads for the names, imports no JAX.
+Code = Annotated[Any, "code"]  # int32 index into STATUS_NAMES
+Count = Annotated[Any, "count"]  # int32
+Real = Annotated[Any, "real"]  # the working dtype
 
 
 class Metrics(NamedTuple):
@@ -58,6 +57,8 @@ METRIC_KINDS: dict[str, str] = _kinds()  # name -> "code" | "count" | "real", in
 
 def metric_dtypes(real) -> Metrics:
     """The dtype of each metric when the planner computes in ``real`` (float32 or float64)."""
+    import jax.numpy as jnp
+
     by_kind = {"code": jnp.dtype(jnp.int32), "count": jnp.dtype(jnp.int32), "real": jnp.dtype(real)}
     return Metrics(*(by_kind[METRIC_KINDS[name]] for name in METRIC_NAMES))
 
@@ -65,6 +66,8 @@ def metric_dtypes(real) -> Metrics:
 def check_dtypes(values: Metrics, real) -> Metrics:
     """``values`` (arrays or ``jax.ShapeDtypeStruct``) unchanged when every metric has the
     dtype of its kind (:func:`metric_dtypes`); a ``TypeError`` naming the metric if not."""
+    import jax.numpy as jnp
+
     for name, want, got in zip(METRIC_NAMES, metric_dtypes(real), values):
         if jnp.dtype(got.dtype) != want:
             raise TypeError(f"metric {name!r} ({METRIC_KINDS[name]}) is computed as {jnp.dtype(got.dtype)}, expected {want}")

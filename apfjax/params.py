@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from typing import Any
 
-import jax
 import numpy as np
 
 from apfjax.errors import InputError, short
@@ -151,6 +151,9 @@ class Params:
     def as_arrays(self, dtype) -> "Params":
         """The same parameters with every numeric field an array of ``dtype``, all of
         shape ``(G,)`` when there is a grid axis, else ``()``."""
+        import jax
+
+        register_pytree()
         g = self.grid_size
         shape = () if g is None else (g,)
         values = {
@@ -180,5 +183,21 @@ class Params:
         return dataclasses.replace(self, **values)
 
 
+_registered = False
 
-jax.tree_util.register_dataclass(Params, data_fields=list(NUMERIC_FIELDS), meta_fields=list(STATIC_FIELDS))
+
+def register_pytree() -> None:
+    """Make :class:`Params` a JAX pytree (numeric fields the leaves, K / restore / variant
+    static), once. Called by every apfjax module that hands Params to JAX, and here at
+    import when JAX is already loaded; this module does not import JAX itself, so that
+    reading and checking parameters costs no JAX start-up."""
+    global _registered
+    if not _registered:
+        import jax
+
+        jax.tree_util.register_dataclass(Params, data_fields=list(NUMERIC_FIELDS), meta_fields=list(STATIC_FIELDS))
+        _registered = True
+
+
+if "jax" in sys.modules:
+    register_pytree()

@@ -23,8 +23,10 @@ import jax.numpy as jnp
 
 from apfjax import potentials
 from apfjax.metrics import COLLIDED, METRIC_NAMES, REACHED, STATUS_NAMES, TIMEOUT, Metrics
-from apfjax.params import Params
+from apfjax.params import Params, register_pytree
 from apfjax.scenarios import ScenarioBatch
+
+register_pytree()  # Params is handed to JAX from here on
 
 RUNNING = -1  # internal: still stepping
 
@@ -122,10 +124,13 @@ def first_argmin(u):
     return k
 
 
-def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, headings, budget):
+def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, headings, budget, gradual=None):
     """One step of one run: ``(state, t) -> (state', record)``; absorbing once finished.
 
     t: () int32 step index, budget: () int32 step budget, headings: (K, 2).
+    gradual: () bool, the restore rule as a traced value (True: gradual, False: reset),
+    so that one compiled program serves both; default ``params.restore`` (static). The
+    same arithmetic either way, so both give the same steps.
     """
     K = headings.shape[0]
     active = (state.status == RUNNING) & (t < budget)
@@ -145,12 +150,11 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
     status = jnp.where(collided, COLLIDED, jnp.where(reached, REACHED, RUNNING)).astype(jnp.int32)
 
     stall = (state.steps > 0) & (_norm(p_next - state.p_prev) < params.stall_ratio * params.lam)
+    lowered = jnp.maximum(params.kappa * state.w2cur, params.w2_floor_ratio * params.w2)
+    reset = jnp.asarray(params.w2, state.w2cur.dtype)
+    gradual_restore = jnp.minimum(state.w2cur / params.kappa, params.w2)
     if params.variant == "adaptive":
-        lowered = jnp.maximum(params.kappa * state.w2cur, params.w2_floor_ratio * params.w2)
-        if params.restore == "reset":
-            restored = jnp.asarray(params.w2, state.w2cur.dtype)
-        else:
-            restored = jnp.minimum(state.w2cur / params.kappa, params.w2)
+        restored = (reset if params.restore == "reset" else gradual_restore) if gradual is None else jnp.where(gradual, gradual_restore, reset)
         w2_next = jnp.where(stall, lowered, restored)
     else:
         w2_next = state.w2cur

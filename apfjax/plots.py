@@ -40,6 +40,7 @@ FONT_SIZE = 8  # points: ticks, cell text, title and labels
 # SVG / PDF text stays text (searchable, editable), not outlines or Type 3 glyphs.
 _RC = {"svg.fonttype": "none", "svg.hashsalt": "apfjax", "pdf.fonttype": 42}
 _METADATA = {"png": None, "svg": {"Date": None}, "pdf": {"CreationDate": None}}
+PNG_OPTIONS = {"compress_level": 6}  # zlib level (PIL default): level 1 saves about 8 ms a map for files 25% larger
 
 
 def _label(value) -> str:
@@ -221,23 +222,74 @@ def map_cells(rows: list[dict], m: Map):
     return grid, runs
 
 
-def _draw(fig, grid, xs, ys, x, y, title_text, xlabel, ylabel, metric, scale):
+@dataclasses.dataclass
+class _Drawn:
+    """A drawn heatmap figure and the artists that change from map to map of one layout."""
+
+    fig: object
+    image: object
+    cells: list  # [[Text]] (ny, nx)
+    title: object
+    scale: tuple
+    background: object = None  # PNG: the figure drawn without the parts that change (for blitting)
+
+    def changing(self) -> list:
+        """The artists that change from map to map, in drawing order (the spines after the
+        image they border)."""
+        ax = self.image.axes
+        return [self.image, *ax.spines.values(), *(t for row in self.cells for t in row), self.title]
+
+    def save_background(self) -> None:
+        """Draw the figure once without :meth:`changing` and keep the pixels."""
+        parts = self.changing()
+        for a in parts:
+            a.set_visible(False)
+        self.fig.canvas.draw()
+        self.background = self.fig.canvas.copy_from_bbox(self.fig.bbox)
+        for a in parts:
+            a.set_visible(True)
+
+    def blit_png(self, path, metadata) -> None:
+        """Write the current map as PNG: the kept background with the changing parts drawn on it."""
+        from matplotlib import image as mimage
+
+        canvas = self.fig.canvas
+        canvas.restore_region(self.background)
+        for a in self.changing():
+            self.fig.draw_artist(a)
+        mimage.imsave(path, np.asarray(canvas.buffer_rgba()), format="png", origin="upper", dpi=self.fig.dpi,
+                      metadata=metadata, pil_kwargs=PNG_OPTIONS)
+
+
+def _cell_text(text, v, lo, hi, rate) -> None:
+    """Set a cell's text to its value (or "no value"), in the colour that reads on it."""
+    if np.isfinite(v):
+        light = (v - lo) / (hi - lo) > 0.6 if hi > lo else False
+        text.set_text(f"{v:.2f}" if rate else format_value(v))
+        text.set_fontsize(FONT_SIZE)
+        text.set_color("black" if light else "white")
+    else:
+        text.set_text("no value")
+        text.set_fontsize(FONT_SIZE - 1)
+        text.set_color("black")
+
+
+def _draw(fig, grid, xs, ys, x, y, title_text, xlabel, ylabel, metric, scale) -> _Drawn:
     from matplotlib import colormaps
 
     ax = fig.add_subplot()
     cmap = colormaps["viridis"].with_extremes(bad="lightgrey")
     lo, hi = scale
-    im = ax.imshow(grid, origin="lower", cmap=cmap, vmin=lo, vmax=hi, aspect="auto")
+    im = ax.imshow(grid, origin="lower", cmap=cmap, vmin=lo, vmax=hi, aspect="auto", interpolation="nearest")
     rate = is_rate(metric)
+    cells = []
     for i in range(grid.shape[0]):
+        row = []
         for j in range(grid.shape[1]):
-            v = grid[i, j]
-            if np.isfinite(v):
-                light = (v - lo) / (hi - lo) > 0.6 if hi > lo else False
-                ax.text(j, i, f"{v:.2f}" if rate else format_value(v), ha="center", va="center", fontsize=FONT_SIZE,
-                        color="black" if light else "white")
-            else:
-                ax.text(j, i, "no value", ha="center", va="center", fontsize=FONT_SIZE - 1, color="black")
+            text = ax.text(j, i, "", ha="center", va="center")
+            _cell_text(text, grid[i, j], lo, hi, rate)
+            row.append(text)
+        cells.append(row)
     ax.tick_params(labelsize=FONT_SIZE)
     if x:
         labels = tick_labels(xs)
@@ -253,7 +305,7 @@ def _draw(fig, grid, xs, ys, x, y, title_text, xlabel, ylabel, metric, scale):
         ax.set_ylabel(ylabel, fontsize=FONT_SIZE)
     else:
         ax.set_yticks([])  # a one-row grid: no value to label
-    ax.set_title(title_text, fontsize=FONT_SIZE)
+    title = ax.set_title(title_text, fontsize=FONT_SIZE)
     # As tall as the map and about 0.15 inch wide: the bar's length over width is its aspect.
     map_height = fig.get_figheight() - 0.75 - 0.16 * (title_text.count("\n") + 1)
     cb = fig.colorbar(im, ax=ax, aspect=max(4.0, map_height / 0.15), pad=0.02)
@@ -261,6 +313,23 @@ def _draw(fig, grid, xs, ys, x, y, title_text, xlabel, ylabel, metric, scale):
     cb.ax.tick_params(labelsize=FONT_SIZE - 1)
     if len(ys) == 1 and rate:
         cb.set_ticks([0.0, 0.5, 1.0])
+    return _Drawn(fig, im, cells, title, scale)
+
+
+def _redraw(drawn: _Drawn, grid, title_text, metric) -> None:
+    """Put another map of the same layout into ``drawn``: its cells and its title."""
+    drawn.image.set_data(grid)
+    lo, hi = drawn.scale
+    for i, row in enumerate(drawn.cells):
+        for j, text in enumerate(row):
+            _cell_text(text, grid[i, j], lo, hi, is_rate(metric))
+    drawn.title.set_text(title_text)
+
+
+def layout_group(m: Map) -> tuple:
+    """Maps with the same key are drawn in one layout, mostly (the same metric, variant and
+    axes; their titles may still differ in lines): the unit to give one drawing process."""
+    return (m.metric, m.variant, m.x, m.y, tuple(len(v) for _, v in m.axes))
 
 
 def metric_scales(rows: list[dict], metrics) -> dict:
@@ -286,6 +355,7 @@ def write_heatmaps(folder: Path, rows: list[dict], maps: list[Map], fixed_params
     graphics, with the same layout). ``fixed_params``: the sweep's constant parameters.
     """
     import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     _check_format(fmt)
@@ -294,6 +364,10 @@ def write_heatmaps(folder: Path, rows: list[dict], maps: list[Map], fixed_params
     folder.mkdir(parents=True, exist_ok=True)
     scales = metric_scales(rows, {m.metric for m in maps})
     paths = []
+    # Maps of one layout (size, axes, ticks, labels, scale, title lines) share one figure:
+    # laid out once; for the others only the cells, the title and the map's border are
+    # drawn again, onto the pixels of the parts that stay (PNG; SVG and PDF are drawn whole).
+    drawn: dict[tuple, _Drawn] = {}
     with matplotlib.rc_context(_RC):
         for m in maps:
             values = dict(m.axes)
@@ -306,11 +380,25 @@ def write_heatmaps(folder: Path, rows: list[dict], maps: list[Map], fixed_params
                                        metric=m.metric, source=m.source)
             title_lines = title_text.count("\n") + 1
             h = max(2.4, 1.0 + 0.45 * len(ys) + 0.16 * title_lines + 0.3)
-            fig = Figure(figsize=(w, h), dpi=dpi, layout="constrained")
-            _draw(fig, grid, xs, ys, m.x, m.y, title_text, axis_label(m.x, xs) if m.x else "",
-                  axis_label(m.y, ys) if m.y else "", m.metric, scales[m.metric])
+            labels = (axis_label(m.x, xs) if m.x else "", axis_label(m.y, ys) if m.y else "")
+            layout = (w, h, tuple(map(str, xs)), tuple(map(str, ys)), m.x, m.y, labels, m.metric, scales[m.metric], title_lines)
             path = folder / m.name(fmt)
-            with atomic_write(path) as tmp:
-                fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
+            if layout in drawn:
+                _redraw(drawn[layout], grid, title_text, m.metric)
+                fig = drawn[layout].fig
+                with atomic_write(path) as tmp:
+                    if fmt == "png":  # only the cells and the title are drawn again, at the first map's layout
+                        drawn[layout].blit_png(tmp, _METADATA[fmt])
+                    else:
+                        fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
+            else:
+                fig = Figure(figsize=(w, h), dpi=dpi, layout="constrained")
+                FigureCanvasAgg(fig)
+                drawn[layout] = _draw(fig, grid, xs, ys, m.x, m.y, title_text, *labels, m.metric, scales[m.metric])
+                with atomic_write(path) as tmp:
+                    fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt], **({"pil_kwargs": PNG_OPTIONS} if fmt == "png" else {}))
+                fig.set_layout_engine("none")  # keep this layout for the other maps of the group
+                if fmt == "png":
+                    drawn[layout].save_background()
             paths.append(path)
     return paths

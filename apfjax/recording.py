@@ -33,12 +33,11 @@ from typing import Callable
 
 import numpy as np
 
-from apfjax import files, potentials
+from apfjax import files
 from apfjax.errors import OutputError
 from apfjax.metrics import COLLIDED, REACHED, STATUS_NAMES, TIMEOUT
 from apfjax.params import Params
 from apfjax.scenarios import ScenarioBatch, Scenarios
-from apfjax.sweep_kernel import replay
 
 OUTCOME_COLORS = {REACHED: (46, 160, 67), COLLIDED: (220, 50, 47), TIMEOUT: (255, 153, 0)}
 SHORTEST_PATH_COLOR = (150, 80, 210)
@@ -228,7 +227,11 @@ class Recorder:
         return self.path
 
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is not None:
+        if exc_type is not None:  # nothing is written; take what the SDK encoded, so that it drops nothing noisily
+            try:
+                self.stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S)
+            except Exception:  # noqa: BLE001 (the recording is abandoned either way)
+                pass
             self.rec.disconnect()
         return False
 
@@ -250,11 +253,36 @@ def _point_label(point: dict, swept: list[str]) -> str:
     return ", ".join(f"{k}={point[k]:g}" if isinstance(point[k], float) else f"{k}={point[k]}" for k in shown)
 
 
+def _trajectories(scenarios: Scenarios, points: list[dict], scenario_index, grid_index, kept: dict, *, max_steps: int,
+                  dtype: str):
+    """(positions, w2cur, status, steps, replayed) of the chosen runs: those in ``kept``
+    ({(grid index, scenario index): (positions, w2cur, status, steps)}, kept by the kernel
+    as their chunks ran) as they are, the others replayed (``replayed``: (R,) bool)."""
+    R = len(scenario_index)
+    missing = np.array([(int(g), int(s)) not in kept for g, s in zip(grid_index, scenario_index)], dtype=bool)
+    positions = np.zeros((R, max_steps + 1, 2), dtype=dtype)
+    w2cur = np.zeros((R, max_steps), dtype=dtype)
+    status = np.zeros(R, dtype=np.int32)
+    steps = np.zeros(R, dtype=np.int32)
+    for r in np.flatnonzero(~missing):
+        positions[r], w2cur[r], status[r], steps[r] = kept[int(grid_index[r]), int(scenario_index[r])]
+    if missing.any():
+        from apfjax.sweep_kernel import replay
+
+        rows = np.flatnonzero(missing)
+        positions[rows], w2cur[rows], status[rows], steps[rows] = replay(
+            scenarios, points, scenario_index[rows], grid_index[rows], max_steps=max_steps, dtype=dtype)
+    return positions, w2cur, status, steps, missing
+
+
 def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, results: Path | None = None,
-                          heatmaps: list[Path] | None = None, reference=None) -> Path:
-    """``out/trajectories.rrd`` for a finished sweep: the chosen runs replayed, scenes
-    (with their shortest paths from ``reference``, if given), heatmaps and the blueprint.
-    ``per_point``: an int, ``"all"`` or ``"none"``."""
+                          heatmaps=None, reference=None, kept: dict | None = None) -> Path:
+    """``out/trajectories.rrd`` for a finished sweep: the chosen runs (from ``kept``, the
+    trajectories the kernel kept as chunks ran, else replayed), scenes (with their
+    shortest paths from ``reference``, if given), heatmaps and the blueprint.
+    ``per_point``: an int, ``"all"`` or ``"none"``. ``heatmaps``: their paths, or a
+    function that returns them (called after the runs are logged, so that they can be
+    drawn meanwhile)."""
     import pyarrow.parquet as pq
 
     results = results or out / "results.parquet"
@@ -269,11 +297,12 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
     points = spec.grid_points()
     used = [used_params(p) for p in points]
     swept = [a.name for a in spec.grid]
-    positions, w2cur, rstatus, rsteps = replay(scenarios, points, scenario_index[rows], grid_index[rows],
-                                               max_steps=spec.max_steps, dtype=spec.dtype)
+    positions, w2cur, rstatus, rsteps, _ = _trajectories(scenarios, points, scenario_index[rows], grid_index[rows], kept or {},
+                                                         max_steps=spec.max_steps, dtype=spec.dtype)
     steps_table = table.column("steps").to_numpy()[rows]
     # In float32 a replay is a different compiled program, and a near-tie can go the other
     # way (docs/method.md, numerics); such runs are logged as replayed and labelled with both.
+    # Runs whose trajectories the kernel kept are the table's own computation.
     differs = (rstatus != status[rows]) | (rsteps != steps_table)
     path = out / "trajectories.rrd"
     with Recorder(path) as rec:
@@ -297,7 +326,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
                 for j, (s, st) in enumerate(zip(sel, rstatus[a:b]))
             ]
             rec.runs(f"grid/g{g:06d}", positions[a:b], w2cur[a:b], rstatus[a:b], rsteps[a:b], labels, scenarios.robot_radius[sel])
-        for png in heatmaps or []:
+        for png in (heatmaps() if callable(heatmaps) else heatmaps) or []:  # last: they may still be drawn elsewhere
             rec.heatmap(png)
         return rec.close(spec.name)
 
@@ -309,6 +338,19 @@ class SweepRecorder:
     def __init__(self, per_point, log: Callable[[str], None] = print):
         self.per_point = per_point
         self.log = log
+        self.kept: dict = {}  # (grid index, scenario index) -> (positions, w2cur, status, steps)
+
+    def collect(self, metrics: dict) -> None:
+        """Keep the trajectories of the runs a finished chunk's kernel kept (``positions``
+        and ``w2cur`` among its arrays) that this recording may log: per grid point, the
+        first ``per_point`` by :func:`select_runs`' order within the chunk, which include
+        every run the recording picks over the whole sweep."""
+        if "positions" not in metrics or self.per_point in ("none", 0) or rerun_disabled():
+            return
+        rows = select_runs(metrics["grid_index"], metrics["scenario_index"], metrics["status"], self.per_point)
+        for r in rows:
+            self.kept[int(metrics["grid_index"][r]), int(metrics["scenario_index"][r])] = (
+                metrics["positions"][r], metrics["w2cur"][r], int(metrics["status"][r]), int(metrics["steps"][r]))
 
     def logged_runs(self, grid_points: int, scenarios: int) -> int:
         """How many runs the recording replays and holds (what sizes its memory)."""
@@ -321,7 +363,8 @@ class SweepRecorder:
         if rerun_disabled():
             self.log(RERUN_OFF_MESSAGE)
             return None
-        return write_sweep_recording(Path(out), spec, scenarios, self.per_point, heatmaps=heatmaps, reference=reference)
+        return write_sweep_recording(Path(out), spec, scenarios, self.per_point, heatmaps=heatmaps, reference=reference,
+                                     kept=self.kept)
 
 
 def sweep_recorder(per_point, log: Callable[[str], None] = print) -> SweepRecorder:
@@ -339,6 +382,8 @@ def potential_picture(scenarios: Scenarios, index: int, params: Params, resoluti
     """
     import jax.numpy as jnp
     from matplotlib import colormaps
+
+    from apfjax import potentials
 
     m = scenarios.obstacle_mask[index]
     pts = np.vstack([scenarios.start[index], scenarios.goal[index], scenarios.obstacle_xy[index][m]])

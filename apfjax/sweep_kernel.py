@@ -1,11 +1,16 @@
-"""The sweep's compute: the work-queue kernel that gives a chunk's metrics, and the replay
-of chosen runs with their trajectories (for the recording).
+"""The sweep's compute: the kernels that give a chunk's metrics (and trajectories), and
+the replay of chosen runs with their trajectories (for the recording).
 
 :func:`simulate_queue` (and :func:`simulate_queue_sharded`, its split over devices) steps
 ``lanes`` runs together with :func:`apfjax.planner.plan_step` and refills a finished
-run's lane with the next pending run. :func:`replay` rolls chosen runs out again with
-:func:`apfjax.planner.simulate_runs` to keep their trajectories. No I/O: the sweep
-writes the tables (:mod:`apfjax.sweep.chunks`) and the recording logs the replays
+run's lane with the next pending run: for chunks with more runs than lanes.
+:func:`simulate_block_grid` holds every run of a smaller chunk in a lane of its own and
+steps them together until all have finished, writing their trajectories as it goes
+(:func:`run_lanes`), so that a small sweep's recording needs no second program.
+:func:`replay` rolls chosen runs out again with :func:`run_lanes`, for the runs of larger
+chunks. Every program takes the restore rule as a traced value (one program serves both
+rules); the variant and ``K`` stay static. No I/O: the sweep writes the tables
+(:mod:`apfjax.sweep.chunks`) and the recording logs the trajectories
 (:mod:`apfjax.recording`).
 """
 
@@ -17,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from apfjax.metrics import Metrics, check_dtypes
-from apfjax.params import STATIC_FIELDS, Params
-from apfjax.planner import RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, simulate_runs_jit, step_budget
+from apfjax.metrics import TIMEOUT, Metrics, check_dtypes
+from apfjax.params import RESTORES, Params
+from apfjax.planner import RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, step_budget
 from apfjax.scenarios import ScenarioBatch, Scenarios
 
 REPLAY_BATCH = 1024  # runs per replay call (padded, so one compile per program)
@@ -45,15 +50,16 @@ def _select(mask, new, old):
     return jax.tree.map(lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o), new, old)
 
 
-def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, *, max_steps: int, lanes: int,
-                   refill_every: int = 8):
+def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, gradual=None, *, max_steps: int,
+                   lanes: int, refill_every: int = 8):
     """Metrics of every (grid point, scenario) run, computed by ``lanes`` lanes that each
     take the next pending run as soon as theirs finishes (a work queue).
 
     batch: ``S`` scenarios; params: numeric leaves of shape ``(G,)``; run ``r`` is grid
     point ``r // S`` with scenario ``r % S``. Only runs ``first_run <= r < n_runs`` are
     computed (the rest is padding, or another device's share; their metrics are zeros);
-    default all ``G * S``.
+    default all ``G * S``. gradual: () bool, the restore rule as a traced value
+    (one per chunk), so that one program serves both rules; default ``params.restore``.
     Returns Metrics with leaves ``(G, S)``. Unlike a fixed-length scan over the whole batch, finished
     runs cost nothing: the loop ends when the last run does, and a lane never idles
     while runs are pending. Each run follows exactly the steps of :func:`apfjax.planner.simulate`.
@@ -84,7 +90,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     carry = _Queue(run0, st0, sc0, pa0, bu0, first_run + B, out0)
 
     headings = heading_constant(params.K, batch.start.dtype)
-    step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu)[0])
+    step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu, gradual)[0])
 
     def cond(q: _Queue):
         return jnp.any(q.run < N)
@@ -119,7 +125,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
 simulate_queue_jit = jax.jit(simulate_queue, static_argnames=("max_steps", "lanes", "refill_every"))
 
 
-def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, *, max_steps: int, lanes: int,
+def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, gradual=None, *, max_steps: int, lanes: int,
                            devices, refill_every: int = 8):
     """:func:`simulate_queue` with the runs split over ``devices`` (for example the host
     CPU devices that ``jax_num_cpu_devices`` makes, one per core): each device works
@@ -131,16 +137,16 @@ def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, *, max_
     mesh = Mesh(np.array(devices), ("d",))
     D = len(devices)
 
-    def share(batch, params, n_runs):
+    def share(batch, params, n_runs, gradual):
         d = jax.lax.axis_index("d")
         per = (n_runs + D - 1) // D
         lo = jnp.minimum(d * per, n_runs)
         hi = jnp.minimum(lo + per, n_runs)
-        m = simulate_queue(batch, params, hi, lo, max_steps=max_steps, lanes=lanes, refill_every=refill_every)
+        m = simulate_queue(batch, params, hi, lo, gradual, max_steps=max_steps, lanes=lanes, refill_every=refill_every)
         return jax.tree.map(lambda a: a[None], m)
 
-    parts = jax.shard_map(share, mesh=mesh, in_specs=(P(), P(), P()), out_specs=P("d"), check_vma=False)(
-        batch, params, n_runs
+    parts = jax.shard_map(share, mesh=mesh, in_specs=(P(), P(), P(), P()), out_specs=P("d"), check_vma=False)(
+        batch, params, n_runs, gradual
     )
     per = (n_runs + D - 1) // D
     owner = jnp.minimum(jnp.arange(parts.status.shape[1] * parts.status.shape[2]) // jnp.maximum(per, 1), D - 1)
@@ -151,13 +157,137 @@ def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, *, max_
 simulate_queue_sharded_jit = jax.jit(simulate_queue_sharded, static_argnames=("max_steps", "lanes", "devices", "refill_every"))
 
 
+class Trajectories(NamedTuple):
+    """The trajectories of a batch of runs (frozen once a run finishes)."""
+
+    position: jax.Array  # (R, max_steps + 1, 2) p_0 .. p_max_steps
+    w2cur: jax.Array  # (R, max_steps) the w2cur each step used
+
+
+def _lane_axis(x):
+    return None if x is None or jnp.ndim(x) == 0 else 0
+
+
+def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, max_steps: int, record: bool,
+              refill_every: int = 8):
+    """Step ``B`` runs together, one per lane, from their first step until every live
+    lane has finished (or ``max_steps``): no queue, one shared step index, so the
+    trajectories are written with one slice update per step.
+
+    scenario, params: ``(B,)`` leaves (each lane's own); live: (B,) bool (a lane that is
+    not live is idle from the start); gradual: () or (B,) bool, the restore rule as a
+    traced value (default ``params.restore``). Returns ``(Metrics (B,), Trajectories or
+    None)``. Each live run follows exactly the steps of :func:`apfjax.planner.simulate`
+    and its trajectory is what ``simulate`` records.
+    """
+    B = live.shape[0]
+    dtype = scenario.start.dtype
+    state = jax.vmap(init_state)(scenario, params)
+    state = state._replace(status=jnp.where(live, state.status, TIMEOUT).astype(jnp.int32))
+    budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, params)
+    headings = heading_constant(params.K, dtype)
+    step = jax.vmap(lambda st, t, sc, pa, bu, g: plan_step(st, t, sc, pa, headings, bu, g),
+                    in_axes=(0, None, 0, 0, 0, _lane_axis(gradual)))
+    width = max_steps + refill_every  # room for the last block's (inactive) steps
+    if record:
+        positions = jnp.zeros((B, width + 1, 2), dtype).at[:, 0].set(scenario.start)
+        w2 = jnp.zeros((B, width), dtype)
+    else:
+        positions = w2 = None
+
+    def running(st, t):
+        return (st.status == RUNNING) & (st.steps < budget) & (t < max_steps)
+
+    def one(j, carry):
+        t0, st, pos, w = carry
+        t = t0 + j
+        st, rec = step(st, t, scenario, params, budget, gradual)
+        if record:
+            zero = jnp.zeros((), jnp.int32)
+            pos = jax.lax.dynamic_update_slice(pos, rec.position[:, None, :], (zero, t + 1, zero))
+            w = jax.lax.dynamic_update_slice(w, rec.w2cur[:, None], (zero, t))
+        return t0, st, pos, w
+
+    def block(carry):
+        t0, st, pos, w = jax.lax.fori_loop(0, refill_every, one, carry)
+        return t0 + refill_every, st, pos, w
+
+    t_end, state, positions, w2 = jax.lax.while_loop(lambda c: jnp.any(running(c[1], c[0])), block,
+                                                     (jnp.asarray(0, jnp.int32), state, positions, w2))
+    metrics = jax.vmap(run_metrics)(state, scenario)
+    if not record:
+        return metrics, None
+    # Past the last block every run is frozen: its final position and w2cur, as simulate records them.
+    t_end = jnp.minimum(t_end, max_steps)
+    j = jnp.arange(max_steps + 1)
+    positions = jnp.where((j <= t_end)[None, :, None], positions[:, : max_steps + 1], state.p[:, None, :])
+    w2 = jnp.where((j[:-1] < t_end)[None, :], w2[:, :max_steps], state.w2cur[:, None])
+    return metrics, Trajectories(positions, w2)
+
+
+def simulate_block(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, gradual=None, *, max_steps: int,
+                   lanes: int, record: bool, refill_every: int = 8):
+    """Metrics (and, with ``record``, trajectories) of the runs ``first_run <= r < n_runs``
+    of a chunk small enough to hold all its runs at once: run ``first_run + i`` in lane
+    ``i`` of ``lanes``, all stepping together (:func:`run_lanes`), as the work queue
+    would hold them when no run is pending. Shapes as :func:`simulate_queue`; returns
+    ``(Metrics (lanes,), Trajectories (lanes, ...) or None)`` in lane order."""
+    S = batch.start.shape[0]
+    N = params.w2.shape[0] * S
+    n_runs = jnp.asarray(N if n_runs is None else n_runs, jnp.int32)
+    run = jnp.asarray(first_run, jnp.int32) + jnp.arange(lanes, dtype=jnp.int32)
+    safe = jnp.minimum(run, N - 1)
+    return run_lanes(_take(batch, safe % S), _take(params, safe // S), run < n_runs, gradual, max_steps=max_steps,
+                     record=record, refill_every=refill_every)
+
+
+def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=None, *, max_steps: int, record: bool,
+                        devices=None, refill_every: int = 8):
+    """:func:`simulate_block` over the whole chunk, split over ``devices`` (contiguous
+    shares, as :func:`simulate_queue_sharded` splits them; None: one device). Returns
+    ``(Metrics (G, S), Trajectories (G, S, ...) or None)``."""
+    S = batch.start.shape[0]
+    G = params.w2.shape[0]
+    N = G * S
+    if not devices or len(devices) == 1:
+        metrics, trajectories = simulate_block(batch, params, n_runs, 0, gradual, max_steps=max_steps, lanes=N, record=record,
+                                               refill_every=refill_every)
+    else:
+        from jax.sharding import Mesh
+        from jax.sharding import PartitionSpec as P
+
+        D = len(devices)
+        per = -(-N // D)
+
+        def share(batch, params, n_runs, gradual):
+            d = jax.lax.axis_index("d")
+            return simulate_block(batch, params, n_runs, d * per, gradual, max_steps=max_steps, lanes=per, record=record,
+                                  refill_every=refill_every)
+
+        metrics, trajectories = jax.shard_map(share, mesh=Mesh(np.array(devices), ("d",)), in_specs=(P(), P(), P(), P()),
+                                              out_specs=P("d"), check_vma=False)(batch, params, n_runs, gradual)
+    shaped = lambda a: a[:N].reshape((G, S) + a.shape[1:])  # noqa: E731
+    return jax.tree.map(shaped, metrics), (None if trajectories is None else jax.tree.map(shaped, trajectories))
+
+
+simulate_block_grid_jit = jax.jit(simulate_block_grid, static_argnames=("max_steps", "record", "devices", "refill_every"))
+run_lanes_jit = jax.jit(run_lanes, static_argnames=("max_steps", "record", "refill_every"))
+
+
+def without_restore(params: Params) -> tuple[Params, jax.Array]:
+    """``params`` with its static restore rule set to the default and the rule as a
+    traced () bool (True: gradual): the form the sweep's programs take, so that both
+    rules share one compiled program."""
+    return params.replace(restore=RESTORES[0]), jnp.asarray(params.restore == "gradual")
+
+
 def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray, grid_index: np.ndarray,
            *, max_steps: int, dtype: str = "float32"):
-    """Roll out the chosen runs again, keeping their trajectories.
+    """Roll out the chosen runs again, keeping their trajectories (:func:`run_lanes`).
 
-    Runs are grouped by program (``K``, ``restore``, ``variant``) and replayed in padded
-    batches of REPLAY_BATCH. Returns (positions (R, max_steps + 1, 2), w2cur (R,
-    max_steps), status (R,), steps (R,)) in the order given.
+    Runs are grouped by program (``K``, ``variant``; the restore rule is a traced value)
+    and replayed in padded batches of at most REPLAY_BATCH. Returns (positions (R,
+    max_steps + 1, 2), w2cur (R, max_steps), status (R,), steps (R,)) in the order given.
     """
     R = len(scenario_index)
     positions = np.zeros((R, max_steps + 1, 2), dtype=dtype)
@@ -167,17 +297,20 @@ def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray,
     programs = {}
     for r, g in enumerate(grid_index):
         p = points[g]
-        programs.setdefault(tuple(p[f] for f in STATIC_FIELDS), []).append(r)
+        programs.setdefault((p["K"], p["variant"]), []).append(r)
     for rows in programs.values():
         rows = np.asarray(rows)
         size = min(REPLAY_BATCH, 1 << (len(rows) - 1).bit_length())  # one padded shape per program
         for b0 in range(0, len(rows), size):
             part = rows[b0 : b0 + size]
             pad = np.concatenate([part, np.full(size - len(part), part[-1])])
-            params = Params.stack(points[grid_index[r]] for r in pad)
+            chosen = [points[grid_index[r]] for r in pad]
+            gradual = np.array([p["restore"] == "gradual" for p in chosen])
+            params = Params.stack({**p, "restore": RESTORES[0]} for p in chosen)
             with jax.enable_x64(dtype == "float64"):
-                metrics, recs = simulate_runs_jit(
-                    scenarios.subset(scenario_index[pad]).batch(dtype), params.as_arrays(dtype), max_steps=max_steps,
+                metrics, recs = run_lanes_jit(
+                    scenarios.subset(scenario_index[pad]).batch(dtype), params.as_arrays(dtype), jnp.ones(size, bool),
+                    jnp.asarray(gradual), max_steps=max_steps, record=True,
                 )
                 n = len(part)
                 positions[part] = np.asarray(recs.position)[:n]

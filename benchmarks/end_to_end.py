@@ -1,57 +1,135 @@
-"""Benchmark 4: the bundled random sweep end to end, split into compile, kernel and
-everything else (scenarios, chunk files, tables, heatmaps, Rerun), with each share; and
-the work queue's useful against computed steps.
+"""Benchmark 4: the main job end to end, as a user runs it: `apfjax sweep` on the bundled
+sweeps in fresh processes, phase by phase, with an empty compile cache (cold) and again
+with the cache it left (warm), side by side with a baseline version of apfjax (a git
+revision, run from a temporary worktree by the same Python) in the same run; and the
+start-up of `apfjax --help` and of a bad-input error.
 
-    python benchmarks/end_to_end.py [SWEEP.toml]
+    python benchmarks/end_to_end.py [--sweeps paper,random,traps] [--baseline REV] [--repeats N]
+
+Each figure is the best of ``--repeats`` runs (default 1). Phases come from each run's
+manifest; "start-up" is the process's wall time before the sweep began (Python, imports,
+JAX), "other" what the manifest's phases leave out (folder, manifest, sessions).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 import common
 
-common.setup()
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_BASELINE = "1853cbc"  # main before the work on the speed of the main job (issue 14)
+PHASES = ("start-up", "scenarios + reference", "compile", "kernel", "outputs", "other")
 
-import pyarrow.parquet as pq  # noqa: E402
 
-from apfjax.recording import sweep_recorder  # noqa: E402
-from apfjax.sweep import bundled_sweep, load_sweep, run_sweep  # noqa: E402
-from apfjax.sweep import chunks as chunking  # noqa: E402
+def phases(wall: float, t: dict) -> dict:
+    """The phases of one run from its manifest's timings (either version's names)."""
+    outputs = sum(t.get(k, 0.0) for k in ("tables_s", "heatmaps_and_recording_s", "tables_and_heatmaps_s", "recording_s"))
+    known = {"start-up": wall - t["total_s"], "scenarios + reference": t.get("scenarios_s", 0.0) + t.get("reference_s", 0.0),
+             "compile": t["compile_s"], "kernel": t["kernel_s"], "outputs": outputs}
+    known["other"] = wall - sum(known.values())
+    return known
+
+
+def run_sweep(python_path: Path, sweep: Path, out: Path, cache: Path | None, force: bool) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(python_path)}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env["APFJAX_COMPILE_CACHE"] = str(cache) if cache else "off"
+    cmd = [sys.executable, "-m", "apfjax", "sweep", str(sweep), "--out", str(out), "--quiet"] + (["--force"] if force else [])
+    t = time.perf_counter()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=python_path)
+    wall = time.perf_counter() - t
+    if done.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stderr}")
+    manifest = json.loads((out / "manifest.json").read_text())
+    return {"wall": wall, "phases": phases(wall, manifest["timings"]), "compile_cache": manifest.get("compile_cache")}
+
+
+def best(runs: list[dict]) -> dict:
+    return min(runs, key=lambda r: r["wall"])
+
+
+def startup(python_path: Path, bad: Path, repeats: int) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(python_path)}
+    out = {}
+    for label, args in (("--help", ["--help"]), ("bad input", ["sweep", str(bad)])):
+        times = []
+        for _ in range(max(3, repeats)):
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "apfjax", *args], env=env, capture_output=True, cwd=python_path)
+            times.append(time.perf_counter() - t)
+        out[label] = min(times)
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("sweep", nargs="?", default=str(bundled_sweep("random")))
-    ap.add_argument("--trajectories", default="20")
+    ap.add_argument("--sweeps", default="paper,random,traps")
+    ap.add_argument("--baseline", default=DEFAULT_BASELINE, help="git revision to compare with ('none': skip)")
+    ap.add_argument("--repeats", type=int, default=1)
     args = ap.parse_args()
-    spec = load_sweep(args.sweep)
-    per = args.trajectories if args.trajectories in ("all", "none") else int(args.trajectories)
-    with tempfile.TemporaryDirectory() as tmp:
-        t = time.perf_counter()
-        outcome = run_sweep(spec, f"{tmp}/out", progress=False, record=sweep_recorder(per) if per != "none" else None)
-        wall = time.perf_counter() - t
-        steps = pq.read_table(outcome.results, columns=["steps"]).column("steps").to_numpy()
-    tm = outcome.manifest["timings"]
-    other = wall - tm["compile_s"] - tm["kernel_s"]
-    runs = outcome.manifest["runs"]
-    useful = int(steps.sum())
-    rows = [
-        {"part": "compile", "seconds": tm["compile_s"], "share": tm["compile_s"] / wall},
-        {"part": "kernel", "seconds": tm["kernel_s"], "share": tm["kernel_s"] / wall},
-        {"part": "everything else", "seconds": other, "share": other / wall},
-        {"part": "  of which tables and heatmaps", "seconds": tm["tables_and_heatmaps_s"], "share": tm["tables_and_heatmaps_s"] / wall},
-        {"part": "  of which recording", "seconds": tm["recording_s"], "share": tm["recording_s"] / wall},
-        {"part": "total", "seconds": wall, "share": 1.0},
-    ]
-    print(f"{spec.name}: {runs} runs, max_steps {spec.max_steps}, lanes {chunking.Kernel.LANES}")
-    print(common.table([{**r, "seconds": f"{r['seconds']:.2f}", "share": f"{r['share']:.0%}"} for r in rows], ["part", "seconds", "share"]))
-    print(f"useful steps {useful:,} of {runs * spec.max_steps:,} a fixed-length scan would compute "
-          f"({useful / (runs * spec.max_steps):.0%}); {useful / tm['kernel_s'] / 1e6:.2f} M useful scenario-steps/s in the kernel")
-    path = common.write("end_to_end", {"sweep": spec.name, "runs": runs, "wall_s": wall, "timings": tm, "useful_steps": useful,
-                                       "fixed_scan_steps": runs * spec.max_steps, "peak_rss_mb": common.peak_rss_mb()})
+    sweeps = [s.strip() for s in args.sweeps.split(",") if s.strip()]
+    tmp = Path(tempfile.mkdtemp(prefix="apfjax-e2e-"))
+    versions = {"this": ROOT}
+    try:
+        if args.baseline != "none":
+            worktree = tmp / "baseline"
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(worktree), args.baseline],
+                           check=True, capture_output=True)
+            versions = {f"baseline {args.baseline}": worktree, "this": ROOT}
+        bad = tmp / "bad.toml"
+        bad.write_text('name = "bad"\n[[scenarios]]\ngenerator = "paper"\n[grid]\nw2 = [100, "a lot"]\n')
+        results = {}
+        for sweep in sweeps:
+            path = ROOT / "sweeps" / f"{sweep}.toml"
+            for label, where in versions.items():
+                cold, warm = [], []
+                for r in range(args.repeats):
+                    cache = tmp / f"cache-{label.replace(' ', '_')}-{sweep}-{r}"
+                    out = tmp / f"out-{label.replace(' ', '_')}-{sweep}"
+                    cold.append(run_sweep(where, path, out, cache, force=out.exists()))
+                    warm.append(run_sweep(where, path, out, cache, force=True))
+                    shutil.rmtree(cache, ignore_errors=True)
+                results[(sweep, label)] = {"cold": best(cold), "warm": best(warm)}
+                print(f"{sweep} {label}: cold {best(cold)['wall']:.2f} s, warm {best(warm)['wall']:.2f} s", file=sys.stderr)
+        starts = {label: startup(where, bad, args.repeats) for label, where in versions.items()}
+    finally:
+        if args.baseline != "none" and (tmp / "baseline").exists():
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp / "baseline")], capture_output=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    rows = []
+    for (sweep, label), r in results.items():
+        for cache in ("cold", "warm"):
+            run = r[cache]
+            rows.append({"sweep": sweep, "version": label, "cache": cache, "wall": f"{run['wall']:.2f}",
+                         **{p: f"{run['phases'][p]:.2f}" for p in PHASES},
+                         "programs loaded": (run["compile_cache"] or {}).get("programs_loaded", "-") if run["compile_cache"] else "-"})
+    print(common.table(rows, ["sweep", "version", "cache", "wall", *PHASES, "programs loaded"]))
+    if len(versions) == 2:
+        base, this = list(versions)
+        print("\nend to end, baseline / this (higher is faster):")
+        ratio_rows = []
+        for sweep in sweeps:
+            b, t = results[(sweep, base)], results[(sweep, this)]
+            ratio_rows.append({"sweep": sweep, "cold": f"{b['cold']['wall'] / t['cold']['wall']:.2f}x",
+                               "warm": f"{b['warm']['wall'] / t['warm']['wall']:.2f}x",
+                               "this cold": f"{t['cold']['wall']:.2f} s", "this warm": f"{t['warm']['wall']:.2f} s"})
+        print(common.table(ratio_rows, ["sweep", "cold", "warm", "this cold", "this warm"]))
+    print("\nstart-up (best of 3):")
+    print(common.table([{"version": v, **{k: f"{s:.2f} s" for k, s in d.items()}} for v, d in starts.items()],
+                       ["version", "--help", "bad input"]))
+    path = common.write("end_to_end", {
+        "results": {f"{s}|{v}": r for (s, v), r in results.items()}, "startup": starts, "baseline": args.baseline,
+    })
     print(f"wrote {path}")
 
 

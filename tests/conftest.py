@@ -1,9 +1,28 @@
 import math
+import os
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
 
 import apfjax
+
+
+def pytest_configure(config):
+    """One compile cache for the whole test session (this process and every ``apfjax``
+    it starts), in a temporary folder: the tests never write to the user's cache, and a
+    program compiled once is loaded by the later processes."""
+    if "APFJAX_COMPILE_CACHE" not in os.environ:
+        folder = tempfile.mkdtemp(prefix="apfjax-test-compile-cache-")
+        os.environ["APFJAX_COMPILE_CACHE"] = folder
+        config._apfjax_cache = folder
+
+
+def pytest_unconfigure(config):
+    folder = getattr(config, "_apfjax_cache", None)
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def make_random_records(n: int, seed: int, max_obstacles: int = 8) -> list[dict]:

@@ -79,14 +79,13 @@ def test_table_columns_have_the_derived_types(random_scenarios):
 
 def test_names_that_moved_still_import_from_planner():
     """apfjax.planner keeps its public names: the rollout and the sweep kernel moved to
-    apfjax.rollouts and apfjax.sweep_kernel, and recording.replay moved beside the kernel."""
-    from apfjax import recording, rollouts
+    apfjax.rollouts and apfjax.sweep_kernel."""
+    from apfjax import rollouts
     from apfjax.planner import RolloutResult, largest_budget, rollout, simulate_queue_jit, simulate_queue_sharded_jit
 
     assert rollout is apfjax.rollout is rollouts.rollout and RolloutResult is apfjax.RolloutResult
     assert largest_budget is rollouts.largest_budget
     assert simulate_queue_jit is sweep_kernel.simulate_queue_jit
     assert simulate_queue_sharded_jit is sweep_kernel.simulate_queue_sharded_jit
-    assert recording.replay is sweep_kernel.replay
     with pytest.raises(AttributeError):
         planner.no_such_name  # noqa: B018

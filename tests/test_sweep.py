@@ -153,23 +153,27 @@ def test_resume_refuses_a_changed_sweep(small_sweep, tmp_path):
 
 def test_each_program_compiles_once(small_sweep, tmp_path, monkeypatch):
     spec = load_sweep(small_sweep)
+    from apfjax.sweep import kernel as kernel_module
+
     kernels = []
-    real = chunking.Kernel
+    real = kernel_module.Kernel
 
     class Counting(real):
         def __init__(self):
             super().__init__()
             kernels.append(self)
 
-    monkeypatch.setattr(chunking, "Kernel", Counting)
+    monkeypatch.setattr(kernel_module, "Kernel", Counting)
     run_sweep(spec, tmp_path / "o", chunk_runs=20, progress=False)
-    # two variants -> two compiled programs, whatever the numeric values and chunk count
+    # two variants -> two compiled programs, whatever the numeric values, restore rules and chunk count
     assert len(kernels[0]._compiled) == 2
 
 
 def test_non_finite_chunk_is_reported_not_written(small_sweep, tmp_path, monkeypatch):
     spec = load_sweep(small_sweep)
-    real_run = chunking.Kernel.run
+    from apfjax.sweep.kernel import Kernel
+
+    real_run = Kernel.run
 
     def poisoned(self, inputs):
         out = real_run(self, inputs)
@@ -178,7 +182,7 @@ def test_non_finite_chunk_is_reported_not_written(small_sweep, tmp_path, monkeyp
             out["path_length"][0] = np.nan
         return out
 
-    monkeypatch.setattr(chunking.Kernel, "run", poisoned)
+    monkeypatch.setattr(Kernel, "run", poisoned)
     with pytest.raises(SweepError, match="chunk 2 .*non-finite path_length"):
         run_sweep(spec, tmp_path / "o", chunk_runs=40, progress=False)
     assert not (tmp_path / "o" / "chunks" / "chunk-000002.parquet").exists()

@@ -1,22 +1,20 @@
-"""Splitting a sweep's (grid point x scenario) runs into chunks, and computing one chunk.
+"""Splitting a sweep's (grid point x scenario) runs into chunks, and a chunk's table.
 
 A chunk is an independent unit of work: its inputs follow from the sweep and its index
 alone (:func:`chunk_inputs`), so it can run anywhere and in any order. Every chunk of a
-sweep has the same padded shape ``(grid points, scenarios)``, so each categorical block
-(``variant``, ``restore``, ``K``) compiles once and numeric values never recompile.
+sweep has the same padded shape ``(grid points, scenarios)``, so each program (``variant``
+and ``K``; the restore rule is a traced value) compiles once and numeric values never
+recompile. Computing a chunk is :class:`apfjax.sweep.kernel.Kernel`'s (it needs JAX; this
+module does not).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 
-from apfjax import sweep_kernel
 from apfjax.metrics import METRIC_KINDS, STATUS_NAMES
 from apfjax.params import Params
 from apfjax.scenarios import Scenarios
@@ -105,56 +103,6 @@ def chunk_inputs(spec: SweepSpec, chunk: Chunk, scenarios: Scenarios, dtype: str
     return ChunkInputs(chunk, scenarios.subset(s), params, dtype or spec.dtype, spec.max_steps)
 
 
-class Kernel:
-    """Compiles and runs chunks; one compiled program per (categorical block, shape).
-
-    A chunk runs as a work queue (:func:`apfjax.sweep_kernel.simulate_queue`): ``lanes``
-    runs step together and a finished run's lane takes the next pending run, so a
-    chunk costs the steps its runs take, not ``max_steps`` for every run, and it ends
-    when its last run does.
-    """
-
-    LANES = 4096
-
-    def __init__(self, lanes: int = LANES):
-        self.lanes = lanes
-        self._compiled = {}
-        self.compile_s = 0.0
-        self.kernel_s = 0.0
-
-    def run(self, inputs: ChunkInputs) -> dict[str, np.ndarray]:
-        """The metrics of every real (unpadded) run of the chunk, as flat arrays in
-        (grid index, scenario index) order, with ``grid_index`` and ``scenario_index``."""
-        chunk, params = inputs.chunk, inputs.params
-        with jax.enable_x64(inputs.dtype == "float64"):
-            args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype))
-            key = (params.K, params.restore, params.variant, inputs.dtype, inputs.max_steps, chunk.shape, inputs.scenarios.capacity)
-            if key not in self._compiled:
-                t = time.perf_counter()
-                devices = tuple(jax.devices())
-                if len(devices) > 1:
-                    lowered = sweep_kernel.simulate_queue_sharded_jit.lower(
-                        *args, jnp.asarray(0, jnp.int32), max_steps=inputs.max_steps, lanes=self.lanes, devices=devices)
-                else:
-                    lowered = sweep_kernel.simulate_queue_jit.lower(
-                        *args, jnp.asarray(0, jnp.int32), max_steps=inputs.max_steps, lanes=self.lanes)
-                self._compiled[key] = lowered.compile()
-                self.compile_s += time.perf_counter() - t
-            t = time.perf_counter()
-            metrics = self._compiled[key](*args, jnp.asarray(chunk.runs, jnp.int32))  # padding is never run
-            metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
-            self.kernel_s += time.perf_counter() - t
-        ng = chunk.grid[1] - chunk.grid[0]
-        ns = chunk.scenarios[1] - chunk.scenarios[0]
-        out = {
-            "grid_index": np.repeat(np.arange(chunk.grid[0], chunk.grid[1], dtype=np.int32), ns),
-            "scenario_index": np.tile(np.arange(chunk.scenarios[0], chunk.scenarios[1], dtype=np.int32), ng),
-        }
-        for name, values in metrics._asdict().items():
-            out[name] = values[:ng, :ns].reshape(-1)
-        return out
-
-
 MAY_BE_INFINITE = ("min_clearance",)  # +inf without obstacles
 
 
@@ -187,3 +135,11 @@ def metrics_table(metrics: dict[str, np.ndarray]) -> pa.Table:
         else:
             cols[name] = pa.array(np.asarray(metrics[name]).astype(typ.to_pandas_dtype()), typ)
     return pa.table(cols)
+
+
+def __getattr__(name: str):
+    if name == "Kernel":  # moved to apfjax.sweep.kernel (JAX is imported when a chunk is computed, not before)
+        from apfjax.sweep.kernel import Kernel
+
+        return Kernel
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -21,6 +21,7 @@ import re
 import time
 from typing import Iterable, Iterator
 
+from apfjax.devices import host_cores
 from apfjax.errors import InputError
 from apfjax.scenarios import Scenarios
 from apfjax.sweep import chunks as chunking
@@ -44,7 +45,9 @@ class LocalExecutor:
         return self.kernel.kernel_s if self.kernel else 0.0
 
     def run(self, spec: SweepSpec, scenarios: Scenarios, pending: Iterable[chunking.Chunk]) -> Iterator:
-        self.kernel = chunking.Kernel()
+        from apfjax.sweep.kernel import Kernel
+
+        self.kernel = Kernel()
         for chunk in pending:
             yield chunk, self.kernel.run(chunking.chunk_inputs(spec, chunk, scenarios))
 
@@ -53,11 +56,6 @@ class LocalExecutor:
 
     def close(self) -> None:
         pass
-
-
-def host_cores() -> int:
-    """The CPU cores this process may run on (its affinity, where the system tells)."""
-    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
 def local_device_count() -> int:
@@ -98,10 +96,14 @@ def _ray_chunk(spec: SweepSpec, scenarios: Scenarios, chunk: chunking.Chunk, dev
     import ray
 
     if _WORKER_KERNEL is None:  # one kernel (and its compiled programs) per worker process
-        _WORKER_KERNEL = chunking.Kernel(), _worker_devices(devices)
+        from apfjax.sweep.kernel import Kernel
+
+        _WORKER_KERNEL = Kernel(), _worker_devices(devices)
     kernel, got = _WORKER_KERNEL
     c0, k0 = kernel.compile_s, kernel.kernel_s
     metrics = kernel.run(chunking.chunk_inputs(spec, chunk, scenarios))
+    for name in ("positions", "w2cur"):  # the trajectories stay here: the driver replays the runs it logs
+        metrics.pop(name, None)
     return metrics, kernel.compile_s - c0, kernel.kernel_s - k0, ray.get_runtime_context().get_node_id(), got
 
 

@@ -307,9 +307,10 @@ def _record(out: Path, manifest: dict, done: dict) -> None:
 # ----------------------------------------------------------------------------- chunks
 
 
-def run_chunks(run: SweepRun, executor, progress: bool) -> dict:
+def run_chunks(run: SweepRun, executor, progress: bool, record=None) -> dict:
     """Compute every chunk not yet done; each is written, checksummed and recorded in the
-    manifest before the next one is. Returns timings."""
+    manifest before the next one is, and handed to ``record.collect`` (when the record
+    hook has one) for the trajectories its kernel kept. Returns timings."""
     from tqdm import tqdm
 
     plan, out, done, manifest = run.plan, run.out, run.done, run.manifest
@@ -339,6 +340,8 @@ def run_chunks(run: SweepRun, executor, progress: bool) -> dict:
             manifest["sessions"][-1]["chunks_computed"] += 1
             _record(out, manifest, done)
             write_s += time.perf_counter() - t
+            if hasattr(record, "collect"):
+                record.collect(metrics)
             bar.update(chunk.runs)
     finally:
         bar.close()
@@ -370,11 +373,12 @@ def read_chunk(out: Path, chunk: chunking.Chunk, record: dict) -> pa.Table:
 # ----------------------------------------------------------------------------- outputs
 
 
-def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
+def write_outputs(run: SweepRun, record: Callable | None, figures=None) -> tuple:
     """results.parquet from the verified chunks, summary.csv, heatmaps, recording and the
-    resolved sweep.toml. Returns (rows, heatmap paths, recording path, timings)."""
+    resolved sweep.toml. Returns (rows, heatmap paths, recording path, timings).
+    ``figures``: :class:`apfjax.sweep.figures.HeatmapWorkers` that draw the heatmaps while
+    this process writes the recording (None: drawn here, first)."""
     import tomli_w
-
 
     spec, out = run.spec, run.out
     t = time.perf_counter()
@@ -392,18 +396,76 @@ def write_outputs(run: SweepRun, record: Callable | None) -> tuple:
     outputs.write_results(results, tables(), spec, run.scenarios, run.reference, run.sources)
     rows = outputs.summarise(results, spec)
     outputs.write_summary(out / "summary.csv", rows)
-    heatmaps = plots.write_heatmaps(out / "heatmaps", rows, spec.heatmaps(), spec.params, spec.name, fmt=run.figure_format,
-                                    dpi=run.dpi)
     tables_s = time.perf_counter() - t
     t = time.perf_counter()
+    maps = spec.heatmaps()
+    if figures is not None:
+        heatmaps = figures.draw(out / "heatmaps", rows, maps, spec.params, spec.name, fmt=run.figure_format, dpi=run.dpi)
+    else:
+        drawn = plots.write_heatmaps(out / "heatmaps", rows, maps, spec.params, spec.name, fmt=run.figure_format, dpi=run.dpi)
+        heatmaps = lambda: drawn  # noqa: E731
+    # The recording is written while the heatmaps are drawn; it takes them (waiting for them) last.
     recording = record(out, spec, run.scenarios, rows, heatmaps, reference=run.reference) if record else None
-    record_s = time.perf_counter() - t
+    paths = heatmaps()
+    figures_s = time.perf_counter() - t
     with atomic_write(out / "sweep.toml") as tmp:
         tmp.write_text(f"# resolved from {Path(spec.path).name} by apfjax\n" + tomli_w.dumps(spec.resolved()))
-    return rows, heatmaps, recording, {"tables_and_heatmaps_s": tables_s, "recording_s": record_s}
+    return rows, paths, recording, {"tables_s": tables_s, "heatmaps_and_recording_s": figures_s}
 
 
 # ----------------------------------------------------------------------------- the sweep
+
+
+@dataclasses.dataclass
+class PreparedSweep:
+    """A sweep checked against its limits and its out folder, with its scenarios and
+    chunk plan, before anything is written (:func:`prepare_sweep`)."""
+
+    spec: SweepSpec  # max_steps resolved, dtype as it will run
+    scenarios: Scenarios
+    sources: np.ndarray  # (S,) each scenario's source label
+    plan: chunking.ChunkPlan
+    fingerprint: str
+    previous: dict | None  # the manifest of the sweep already in the folder
+    logged_runs: int
+    scenarios_s: float
+
+
+def prepare_sweep(spec: SweepSpec, out: Path, *, resume: bool = False, force: bool = False, dtype: str | None = None,
+                  chunk_runs: int | None = None, memory_mb: float = chunking.DEFAULT_MEMORY_MB, record=None,
+                  limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200) -> PreparedSweep:
+    """Everything :func:`run_sweep` checks before it writes (arguments, limits, the out
+    folder as it is now, the scenarios), and what follows from it; writes nothing, takes
+    no lock. Raises :class:`InputError` as :func:`run_sweep` does."""
+    out = Path(out)
+    if dtype is not None:
+        spec = dataclasses.replace(spec, dtype=dtype)
+    if figure_format not in plots.FORMATS:
+        raise InputError(f"must be one of {', '.join(plots.FORMATS)}, got {short(figure_format)}", field="figure_format")
+    if not 10 <= dpi <= 2000:
+        raise InputError(f"must be in [10, 2000], got {short(dpi)}", field="dpi")
+    if chunk_runs is not None and chunk_runs < 1:
+        raise InputError(f"must be >= 1, got {chunk_runs}", field="chunk_runs")
+    check_sweep_shape(spec, limits)
+    previous = inspect_folder(out)
+    if resume and previous is not None:
+        if dtype is None and previous["dtype"] != spec.dtype:
+            spec = dataclasses.replace(spec, dtype=previous["dtype"])  # resume as it was started
+    # The sweep as written (before max_steps is resolved, which follows from it); the dtype is checked on its own.
+    fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()
+    if previous is not None:  # refused before any scenario is generated and before the lock file is made
+        check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype, chunk_runs=chunk_runs)
+    t = time.perf_counter()
+    scenarios, sources = spec.load_sources()
+    spec = spec.with_max_steps(scenarios)
+    scenarios_s = time.perf_counter() - t
+    K = max(spec.values("K"))
+    if chunk_runs is None:
+        chunk_runs = (previous["chunks"]["chunk_size"] if resume and previous is not None
+                      else chunking.default_chunk_runs(K, scenarios.capacity, memory_mb))
+    logged = record.logged_runs(spec.grid_size, len(scenarios)) if hasattr(record, "logged_runs") else 0
+    plan = size_sweep(spec, scenarios, chunk_runs, limits, logged)
+    return PreparedSweep(spec, scenarios, sources, plan, fingerprint, previous, logged, scenarios_s)
 
 
 def run_sweep(
@@ -444,34 +506,10 @@ def run_sweep(
     t_start = time.perf_counter()
     out = Path(out)
     log = log or (lambda msg: print(msg, file=sys.stderr))
-    if dtype is not None:
-        spec = dataclasses.replace(spec, dtype=dtype)
-    if figure_format not in plots.FORMATS:
-        raise InputError(f"must be one of {', '.join(plots.FORMATS)}, got {short(figure_format)}", field="figure_format")
-    if not 10 <= dpi <= 2000:
-        raise InputError(f"must be in [10, 2000], got {short(dpi)}", field="dpi")
-    if chunk_runs is not None and chunk_runs < 1:
-        raise InputError(f"must be >= 1, got {chunk_runs}", field="chunk_runs")
-    check_sweep_shape(spec, limits)
-    previous = inspect_folder(out)
-    if resume and previous is not None:
-        if dtype is None and previous["dtype"] != spec.dtype:
-            spec = dataclasses.replace(spec, dtype=previous["dtype"])  # resume as it was started
-    # The sweep as written (before max_steps is resolved, which follows from it); the dtype is checked on its own.
-    fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()
-    if previous is not None:  # refused before any scenario is generated and before the lock file is made
-        check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype, chunk_runs=chunk_runs)
-    t = time.perf_counter()
-    scenarios, sources = spec.load_sources()
-    spec = spec.with_max_steps(scenarios)
-    scenarios_s = time.perf_counter() - t
-    K = max(spec.values("K"))
-    asked = chunk_runs
-    if chunk_runs is None:
-        chunk_runs = (previous["chunks"]["chunk_size"] if resume and previous is not None
-                      else chunking.default_chunk_runs(K, scenarios.capacity, memory_mb))
-    logged = record.logged_runs(spec.grid_size, len(scenarios)) if hasattr(record, "logged_runs") else 0
-    plan = size_sweep(spec, scenarios, chunk_runs, limits, logged)
+    ready = prepare_sweep(spec, out, resume=resume, force=force, dtype=dtype, chunk_runs=chunk_runs, memory_mb=memory_mb,
+                          record=record, limits=limits, figure_format=figure_format, dpi=dpi)
+    spec, scenarios, sources, plan, fingerprint = ready.spec, ready.scenarios, ready.sources, ready.plan, ready.fingerprint
+    scenarios_s, asked = ready.scenarios_s, chunk_runs
     lock, previous = open_folder(out, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype,
                                  chunk_runs=asked, log=log)
     session = {"started": _now(), "resumed": previous is not None}
@@ -499,11 +537,20 @@ def run_sweep(
         reference_s = time.perf_counter() - t
         run = SweepRun(spec, scenarios, plan, out, manifest, done, log, figure_format, dpi, reference, sources)
 
+        from apfjax import compile_cache
         from apfjax.sweep.executors import LocalExecutor
+        from apfjax.sweep.figures import HeatmapWorkers
 
         executor = executor or LocalExecutor()
-        chunk_timings = run_chunks(run, executor, progress)
-        rows, heatmap_paths, recording, output_timings = write_outputs(run, record)
+        cache0 = compile_cache.counts()
+        with HeatmapWorkers() as figures:  # they start now and import while the chunks run
+            chunk_timings = run_chunks(run, executor, progress, record)
+            rows, heatmap_paths, recording, output_timings = write_outputs(run, record, figures)
+        cache = compile_cache.counts()
+        manifest["compile_cache"] = {
+            "folder": str(compile_cache.enabled_dir()) if compile_cache.enabled_dir() else None,
+            "programs_loaded": cache["hits"] - cache0["hits"], "programs_written": cache["writes"] - cache0["writes"],
+        }
         timings = {
             "scenarios_s": scenarios_s, "reference_s": reference_s, "compile_s": executor.compile_s, "kernel_s": executor.kernel_s,
             **chunk_timings, **output_timings, "total_s": time.perf_counter() - t_start,

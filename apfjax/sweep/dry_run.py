@@ -1,0 +1,164 @@
+"""``apfjax sweep --dry-run``: what a sweep would run, and about how long it would take,
+without writing anything into its folder.
+
+:func:`dry_run` checks the sweep as :func:`apfjax.sweep.run_sweep` does (the same errors,
+before the same work), then compiles each program the sweep needs (or loads it from the
+persistent compile cache, telling which) and times a short calibration call of each on
+the first runs of its first chunk, from which it estimates the kernel time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from apfjax import limits as sizing
+from apfjax.limits import Limits
+from apfjax.sweep import chunks as chunking
+from apfjax.sweep import runner
+from apfjax.sweep.spec import SweepSpec
+
+CALIBRATION_RUNS = 64  # runs of each program's first chunk timed to estimate its speed
+HEATMAP_S = 0.1  # about what one heatmap costs one core here (drawn by HeatmapWorkers)
+RECORDED_RUN_S = 2e-4  # about what logging one run's trajectory to the recording costs
+REFILL_IDLE_STEPS = 3.5  # steps a queue lane idles, on average, between a run's end and its refill (every 8 steps)
+
+
+@dataclasses.dataclass
+class Program:
+    kind: str  # "block" or "queue"
+    variant: str
+    K: int
+    chunks: int
+    runs: int
+    cached: bool | None  # None: the compile cache is off
+    compile_s: float
+    calibration_runs: int
+    calibration_s: float
+    estimate_s: float  # the kernel time of its chunks
+
+
+@dataclasses.dataclass
+class DryRun:
+    spec: SweepSpec
+    out: Path
+    folder: str  # what the run would do with the folder
+    runs: int
+    scenarios: int
+    sources: dict  # label -> scenarios
+    chunks: int
+    chunk_shape: tuple
+    pending: int
+    programs: list[Program]
+    memory_mb: float
+    recording_mb: float
+    logged_runs: int
+    heatmaps: int
+    estimate: dict  # phase -> seconds
+
+
+def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bool = False, dtype: str | None = None,
+            chunk_runs: int | None = None, memory_mb: float = chunking.DEFAULT_MEMORY_MB, record=None,
+            limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200, calibrate: bool = True) -> DryRun:
+    """The sweep :func:`apfjax.sweep.run_sweep` would run with these arguments, checked the
+    same way (InputError for what it would refuse); nothing is written to ``out``."""
+    import jax
+
+    from apfjax import compile_cache
+    from apfjax.sweep.kernel import Kernel, trajectory_bytes
+
+    out = Path(out)
+    ready = runner.prepare_sweep(spec, out, resume=resume, force=force, dtype=dtype, chunk_runs=chunk_runs,
+                                 memory_mb=memory_mb, record=record, limits=limits, figure_format=figure_format, dpi=dpi)
+    spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan
+    done = runner.verified_done(out, ready.previous, plan, lambda _: None) if resume else {}
+    if ready.previous is None:
+        folder = "a new sweep folder" if not out.exists() else "an empty folder"
+    elif force:
+        folder = "replaces the sweep there (--force removes only its files)"
+    else:
+        folder = f"resumes the sweep there: {len(done)} of {len(plan)} chunks already done"
+    pending = [c for c in plan.chunks if c.index not in done]
+
+    kernel = Kernel()
+    by_program: dict = {}
+    for chunk in pending:
+        inputs = chunking.chunk_inputs(spec, chunk, scenarios)
+        key = kernel.programs(inputs)
+        by_program.setdefault(key, []).append((chunk, inputs))
+    programs = []
+    for key, members in by_program.items():
+        chunk0, inputs0 = members[0]
+        kind = key[-2]
+        before = compile_cache.counts()
+        t = time.perf_counter()
+        program = kernel.compile(inputs0)
+        compile_s = time.perf_counter() - t
+        after = compile_cache.counts()
+        cached = None if compile_cache.enabled_dir() is None else (after["hits"] > before["hits"] and after["writes"] == before["writes"])
+        n = min(CALIBRATION_RUNS, chunk0.runs)
+        calibration_s = estimate_s = 0.0
+        if calibrate:
+            with jax.enable_x64(inputs0.dtype == "float64"):
+                args = kernel._arguments(inputs0, n, kind)
+                t = time.perf_counter()
+                result = jax.block_until_ready(program(*args))
+                calibration_s = time.perf_counter() - t
+                metrics = result[0] if kind == "block" else result
+                steps = np.asarray(metrics.steps).reshape(-1)[:n]
+            loop_steps = max(1, int(steps.max()))
+            per_loop_step = calibration_s / loop_steps  # every lane of the program steps, live or idle
+            for chunk, _ in members:
+                if kind == "block":  # the chunk ends with its longest run: about the sample's longest
+                    estimate_s += per_loop_step * loop_steps
+                else:  # the lanes work through the runs' steps together
+                    lane_steps = chunk.runs * (float(steps.mean()) + REFILL_IDLE_STEPS)
+                    estimate_s += per_loop_step * lane_steps / min(kernel.lanes, chunk.shape[0] * chunk.shape[1])
+        programs.append(Program(kind, key[1], key[0], len(members), sum(c.runs for c, _ in members), cached, compile_s, n,
+                                calibration_s, estimate_s))
+    shape_runs = plan.chunks[0].shape[0] * plan.chunks[0].shape[1]
+    memory = chunking.bytes_per_run(max(spec.values("K")), scenarios.capacity) * shape_runs
+    if any(p.kind == "block" for p in programs):
+        memory += trajectory_bytes(shape_runs, spec.max_steps, spec.dtype)
+    heatmaps = len(spec.heatmaps())
+    recording_mb = ready.logged_runs * (3 * spec.max_steps + 2) * np.dtype(spec.dtype).itemsize / 2**20
+    estimate = {
+        "compile": sum(p.compile_s for p in programs),
+        "kernel": sum(p.estimate_s for p in programs),
+        "reference": 0.0 if resume and ready.previous and ready.previous.get("reference") else 5e-4 * len(scenarios),
+        "heatmaps and recording": max(heatmaps * HEATMAP_S / 2, ready.logged_runs * RECORDED_RUN_S),
+    }
+    sources = {}
+    for label in ready.sources:
+        sources[str(label)] = sources.get(str(label), 0) + 1
+    return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), sources, len(plan), plan.chunks[0].shape,
+                  len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
+
+
+def format_dry_run(d: DryRun) -> str:
+    """The dry run as the command line prints it."""
+    spec = d.spec
+    lines = [f"{spec.name}: {d.runs:,} runs = {spec.grid_size:,} grid points x {d.scenarios:,} scenarios "
+             f"({', '.join(f'{k}: {v:,}' for k, v in d.sources.items())}); max_steps {spec.max_steps:,}, {spec.dtype}",
+             f"folder {d.out}: {d.folder}",
+             f"chunks: {d.chunks:,} of {d.chunk_shape[0]:,} x {d.chunk_shape[1]:,} runs; {d.pending:,} to compute"]
+    cached = [p.cached for p in d.programs if p.cached is not None]
+    lines.append(f"programs: {len(d.programs)}" + (f", {sum(cached)} of them already in the compile cache" if cached else
+                                                   " (compile cache off)"))
+    for p in d.programs:
+        state = "" if p.cached is None else (" cached," if p.cached else " compiled now,")
+        calibration = (f"; {p.calibration_runs} runs in {p.calibration_s:.3f} s, chunks about {p.estimate_s:.2f} s"
+                       if p.calibration_runs and p.calibration_s else "")
+        lines.append(f"  {p.kind} {p.variant} K={p.K}: {p.chunks:,} chunks, {p.runs:,} runs;{state} {p.compile_s:.2f} s"
+                     f"{calibration}")
+    lines.append(f"working memory: about {d.memory_mb:,.0f} MB per chunk; recording: {d.logged_runs:,} runs logged "
+                 f"(about {d.recording_mb:,.0f} MB); heatmaps: {d.heatmaps}")
+    total = sum(d.estimate.values())
+    parts = ", ".join(f"{k} {v:.1f} s" for k, v in d.estimate.items())
+    lines.append(f"estimated time: about {total:.1f} s ({parts}; compile as measured now, the rest from the calibration "
+                 "and typical costs)")
+    lines.append("nothing was written (the programs compiled now are in the compile cache, if it is on)")
+    return "\n".join(lines)

@@ -1,0 +1,161 @@
+"""Drawing a sweep's heatmaps in worker processes, while the sweep process writes its
+other outputs (the recording above all): :class:`HeatmapWorkers`.
+
+The workers are started (``python -m apfjax.sweep.figures``) when the sweep starts, so that they have imported
+matplotlib by the time the summary exists; each draws whole groups of maps of one layout
+(:func:`apfjax.plots.write_heatmaps` reuses one figure per layout). A worker writes its
+files as every apfjax file is written (a temporary renamed into place). It ends with the
+sweep process: on Ctrl-C or SIGTERM as the command line does (its temporaries removed,
+no message), and when the sweep process is gone (killed), within a fraction of a second.
+Where worker processes cannot be started, the maps are drawn in the sweep process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pickle
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from apfjax import plots
+
+WORKERS = 2
+_PARENT_POLL_S = 0.2
+
+
+def _watch_parent(parent: int) -> None:
+    while True:
+        time.sleep(_PARENT_POLL_S)
+        if os.getppid() != parent:  # the sweep process is gone
+            from apfjax import files
+
+            files.remove_live_temporaries()
+            os._exit(1)
+
+
+def _send(stream, obj) -> None:
+    data = pickle.dumps(obj)
+    stream.write(struct.pack("<Q", len(data)) + data)
+    stream.flush()
+
+
+def _receive(stream):
+    head = stream.read(8)
+    if len(head) < 8:
+        return None
+    (n,) = struct.unpack("<Q", head)
+    return pickle.loads(stream.read(n))
+
+
+def worker_main() -> None:
+    """A worker process (``python -m apfjax.sweep.figures``): draws the jobs its parent
+    sends on standard input, answers each on standard output; ends at end of input."""
+    from apfjax import interrupts
+
+    interrupts.set_message(None)  # Ctrl-C reaches the whole process group: end quietly
+    interrupts.install()
+    threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True, name="apfjax-parent-watch").start()
+    import matplotlib.figure  # noqa: F401  (imported now, while the sweep computes)
+
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # standard output carries the answers only
+    while (job := _receive(stdin)) is not None:
+        folder, rows, maps, fixed, title, fmt, dpi = job
+        try:
+            result = ("ok", [str(p) for p in plots.write_heatmaps(Path(folder), rows, maps, fixed, title, fmt=fmt, dpi=dpi)])
+        except Exception as exc:  # noqa: BLE001 (handed to the sweep process, which raises it)
+            result = ("error", exc)
+        _send(stdout, result)
+
+
+def split(maps: list, parts: int) -> list[list]:
+    """``maps`` in at most ``parts`` lists of about equal length, keeping each layout
+    (:func:`apfjax.plots.layout_group`) in one list so that it is laid out once."""
+    groups: dict = {}
+    for m in maps:
+        groups.setdefault(plots.layout_group(m), []).append(m)
+    out = [[] for _ in range(max(1, parts))]
+    for group in sorted(groups.values(), key=len, reverse=True):
+        min(out, key=len).extend(group)
+    return [o for o in out if o]
+
+
+class HeatmapWorkers:
+    """Up to WORKERS worker processes that draw heatmaps; use as a context manager
+    (the workers are stopped when it exits, whatever happened). Plain child processes
+    talking over pipes (no multiprocessing machinery, which leaves semaphores to warn
+    about when the sweep process ends at once on an interrupt)."""
+
+    def __init__(self, workers: int = WORKERS):
+        self.procs: list = []
+        try:
+            for _ in range(workers):
+                self.procs.append(subprocess.Popen([sys.executable, "-m", "apfjax.sweep.figures"], stdin=subprocess.PIPE,
+                                                   stdout=subprocess.PIPE))
+        except OSError:
+            self.close()  # drawn in this process
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def close(self) -> None:
+        for proc in self.procs:
+            with contextlib.suppress(OSError):
+                proc.stdin.close()
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            with contextlib.suppress(OSError):
+                proc.stdout.close()
+        self.procs = []
+
+    def draw(self, folder: Path, rows: list[dict], maps: list, fixed: dict, title: str, *, fmt: str, dpi: int):
+        """Start drawing ``maps``; returns a function that waits for them and returns
+        their paths in ``maps``' order (raising what a worker raised, an OutputError
+        for a file it could not write)."""
+        folder.mkdir(parents=True, exist_ok=True)
+        parts = split(maps, len(self.procs)) if self.procs and len(maps) > 1 else []
+        if not parts:
+            paths = plots.write_heatmaps(folder, rows, maps, fixed, title, fmt=fmt, dpi=dpi)
+            return lambda: paths
+        busy = []
+        for proc, part in zip(self.procs, parts):
+            try:
+                _send(proc.stdin, (str(folder), rows, part, fixed, title, fmt, dpi))
+                busy.append((proc, part))
+            except OSError:  # a worker that is gone: its maps are drawn here
+                busy.append((None, part))
+        done: list = []
+
+        def wait() -> list[Path]:
+            if not done:
+                drawn = {}
+                for proc, part in busy:
+                    answer = _receive(proc.stdout) if proc is not None else None
+                    if answer is None:  # no worker, or it died: draw its maps here
+                        paths = plots.write_heatmaps(folder, rows, part, fixed, title, fmt=fmt, dpi=dpi)
+                    elif answer[0] == "error":
+                        raise answer[1]
+                    else:
+                        paths = answer[1]
+                    drawn.update({Path(p).name: Path(p) for p in paths})
+                done.append([drawn[m.name(fmt)] for m in maps])
+            return done[0]
+
+        return wait
+
+
+if __name__ == "__main__":
+    worker_main()

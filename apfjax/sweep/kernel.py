@@ -1,0 +1,120 @@
+"""Computing a chunk: which compiled program runs it, compiled once per process (and
+read from the persistent compilation cache when one is on, :mod:`apfjax.compile_cache`).
+
+A chunk with at most ``lanes`` runs holds each run in a lane of its own and steps them
+all together, writing their trajectories as it goes
+(:func:`apfjax.sweep_kernel.simulate_block_grid`): the recording then takes the logged
+runs' paths from the very computation that gave the table, and needs no second program.
+A larger chunk runs as a work queue (:func:`apfjax.sweep_kernel.simulate_queue`):
+``lanes`` runs step together and a finished run's lane takes the next pending run, so a
+chunk costs the steps its runs take, not ``max_steps`` for every run.
+
+Which program runs a chunk follows from the chunk's shape, ``max_steps`` and the dtype
+alone (never from what is recorded), so a resumed sweep computes every chunk with the
+program an uninterrupted one would have used.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from apfjax import compile_cache, sweep_kernel
+from apfjax.sweep.chunks import ChunkInputs
+
+RECORD_BYTES = 64 * 2**20  # a small chunk keeps its trajectories when they take at most this
+
+
+def trajectory_bytes(runs: int, max_steps: int, dtype: str) -> int:
+    """Memory of the trajectories of ``runs`` runs: positions (max_steps + 1, 2) and w2cur (max_steps,)."""
+    return runs * (3 * max_steps + 2) * np.dtype(dtype).itemsize
+
+
+def program_of(inputs: ChunkInputs, lanes: int) -> tuple:
+    """``(kind, record)``: "block" (every run in a lane of its own; ``record``: it keeps
+    the trajectories) or "queue" (a work queue of ``lanes`` lanes; record False)."""
+    gb, sb = inputs.chunk.shape
+    if gb * sb > lanes:
+        return "queue", False
+    return "block", trajectory_bytes(gb * sb, inputs.max_steps, inputs.dtype) <= RECORD_BYTES
+
+
+class Kernel:
+    """Compiles and runs chunks; one compiled program per (variant, K, dtype, shape, program kind)."""
+
+    LANES = 4096
+
+    def __init__(self, lanes: int = LANES):
+        compile_cache.listen()
+        self.lanes = lanes
+        self._compiled = {}
+        self.compile_s = 0.0
+        self.kernel_s = 0.0
+
+    def programs(self, inputs: ChunkInputs) -> tuple:
+        """The key of the program that runs ``inputs`` (chunks with equal keys share one)."""
+        params = inputs.params
+        return (params.K, params.variant, inputs.dtype, inputs.max_steps, inputs.chunk.shape, inputs.scenarios.capacity,
+                *program_of(inputs, self.lanes))
+
+    def _arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):
+        """The program's arguments: (batch, params, n_runs[, first_run], gradual)."""
+        params, gradual = sweep_kernel.without_restore(inputs.params)
+        args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jnp.asarray(n_runs, jnp.int32))
+        if kind == "queue" and len(jax.devices()) == 1:
+            args += (jnp.asarray(0, jnp.int32),)  # first_run
+        return (*args, gradual)
+
+    def compile(self, inputs: ChunkInputs):
+        """The compiled program for ``inputs`` (compiled on first use)."""
+        key = self.programs(inputs)
+        if key in self._compiled:
+            return self._compiled[key]
+        kind, record = key[-2:]
+        t = time.perf_counter()
+        with jax.enable_x64(inputs.dtype == "float64"):
+            args = self._arguments(inputs, 0, kind)
+            devices = tuple(jax.devices())
+            if kind == "block":
+                lowered = sweep_kernel.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, record=record,
+                                                                     devices=devices if len(devices) > 1 else None)
+            elif len(devices) > 1:
+                lowered = sweep_kernel.simulate_queue_sharded_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes,
+                                                                        devices=devices)
+            else:
+                lowered = sweep_kernel.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
+            self._compiled[key] = lowered.compile()
+        self.compile_s += time.perf_counter() - t
+        return self._compiled[key]
+
+    def run(self, inputs: ChunkInputs) -> dict[str, np.ndarray]:
+        """The metrics of every real (unpadded) run of the chunk, as flat arrays in
+        (grid index, scenario index) order, with ``grid_index`` and ``scenario_index``;
+        with ``positions`` (n, max_steps + 1, 2) and ``w2cur`` (n, max_steps) too when
+        the chunk's program keeps trajectories."""
+        chunk = inputs.chunk
+        program = self.compile(inputs)
+        kind = self.programs(inputs)[-2]
+        t = time.perf_counter()
+        with jax.enable_x64(inputs.dtype == "float64"):
+            args = self._arguments(inputs, chunk.runs, kind)  # padding is never run
+            result = jax.block_until_ready(program(*args))
+            metrics, trajectories = result if kind == "block" else (result, None)
+            metrics = jax.tree.map(np.asarray, metrics)
+            trajectories = None if trajectories is None else jax.tree.map(np.asarray, trajectories)
+        self.kernel_s += time.perf_counter() - t
+        ng = chunk.grid[1] - chunk.grid[0]
+        ns = chunk.scenarios[1] - chunk.scenarios[0]
+        out = {
+            "grid_index": np.repeat(np.arange(chunk.grid[0], chunk.grid[1], dtype=np.int32), ns),
+            "scenario_index": np.tile(np.arange(chunk.scenarios[0], chunk.scenarios[1], dtype=np.int32), ng),
+        }
+        for name, values in metrics._asdict().items():
+            out[name] = values[:ng, :ns].reshape(-1)
+        if trajectories is not None:
+            out["positions"] = trajectories.position[:ng, :ns].reshape((ng * ns,) + trajectories.position.shape[2:])
+            out["w2cur"] = trajectories.w2cur[:ng, :ns].reshape((ng * ns,) + trajectories.w2cur.shape[2:])
+        return out
