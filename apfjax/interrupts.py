@@ -27,6 +27,34 @@ from apfjax import files
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _message = "apfjax: interrupted"
 _installed = False
+_children: set = set()  # worker processes (subprocess.Popen) to end first, so that none writes after this process
+CHILD_GRACE_S = 2.0
+
+
+def add_child(proc) -> None:
+    """End ``proc`` (a ``subprocess.Popen`` that handles SIGTERM as this module does)
+    before this process ends on an interrupt."""
+    _children.add(proc)
+
+
+def remove_child(proc) -> None:
+    _children.discard(proc)
+
+
+def _end_children() -> None:
+    for proc in list(_children):
+        try:
+            proc.send_signal(signal.SIGTERM)
+        except OSError:
+            pass
+    for proc in list(_children):
+        try:
+            proc.wait(timeout=CHILD_GRACE_S)
+        except Exception:  # noqa: BLE001 (a child that does not end in time is killed)
+            try:
+                proc.kill()
+            except OSError:
+                pass
 
 
 def set_message(text: str | None) -> None:
@@ -36,6 +64,7 @@ def set_message(text: str | None) -> None:
 
 
 def _finish(sig: int) -> None:
+    _end_children()  # they remove their own temporaries; none writes after this process
     files.REPLACING.acquire(timeout=10)  # let a rename in progress finish; never released
     try:
         files.remove_live_temporaries()

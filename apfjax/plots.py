@@ -242,12 +242,14 @@ class _Drawn:
     def save_background(self) -> None:
         """Draw the figure once without :meth:`changing` and keep the pixels."""
         parts = self.changing()
+        title_at = self.title.get_position()  # an axes' draw moves a hidden title (its extent is empty) off the figure
         for a in parts:
             a.set_visible(False)
         self.fig.canvas.draw()
         self.background = self.fig.canvas.copy_from_bbox(self.fig.bbox)
         for a in parts:
             a.set_visible(True)
+        self.title.set_position(title_at)
 
     def blit_png(self, path, metadata) -> None:
         """Write the current map as PNG: the kept background with the changing parts drawn on it."""
@@ -354,51 +356,97 @@ def write_heatmaps(folder: Path, rows: list[dict], maps: list[Map], fixed_params
     ``fmt``: "png", "svg" or "pdf"; ``dpi``: PNG resolution (an SVG or PDF is vector
     graphics, with the same layout). ``fixed_params``: the sweep's constant parameters.
     """
-    import matplotlib
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    return Painter().write(folder, rows, maps, fixed_params, title, fmt=fmt, dpi=dpi)
 
-    _check_format(fmt)
-    if not is_number(dpi) or isinstance(dpi, (float, np.floating)) or dpi <= 0:
-        raise ValueError(f"heatmap dpi {dpi!r}: must be a positive whole number")
-    folder.mkdir(parents=True, exist_ok=True)
-    scales = metric_scales(rows, {m.metric for m in maps})
-    paths = []
-    # Maps of one layout (size, axes, ticks, labels, scale, title lines) share one figure:
-    # laid out once; for the others only the cells, the title and the map's border are
-    # drawn again, onto the pixels of the parts that stay (PNG; SVG and PDF are drawn whole).
-    drawn: dict[tuple, _Drawn] = {}
-    with matplotlib.rc_context(_RC):
-        for m in maps:
-            values = dict(m.axes)
-            xs = values[m.x] if m.x else ("",)
-            ys = values[m.y] if m.y else ("",)
-            w = max(4.2, 1.6 + 0.75 * len(xs))
-            width_chars = int((w - 0.3) * 72 / (0.56 * FONT_SIZE))  # title characters that fit the figure's width
-            grid, runs = map_cells(rows, m)
-            title_text = heatmap_title(title, m.fixed, fixed_params, m.x, m.y, runs, list(m.axes), width=width_chars,
-                                       metric=m.metric, source=m.source)
-            title_lines = title_text.count("\n") + 1
-            h = max(2.4, 1.0 + 0.45 * len(ys) + 0.16 * title_lines + 0.3)
-            labels = (axis_label(m.x, xs) if m.x else "", axis_label(m.y, ys) if m.y else "")
-            layout = (w, h, tuple(map(str, xs)), tuple(map(str, ys)), m.x, m.y, labels, m.metric, scales[m.metric], title_lines)
-            path = folder / m.name(fmt)
-            if layout in drawn:
-                _redraw(drawn[layout], grid, title_text, m.metric)
-                fig = drawn[layout].fig
-                with atomic_write(path) as tmp:
-                    if fmt == "png":  # only the cells and the title are drawn again, at the first map's layout
-                        drawn[layout].blit_png(tmp, _METADATA[fmt])
-                    else:
-                        fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
-            else:
-                fig = Figure(figsize=(w, h), dpi=dpi, layout="constrained")
-                FigureCanvasAgg(fig)
-                drawn[layout] = _draw(fig, grid, xs, ys, m.x, m.y, title_text, *labels, m.metric, scales[m.metric])
-                with atomic_write(path) as tmp:
-                    fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt], **({"pil_kwargs": PNG_OPTIONS} if fmt == "png" else {}))
-                fig.set_layout_engine("none")  # keep this layout for the other maps of the group
-                if fmt == "png":
-                    drawn[layout].save_background()
-            paths.append(path)
-    return paths
+
+class Painter:
+    """Draws heatmaps, keeping one laid-out figure per layout (size, axes, ticks, labels,
+    scale, title lines, resolution) from call to call: the first map of a layout is laid
+    out and drawn whole; for the others only the cells, the title and the map's border
+    are drawn again, onto the kept pixels of the parts that stay (PNG; SVG and PDF are
+    drawn whole, in the kept layout). :meth:`prepare` lays out the figures of the rate
+    maps before their values exist (their scale is fixed), from rows that hold the runs
+    per cell only."""
+
+    def __init__(self):
+        self.drawn: dict[tuple, _Drawn] = {}
+
+    def _plan(self, m: Map, rows: list[dict], fixed_params: dict, title: str, scales: dict, dpi: int):
+        values = dict(m.axes)
+        xs = values[m.x] if m.x else ("",)
+        ys = values[m.y] if m.y else ("",)
+        w = max(4.2, 1.6 + 0.75 * len(xs))
+        width_chars = int((w - 0.3) * 72 / (0.56 * FONT_SIZE))  # title characters that fit the figure's width
+        grid, runs = map_cells(rows, m)
+        title_text = heatmap_title(title, m.fixed, fixed_params, m.x, m.y, runs, list(m.axes), width=width_chars,
+                                   metric=m.metric, source=m.source)
+        title_lines = title_text.count("\n") + 1
+        h = max(2.4, 1.0 + 0.45 * len(ys) + 0.16 * title_lines + 0.3)
+        labels = (axis_label(m.x, xs) if m.x else "", axis_label(m.y, ys) if m.y else "")
+        layout = (w, h, dpi, tuple(map(str, xs)), tuple(map(str, ys)), m.x, m.y, labels, m.metric, scales[m.metric], title_lines)
+        return layout, grid, title_text, xs, ys, labels, (w, h)
+
+    def _new(self, layout, grid, title_text, xs, ys, labels, size, m: Map, scale, dpi: int) -> _Drawn:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=size, dpi=dpi, layout="constrained")
+        FigureCanvasAgg(fig)
+        self.drawn[layout] = _draw(fig, grid, xs, ys, m.x, m.y, title_text, *labels, m.metric, scale)
+        return self.drawn[layout]
+
+    def prepare(self, rows: list[dict], maps: list[Map], fixed_params: dict, title: str, *, dpi: int = HEATMAP_DPI) -> int:
+        """Lay out the PNG figures of the rate maps among ``maps`` now (``rows``: summary
+        rows with the runs per cell, values absent; without ``feasible_runs`` the maps of
+        rates among feasible scenarios are left to be laid out when drawn); returns how
+        many layouts it made."""
+        import matplotlib
+
+        made = 0
+        with matplotlib.rc_context(_RC):
+            for m in maps:
+                if not is_rate(m.metric) or (m.metric.endswith("_feasible") and not any("feasible_runs" in r for r in rows)):
+                    continue
+                layout, grid, title_text, xs, ys, labels, size = self._plan(m, rows, fixed_params, title, {m.metric: (0.0, 1.0)}, dpi)
+                if layout in self.drawn:
+                    continue
+                drawn = self._new(layout, grid, title_text, xs, ys, labels, size, m, (0.0, 1.0), dpi)
+                drawn.fig.canvas.draw()  # the constrained layout, once
+                drawn.fig.set_layout_engine("none")
+                drawn.save_background()
+                made += 1
+        return made
+
+    def write(self, folder: Path, rows: list[dict], maps: list[Map], fixed_params: dict, title: str, *, fmt: str = "png",
+              dpi: int = HEATMAP_DPI) -> list[Path]:
+        """:func:`write_heatmaps`, with this painter's figures."""
+        import matplotlib
+
+        _check_format(fmt)
+        if not is_number(dpi) or isinstance(dpi, (float, np.floating)) or dpi <= 0:
+            raise ValueError(f"heatmap dpi {dpi!r}: must be a positive whole number")
+        folder.mkdir(parents=True, exist_ok=True)
+        scales = metric_scales(rows, {m.metric for m in maps})
+        paths = []
+        with matplotlib.rc_context(_RC):
+            for m in maps:
+                layout, grid, title_text, xs, ys, labels, size = self._plan(m, rows, fixed_params, title, scales, dpi)
+                path = folder / m.name(fmt)
+                drawn = self.drawn.get(layout)
+                if drawn is not None:
+                    _redraw(drawn, grid, title_text, m.metric)
+                    with atomic_write(path) as tmp:
+                        if fmt == "png" and drawn.background is not None:  # only what changes is drawn again
+                            drawn.blit_png(tmp, _METADATA[fmt])
+                        else:
+                            drawn.fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
+                else:
+                    drawn = self._new(layout, grid, title_text, xs, ys, labels, size, m, scales[m.metric], dpi)
+                    with atomic_write(path) as tmp:
+                        drawn.fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt],
+                                          **({"pil_kwargs": PNG_OPTIONS} if fmt == "png" else {}))
+                    drawn.fig.set_layout_engine("none")  # keep this layout for the other maps of the group
+                    if fmt == "png":
+                        drawn.save_background()
+                paths.append(path)
+        return paths

@@ -28,6 +28,8 @@ name and is renamed at the end, so a reader never sees half a recording.
 from __future__ import annotations
 
 import os
+import sys
+import threading
 from pathlib import Path
 from typing import Callable
 
@@ -339,6 +341,19 @@ class SweepRecorder:
         self.per_point = per_point
         self.log = log
         self.kept: dict = {}  # (grid index, scenario index) -> (positions, w2cur, status, steps)
+
+    def prepare(self) -> None:
+        """Import the Rerun SDK in a background thread (about half a second), so that it
+        is loaded by the time the recording is written; the sweep calls it when its
+        chunks start (their compile and kernel leave the interpreter mostly idle)."""
+        if self.per_point in ("none", 0) or rerun_disabled() or "rerun.blueprint" in sys.modules:
+            return
+
+        def load():
+            import rerun  # noqa: F401
+            import rerun.blueprint  # noqa: F401
+
+        threading.Thread(target=load, name="apfjax-import-rerun", daemon=True).start()
 
     def collect(self, metrics: dict) -> None:
         """Keep the trajectories of the runs a finished chunk's kernel kept (``positions``

@@ -3,6 +3,7 @@ import os
 import shutil
 import tempfile
 
+import jax  # noqa: F401  (imported first, as it was before apfjax's imports became lazy: this process keeps one CPU device)
 import numpy as np
 import pytest
 

@@ -1,12 +1,16 @@
 """Drawing a sweep's heatmaps in worker processes, while the sweep process writes its
 other outputs (the recording above all): :class:`HeatmapWorkers`.
 
-The workers are started (``python -m apfjax.sweep.figures``) when the sweep starts, so that they have imported
-matplotlib by the time the summary exists; each draws whole groups of maps of one layout
-(:func:`apfjax.plots.write_heatmaps` reuses one figure per layout). A worker writes its
+The workers are started (``python -m apfjax.sweep.figures``) when the sweep starts; while
+the chunks run they import matplotlib and lay out the figures of the rate maps (whose
+scale is fixed, and whose titles need only the runs per cell,
+:func:`apfjax.sweep.outputs.planned_rows`), so that once the summary exists each map is
+drawn onto a figure already laid out (:class:`apfjax.plots.Painter`). Each worker draws
+whole groups of maps of one layout. A worker writes its
 files as every apfjax file is written (a temporary renamed into place). It ends with the
-sweep process: on Ctrl-C or SIGTERM as the command line does (its temporaries removed,
-no message), and when the sweep process is gone (killed), within a fraction of a second.
+sweep process: on Ctrl-C or SIGTERM the sweep process ends its workers first (each
+removes its temporaries, quietly) and then itself; a worker whose sweep process is gone
+(killed) ends within a fraction of a second.
 Where worker processes cannot be started, the maps are drawn in the sweep process.
 """
 
@@ -64,25 +68,30 @@ def worker_main() -> None:
 
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # standard output carries the answers only
+    painter = plots.Painter()
     while (job := _receive(stdin)) is not None:
-        folder, rows, maps, fixed, title, fmt, dpi = job
+        kind, args = job
+        if kind == "prepare":  # no answer: a layout that fails now is made again when drawn
+            rows, maps, fixed, title, dpi = args
+            try:
+                painter.prepare(rows, maps, fixed, title, dpi=dpi)
+            except Exception:  # noqa: BLE001
+                painter = plots.Painter()
+            continue
+        folder, rows, maps, fixed, title, fmt, dpi = args
         try:
-            result = ("ok", [str(p) for p in plots.write_heatmaps(Path(folder), rows, maps, fixed, title, fmt=fmt, dpi=dpi)])
+            result = ("ok", [str(p) for p in painter.write(Path(folder), rows, maps, fixed, title, fmt=fmt, dpi=dpi)])
         except Exception as exc:  # noqa: BLE001 (handed to the sweep process, which raises it)
             result = ("error", exc)
         _send(stdout, result)
 
 
 def split(maps: list, parts: int) -> list[list]:
-    """``maps`` in at most ``parts`` lists of about equal length, keeping each layout
-    (:func:`apfjax.plots.layout_group`) in one list so that it is laid out once."""
-    groups: dict = {}
-    for m in maps:
-        groups.setdefault(plots.layout_group(m), []).append(m)
-    out = [[] for _ in range(max(1, parts))]
-    for group in sorted(groups.values(), key=len, reverse=True):
-        min(out, key=len).extend(group)
-    return [o for o in out if o]
+    """``maps`` in at most ``parts`` lists of about equal length, in order (maps of one
+    layout are neighbours in it, so each list holds few layouts, each laid out once)."""
+    parts = max(1, min(parts, len(maps)))
+    bounds = [round(i * len(maps) / parts) for i in range(parts + 1)]
+    return [maps[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
 class HeatmapWorkers:
@@ -92,11 +101,15 @@ class HeatmapWorkers:
     about when the sweep process ends at once on an interrupt)."""
 
     def __init__(self, workers: int = WORKERS):
+        from apfjax import interrupts
+
         self.procs: list = []
         try:
             for _ in range(workers):
-                self.procs.append(subprocess.Popen([sys.executable, "-m", "apfjax.sweep.figures"], stdin=subprocess.PIPE,
-                                                   stdout=subprocess.PIPE))
+                proc = subprocess.Popen([sys.executable, "-m", "apfjax.sweep.figures"], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE)
+                self.procs.append(proc)
+                interrupts.add_child(proc)  # ended before this process ends on Ctrl-C or SIGTERM
         except OSError:
             self.close()  # drawn in this process
 
@@ -108,6 +121,8 @@ class HeatmapWorkers:
         return False
 
     def close(self) -> None:
+        from apfjax import interrupts
+
         for proc in self.procs:
             with contextlib.suppress(OSError):
                 proc.stdin.close()
@@ -119,7 +134,17 @@ class HeatmapWorkers:
                 proc.wait()
             with contextlib.suppress(OSError):
                 proc.stdout.close()
+            interrupts.remove_child(proc)
         self.procs = []
+
+    def prepare(self, rows: list[dict], maps: list, fixed: dict, title: str, *, fmt: str, dpi: int) -> None:
+        """Have the workers lay out the figures of ``maps`` now (:meth:`apfjax.plots.Painter.prepare`;
+        ``rows``: the runs per cell, before any value exists), each those it will draw."""
+        if fmt != "png" or not self.procs or len(maps) < 2:
+            return
+        for proc, part in zip(self.procs, split(maps, len(self.procs))):
+            with contextlib.suppress(OSError):
+                _send(proc.stdin, ("prepare", (rows, part, fixed, title, dpi)))
 
     def draw(self, folder: Path, rows: list[dict], maps: list, fixed: dict, title: str, *, fmt: str, dpi: int):
         """Start drawing ``maps``; returns a function that waits for them and returns
@@ -133,7 +158,7 @@ class HeatmapWorkers:
         busy = []
         for proc, part in zip(self.procs, parts):
             try:
-                _send(proc.stdin, (str(folder), rows, part, fixed, title, fmt, dpi))
+                _send(proc.stdin, ("draw", (str(folder), rows, part, fixed, title, fmt, dpi)))
                 busy.append((proc, part))
             except OSError:  # a worker that is gone: its maps are drawn here
                 busy.append((None, part))

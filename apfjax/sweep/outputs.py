@@ -194,6 +194,26 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     return rows
 
 
+def planned_rows(spec: SweepSpec, sources: np.ndarray, feasible: np.ndarray | None = None) -> list[dict]:
+    """Summary rows as :func:`summarise` will give them, before any run: the grid
+    points' parameters, ``source``, ``runs`` and ``feasible_runs`` only (what the heatmaps'
+    titles say), from each scenario's source label and feasibility (S,; None: unknown
+    yet, and the rows hold no ``feasible_runs``)."""
+    labels = spec.source_labels
+    sources = np.asarray(sources, dtype=object)
+    known = feasible is not None
+    feasible = np.asarray(feasible, bool) if known else np.ones(len(sources), bool)
+    counts = [(POOLED, len(sources), int(feasible.sum()))]
+    if len(labels) > 1:
+        counts += [(label, int((sources == label).sum()), int((feasible & (sources == label)).sum())) for label in labels]
+    rows = []
+    for g, point in enumerate(spec.grid_points()):
+        params = used_params(point)
+        rows += [{"grid_index": g, **params, "source": label, "runs": n, **({"feasible_runs": f} if known else {})}
+                 for label, n, f in counts if n]
+    return rows
+
+
 def pooled(rows: list[dict]) -> list[dict]:
     """The summary rows that pool every source (one per grid point)."""
     return [r for r in rows if r["source"] == POOLED]

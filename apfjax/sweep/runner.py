@@ -75,6 +75,7 @@ class SweepRun:
     dpi: int = 200
     reference: object = None  # apfjax.tangent_graph.ShortestPaths of the scenarios
     sources: np.ndarray | None = None  # (S,) each scenario's source label
+    reference_job: object = None  # the _Background computing ``reference`` while the chunks run
 
 
 def _now() -> str:
@@ -295,6 +296,41 @@ def reference_for(out: Path, previous: dict | None, scenarios: Scenarios, log: C
     return reference, record
 
 
+class _Background:
+    """``fn(*args)`` in a thread of its own: :meth:`result` waits for it and returns its
+    value or raises its exception; ``seconds`` is how long it ran."""
+
+    def __init__(self, fn, *args):
+        import threading
+
+        self._value = self._error = None
+        self.seconds = 0.0
+
+        def run():
+            t = time.perf_counter()
+            try:
+                self._value = fn(*args)
+            except BaseException as exc:  # noqa: BLE001 (raised again by result())
+                self._error = exc
+            self.seconds = time.perf_counter() - t
+
+        self._thread = threading.Thread(target=run, name=f"apfjax-{getattr(fn, '__name__', 'job')}", daemon=True)
+        self._thread.start()
+
+    def wait(self) -> None:
+        self._thread.join()
+
+    def succeeded(self) -> bool:
+        """Finished, without an exception (does not wait)."""
+        return not self._thread.is_alive() and self._error is None
+
+    def result(self):
+        self.wait()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
 def _existing(path: Path) -> Path | None:
     return path if path.is_file() else None
 
@@ -338,6 +374,9 @@ def run_chunks(run: SweepRun, executor, progress: bool, record=None) -> dict:
                                  "grid": list(chunk.grid), "scenarios": list(chunk.scenarios)}
             manifest["timings"] = {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s}
             manifest["sessions"][-1]["chunks_computed"] += 1
+            job = run.reference_job
+            if job is not None and job.succeeded() and manifest.get("reference") is None:  # kept, should the run stop now
+                manifest["reference"] = job.result()[1]
             _record(out, manifest, done)
             write_s += time.perf_counter() - t
             if hasattr(record, "collect"):
@@ -531,11 +570,10 @@ def run_sweep(
         _record(out, manifest, done)
         if done:
             log(f"resuming: {len(done)} of {len(plan)} chunks already done")
-        t = time.perf_counter()
-        reference, manifest["reference"] = reference_for(out, previous, scenarios, log)
-        _record(out, manifest, done)
-        reference_s = time.perf_counter() - t
-        run = SweepRun(spec, scenarios, plan, out, manifest, done, log, figure_format, dpi, reference, sources)
+        # The reference is computed (or read back) in a thread while the first chunk compiles (XLA leaves the
+        # interpreter free then); it is joined, and recorded in the manifest, before the outputs are written.
+        reference_job = _Background(reference_for, out, previous, scenarios, log)
+        run = SweepRun(spec, scenarios, plan, out, manifest, done, log, figure_format, dpi, None, sources, reference_job)
 
         from apfjax import compile_cache
         from apfjax.sweep.executors import LocalExecutor
@@ -543,8 +581,19 @@ def run_sweep(
 
         executor = executor or LocalExecutor()
         cache0 = compile_cache.counts()
-        with HeatmapWorkers() as figures:  # they start now and import while the chunks run
-            chunk_timings = run_chunks(run, executor, progress, record)
+        if hasattr(record, "prepare"):
+            record.prepare()
+        with HeatmapWorkers() as figures:  # they start now and lay out the figures while the chunks run
+            figures.prepare(outputs.planned_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=figure_format, dpi=dpi)
+            try:
+                chunk_timings = run_chunks(run, executor, progress, record)
+            finally:
+                reference_job.wait()  # never leave it writing behind a stopped run
+                if reference_job.succeeded() and manifest.get("reference") is None:
+                    manifest["reference"] = reference_job.result()[1]
+                    _record(out, manifest, done)
+            run.reference, manifest["reference"] = reference_job.result()
+            _record(out, manifest, done)
             rows, heatmap_paths, recording, output_timings = write_outputs(run, record, figures)
         cache = compile_cache.counts()
         manifest["compile_cache"] = {
@@ -552,7 +601,7 @@ def run_sweep(
             "programs_loaded": cache["hits"] - cache0["hits"], "programs_written": cache["writes"] - cache0["writes"],
         }
         timings = {
-            "scenarios_s": scenarios_s, "reference_s": reference_s, "compile_s": executor.compile_s, "kernel_s": executor.kernel_s,
+            "scenarios_s": scenarios_s, "reference_s": reference_job.seconds, "compile_s": executor.compile_s, "kernel_s": executor.kernel_s,
             **chunk_timings, **output_timings, "total_s": time.perf_counter() - t_start,
         }
         timings = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in timings.items()}
