@@ -18,6 +18,7 @@ the bound, in MB (default 2,048).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import platform
@@ -182,12 +183,106 @@ def enabled_dir() -> Path | None:
 
 
 def counts() -> dict:
-    """{"hits": programs loaded from the cache, "writes": programs compiled and written to
-    it} in this process so far (both 0 while it is off)."""
+    """{"hits": programs loaded from the cache (by JAX, or as kept executables), "writes":
+    programs compiled and written to it} in this process so far (both 0 while it is off)."""
     return dict(_counts)
+
+
+EXECUTABLES_MB = 256  # the compiled executables apfjax keeps itself (below), least recently used removed first
+_source_hash: str | None = None
+
+
+def _apfjax_source() -> str:
+    """SHA-256 of every Python file of the installed apfjax package: a program is traced
+    from them, so a kept executable is used only by the code that compiled it."""
+    global _source_hash
+    if _source_hash is None:
+        h = hashlib.sha256()
+        root = Path(__file__).resolve().parent
+        for path in sorted(root.rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+        _source_hash = h.hexdigest()
+    return _source_hash
+
+
+def _executable_path(key) -> Path | None:
+    if _enabled_dir is None:
+        return None
+    from importlib.metadata import version
+
+    import jax
+
+    devices = [(d.platform, d.device_kind, d.id) for d in jax.devices()]
+    text = repr((_apfjax_source(), jax.__version__, version("jaxlib"), devices, bool(jax.config.jax_enable_x64), key))
+    return _enabled_dir / f"apfjax-executable-{hashlib.sha256(text.encode()).hexdigest()}.bin"
+
+
+def load_executable(key, args):
+    """The compiled program kept for ``key`` (a repr-able description of the program
+    and its arguments ``args``, whose shapes, dtypes and structure join the key), or
+    None. A program loaded so skips tracing, lowering and compiling altogether (the
+    sweep's kernels take about 0.5 s to trace and lower here, 0.06 s to load)."""
+    path = _executable_path((key, _signature(args)))
+    if path is None or not path.is_file():
+        return None
+    import pickle
+    import zlib
+
+    from jax.experimental import serialize_executable
+
+    try:
+        blob, in_tree, out_tree = pickle.loads(zlib.decompress(path.read_bytes()))
+        compiled = serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
+    except Exception:  # noqa: BLE001 (a damaged or foreign entry: compiled again, and replaced)
+        with contextlib.suppress(OSError):
+            path.unlink()
+        return None
+    with contextlib.suppress(OSError):
+        os.utime(path)  # recently used
+    _counts["hits"] += 1
+    return compiled
+
+
+def store_executable(key, args, compiled) -> None:
+    """Keep ``compiled`` for :func:`load_executable` (best effort: a failure is ignored)."""
+    path = _executable_path((key, _signature(args)))
+    if path is None:
+        return
+    import pickle
+    import zlib
+
+    from jax.experimental import serialize_executable
+
+    try:
+        data = zlib.compress(pickle.dumps(serialize_executable.serialize(compiled)), 1)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        with open(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+        _evict(EXECUTABLES_MB * 2**20)
+    except Exception:  # noqa: BLE001
+        with contextlib.suppress(OSError, UnboundLocalError):
+            tmp.unlink(missing_ok=True)
+
+
+def _signature(args) -> str:
+    import jax
+
+    leaves, tree = jax.tree.flatten(args)
+    return repr((str(tree), [(getattr(x, "shape", ()), str(getattr(x, "dtype", type(x)))) for x in leaves]))
+
+
+def _evict(limit: int) -> None:
+    entries = sorted(_enabled_dir.glob("apfjax-executable-*.bin"), key=lambda p: p.stat().st_mtime)
+    total = sum(p.stat().st_size for p in entries)
+    while entries and total > limit:
+        oldest = entries.pop(0)
+        total -= oldest.stat().st_size
+        with contextlib.suppress(OSError):
+            oldest.unlink()
 
 
 def folder_size(folder: Path) -> tuple[int, int]:
     """(entries, bytes) in a cache folder."""
-    entries = [p for p in Path(folder).glob("*-cache") if p.is_file()]
+    entries = [p for p in Path(folder).iterdir() if p.is_file() and (p.name.endswith("-cache") or p.name.endswith(".bin"))]
     return len(entries), sum(p.stat().st_size for p in entries)

@@ -156,10 +156,12 @@ class Params:
         register_pytree()
         g = self.grid_size
         shape = () if g is None else (g,)
-        values = {
-            name: jax.numpy.broadcast_to(jax.numpy.asarray(getattr(self, name), dtype=dtype), shape)
-            for name in NUMERIC_FIELDS
-        }
+        def cast(value):
+            if isinstance(value, jax.Array):  # already on a device (or traced): cast there
+                return jax.numpy.broadcast_to(jax.numpy.asarray(value, dtype=dtype), shape)
+            return jax.numpy.asarray(np.broadcast_to(np.asarray(value, dtype=dtype), shape))  # on the host: nothing to compile
+
+        values = {name: cast(getattr(self, name)) for name in NUMERIC_FIELDS}
         return dataclasses.replace(self, **values)
 
     @classmethod

@@ -189,8 +189,8 @@ class Scenarios:
         """The arrays the core takes, cast to ``dtype`` (the mask stays bool)."""
         import jax.numpy as jnp
 
-        def f(a):
-            return jnp.asarray(a, dtype=dtype)
+        def f(a):  # cast on the host: a device-side cast would compile a program per array
+            return jnp.asarray(np.asarray(a, dtype=dtype))
 
         return ScenarioBatch(
             start=f(self.start),

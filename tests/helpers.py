@@ -54,8 +54,9 @@ metrics = ["success_rate"]
 
 
 def cli(*args, **kw):
-    """``python -m apfjax ARGS`` in a subprocess, as a user runs it."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    """``python -m apfjax ARGS`` in a subprocess, as a user runs it (``env``: variables
+    added to this process's environment)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **kw.pop("env", {})}
     return subprocess.run([sys.executable, "-m", "apfjax", *args], capture_output=True, text=True, timeout=600, env=env, **kw)
 
 

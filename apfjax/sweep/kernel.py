@@ -63,9 +63,9 @@ class Kernel:
     def _arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):
         """The program's arguments: (batch, params, n_runs[, first_run], gradual)."""
         params, gradual = sweep_kernel.without_restore(inputs.params)
-        args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jnp.asarray(n_runs, jnp.int32))
+        args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jnp.asarray(np.int32(n_runs)))
         if kind == "queue" and len(jax.devices()) == 1:
-            args += (jnp.asarray(0, jnp.int32),)  # first_run
+            args += (jnp.asarray(np.int32(0)),)  # first_run
         return (*args, gradual)
 
     def compile(self, inputs: ChunkInputs):
@@ -77,6 +77,11 @@ class Kernel:
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
             args = self._arguments(inputs, 0, kind)
+            kept = compile_cache.load_executable((key, self.lanes), args)
+            if kept is not None:  # the very executable an earlier process compiled: nothing traced or compiled
+                self._compiled[key] = kept
+                self.compile_s += time.perf_counter() - t
+                return kept
             devices = tuple(jax.devices())
             if kind == "block":
                 lowered = sweep_kernel.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, record=record,
@@ -87,6 +92,7 @@ class Kernel:
             else:
                 lowered = sweep_kernel.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
             self._compiled[key] = lowered.compile()
+            compile_cache.store_executable((key, self.lanes), args, self._compiled[key])
         self.compile_s += time.perf_counter() - t
         return self._compiled[key]
 
