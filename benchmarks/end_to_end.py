@@ -27,15 +27,19 @@ import common
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_BASELINE = "1853cbc"  # main before the work on the speed of the main job (issue 14)
-PHASES = ("start-up", "scenarios + reference", "compile", "kernel", "outputs", "other")
+PHASES = ("start-up", "scenarios", "reference", "compile", "kernel", "outputs", "other")
 
 
 def phases(wall: float, t: dict) -> dict:
-    """The phases of one run from its manifest's timings (either version's names)."""
+    """The phases of one run from its manifest's timings (either version's names). This
+    version computes the reference in a thread while the first chunk compiles: its time
+    is shown but not taken out of "other" (which holds the JAX import, folder and
+    manifest work)."""
     outputs = sum(t.get(k, 0.0) for k in ("tables_s", "heatmaps_and_recording_s", "tables_and_heatmaps_s", "recording_s"))
-    known = {"start-up": wall - t["total_s"], "scenarios + reference": t.get("scenarios_s", 0.0) + t.get("reference_s", 0.0),
+    concurrent = "heatmaps_and_recording_s" in t
+    known = {"start-up": wall - t["total_s"], "scenarios": t.get("scenarios_s", 0.0), "reference": t.get("reference_s", 0.0),
              "compile": t["compile_s"], "kernel": t["kernel_s"], "outputs": outputs}
-    known["other"] = wall - sum(known.values())
+    known["other"] = wall - sum(v for k, v in known.items() if not (concurrent and k == "reference"))
     return known
 
 
@@ -50,7 +54,9 @@ def run_sweep(python_path: Path, sweep: Path, out: Path, cache: Path | None, for
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stderr}")
     manifest = json.loads((out / "manifest.json").read_text())
-    return {"wall": wall, "phases": phases(wall, manifest["timings"]), "compile_cache": manifest.get("compile_cache")}
+    size = sum(p.stat().st_size for p in cache.rglob("*") if p.is_file()) if cache and cache.exists() else 0
+    return {"wall": wall, "phases": phases(wall, manifest["timings"]), "compile_cache": manifest.get("compile_cache"),
+            "cache_mb": size / 2**20}
 
 
 def best(runs: list[dict]) -> dict:
@@ -70,12 +76,69 @@ def startup(python_path: Path, bad: Path, repeats: int) -> dict:
     return out
 
 
+SMALL_SWEEP = """
+name = "single"
+[[scenarios]]
+generator = "random"
+count = {count}
+seed = 5
+obstacles = 10
+[params]
+sigma = 0.75
+"""
+
+
+def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
+    """A one-point sweep of ``count`` runs (at most the kernel's 4,096 lanes): the sweep's
+    kernel (every run in a lane of its own, trajectories kept, split over the devices)
+    against ``apfjax.rollout`` of the same runs (one device, metrics only: its fastest form),
+    best of ``repeats`` after compiling, in this process."""
+    from apfjax.cli import use_all_cores
+
+    use_all_cores()
+    import apfjax
+    from apfjax.sweep import chunks as chunking
+    from apfjax.sweep import load_sweep
+    from apfjax.sweep.kernel import Kernel
+
+    rows = []
+    for count in counts:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "single.toml"
+            path.write_text(SMALL_SWEEP.format(count=count))
+            spec = load_sweep(path)
+            scenarios, _ = spec.load_sources()
+            spec = spec.with_max_steps(scenarios)
+        plan = chunking.plan_chunks(spec, len(scenarios), chunking.default_chunk_runs(120, scenarios.capacity))
+        assert len(plan) == 1
+        inputs = chunking.chunk_inputs(spec, plan.chunks[0], scenarios)
+        kernel = Kernel()
+        kernel.run(inputs)  # compiles
+        sweep_s = common.best_time(lambda: kernel.run(inputs), repeats)
+        params = apfjax.Params(**{k: v for k, v in spec.grid_point(0).items()})
+        apfjax.rollout(scenarios, params, max_steps=spec.max_steps, trajectories=False)  # compiles
+        rollout_s = common.best_time(lambda: apfjax.rollout(scenarios, params, max_steps=spec.max_steps, trajectories=False),
+                                     repeats)
+        a = kernel.run(inputs)
+        b = apfjax.rollout(scenarios, params, max_steps=spec.max_steps, trajectories=False)
+        agree = float((a["steps"] == b.steps.reshape(-1)).mean())
+        rows.append({"runs": count, "max_steps": spec.max_steps, "program": kernel.programs(inputs)[-2],
+                     "sweep kernel": f"{sweep_s:.3f} s", "rollout": f"{rollout_s:.3f} s", "rollout / kernel": f"{rollout_s / sweep_s:.2f}x",
+                     "same steps": f"{agree:.1%}"})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweeps", default="paper,random,traps")
     ap.add_argument("--baseline", default=DEFAULT_BASELINE, help="git revision to compare with ('none': skip)")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--small-only", action="store_true", help="only the small sweeps against rollout")
     args = ap.parse_args()
+    if args.small_only:
+        print(common.table(small_sweep_vs_rollout(), ["runs", "max_steps", "program", "sweep kernel", "rollout", "rollout / kernel",
+                                                      "same steps"]))
+        return
     sweeps = [s.strip() for s in args.sweeps.split(",") if s.strip()]
     tmp = Path(tempfile.mkdtemp(prefix="apfjax-e2e-"))
     versions = {"this": ROOT}
@@ -112,8 +175,9 @@ def main() -> None:
             run = r[cache]
             rows.append({"sweep": sweep, "version": label, "cache": cache, "wall": f"{run['wall']:.2f}",
                          **{p: f"{run['phases'][p]:.2f}" for p in PHASES},
-                         "programs loaded": (run["compile_cache"] or {}).get("programs_loaded", "-") if run["compile_cache"] else "-"})
-    print(common.table(rows, ["sweep", "version", "cache", "wall", *PHASES, "programs loaded"]))
+                         "programs loaded": (run["compile_cache"] or {}).get("programs_loaded", "-") if run["compile_cache"] else "-",
+                         "cache MB": f"{run['cache_mb']:.2f}" if run["compile_cache"] else "-"})
+    print(common.table(rows, ["sweep", "version", "cache", "wall", *PHASES, "programs loaded", "cache MB"]))
     if len(versions) == 2:
         base, this = list(versions)
         print("\nend to end, baseline / this (higher is faster):")
@@ -124,11 +188,15 @@ def main() -> None:
                                "warm": f"{b['warm']['wall'] / t['warm']['wall']:.2f}x",
                                "this cold": f"{t['cold']['wall']:.2f} s", "this warm": f"{t['warm']['wall']:.2f} s"})
         print(common.table(ratio_rows, ["sweep", "cold", "warm", "this cold", "this warm"]))
+    small = small_sweep_vs_rollout()
+    print("\na one-point sweep's kernel against apfjax.rollout of the same runs (best of 3, after compiling):")
+    print(common.table(small, ["runs", "max_steps", "program", "sweep kernel", "rollout", "rollout / kernel", "same steps"]))
     print("\nstart-up (best of 3):")
     print(common.table([{"version": v, **{k: f"{s:.2f} s" for k, s in d.items()}} for v, d in starts.items()],
                        ["version", "--help", "bad input"]))
     path = common.write("end_to_end", {
         "results": {f"{s}|{v}": r for (s, v), r in results.items()}, "startup": starts, "baseline": args.baseline,
+        "small_sweep_vs_rollout": small,
     })
     print(f"wrote {path}")
 

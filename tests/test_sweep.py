@@ -231,8 +231,10 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
         assert [got[c][0] for c in ("case1", "case2", "case3")] == statuses, point
         if steps:
             assert [got[c][1] for c in ("case1", "case2", "case3")] == steps, point
-    # 4 metrics: adaptive over sigma x w2 at each (restore, kappa, lam), traditional over lam (all it sweeps)
-    assert len(outcome.heatmaps) == 4 * (2 * 2 * 2 + 1)
+    # 3 metrics (the file leaves out success_rate_feasible: every paper scene is feasible): adaptive over
+    # sigma x w2 at each (restore, kappa, lam), traditional over lam (all it sweeps)
+    assert len(outcome.heatmaps) == 3 * (2 * 2 * 2 + 1)
+    assert all(r["feasible_runs"] == r["runs"] for r in outcome.summary)
     assert len(table["scenario"]) == 3 * (2 * 2 * 2 * 36 + 2)  # 290 grid points, not the full product's 576
     # The counts that docs/method.md and sweeps/paper.toml quote: case 3 escaped at how many of
     # the 36 sigma x w2 points (adaptive, kappa 0.5).
