@@ -94,8 +94,6 @@ def _compile_cache(args: argparse.Namespace) -> None:
 
     from apfjax import compile_cache
 
-    if compile_cache.configured_dir() is None:
-        return
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         compile_cache.enable_compilation_cache()
@@ -279,6 +277,7 @@ def _run_sweep(args: argparse.Namespace) -> int:
     if args.dry_run:
         from apfjax.sweep.dry_run import dry_run, format_dry_run
 
+        interrupts.set_message("apfjax: interrupted (a dry run: nothing was written)")
         report = dry_run(spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
                          chunk_runs=args.chunk_size, record=record, limits=Limits.lifted() if args.allow_large else DEFAULT,
                          figure_format=args.figure_format, dpi=args.dpi, **kwargs)
@@ -362,7 +361,6 @@ def _run_plan(args: argparse.Namespace) -> int:
     params = _params_from_args(args)
 
     from apfjax.generators import paper_cases
-    from apfjax.planner import rollout
     from apfjax.scenarios import load_scenarios
 
     scenarios = paper_cases() if args.paper else load_scenarios(args.scenarios)
@@ -379,6 +377,8 @@ def _run_plan(args: argparse.Namespace) -> int:
         from apfjax.files import make_folder
 
         make_folder(out)  # before the work: a folder that cannot be made fails now
+    from apfjax.rollouts import rollout  # JAX from here on, once the input is known good
+
     result = rollout(scenarios, params, max_steps=max_steps, dtype=dtype, trajectories=record)
 
     import numpy as np
@@ -437,7 +437,7 @@ def _size_plan(args: argparse.Namespace, scenarios, params, dtype: str, record: 
     """The plan's scan length, after refusing what is too large or what ``dtype`` cannot
     compute faithfully (before any work)."""
     from apfjax import limits
-    from apfjax.planner import largest_budget
+    from apfjax.limits import largest_budget
 
     bounds = limits.Limits.lifted() if args.allow_large else limits.DEFAULT
     source = args.scenarios or "--paper"

@@ -2,24 +2,27 @@
 process (a second ``apfjax sweep``, a script that calls :func:`enable_compilation_cache`)
 loads them instead of compiling them again.
 
-It is JAX's own cache (``jax_compilation_cache_dir``) in a folder of the user's cache
-directory (``platformdirs``: ``$XDG_CACHE_HOME/apfjax`` or ``~/.cache/apfjax`` on Linux),
-one subfolder per JAX version and processor (a program compiled for one CPU's
-instruction set must not run on another that shares the home folder). Every program is
+It is JAX's own cache (``jax_compilation_cache_dir``), and beside it the sweep's kernels as
+compiled executables, in a folder of the user's cache directory (``platformdirs``:
+``$XDG_CACHE_HOME/apfjax/compile`` or ``~/.cache/apfjax/compile`` on Linux), one subfolder
+per JAX version and processor (a program compiled for one CPU's instruction set must not
+run on another that shares the folder). Every program is
 kept, whatever its compile time; the folder is bounded (least recently used entries go
 first), and JAX then guards every read and write with a file lock, so concurrent
 processes share it safely. A cache entry is machine code that this process runs: the
 folder must belong to the user and be writable by nobody else, or it is not used.
 
 ``APFJAX_COMPILE_CACHE`` in the environment: ``off`` (or ``0``, ``false``, ``no``)
-switches it off; any other value is the folder to use. ``APFJAX_COMPILE_CACHE_MB``:
-the bound, in MB (default 2,048).
+switches it off; any other value is the root folder to use (its subfolder per JAX version
+and processor holds the programs). ``APFJAX_COMPILE_CACHE_MB``: the bound of JAX's part,
+in MB, at least 1 (default 2,048).
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import math
 import os
 import platform
 import stat
@@ -50,30 +53,61 @@ def _processor() -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-def default_dir() -> Path:
-    """The cache folder this process would use: the user's cache directory's
-    ``apfjax/compile/jax-VERSION-PROCESSOR`` (no JAX import)."""
+def _version_folder() -> str:
+    """``jaxlib-VERSION-PROCESSOR``: the subfolder of a cache root that this process uses."""
     from importlib.metadata import PackageNotFoundError, version
-
-    import platformdirs
 
     try:
         jaxlib = version("jaxlib")
     except PackageNotFoundError:
         jaxlib = "unknown"
-    return Path(platformdirs.user_cache_dir("apfjax", appauthor=False)) / "compile" / f"jaxlib-{jaxlib}-{_processor()}"
+    return f"jaxlib-{jaxlib}-{_processor()}"
 
 
-def configured_dir() -> Path | None:
-    """The folder ``APFJAX_COMPILE_CACHE`` names (None when it says ``off``), else :func:`default_dir`."""
+def default_root() -> Path:
+    """The user's cache directory's ``apfjax/compile`` (platformdirs; no JAX import)."""
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("apfjax", appauthor=False)) / "compile"
+
+
+def configured_root() -> Path | None:
+    """The cache root ``APFJAX_COMPILE_CACHE`` names (None when it says ``off``), else
+    :func:`default_root`. Raises ValueError for a value that names no folder."""
     value = os.environ.get(ENV, "").strip()
     if value.lower() in OFF_WORDS:
         return None
-    return Path(value).expanduser() if value else default_dir()
+    if not value:
+        return default_root()
+    try:
+        return Path(value).expanduser().resolve()
+    except (RuntimeError, OSError) as exc:  # ~nosuchuser, a loop of links
+        raise ValueError(f"{ENV}={value!r} names no folder ({exc})") from None
+
+
+def configured_dir() -> Path | None:
+    """The folder this process's programs go to: ``ROOT/jaxlib-VERSION-PROCESSOR`` under
+    :func:`configured_root` (the processor is in the name because a program compiled for
+    one CPU's instruction set must not run on another that shares the folder)."""
+    root = configured_root()
+    return None if root is None else root / _version_folder()
+
+
+def _max_mb(max_mb) -> float:
+    value = os.environ.get(ENV_SIZE) if max_mb is None else max_mb
+    if value is None:
+        return DEFAULT_MB
+    try:
+        mb = float(value)
+    except (TypeError, ValueError):
+        mb = math.nan
+    if not math.isfinite(mb) or mb < 1:
+        raise ValueError(f"{ENV_SIZE} must be a number of MB, at least 1, got {value!r}")
+    return mb
 
 
 def _refuse(path: Path) -> str | None:
-    """Why ``path`` must not hold this process's cache (None when it may)."""
+    """Why folder ``path`` must not hold this process's cache (None when it may)."""
     try:
         info = path.stat()
     except OSError as exc:
@@ -84,6 +118,13 @@ def _refuse(path: Path) -> str | None:
         return "it belongs to another user"
     if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
         return "others may write to it (a cache entry is code this process runs; chmod go-w it)"
+    try:  # a folder the system will not let us write to (a read-only mount, /sys)
+        probe = path / f".apfjax-probe-{os.getpid()}"
+        with open(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "wb") as fh:
+            fh.write(b"0")
+        probe.unlink()
+    except OSError as exc:
+        return f"cannot write to it ({exc.strerror or exc})"
     return None
 
 
@@ -115,34 +156,46 @@ def _settings(folder: Path, max_mb: float) -> dict:
 
 
 def enable_compilation_cache(path: str | os.PathLike | None = None, *, max_mb: float | None = None) -> Path | None:
-    """Keep compiled programs in ``path`` (default :func:`configured_dir`) and load them
-    from there in later processes. Returns the folder, or None when the cache is off
-    (``APFJAX_COMPILE_CACHE=off``) or the folder is refused (it belongs to someone else
-    or others may write to it: a warning says why).
+    """Keep compiled programs under the cache root ``path`` (default
+    :func:`configured_root`), in its subfolder for this JAX version and processor, and
+    load them from there in later processes. Returns the folder in use, or None when the
+    cache is off: ``APFJAX_COMPILE_CACHE=off``, or a folder refused (one that is not a
+    folder, belongs to someone else, others may write to, or cannot be written: a warning
+    says why, and a cache this process had on is switched off). ``max_mb``: the bound of
+    JAX's part (default ``APFJAX_COMPILE_CACHE_MB`` or 2,048).
 
     Before JAX is imported this sets JAX's own ``JAX_COMPILATION_CACHE_DIR`` (and the
     other cache settings) in this process's environment, which JAX reads when it is
     imported, so calling it costs no JAX start-up; child processes inherit it. After,
     it sets JAX's configuration, for the programs compiled from then on."""
     global _enabled_dir
-    folder = Path(path).expanduser() if path is not None else configured_dir()
-    if folder is None:
+
+    def off(why: str) -> None:
+        warnings.warn(f"apfjax: the compile cache is off: {why}", stacklevel=3)
+        disable_compilation_cache()
+
+    try:
+        root = Path(path).expanduser().resolve() if path is not None else configured_root()
+        mb = _max_mb(max_mb)
+    except (ValueError, RuntimeError, OSError) as exc:
+        return off(str(exc))
+    if root is None:
         return None
+    folder = root / _version_folder()
+    for where in (root, folder):
+        if where.exists() and not where.is_dir():
+            return off(f"{where}: it is not a folder")
+    if root.exists() and (why := _refuse(root)):  # before anything is made in it
+        return off(f"{root}: {why}")
     try:
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     except OSError as exc:
-        warnings.warn(f"apfjax: the compile cache is off: cannot make {folder} ({exc.strerror or exc})", stacklevel=2)
-        return None
-    why = _refuse(folder)
-    if why:
-        warnings.warn(f"apfjax: the compile cache is off: {folder}: {why}", stacklevel=2)
-        return None
-    if max_mb is None:
-        try:
-            max_mb = float(os.environ.get(ENV_SIZE, DEFAULT_MB))
-        except ValueError:
-            max_mb = DEFAULT_MB
-    settings = _settings(folder, max_mb)
+        return off(f"cannot make {folder} ({exc.strerror or exc})")
+    for where in (root, folder):
+        why = _refuse(where)
+        if why:
+            return off(f"{where}: {why}")
+    settings = _settings(folder, mb)
     if "jax" not in sys.modules:
         for name, value in settings.items():
             os.environ[name.upper()] = str(value)
@@ -168,13 +221,13 @@ def disable_compilation_cache() -> None:
         return
     for name in _settings(_enabled_dir, DEFAULT_MB):
         os.environ.pop(name.upper(), None)
+    _enabled_dir = None
     if "jax" in sys.modules:
         import jax
         from jax._src import compilation_cache as jax_cache
 
         jax.config.update("jax_compilation_cache_dir", None)
         jax_cache.reset_cache()
-    _enabled_dir = None
 
 
 def enabled_dir() -> Path | None:

@@ -185,3 +185,14 @@ def check_numerics(scenarios, params_values: Mapping[str, np.ndarray], dtype: st
     check_parameters(params_values, dtype, source)
     lam = np.asarray(params_values["lam"], dtype=np.float64)
     check_scene_numerics(scenarios, float(lam.min()), dtype, source)
+
+
+def largest_budget(scenarios, params) -> int:
+    """The largest step budget over scenarios and grid points (float64, host); at most
+    2**62 (a budget that overflows is larger than any scan length allowed)."""
+    dist = np.hypot(*(scenarios.goal - scenarios.start).T)
+    lam = np.atleast_1d(np.asarray(params.lam, np.float64))
+    ratio = np.atleast_1d(np.asarray(params.budget_ratio, np.float64))
+    with np.errstate(over="ignore"):
+        worst = float(np.max(np.ceil(ratio[:, None] * dist[None, :] / lam[:, None])))
+    return int(worst) if worst < 2**62 else 2**62

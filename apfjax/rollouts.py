@@ -14,6 +14,7 @@ import jax
 import numpy as np
 
 from apfjax import limits
+from apfjax.limits import largest_budget  # noqa: F401  (its old home)
 from apfjax.metrics import METRIC_NAMES, STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS, Params
 from apfjax.planner import simulate_batch_jit
@@ -57,17 +58,6 @@ class RolloutResult:
 
     def metrics(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in METRIC_NAMES}
-
-
-def largest_budget(scenarios: Scenarios, params: Params) -> int:
-    """The largest step budget over scenarios and grid points (float64, host); at most
-    2**62 (a budget that overflows is larger than any scan length allowed)."""
-    dist = np.hypot(*(scenarios.goal - scenarios.start).T)
-    lam = np.atleast_1d(np.asarray(params.lam, np.float64))
-    ratio = np.atleast_1d(np.asarray(params.budget_ratio, np.float64))
-    with np.errstate(over="ignore"):
-        worst = float(np.max(np.ceil(ratio[:, None] * dist[None, :] / lam[:, None])))
-    return int(worst) if worst < 2**62 else 2**62
 
 
 def rollout(

@@ -1,7 +1,9 @@
-"""Benchmark 4: the main job end to end, as a user runs it: `apfjax sweep` on the bundled
-sweeps in fresh processes, phase by phase, with an empty compile cache (cold) and again
-with the cache it left (warm), side by side with a baseline version of apfjax (a git
-revision, run from a temporary worktree by the same Python) in the same run; and the
+"""Benchmark 4: the main job end to end, phase by phase, against a baseline revision.
+
+`apfjax sweep` on the bundled sweeps in fresh processes, as a user runs it, with an empty
+compile cache (cold) and again with the cache it left (warm), side by side with a
+baseline version of apfjax (a git revision, run from a temporary worktree by the same
+Python) in the same run; a one-point sweep's kernel against `apfjax.rollout`; and the
 start-up of `apfjax --help` and of a bad-input error.
 
     python benchmarks/end_to_end.py [--sweeps paper,random,traps] [--baseline REV] [--repeats N]
@@ -130,9 +132,9 @@ def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sweeps", default="paper,random,traps")
-    ap.add_argument("--baseline", default=DEFAULT_BASELINE, help="git revision to compare with ('none': skip)")
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--sweeps", default="paper,random,traps", help="bundled sweeps to run, comma-separated [paper,random,traps]")
+    ap.add_argument("--baseline", default=DEFAULT_BASELINE, help=f"git revision to compare with ('none': skip) [{DEFAULT_BASELINE}]")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of each, the best kept [1]")
     ap.add_argument("--small-only", action="store_true", help="only the small sweeps against rollout")
     args = ap.parse_args()
     if args.small_only:

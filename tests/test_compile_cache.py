@@ -30,9 +30,10 @@ def _sweep(tmp_path, out, cache, *extra, env=None):
 def test_a_second_process_compiles_nothing_new(tmp_path):
     cache = tmp_path / "cache"
     first, _ = _sweep(tmp_path, tmp_path / "a", cache)
-    assert first["compile_cache"]["folder"] == str(cache)
+    folder = first["compile_cache"]["folder"]
+    assert folder.startswith(str(cache) + "/jaxlib-")  # a subfolder per JAX version and processor
     assert first["compile_cache"]["programs_written"] >= 1 and first["compile_cache"]["programs_loaded"] == 0
-    assert stat.S_IMODE(cache.stat().st_mode) == 0o700
+    assert stat.S_IMODE(os.stat(folder).st_mode) == 0o700
     second, _ = _sweep(tmp_path, tmp_path / "b", cache)
     assert second["compile_cache"]["programs_written"] == 0  # every program, the kernel's included, came from the cache
     assert second["compile_cache"]["programs_loaded"] == first["compile_cache"]["programs_written"]
@@ -47,6 +48,18 @@ def test_the_environment_switches_it_off(tmp_path):
     assert manifest["compile_cache"]["folder"] is None
 
 
+@pytest.mark.parametrize("setting", [{"APFJAX_COMPILE_CACHE_MB": "nan"}, {"APFJAX_COMPILE_CACHE_MB": "0"},
+                                     {"APFJAX_COMPILE_CACHE": "~nosuchuser_apfjax/x"}, {"APFJAX_COMPILE_CACHE": "FILE"}])
+def test_a_bad_setting_is_one_warning_and_the_sweep_runs(tmp_path, setting):
+    (tmp_path / "FILE").write_text("not a folder")
+    setting = {k: (str(tmp_path / "FILE") if v == "FILE" else v) for k, v in setting.items()}
+    cache = setting.pop("APFJAX_COMPILE_CACHE", tmp_path / "cache")
+    manifest, done = _sweep(tmp_path, tmp_path / "a", cache, env=setting)
+    assert manifest["compile_cache"]["folder"] is None
+    lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("apfjax: the compile cache is off:"), done.stderr
+
+
 def test_a_folder_others_may_write_to_is_not_used(tmp_path):
     cache = tmp_path / "shared"
     cache.mkdir()
@@ -54,7 +67,7 @@ def test_a_folder_others_may_write_to_is_not_used(tmp_path):
     manifest, done = _sweep(tmp_path, tmp_path / "a", cache)
     assert manifest["compile_cache"]["folder"] is None
     assert "compile cache is off" in done.stderr and "others may write to it" in done.stderr
-    assert not any(cache.iterdir())
+    assert not any(cache.iterdir())  # nothing made in it
 
 
 def test_the_python_api_enables_it(tmp_path):
@@ -62,7 +75,7 @@ def test_the_python_api_enables_it(tmp_path):
         import apfjax
         from apfjax import compile_cache
         folder = apfjax.enable_compilation_cache({str(tmp_path / 'c')!r})
-        assert str(folder) == {str(tmp_path / 'c')!r}
+        assert str(folder.parent) == {str(tmp_path / 'c')!r}
         compile_cache.listen()
         apfjax.rollout(apfjax.paper_cases(), apfjax.Params(), max_steps=50)
         print(compile_cache.counts()["hits"], compile_cache.counts()["writes"])

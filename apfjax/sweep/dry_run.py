@@ -65,23 +65,30 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
             limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200, calibrate: bool = True) -> DryRun:
     """The sweep :func:`apfjax.sweep.run_sweep` would run with these arguments, checked the
     same way (InputError for what it would refuse); nothing is written to ``out``."""
-    import jax
-
-    from apfjax import compile_cache
-    from apfjax.sweep.kernel import Kernel, trajectory_bytes
-
     out = Path(out)
     ready = runner.prepare_sweep(spec, out, resume=resume, force=force, dtype=dtype, chunk_runs=chunk_runs,
                                  memory_mb=memory_mb, record=record, limits=limits, figure_format=figure_format, dpi=dpi)
+    if ready.previous is not None:
+        folder_lock_free(out)  # refused, as the run would be, while another process works there
     spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan
     done = runner.verified_done(out, ready.previous, plan, lambda _: None) if resume else {}
     if ready.previous is None:
         folder = "a new sweep folder" if not out.exists() else "an empty folder"
     elif force:
         folder = "replaces the sweep there (--force removes only its files)"
+    elif ready.previous["complete"] and len(done) == len(plan) and not runner.stale_outputs(out, ready.previous):
+        folder = "the sweep there is complete and every file checks out: the run would do nothing"
     else:
         folder = f"resumes the sweep there: {len(done)} of {len(plan)} chunks already done"
     pending = [c for c in plan.chunks if c.index not in done]
+    if "would do nothing" in folder:
+        return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
+                      plan.chunks[0].shape, 0, [], 0.0, 0.0, 0, 0, {})
+
+    import jax  # only now: the checks above answer without it
+
+    from apfjax import compile_cache
+    from apfjax.sweep.kernel import Kernel, trajectory_bytes
 
     kernel = Kernel()
     by_program: dict = {}
@@ -131,11 +138,41 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
         "reference": 0.0 if resume and ready.previous and ready.previous.get("reference") else 5e-4 * len(scenarios),
         "heatmaps and recording": max(heatmaps * HEATMAP_S / 2, ready.logged_runs * RECORDED_RUN_S),
     }
-    sources = {}
-    for label in ready.sources:
-        sources[str(label)] = sources.get(str(label), 0) + 1
-    return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), sources, len(plan), plan.chunks[0].shape,
-                  len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
+    return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
+                  plan.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
+
+
+def _sources(labels) -> dict:
+    out = {}
+    for label in labels:
+        out[str(label)] = out.get(str(label), 0) + 1
+    return out
+
+
+def folder_lock_free(out: Path) -> None:
+    """InputError, as the run would give, when another process holds ``out``'s lock
+    (tested with a shared lock on the lock file, taken and dropped at once; nothing is
+    written)."""
+    import fcntl
+    import os
+
+    from apfjax.errors import InputError
+    from apfjax.sweep.folder import LOCK
+
+    try:
+        fd = os.open(out / LOCK, os.O_RDONLY)
+    except OSError:
+        return  # no lock file: nobody holds it
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+        raise InputError(f"is in use by another apfjax process (PID {holder if holder.isdigit() else 'unknown'}); wait for it "
+                         "to finish or stop it", source=str(out), field="out") from None
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def format_dry_run(d: DryRun) -> str:
@@ -145,9 +182,15 @@ def format_dry_run(d: DryRun) -> str:
              f"({', '.join(f'{k}: {v:,}' for k, v in d.sources.items())}); max_steps {spec.max_steps:,}, {spec.dtype}",
              f"folder {d.out}: {d.folder}",
              f"chunks: {d.chunks:,} of {d.chunk_shape[0]:,} x {d.chunk_shape[1]:,} runs; {d.pending:,} to compute"]
+    if not d.estimate:  # complete: nothing to run
+        lines.append("nothing was written")
+        return "\n".join(lines)
     cached = [p.cached for p in d.programs if p.cached is not None]
-    lines.append(f"programs: {len(d.programs)}" + (f", {sum(cached)} of them already in the compile cache" if cached else
-                                                   " (compile cache off)"))
+    if not d.programs:
+        lines.append("programs: none (every chunk is done; the run would write the outputs)")
+    else:
+        lines.append(f"programs: {len(d.programs)}" + (f", {sum(cached)} of them already in the compile cache" if cached else
+                                                       " (compile cache off)"))
     for p in d.programs:
         state = "" if p.cached is None else (" cached," if p.cached else " compiled now,")
         calibration = (f"; {p.calibration_runs} runs in {p.calibration_s:.3f} s, chunks about {p.estimate_s:.2f} s"

@@ -208,8 +208,7 @@ class SweepSpec:
         so that the budget, not the scan length, ends every run. InputError above the limit."""
         if self.max_steps is not None:
             return self
-        from apfjax.limits import check_max_steps
-        from apfjax.rollouts import largest_budget
+        from apfjax.limits import check_max_steps, largest_budget
 
         # The grid is a full product, so its largest budget is at the largest ratio and smallest lam.
         extreme = Params(lam=min(self.values("lam")), budget_ratio=max(self.values("budget_ratio")))
