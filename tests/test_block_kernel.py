@@ -24,7 +24,7 @@ def _assert_metrics_equal(a, b, close=True):
 
 
 @pytest.mark.parametrize("restore", ["reset", "gradual"])
-@pytest.mark.parametrize("variant", ["adaptive", "traditional"])
+@pytest.mark.parametrize("variant", ["adaptive", pytest.param("traditional", marks=pytest.mark.slow)])
 def test_block_equals_scan_with_trajectories_in_float64(random_scenarios, variant, restore):
     sc = random_scenarios.subset(range(40))
     params = GRID.replace(variant=variant, restore=restore)
@@ -42,6 +42,7 @@ def test_block_equals_scan_with_trajectories_in_float64(random_scenarios, varian
     assert (np.asarray(metrics.steps).reshape(-1)[n:] == 0).all()
 
 
+@pytest.mark.slow  # several programs compiled: left out of the quick loop
 def test_block_equals_queue_in_float32():
     """Small chunks and large ones go through different programs; they take the same steps."""
     sc = generate("random", {"count": 30, "seed": 8, "obstacles": [2, 9]})
@@ -53,6 +54,7 @@ def test_block_equals_queue_in_float32():
     assert same.mean() >= 0.97  # float32 near-ties may go either way between programs (docs/method.md, numerics)
 
 
+@pytest.mark.slow  # several programs compiled: left out of the quick loop
 def test_traced_restore_equals_the_static_rule(random_scenarios):
     """One program for both restore rules takes exactly the steps of each rule's own program."""
     sc = random_scenarios.subset(range(50))
@@ -67,6 +69,7 @@ def test_traced_restore_equals_the_static_rule(random_scenarios):
         _assert_metrics_equal(static, traced, close=False)
 
 
+@pytest.mark.slow  # several programs compiled: left out of the quick loop
 def test_replay_uses_one_program_for_both_rules(random_scenarios):
     sc = random_scenarios.subset(range(12))
     points = [{**dict(zip(apfjax.NUMERIC_FIELDS, [getattr(apfjax.Params(), f) for f in apfjax.NUMERIC_FIELDS])), "K": 120,

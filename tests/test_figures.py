@@ -17,6 +17,8 @@ from apfjax.errors import OutputError
 from apfjax.sweep import load_sweep, outputs
 from apfjax.sweep.figures import HeatmapWorkers, split
 
+pytestmark = pytest.mark.slow  # a sweep from the command line and worker processes: left out of the quick loop
+
 
 @pytest.fixture(scope="module")
 def small_summary(small_run):
