@@ -110,7 +110,7 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
         calibration_s = estimate_s = 0.0
         if calibrate:
             with jax.enable_x64(inputs0.dtype == "float64"):
-                args = kernel._arguments(inputs0, n, kind)
+                args = kernel.arguments(inputs0, n, kind)
                 t = time.perf_counter()
                 result = jax.block_until_ready(program(*args))
                 calibration_s = time.perf_counter() - t

@@ -60,7 +60,7 @@ class Kernel:
         return (params.K, params.variant, inputs.dtype, inputs.max_steps, inputs.chunk.shape, inputs.scenarios.capacity,
                 *program_of(inputs, self.lanes))
 
-    def _arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):
+    def arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):
         """The program's arguments: (batch, params, n_runs[, first_run], gradual)."""
         params, gradual = sweep_kernel.without_restore(inputs.params)
         args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jnp.asarray(np.int32(n_runs)))
@@ -76,7 +76,7 @@ class Kernel:
         kind, record = key[-2:]
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
-            args = self._arguments(inputs, 0, kind)
+            args = self.arguments(inputs, 0, kind)
             kept = compile_cache.load_executable((key, self.lanes), args)
             if kept is not None:  # the very executable an earlier process compiled: nothing traced or compiled
                 self._compiled[key] = kept
@@ -106,7 +106,7 @@ class Kernel:
         kind = self.programs(inputs)[-2]
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
-            args = self._arguments(inputs, chunk.runs, kind)  # padding is never run
+            args = self.arguments(inputs, chunk.runs, kind)  # padding is never run
             result = jax.block_until_ready(program(*args))
             metrics, trajectories = result if kind == "block" else (result, None)
             metrics = jax.tree.map(np.asarray, metrics)
