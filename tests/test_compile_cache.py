@@ -139,6 +139,8 @@ def test_dry_run_writes_nothing_and_says_what_it_would_run(tmp_path):
     assert refused.returncode == 2 and "holds a finished sweep" in refused.stderr
     forced = cli("sweep", str(path), "--out", str(out), "--dry-run", "--force", env=env)
     assert forced.returncode == 0 and "replaces the sweep there" in forced.stdout
+    resumed = cli("sweep", str(path), "--out", str(out), "--dry-run", "--resume", env=env)
+    assert resumed.returncode == 0 and "the run would do nothing" in resumed.stdout and "estimated" not in resumed.stdout
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
     bad = cli("sweep", str(path), "--out", str(tmp_path / "x"), "--dry-run", "--chunk-size", "0")
     assert bad.returncode == 2 and not (tmp_path / "x").exists()

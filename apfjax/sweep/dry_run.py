@@ -72,16 +72,18 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
         folder_lock_free(out)  # refused, as the run would be, while another process works there
     spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan
     done = runner.verified_done(out, ready.previous, plan, lambda _: None) if resume else {}
+    nothing_to_do = False
     if ready.previous is None:
         folder = "a new sweep folder" if not out.exists() else "an empty folder"
     elif force:
         folder = "replaces the sweep there (--force removes only its files)"
     elif ready.previous["complete"] and len(done) == len(plan) and not runner.stale_outputs(out, ready.previous):
         folder = "the sweep there is complete and every file checks out: the run would do nothing"
+        nothing_to_do = True
     else:
         folder = f"resumes the sweep there: {len(done)} of {len(plan)} chunks already done"
     pending = [c for c in plan.chunks if c.index not in done]
-    if "would do nothing" in folder:
+    if nothing_to_do:
         return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
                       plan.chunks[0].shape, 0, [], 0.0, 0.0, 0, 0, {})
 
