@@ -88,16 +88,26 @@ def test_a_worker_that_cannot_write_reports_the_file(small_summary, tmp_path):
     assert not [p for p in folder.iterdir() if p.name.startswith(".")]  # no temporary left
 
 
-def test_workers_end_with_the_sweep_process():
-    script = textwrap.dedent("""
-        import os, sys
+def test_workers_end_with_the_sweep_process(small_summary, tmp_path):
+    """Killed while its workers draw: they end, quietly (their answers meet a closed pipe)."""
+    spec, rows, _ = small_summary
+    import pickle
+
+    job = tmp_path / "job.pickle"
+    job.write_bytes(pickle.dumps((rows, spec.heatmaps(), spec.params, spec.name)))
+    script = textwrap.dedent(f"""
+        import os, pickle, sys
+        from pathlib import Path
         from apfjax.sweep.figures import HeatmapWorkers
+        rows, maps, fixed, title = pickle.loads(Path({str(job)!r}).read_bytes())
         workers = HeatmapWorkers()
+        workers.draw(Path({str(tmp_path / "h")!r}), rows, maps, fixed, title, fmt="png", dpi=200)
         print(" ".join(str(p.pid) for p in workers.procs), flush=True)
         sys.stdin.readline()
         os._exit(0)  # gone without closing them, as a kill leaves them
     """)
-    parent = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    parent = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
     pids = [int(p) for p in parent.stdout.readline().split()]
     assert len(pids) == 2
     parent.stdin.write("\n")
@@ -119,6 +129,8 @@ def test_workers_end_with_the_sweep_process():
     for pid in alive:
         os.kill(pid, signal.SIGKILL)
     assert not alive
+    err = parent.stderr.read()
+    assert "Traceback" not in err and "Error" not in err, err
 
 
 def test_planned_rows_hold_the_summary_runs(small_summary):

@@ -68,6 +68,16 @@ def worker_main() -> None:
 
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # standard output carries the answers only
+    try:
+        _serve(stdin, stdout)
+    except (BrokenPipeError, EOFError, OSError, pickle.UnpicklingError):  # the sweep process is gone: end quietly
+        from apfjax import files
+
+        files.remove_live_temporaries()
+        os._exit(0)
+
+
+def _serve(stdin, stdout) -> None:
     painter = plots.Painter()
     while (job := _receive(stdin)) is not None:
         kind, args = job
