@@ -57,8 +57,10 @@ def run_sweep(python_path: Path, sweep: Path, out: Path, cache: Path | None, for
         raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stderr}")
     manifest = json.loads((out / "manifest.json").read_text())
     size = sum(p.stat().st_size for p in cache.rglob("*") if p.is_file()) if cache and cache.exists() else 0
-    return {"wall": wall, "phases": phases(wall, manifest["timings"]), "compile_cache": manifest.get("compile_cache"),
-            "cache_mb": size / 2**20}
+    cache_counts = manifest.get("compile_cache")
+    if cache_counts:  # the counts, not the temporary folder's path
+        cache_counts = {k: v for k, v in cache_counts.items() if k != "folder"}
+    return {"wall": wall, "phases": phases(wall, manifest["timings"]), "compile_cache": cache_counts, "cache_mb": size / 2**20}
 
 
 def best(runs: list[dict]) -> dict:
