@@ -85,14 +85,6 @@ def configured_root() -> Path | None:
         raise ValueError(f"{ENV}={value!r} names no folder ({exc})") from None
 
 
-def configured_dir() -> Path | None:
-    """The folder this process's programs go to: ``ROOT/jaxlib-VERSION-PROCESSOR`` under
-    :func:`configured_root` (the processor is in the name because a program compiled for
-    one CPU's instruction set must not run on another that shares the folder)."""
-    root = configured_root()
-    return None if root is None else root / _version_folder()
-
-
 def _max_mb(max_mb) -> float:
     value = os.environ.get(ENV_SIZE) if max_mb is None else max_mb
     if value is None:
@@ -333,9 +325,3 @@ def _evict(limit: int) -> None:
         total -= oldest.stat().st_size
         with contextlib.suppress(OSError):
             oldest.unlink()
-
-
-def folder_size(folder: Path) -> tuple[int, int]:
-    """(entries, bytes) in a cache folder."""
-    entries = [p for p in Path(folder).iterdir() if p.is_file() and (p.name.endswith("-cache") or p.name.endswith(".bin"))]
-    return len(entries), sum(p.stat().st_size for p in entries)

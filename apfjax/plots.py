@@ -40,7 +40,6 @@ FONT_SIZE = 8  # points: ticks, cell text, title and labels
 # SVG / PDF text stays text (searchable, editable), not outlines or Type 3 glyphs.
 _RC = {"svg.fonttype": "none", "svg.hashsalt": "apfjax", "pdf.fonttype": 42}
 _METADATA = {"png": None, "svg": {"Date": None}, "pdf": {"CreationDate": None}}
-PNG_OPTIONS = {"compress_level": 6}  # zlib level (PIL default): level 1 saves about 8 ms a map for files 25% larger
 
 
 def _label(value) -> str:
@@ -260,7 +259,7 @@ class _Drawn:
         for a in self.changing():
             self.fig.draw_artist(a)
         mimage.imsave(path, np.asarray(canvas.buffer_rgba()), format="png", origin="upper", dpi=self.fig.dpi,
-                      metadata=metadata, pil_kwargs=PNG_OPTIONS)
+                      metadata=metadata)
 
 
 def _cell_text(text, v, lo, hi, rate) -> None:
@@ -326,12 +325,6 @@ def _redraw(drawn: _Drawn, grid, title_text, metric) -> None:
         for j, text in enumerate(row):
             _cell_text(text, grid[i, j], lo, hi, is_rate(metric))
     drawn.title.set_text(title_text)
-
-
-def layout_group(m: Map) -> tuple:
-    """Maps with the same key are drawn in one layout, mostly (the same metric, variant and
-    axes; their titles may still differ in lines): the unit to give one drawing process."""
-    return (m.metric, m.variant, m.x, m.y, tuple(len(v) for _, v in m.axes))
 
 
 def metric_scales(rows: list[dict], metrics) -> dict:
@@ -443,8 +436,7 @@ class Painter:
                 else:
                     drawn = self._new(layout, grid, title_text, xs, ys, labels, size, m, scales[m.metric], dpi)
                     with atomic_write(path) as tmp:
-                        drawn.fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt],
-                                          **({"pil_kwargs": PNG_OPTIONS} if fmt == "png" else {}))
+                        drawn.fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
                     drawn.fig.set_layout_engine("none")  # keep this layout for the other maps of the group
                     if fmt == "png":
                         drawn.save_background()

@@ -144,3 +144,19 @@ def test_dry_run_writes_nothing_and_says_what_it_would_run(tmp_path):
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
     bad = cli("sweep", str(path), "--out", str(tmp_path / "x"), "--dry-run", "--chunk-size", "0")
     assert bad.returncode == 2 and not (tmp_path / "x").exists()
+
+
+def test_dry_run_refuses_a_folder_another_process_holds(tmp_path):
+    from apfjax.sweep.folder import FolderLock
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    out = tmp_path / "out"
+    assert cli("sweep", str(path), "--out", str(out), "--chunk-size", "8", "--quiet").returncode == 0
+    lock = FolderLock(out)  # this process plays the other sweep
+    try:
+        held = cli("sweep", str(path), "--out", str(out), "--dry-run", "--resume")
+    finally:
+        lock.release()
+    assert held.returncode == 2 and f"in use by another apfjax process (PID {os.getpid()})" in held.stderr
+    assert cli("sweep", str(path), "--out", str(out), "--dry-run", "--resume").returncode == 0

@@ -19,6 +19,7 @@ from apfjax import limits as sizing
 from apfjax.limits import Limits
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep import runner
+from apfjax.sweep.folder import check_unlocked
 from apfjax.sweep.spec import SweepSpec
 
 CALIBRATION_RUNS = 64  # runs of each program's first chunk timed to estimate its speed
@@ -69,7 +70,7 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
     ready = runner.prepare_sweep(spec, out, resume=resume, force=force, dtype=dtype, chunk_runs=chunk_runs,
                                  memory_mb=memory_mb, record=record, limits=limits, figure_format=figure_format, dpi=dpi)
     if ready.previous is not None:
-        folder_lock_free(out)  # refused, as the run would be, while another process works there
+        check_unlocked(out)  # refused, as the run would be, while another process works there
     spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan
     done = runner.verified_done(out, ready.previous, plan, lambda _: None) if resume else {}
     nothing_to_do = False
@@ -149,32 +150,6 @@ def _sources(labels) -> dict:
     for label in labels:
         out[str(label)] = out.get(str(label), 0) + 1
     return out
-
-
-def folder_lock_free(out: Path) -> None:
-    """InputError, as the run would give, when another process holds ``out``'s lock
-    (tested with a shared lock on the lock file, taken and dropped at once; nothing is
-    written)."""
-    import fcntl
-    import os
-
-    from apfjax.errors import InputError
-    from apfjax.sweep.folder import LOCK
-
-    try:
-        fd = os.open(out / LOCK, os.O_RDONLY)
-    except OSError:
-        return  # no lock file: nobody holds it
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
-        raise InputError(f"is in use by another apfjax process (PID {holder if holder.isdigit() else 'unknown'}); wait for it "
-                         "to finish or stop it", source=str(out), field="out") from None
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def format_dry_run(d: DryRun) -> str:

@@ -197,6 +197,34 @@ def verify_chunk(out: Path, record: dict) -> bytes | None:
 # ----------------------------------------------------------------------------- lock
 
 
+def _in_use(out: Path, fd: int) -> InputError:
+    """The refusal of a folder whose lock (open as ``fd``) another process holds."""
+    holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+    holder = holder if holder.isdigit() else "unknown"
+    return InputError(f"is in use by another apfjax process (PID {holder}); wait for it to finish or stop it",
+                      source=str(out), field="out")
+
+
+def check_unlocked(out: Path) -> None:
+    """The InputError :class:`FolderLock` would raise when another process holds
+    ``out``'s lock, found without taking the lock or writing anything (a shared lock on
+    the lock file, dropped at once); nothing when there is no lock file."""
+    import fcntl
+
+    try:
+        fd = os.open(out / LOCK, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise _in_use(out, fd) from None
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 class FolderLock:
     """An exclusive lock on run folder ``out`` for this process (``fcntl.flock`` on
     ``out/.apfjax.lock``, which holds the PID). Released when the process ends, however
@@ -213,11 +241,9 @@ class FolderLock:
         try:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(self.fd, 32, 0).decode("ascii", "replace").strip()
-            holder = holder if holder.isdigit() else "unknown"
+            error = _in_use(out, self.fd)
             os.close(self.fd)
-            raise InputError(f"is in use by another apfjax process (PID {holder}); wait for it to finish "
-                             "or stop it", source=str(out), field="out") from None
+            raise error from None
         except OSError as exc:
             os.close(self.fd)
             raise OutputError(self.path, exc, action="cannot lock") from None
