@@ -153,8 +153,13 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--dry-run", action="store_true",
                        help="check the sweep and print what it would run (runs, chunks, programs, memory, an estimated "
                             "time); write nothing")
+    sweep.add_argument("--no-report", action="store_true", help="do not write DIR/report.html (apfjax report DIR writes it later)")
     _add_cache_flag(sweep)
     sweep.set_defaults(run=_run_sweep)
+
+    report = sub.add_parser("report", help="write a finished run folder's report.html again (one self-contained page)")
+    report.add_argument("folder", metavar="DIR", help="a finished apfjax sweep folder")
+    report.set_defaults(run=_run_report)
 
     view = sub.add_parser("view", help="open a run folder's trajectories.rrd in the Rerun viewer (needs a display)")
     view.add_argument("folder", metavar="DIR", help="a run folder (or an .rrd file)")
@@ -292,7 +297,7 @@ def _run_sweep(args: argparse.Namespace) -> int:
             spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
             chunk_runs=args.chunk_size, progress=not args.quiet, record=record, log=_warn,
             limits=Limits.lifted() if args.allow_large else DEFAULT, figure_format=args.figure_format, dpi=args.dpi,
-            **kwargs,
+            report=not args.no_report, **kwargs,
         )
     except KeyboardInterrupt:
         print(hint, file=sys.stderr)
@@ -308,7 +313,7 @@ def _run_sweep(args: argparse.Namespace) -> int:
 
 
 def _print_sweep_summary(outcome, spec) -> None:
-    from apfjax.report import format_table
+    from apfjax.tables import format_table
     from apfjax.sweep.outputs import by_source, pooled
 
     rows = sorted(pooled(outcome.summary), key=lambda r: (-r["success_rate"], -r["success_ci_low"], r["grid_index"]))
@@ -323,7 +328,7 @@ def _print_sweep_summary(outcome, spec) -> None:
     t = m["timings"]
     size = f"{m['runs']} runs ({m['scenarios']} scenarios x {m['grid_points']} grid points)"
     if not outcome.computed:
-        print(f"{spec.name}: {size}, complete; nothing computed or written in this session")
+        print(f"{spec.name}: {size}, complete; nothing computed in this session")
     else:
         session = m["sessions"][-1]
         timing = f"{t['total_s']:.1f} s (compile {t['compile_s']:.1f} s, kernel {t['kernel_s']:.1f} s)"
@@ -342,6 +347,8 @@ def _print_sweep_summary(outcome, spec) -> None:
     print(f"heatmaps:  {outcome.out / 'heatmaps'} ({len(outcome.heatmaps)} {kind})")
     if outcome.recording is not None:
         print(f"recording: {outcome.recording}")
+    if outcome.report is not None:
+        print(f"report:    {outcome.report} (open it in a browser)")
     nodes = m.get("execution", {}).get("nodes")
     if nodes:
         for node, info in nodes.items():
@@ -405,7 +412,7 @@ def _run_plan(args: argparse.Namespace) -> int:
         for row in rows:  # strict JSON: an infinite shortest length or a NaN optimality is null
             print(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}))
     else:
-        from apfjax.report import format_table
+        from apfjax.tables import format_table
 
         print(format_table(rows, PLAN_COLUMNS))
         print(_plan_total(result) + f"; {int(reference.feasible.sum())}/{len(scenarios)} feasible")
@@ -475,6 +482,14 @@ def _run_view(args: argparse.Namespace) -> int:
                          f"on a machine with one (rerun {rrd}) or in a browser (rerun --web-viewer {rrd})",
                          source=str(rrd), field="view")
     return subprocess.call([sys.executable, "-m", "rerun", str(rrd)])
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from apfjax.report import write_report
+
+    path, info = write_report(Path(args.folder))
+    print(f"wrote {path} ({info['bytes'] / 1e6:.1f} MB, in {info['seconds']:.1f} s); open it in a browser (it needs no network)")
+    return 0
 
 
 def _run_compare(args: argparse.Namespace) -> int:

@@ -52,11 +52,10 @@ from pathlib import Path
 import numpy as np
 
 from apfjax.errors import InputError, short
-from apfjax.files import sha256_file
 from apfjax.limits import is_number
 from apfjax.params import UNUSED_BY_VARIANT
 from apfjax.plots import slug
-from apfjax.report import format_table, format_value
+from apfjax.tables import format_table, format_value
 from apfjax.stats import paired_comparison, paired_counts
 from apfjax.sweep import folder as runfolder
 from apfjax.sweep.spec import ALL_PARAMS
@@ -105,18 +104,6 @@ def _manifest(folder: Path) -> dict | None:
         head, _, tail = exc.detail.rpartition("; ")
         detail = head if head and "out folder" in tail else exc.detail  # advice about --out of apfjax sweep
         raise InputError(detail, source=exc.source, field=exc.field) from None
-
-
-def _verified(run_folder: Path, name: str, manifest: dict) -> Path:
-    """``run_folder/name``, which must exist and match its recorded checksum."""
-    path = run_folder / name
-    if not path.is_file():
-        raise InputError("is missing (a finished apfjax sweep folder holds it)", source=str(path))
-    recorded = (manifest.get("reference") or {}).get("sha256") if name == REFERENCE else (manifest.get("outputs") or {}).get(name)
-    if recorded and sha256_file(path) != recorded:
-        raise InputError("changed since the sweep wrote it (its SHA-256 is not the one in manifest.json); run the sweep "
-                         "again (apfjax sweep SWEEP.toml --out DIR --resume writes it anew)", source=str(path))
-    return path
 
 
 def _read_sweep_file(path: Path) -> dict:
@@ -204,8 +191,8 @@ def load_run(folder, field: str = "DIR") -> Run:
     if not manifest["complete"]:
         raise InputError("the sweep is unfinished (complete: false); finish it first (apfjax sweep SWEEP.toml --out DIR "
                          "--resume)", source=str(folder / runfolder.MANIFEST), field="complete")
-    sweep = _read_sweep_file(_verified(folder, SWEEP, manifest))
-    points, grid_index, reached, present, names = _read_results(_verified(folder, RESULTS, manifest))
+    sweep = _read_sweep_file(runfolder.verified_output(folder, SWEEP, manifest))
+    points, grid_index, reached, present, names = _read_results(runfolder.verified_output(folder, RESULTS, manifest))
     heatmap = sweep.get("heatmap", {})
     return Run(folder, str(sweep.get("name", folder.name)), manifest, dict(sweep.get("grid", {})), dict(sweep.get("params", {})),
                (heatmap.get("x"), heatmap.get("y")), points, grid_index, reached, present, names)
@@ -217,7 +204,7 @@ def _reference(run: Run):
         return None
     import pyarrow.parquet as pq
 
-    path = _verified(run.folder, REFERENCE, run.manifest)
+    path = runfolder.verified_output(run.folder, REFERENCE, run.manifest)
     table = pq.read_table(path, columns=["scenario_index", "feasible", "shortest_length"])
     order = np.argsort(np.asarray(table.column("scenario_index")))
     return (np.asarray(table.column("feasible"), dtype=bool)[order], np.asarray(table.column("shortest_length"), dtype=float)[order])
@@ -782,6 +769,11 @@ def write(comp: Comparison, out=None) -> Written:
         runfolder.write_manifest(folder, manifest)  # listed before written
         make_folder(out, "--out")
         _write_files(comp, out, figures)
+        from apfjax.files import sha256_file
+
+        sums = {n: v for n, v in (manifest.get("compare_outputs") or {}).items() if n not in earlier}
+        manifest["compare_outputs"] = {**sums, **{n: sha256_file(folder / n) for n in listed}}  # verified when read back
+        runfolder.write_manifest(folder, manifest)
         stale = [n for n in earlier if n not in listed]
         for name in stale:
             path = folder / name
@@ -869,6 +861,8 @@ def format_report(comp: Comparison, written: Written | None = None, top: int = T
         figs = len(written.figures)
         lines.append(f"wrote {written.csv} and {figs} difference heatmap{'s' if figs != 1 else ''}"
                      + (f" in {written.folder}" if figs else ""))
+        if written.owner is not None:
+            lines.append(f"apfjax report {written.owner} adds this comparison to {written.owner / 'report.html'}")
         if written.left:
             lines.append(f"note: {written.folder} also holds {len(written.left)} file(s) this compare did not write "
                          f"({', '.join(written.left[:3])}{', ...' if len(written.left) > 3 else ''}), left as they are")

@@ -28,7 +28,7 @@ import numpy as np
 from apfjax.files import atomic_write
 from apfjax.limits import is_number
 from apfjax.params import UNUSED_BY_VARIANT
-from apfjax.report import format_value
+from apfjax.tables import format_value
 
 FORMATS = ("png", "svg", "pdf")
 HEATMAP_DPI = 200
@@ -58,7 +58,7 @@ def _check_format(fmt: str) -> str:
 
 
 def tick_labels(values) -> list[str]:
-    """The axis values as the terminal table prints them (:func:`apfjax.report.format_value`:
+    """The axis values as the terminal table prints them (:func:`apfjax.tables.format_value`:
     4 significant digits), with more digits only where 4 would print two values alike."""
     labels = [format_value(v) for v in values]
     if len(set(labels)) < len(set(values)):

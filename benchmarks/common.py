@@ -82,7 +82,7 @@ def peak_rss_mb() -> float:
 
 
 def table(rows: list[dict], columns: list[str]) -> str:
-    from apfjax.report import format_table
+    from apfjax.tables import format_table
 
     return format_table(rows, columns)
 

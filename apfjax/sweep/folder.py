@@ -124,6 +124,22 @@ def read_manifest(out: Path) -> dict | None:
     return validate_manifest(data, out)
 
 
+def verified_output(out: Path, name: str, manifest: dict) -> Path:
+    """``out/name``, a finished sweep's output, which must exist and match the SHA-256 the
+    manifest records for it (``outputs``; ``reference`` for reference.parquet). InputError
+    naming the file otherwise."""
+    from apfjax.files import sha256_file
+
+    path = out / name
+    if not path.is_file():
+        raise InputError("is missing (a finished apfjax sweep folder holds it)", source=str(path))
+    recorded = (manifest.get("reference") or {}).get("sha256") if name == "reference.parquet" else (manifest.get("outputs") or {}).get(name)
+    if recorded and sha256_file(path) != recorded:
+        raise InputError("changed since the sweep wrote it (its SHA-256 is not the one in manifest.json); run the sweep "
+                         "again (apfjax sweep SWEEP.toml --out DIR --resume writes it anew)", source=str(path))
+    return path
+
+
 def write_manifest(out: Path, manifest: dict) -> None:
     with atomic_write(out / MANIFEST) as tmp:
         tmp.write_text(json.dumps(manifest, indent=1) + "\n")

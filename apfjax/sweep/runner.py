@@ -58,6 +58,7 @@ class SweepOutcome:
     recording: Path | None
     manifest: dict
     computed: bool = True  # False when a resumed folder was complete and nothing was done
+    report: Path | None = None  # report.html, when written or already there
 
 
 @dataclasses.dataclass
@@ -269,6 +270,12 @@ def _output_names(heatmaps: list[str]) -> list[str]:
 def output_checksums(out: Path, names: list[str]) -> dict:
     """{name: SHA-256} of the outputs of ``names`` that exist."""
     return {n: sha256_file(out / n) for n in names if (out / n).is_file()}
+
+
+def _report_intact(out: Path, manifest: dict) -> bool:
+    """Whether ``out/report.html`` is the page the manifest records (``report``)."""
+    recorded = (manifest.get("report") or {}).get("sha256")
+    return bool(recorded) and (out / "report.html").is_file() and sha256_file(out / "report.html") == recorded
 
 
 def stale_outputs(out: Path, manifest: dict) -> list[str]:
@@ -523,6 +530,7 @@ def run_sweep(
     limits: Limits = sizing.DEFAULT,
     figure_format: str = "png",
     dpi: int = 200,
+    report: bool = True,
 ) -> SweepOutcome:
     """Run ``spec`` into folder ``out`` and write every output.
 
@@ -536,12 +544,16 @@ def run_sweep(
     recording. executor: where chunks run (:mod:`apfjax.sweep.executors`; default this
     process). limits: what the sweep may cost (:class:`apfjax.limits.Limits`).
     figure_format, dpi: the heatmaps' format ("png", "svg" or "pdf"; the recording shows
-    PNG heatmaps only) and resolution.
+    PNG heatmaps only) and resolution. report: write ``report.html`` at the end
+    (:mod:`apfjax.report`); a complete folder whose report is missing or changed gets it
+    written again.
 
     Raises :class:`InputError` for bad or too large input before writing anything,
     :class:`~apfjax.errors.OutputError` when a file cannot be written and
     :class:`SweepError` if a chunk comes out non-finite; a later ``resume`` completes.
     """
+    from apfjax.report.build import REPORT, write_report
+
     t_start = time.perf_counter()
     out = Path(out)
     log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -558,11 +570,18 @@ def run_sweep(
         if previous is not None and previous["complete"] and len(done) == len(plan):
             stale = stale_outputs(out, previous)
             if not stale:
-                log(f"{out}: the sweep is complete and every file checks out against the manifest; nothing to do")
+                page = _existing(out / REPORT)
+                if report and not _report_intact(out, previous):
+                    log(f"{out}: the sweep is complete and every file checks out against the manifest; writing {REPORT}, "
+                        "which is missing or changed")
+                    page, _ = write_report(out, lock=False)
+                    previous = runfolder.read_manifest(out)
+                else:
+                    log(f"{out}: the sweep is complete and every file checks out against the manifest; nothing to do")
                 rows = outputs.summarise(out / "results.parquet", spec)
                 return SweepOutcome(out, rows, out / "results.parquet", out / "summary.csv",
                                     [out / "heatmaps" / h for h in heatmaps], _existing(out / "trajectories.rrd"),
-                                    previous, computed=False)
+                                    previous, computed=False, report=page)
             log(f"{out}: {', '.join(stale)} changed or missing since the sweep finished; writing the outputs again")
         manifest = new_manifest(spec, scenarios, plan, fingerprint, previous, heatmaps)
         session.update(finished=None, chunks_computed=0)
@@ -608,8 +627,13 @@ def run_sweep(
         session.update(finished=_now(), timings=timings)  # chunks_computed was counted chunk by chunk
         manifest.update(complete=True, finished=session["finished"], execution=executor.describe(), timings=timings,
                         outputs=output_checksums(out, _output_names(heatmaps)))
+        manifest.pop("report", None)  # the page of an earlier session no longer describes this folder
         _record(out, manifest, done)
+        page = None
+        if report:
+            page, _ = write_report(out, lock=False)
+            manifest = runfolder.read_manifest(out)
     finally:
         lock.release()
     return SweepOutcome(out, rows, out / "results.parquet", out / "summary.csv", heatmap_paths, recording, manifest,
-                        computed=True)
+                        computed=True, report=page)

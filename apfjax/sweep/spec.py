@@ -260,8 +260,10 @@ def _fail(path, key, why):
     return InputError(why, source=str(path), field=key)
 
 
-def load_sweep(path: str | Path) -> SweepSpec:
-    """Read and validate a sweep file; raises :class:`InputError` naming the key."""
+def load_sweep(path: str | Path, *, files_must_exist: bool = True) -> SweepSpec:
+    """Read and validate a sweep file; raises :class:`InputError` naming the key.
+    ``files_must_exist=False`` accepts scenario files that are not there (to read a
+    finished run folder's ``sweep.toml`` after its scenario files moved)."""
     path = Path(path)
     text = read_text_file(path, "sweep file")
     try:
@@ -272,10 +274,10 @@ def load_sweep(path: str | Path) -> SweepSpec:
         raise InputError("not a sweep file: nested too deeply", source=str(path)) from None
     except ValueError as exc:  # integers of more than 4300 digits
         raise InputError(f"not valid TOML ({str(exc).split(';')[0]})", source=str(path)) from None
-    return parse_sweep(data, path)
+    return parse_sweep(data, path, files_must_exist=files_must_exist)
 
 
-def parse_sweep(data: dict, path: str | Path) -> SweepSpec:
+def parse_sweep(data: dict, path: str | Path, *, files_must_exist: bool = True) -> SweepSpec:
     path = Path(path)
     unknown = [k for k in data if k not in TOP_KEYS]
     if unknown:
@@ -296,7 +298,7 @@ def parse_sweep(data: dict, path: str | Path) -> SweepSpec:
     if dtype not in ("float32", "float64"):
         raise _fail(path, "dtype", f"must be 'float32' or 'float64', got {short(dtype)}")
 
-    sources = _parse_sources(data.get("scenarios"), path)
+    sources = _parse_sources(data.get("scenarios"), path, files_must_exist)
     params = _parse_params(data.get("params", {}), path)
     grid = _parse_grid(data.get("grid", {}), params, path)
     variants = next((a.values for a in grid if a.name == "variant"), (params.get("variant", Params().variant),))
@@ -323,7 +325,7 @@ def _parse_metrics(raw, path) -> tuple[str, ...]:
     return tuple(raw)
 
 
-def _parse_sources(raw, path) -> list[Source]:
+def _parse_sources(raw, path, files_must_exist: bool = True) -> list[Source]:
     if raw is None:
         raise _fail(path, "scenarios", "missing: add one or more [[scenarios]] tables")
     if not isinstance(raw, list) or not raw:
@@ -367,7 +369,7 @@ def _parse_sources(raw, path) -> list[Source]:
                 found = file.is_file()
             except (OSError, ValueError) as exc:  # a name too long, a NUL byte
                 raise _fail(path, f"{key}.file", f"cannot be used as a file name ({getattr(exc, 'strerror', None) or exc})") from None
-            if not found:
+            if not found and files_must_exist:
                 raise _fail(path, f"{key}.file", f"no such scenario file: {short(entry['file'])}")
             sources.append(Source(file=str(file), label=label))
             continue

@@ -1,0 +1,249 @@
+"""Gather a finished run folder into a report and write ``report.html``.
+
+:func:`write_report` is what ``apfjax sweep`` (at its end) and ``apfjax report DIR``
+call: under the folder's lock, ``report.html`` is listed in the manifest before it is
+written (so ``apfjax sweep --force`` removes it), written to a temporary name and
+renamed, and its SHA-256 recorded in the manifest (``report``). Every file it reads is
+verified first against the checksum the manifest holds for it.
+"""
+
+from __future__ import annotations
+
+import datetime
+import html
+import re
+import time
+from pathlib import Path
+
+from apfjax.errors import InputError
+from apfjax.sweep import folder as runfolder
+
+REPORT = "report.html"
+COMPARE_CSV = re.compile(r"compare/([^/]+(?:/[^/]+)*)/compare\.csv")
+FILE_NOTES = {
+    "results.parquet": "one row per run: parameters, outcome and metrics, the shortest-path reference",
+    "summary.csv": "one row per grid point (and scenario source): rates, Wilson intervals, medians",
+    "reference.parquet": "each scenario's shortest free path: feasible, length and its pieces",
+    "trajectories.rrd": "the logged runs, scenes and heatmaps for the Rerun viewer",
+    "sweep.toml": "the resolved sweep: reruns as it is",
+    "manifest.json": "what apfjax wrote here, with checksums, timings, versions and devices",
+    REPORT: "this page",
+}
+
+
+def _size(path: Path) -> str:
+    try:
+        n = path.stat().st_size
+    except OSError:
+        return "-"
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return "-"
+
+
+def _first_names(path: Path, S: int) -> list:
+    """(S,) scenario names by index: the first grid point's rows of results.parquet."""
+    import pyarrow.parquet as pq
+
+    names: list = []
+    for batch in pq.ParquetFile(path).iter_batches(columns=["scenario"], batch_size=max(1, min(S, 65536))):
+        names += batch.column("scenario").to_pylist()
+        if len(names) >= S:
+            break
+    return names[:S]
+
+
+def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int) -> tuple:
+    """(gallery for the page, the runs to look up in results.parquet, a check to run with
+    what the lookup found)."""
+    from apfjax.report import gallery
+    from apfjax.sweep.outputs import pooled, used_params
+
+    rec = folder / "trajectories.rrd"
+    if "trajectories.rrd" not in (manifest.get("outputs") or {}):
+        why = ("no recording: the sweep ran with --trajectories none (or RERUN=off), so no run was logged" if not rec.exists()
+               else "trajectories.rrd is not one of this sweep's outputs")
+        return {"settings": [], "note": f"No drawings: {why}."}, set(), lambda found: None
+    runfolder.verified_output(folder, "trajectories.rrd", manifest)
+    logged, scenes = gallery.read_recording(rec, names)
+    failures = sorted(((r["grid_index"], r["runs"] - int(round(r["success_rate"] * r["runs"]))) for r in pooled(rows)),
+                      key=lambda t: (-t[1], t[0]))
+    failures = [f for f in failures if f[1] > 0]
+    chosen = gallery.pick(failures, logged)
+    swept = [a.name for a in spec.grid]
+    failed_at = dict(failures)
+    runs_at = {r["grid_index"]: r["runs"] for r in pooled(rows)}
+    settings = []
+    for g, runs in chosen:
+        point = used_params(spec.grid_point(g))
+        params = ", ".join(f"{k}={html_value(point[k])}" for k in dict.fromkeys(["variant", *swept]) if point.get(k) is not None)
+        logged_failed = sum(1 for (gg, _), r in logged.items() if gg == g and r.status != "reached")
+        drawings = []
+        for run in runs:
+            caption = f"{names[run.scenario_index]} #{run.scenario_index}: {run.status} after {len(run.path) - 1} steps"
+            drawings.append({"status": run.status, "caption": caption,
+                             "svg": gallery.svg(scenes[run.scenario_index], run, f"{caption} ({params})")})
+        settings.append({"grid_index": g, "title": f"grid point {g}: {params}: {failed_at[g]:,} of {runs_at[g]:,} runs failed"
+                         f" (drawn: {len(drawings)} of the {logged_failed} failed runs the recording logs)", "drawings": drawings})
+    if settings:
+        note = (f"The {len(settings)} settings with the most failed runs among those the recording logs failed runs of (the recording "
+                f"logs up to its --trajectories count of runs per grid point, failures first), with up to {gallery.PER_SETTING} of them "
+                "each, collisions first. Hover a drawing for its parameters.")
+    elif not failures:
+        note = "No drawings: every run reached its goal."
+    else:
+        note = "No drawings: the recording logs no failed run."
+
+    def check(found: dict) -> None:
+        for key, run in logged.items():
+            status, steps = found.get(key, (None, None))
+            if run.differs:
+                continue
+            if status != run.status or steps + 1 != len(run.path):
+                raise InputError(f"does not hold the runs results.parquet lists (grid point {key[0]}, scenario {key[1]}: the recording says "
+                                 f"{run.status} in {len(run.path) - 1} steps, the table {status} in {steps} steps)", source=str(rec))
+
+    return {"settings": settings, "note": note}, set(logged), check
+
+
+def html_value(v) -> str:
+    from apfjax.report.content import _describe
+
+    return _describe(v)
+
+
+def _comparisons(folder: Path, manifest: dict, spec) -> list:
+    from apfjax.files import sha256_file
+    from apfjax.report import content
+
+    out = []
+    recorded = manifest.get("compare_outputs") or {}
+    for name in manifest["files"]:
+        m = COMPARE_CSV.fullmatch(name)
+        path = folder / name
+        if not m or not path.is_file():
+            continue
+        label = name.rpartition("/")[0]
+        try:
+            if name in recorded and sha256_file(path) != recorded[name]:
+                raise InputError("changed since apfjax compare wrote it (its SHA-256 is not the one in manifest.json); run apfjax compare "
+                                 "again", source=str(path))
+            columns, rows = content.read_compare_csv(path)
+            out.append(content.comparison_panels(spec, folder, label, columns, rows))
+        except InputError as exc:
+            out.append({"name": label, "a": "?", "b": "?", "error": f"left out: {exc}", "panels": [], "table": None})
+    return out
+
+
+def _further(folder: Path, has_recording: bool) -> str:
+    rec = ("<p><code>apfjax view DIR</code> opens <code>trajectories.rrd</code> in the Rerun viewer (it needs a display), or "
+           "<code>rerun DIR/trajectories.rrd</code> where <code>rerun-sdk</code> is installed, or <code>rerun --web-viewer DIR/trajectories.rrd</code> "
+           "in a browser. Its scene view shows every logged run over its scene (hover a path for its scenario and parameters), the "
+           "<code>step</code> timeline moves the robots, and a plot shows w2 over the steps.</p>" if has_recording else
+           "<p>This sweep has no recording; <code>apfjax sweep ... --trajectories N</code> logs N runs per grid point.</p>")
+    return (rec + "<p>The tables: <code>pyarrow.parquet.read_table(\"DIR/results.parquet\")</code> (or pandas' <code>read_parquet</code>), "
+            "<code>summary.csv</code> in any spreadsheet. <code>apfjax compare DIR --axis AXIS</code> pairs the runs at two values of an axis "
+            "scene by scene; <code>apfjax report DIR</code> writes this page again (with the comparisons made since).</p>"
+            f"<p>Files in <code>{html.escape(folder.name)}/</code>:</p>")
+
+
+def _files(folder: Path, manifest: dict) -> list:
+    names = [n for n in manifest["files"] if n not in (runfolder.LOCK,)]
+    out = []
+    heatmaps = [n for n in names if n.startswith("heatmaps/")]
+    for n in names:
+        if n.startswith("heatmaps/") or (folder / n).is_file() is False and n != REPORT:
+            continue
+        note = FILE_NOTES.get(n) or ("a comparison's table: apfjax compare" if n.endswith("compare.csv") else
+                                     "a difference heatmap: apfjax compare" if n.startswith("compare/") else "")
+        out.append((n, _size(folder / n), note))
+    if heatmaps:
+        total = sum((folder / n).stat().st_size for n in heatmaps if (folder / n).is_file())
+        out.append(("heatmaps/", f"{total / 1e6:.1f} MB", f"{len(heatmaps)} heatmap images, one per map of the Heatmaps section"))
+    done = manifest["chunks"]["done"]
+    if done:
+        out.append(("chunks/", f"{len(done)} files", "the finished chunks, kept for --resume"))
+    return out
+
+
+def gather(folder, *, manifest: dict | None = None) -> dict:
+    """Everything the page shows, from finished run folder ``folder`` (read and verified).
+    InputError (naming the file and field) for a folder that is not a finished apfjax sweep."""
+    from apfjax import __version__
+    from apfjax.report import assets, content
+    from apfjax.sweep.outputs import summarise
+    from apfjax.sweep.spec import load_sweep
+
+    folder = Path(folder)
+    if manifest is None:
+        manifest = finished_manifest(folder)
+    sweep_file = runfolder.verified_output(folder, "sweep.toml", manifest)
+    results = runfolder.verified_output(folder, "results.parquet", manifest)
+    spec = load_sweep(sweep_file, files_must_exist=False)
+    S = int(manifest["scenarios"])
+    rows = summarise(results, spec)
+    names = _first_names(results, S)
+    gallery, wanted, check = _gallery(folder, manifest, spec, rows, names, S)
+    scan = content.scan_results(results, spec, S, wanted)
+    check(scan["found"])
+    v = assets.versions()
+    generated = (f"Written by apfjax {__version__} on {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC from the run folder "
+                 f"{folder.name}/ (sweep finished {manifest.get('finished') or '?'}); charts by Vega-Lite {v['vega-lite']} "
+                 f"(Vega {v['vega']}, inlined: the page needs no network).")
+    return {
+        "overview": content.overview(spec, manifest, rows, folder),
+        "heatmaps": content.heatmap_panels(spec, rows),
+        "table": content.summary_table(spec, rows),
+        "distributions": content.distributions(results, spec, scan),
+        "gallery": gallery,
+        "comparisons": _comparisons(folder, manifest, spec),
+        "further": _further(folder, "trajectories.rrd" in (manifest.get("outputs") or {})),
+        "files": _files(folder, manifest),
+        "generated": generated,
+        "bundle": assets.vega_bundle(),
+    }
+
+
+def finished_manifest(folder: Path) -> dict:
+    """The validated manifest of a finished sweep in ``folder``; InputError otherwise."""
+    if not folder.exists():
+        raise InputError("no such folder", source=str(folder))
+    if not folder.is_dir():
+        raise InputError("is not a folder", source=str(folder))
+    manifest = runfolder.read_manifest(folder)
+    if manifest is None:
+        raise InputError(f"holds no {runfolder.MANIFEST}, so it is not an apfjax sweep folder", source=str(folder))
+    if not manifest["complete"]:
+        raise InputError("holds an unfinished sweep; finish it first (apfjax sweep SWEEP.toml --out DIR --resume)", source=str(folder))
+    return manifest
+
+
+def write_report(folder, *, lock: bool = True) -> tuple[Path, dict]:
+    """Write ``folder/report.html`` (see the module's docstring). ``lock``: take the folder's
+    lock (False: the caller holds it, as the sweep does). Returns (path, {"bytes",
+    "seconds"})."""
+    from apfjax.files import sha256_bytes, write_bytes
+    from apfjax.report.page import render
+
+    t = time.perf_counter()
+    folder = Path(folder)
+    finished_manifest(folder)  # refused before the lock is taken (a missing folder gets no lock file)
+    held = runfolder.FolderLock(folder) if lock else None
+    try:
+        manifest = finished_manifest(folder)  # again, under the lock
+        report = gather(folder, manifest=manifest)
+        if REPORT not in manifest["files"]:
+            manifest["files"] = [*manifest["files"], REPORT]
+            runfolder.write_manifest(folder, manifest)  # listed before written
+            report["files"] = _files(folder, manifest)
+        data = render(report).encode("utf-8")
+        write_bytes(folder / REPORT, data)
+        seconds = round(time.perf_counter() - t, 4)
+        manifest["report"] = {"sha256": sha256_bytes(data), "bytes": len(data), "seconds": seconds}
+        runfolder.write_manifest(folder, manifest)
+    finally:
+        if held is not None:
+            held.release()
+    return folder / REPORT, {"bytes": len(data), "seconds": seconds}

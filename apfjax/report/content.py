@@ -1,0 +1,374 @@
+"""What a report shows, computed from a finished run folder's files: plain data (dicts,
+lists, numbers and strings, ready for JSON), no HTML.
+
+Every piece is a function of the folder's verified files: the heatmap panels and the
+table of :func:`apfjax.sweep.outputs.summarise` (the summary rows the sweep wrote), the
+distributions of ``results.parquet`` (streamed batch by batch), the gallery from
+``trajectories.rrd`` (:mod:`apfjax.report.gallery`) and the comparisons of
+``compare/*/compare.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from apfjax import plots
+from apfjax.errors import InputError
+from apfjax.metrics import STATUS_NAMES
+from apfjax.sweep.outputs import by_source, pooled, wilson_interval
+from apfjax.sweep.spec import POOLED
+from apfjax.tables import format_value
+
+MAX_CELLS = 400_000  # heatmap cells embedded at most (a sweep of more keeps its PNGs for the rest)
+MAX_TABLE_ROWS = 20_000  # summary rows embedded at most: the best and the worst half each
+BINS = 60
+DISTRIBUTIONS = (  # (results column, label, what it covers)
+    ("steps", "steps", "every run"),
+    ("path_length", "path length", "every run"),
+    ("optimality", "optimality (path length / shortest free path)", "reached runs of feasible scenes"),
+    ("min_clearance", "minimum clearance", "every run"),
+    ("stall_events", "stall events", "every run"),
+)
+INTEGER = {"steps", "stall_events"}
+OUTCOMES = STATUS_NAMES  # reached, collided, timeout
+TABLE_COLUMNS = ("runs", "success_rate", "success_ci_low", "success_ci_high", "collision_rate", "timeout_rate",
+                 "median_steps_success", "median_path_ratio_success", "feasible_runs", "success_rate_feasible",
+                 "median_optimality_success", "below_reference_runs")
+_CI = {"success_rate": ("success_ci_low", "success_ci_high"),
+       "success_rate_feasible": ("success_feasible_ci_low", "success_feasible_ci_high")}
+
+
+def _json_number(v):
+    """A float as JSON can hold it (None for NaN / inf), ints and strings as they are."""
+    if isinstance(v, (float, np.floating)):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+# ----------------------------------------------------------------------------- heatmaps
+
+
+def _interval(metric: str, row: dict) -> tuple:
+    """(lo, hi) of a rate's 95% Wilson interval in summary ``row`` (None, None otherwise)."""
+    if metric in _CI:
+        lo, hi = (row.get(c) for c in _CI[metric])
+        return _json_number(lo), _json_number(hi)
+    if metric in ("collision_rate", "timeout_rate") and row.get(metric) is not None and row["runs"]:
+        return wilson_interval(int(round(row[metric] * row["runs"])), row["runs"])
+    return None, None
+
+
+def heatmap_panels(spec, rows: list[dict]) -> dict:
+    """The sweep's heatmaps as interactive panels: one per (variant, x axis, y axis), each
+    map of :meth:`SweepSpec.heatmaps` reachable by its selectors (metric, source, then
+    the other axes swept for that variant).
+
+    Returns {"panels": [...], "scales": {metric: [lo, hi]}, "truncated": maps left out}.
+    A panel: id, variant, x / y (axis names or None), xlabel / ylabel, xs / ys (tick
+    labels), selectors [{name, values (labels)}], fields (of each cell row), cells (rows:
+    selector value indices, x index, y index, value, ci low, ci high, runs, text),
+    titles {selector indices joined by ",": the PNG's title}.
+    """
+    maps = spec.heatmaps()
+    scales = plots.metric_scales(rows, list(dict.fromkeys(m.metric for m in maps)))
+    groups: dict = {}
+    for m in maps:
+        groups.setdefault((m.variant, m.x, m.y, tuple(n for n, _ in m.axes)), []).append(m)
+    panels, cells_total, left = [], 0, 0
+    for (variant, x, y, _), members in groups.items():
+        axes = dict(members[0].axes)
+        others = [n for n, _ in members[0].axes if n not in (x, y)]
+        metrics = list(dict.fromkeys(m.metric for m in members))
+        sources = list(dict.fromkeys(m.source or POOLED for m in members))
+        selectors = [{"name": "metric", "values": metrics, "labels": [plots.metric_label(v) for v in metrics]}]
+        if len(sources) > 1:
+            selectors.append({"name": "source", "values": sources, "labels": sources})
+        selectors += [{"name": n, "values": [_json_number(v) for v in axes[n]], "labels": plots.tick_labels(axes[n])} for n in others]
+        xs = list(axes[x]) if x else [None]
+        ys = list(axes[y]) if y else [None]
+        cells, titles = [], {}
+        keys = [n for n, _ in members[0].axes]
+        for m in members:
+            if cells_total + len(xs) * len(ys) > MAX_CELLS:
+                left += 1
+                continue
+            sel = [metrics.index(m.metric)] + ([sources.index(m.source or POOLED)] if len(sources) > 1 else [])
+            sel += [list(axes[n]).index(m.fixed[n]) for n in others]
+            wanted = m.source or POOLED
+            by_point = {tuple(r[k] for k in keys): r for r in rows if r["source"] == wanted and r["variant"] == m.variant}
+            grid, runs = plots.map_cells(rows, m)
+            for i, yv in enumerate(ys):
+                for j, xv in enumerate(xs):
+                    if runs[i, j] == 0:
+                        continue
+                    point = {**m.fixed, **({x: xv} if x else {}), **({y: yv} if y else {})}
+                    r = by_point[tuple(point[k] for k in keys)]
+                    value = _json_number(grid[i, j])
+                    lo, hi = _interval(m.metric, r)
+                    text = "no value" if value is None else (f"{value:.2f}" if plots.is_rate(m.metric) else format_value(value))
+                    cells.append([*sel, j, i, value, _json_number(lo), _json_number(hi), int(runs[i, j]), text])
+            cells_total += len(xs) * len(ys)
+            titles[",".join(map(str, sel))] = plots.heatmap_title(spec.name, m.fixed, spec.params, x, y, runs, list(m.axes),
+                                                                  width=100, metric=m.metric, source=m.source)
+        panels.append({
+            "id": f"heatmap-{len(panels)}", "variant": variant, "x": x, "y": y,
+            "xlabel": plots.axis_label(x, axes[x]) if x else "", "ylabel": plots.axis_label(y, axes[y]) if y else "",
+            "xs": plots.tick_labels(axes[x]) if x else [""], "ys": plots.tick_labels(axes[y]) if y else [""],
+            "selectors": selectors, "fields": [s["name"] for s in selectors] + ["xi", "yi", "value", "lo", "hi", "runs", "text"],
+            "cells": cells, "titles": titles,
+        })
+    return {"panels": panels, "scales": {k: list(v) for k, v in scales.items()}, "rates": [k for k in scales if plots.is_rate(k)],
+            "truncated": left}
+
+
+# ----------------------------------------------------------------------------- the table
+
+
+def summary_table(spec, rows: list[dict]) -> dict:
+    """The summary rows as a table: the swept parameters, source, then the metrics.
+    {"columns": [...], "rows": [[...]], "total": rows in the summary, "kept": embedded}:
+    beyond MAX_TABLE_ROWS the best and the worst by success rate are kept."""
+    swept = [a.name for a in spec.grid]
+    sources = len({r["source"] for r in rows}) > 1
+    columns = ["grid_index", *swept, *(["source"] if sources else []), *TABLE_COLUMNS]
+    kept = rows
+    if len(rows) > MAX_TABLE_ROWS:
+        order = sorted(range(len(rows)), key=lambda i: (-rows[i]["success_rate"], rows[i]["grid_index"]))
+        half = MAX_TABLE_ROWS // 2
+        keep = sorted(order[:half] + order[-half:])
+        kept = [rows[i] for i in keep]
+    return {"columns": columns, "rows": [[_json_number(r.get(c)) for c in columns] for r in kept], "total": len(rows),
+            "kept": len(kept), "rates": [c for c in columns if plots.is_rate(c)]}
+
+
+# ----------------------------------------------------------------------------- the results, streamed
+
+
+def _edges(lo: float, hi: float, integer: bool) -> np.ndarray:
+    if not math.isfinite(lo):
+        return np.array([0.0, 1.0])
+    if integer:
+        width = max(1, math.ceil((hi - lo + 1) / BINS))
+        n = math.ceil((hi - lo + 1) / width)
+        return lo - 0.5 + width * np.arange(n + 1)
+    if hi <= lo:
+        return np.array([lo - 0.5, lo + 0.5])
+    return np.linspace(lo, hi, BINS + 1)
+
+
+def scan_results(path: Path, spec, S: int, wanted: set) -> dict:
+    """One pass over ``results.parquet`` (batch by batch) for what the report needs besides
+    the summary: per metric of DISTRIBUTIONS its finite range, and (status, steps) of the
+    runs in ``wanted`` ({(grid index, scenario index)}). Checks the table is the full
+    (grid point x scenario) product in order; InputError otherwise."""
+    import pyarrow.parquet as pq
+
+    pf = pq.ParquetFile(path)
+    names = [c for c, *_ in DISTRIBUTIONS]
+    lo = dict.fromkeys(names, math.inf)
+    hi = dict.fromkeys(names, -math.inf)
+    found: dict = {}
+    offset = 0
+    for batch in pf.iter_batches(columns=["grid_index", "scenario_index", "status", "steps", *names[1:]], batch_size=65536):
+        g = batch.column("grid_index").to_numpy()
+        s = batch.column("scenario_index").to_numpy()
+        rows = offset + np.arange(len(g))
+        if not (np.array_equal(g, rows // S) and np.array_equal(s, rows % S)):
+            raise InputError("is not one row per (grid point, scenario) in order", source=str(path))
+        offset += len(g)
+        for c in names:
+            v = batch.column(c).to_numpy(zero_copy_only=False).astype(float)
+            v = v[np.isfinite(v)]
+            if v.size:
+                lo[c], hi[c] = min(lo[c], float(v.min())), max(hi[c], float(v.max()))
+        if wanted:
+            mine = [(int(a), int(b), k) for k, (a, b) in enumerate(zip(g, s)) if (int(a), int(b)) in wanted] if len(wanted) < 10**6 else []
+            if mine:
+                status = batch.column("status").to_pylist()
+                steps = batch.column("steps").to_numpy()
+                for a, b, k in mine:
+                    found[a, b] = (status[k], int(steps[k]))
+    if offset != spec.grid_size * S:
+        raise InputError(f"holds {offset:,} rows, not the sweep's {spec.grid_size * S:,}", source=str(path))
+    return {"lo": lo, "hi": hi, "found": found}
+
+
+def distributions(path: Path, spec, ranges: dict) -> dict:
+    """Histograms (and the ECDF at their bin edges) of DISTRIBUTIONS by outcome, per
+    scenario source (and pooled) and per variant (and both), from ``results.parquet``
+    streamed batch by batch. {"metrics": [{name, label, covers, edges, integer}],
+    "sources": [...], "variants": [...], "counts": {"source|variant|metric|outcome": [...]}}."""
+    import pyarrow.parquet as pq
+
+    names = [c for c, *_ in DISTRIBUTIONS]
+    edges = {c: _edges(ranges["lo"][c], ranges["hi"][c], c in INTEGER) for c in names}
+    sources = [POOLED, *spec.source_labels] if len(spec.source_labels) > 1 else [POOLED]
+    variants = list(dict.fromkeys(b.variant for b in spec.blocks))
+    variants = [POOLED, *variants] if len(variants) > 1 else variants
+    counts: dict = {}
+
+    def add(key, values, e):
+        h = np.histogram(values, bins=e)[0] if values.size else np.zeros(len(e) - 1, dtype=np.int64)
+        counts[key] = counts.get(key, 0) + h
+
+    pf = pq.ParquetFile(path)
+    for batch in pf.iter_batches(columns=["source", "variant", "status", *names], batch_size=65536):
+        status = np.asarray(batch.column("status").to_pylist(), dtype=object)
+        source = np.asarray(batch.column("source").to_pylist(), dtype=object)
+        variant = np.asarray(batch.column("variant").to_pylist(), dtype=object)
+        values = {c: batch.column(c).to_numpy(zero_copy_only=False).astype(float) for c in names}
+        for src in sources:
+            in_src = np.ones(len(status), bool) if src == POOLED else source == src
+            for var in variants:
+                mask = in_src & (np.ones(len(status), bool) if var == POOLED else variant == var)
+                for outcome in OUTCOMES:
+                    sel = mask & (status == outcome)
+                    for c in names:
+                        v = values[c][sel]
+                        add(f"{src}|{var}|{c}|{outcome}", v[np.isfinite(v)], edges[c])
+    return {
+        "metrics": [{"name": c, "label": label, "covers": covers, "edges": [float(e) for e in edges[c]], "integer": c in INTEGER}
+                    for c, label, covers in DISTRIBUTIONS],
+        "sources": sources, "variants": variants, "outcomes": list(OUTCOMES),
+        "counts": {k: [int(x) for x in v] for k, v in counts.items()},
+    }
+
+
+# ----------------------------------------------------------------------------- overview
+
+
+def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
+    """The sweep at a glance: what ran, what came out, how long it took, on what."""
+    totals = by_source(rows)
+    grid = [{"name": a.name, "values": plots.tick_labels(a.values)} for a in spec.grid]
+    sources = []
+    for src in spec.sources:
+        if src.file is not None:
+            what, args = f"file {Path(src.file).name}", {}
+        else:
+            what, args = f"generator {src.generator}", {k: v for k, v in src.args.items()}
+        sources.append({"label": src.label, "what": what, "args": {k: _describe(v) for k, v in args.items()}})
+    timings = manifest.get("timings") or {}
+    phases = [(k, float(v)) for k, v in timings.items() if k.endswith("_s") and k != "total_s" and isinstance(v, (int, float))]
+    chunk_size = manifest["chunks"]["chunk_size"]
+    devices = manifest.get("devices") or []
+    pooled_rows = pooled(rows)
+    return {
+        "name": spec.name, "description": spec.description, "folder": folder.name,
+        "dtype": spec.dtype, "max_steps": spec.max_steps, "grid": grid,
+        "params": {k: _describe(v) for k, v in spec.params.items()},
+        "variants": list(dict.fromkeys(b.variant for b in spec.blocks)),
+        "sources": sources, "grid_points": spec.grid_size, "scenarios": manifest.get("scenarios"),
+        "runs": sum(r["runs"] for r in pooled_rows), "totals": totals,
+        "counts": {name: sum(int(round(r[f"{key}_rate"] * r["runs"])) for r in pooled_rows)
+                   for key, name in (("success", "reached"), ("collision", "collided"), ("timeout", "timeout"))},
+        "timings": phases, "total_s": timings.get("total_s"), "sessions": len(manifest.get("sessions") or []),
+        "started": manifest.get("started"), "finished": manifest.get("finished"),
+        "versions": manifest.get("versions") or {}, "devices": devices, "execution": manifest.get("execution") or {},
+        "chunk_size": chunk_size,
+        "command": f"apfjax sweep {folder.name}/sweep.toml --out {folder.name}-again --chunk-size {chunk_size}",
+    }
+
+
+def _describe(v) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_describe(x) for x in v) + "]"
+    return format_value(v) if isinstance(v, (float, int)) and not isinstance(v, bool) else str(v)
+
+
+# ----------------------------------------------------------------------------- comparisons
+
+
+def _cell(text: str):
+    if text == "":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        return text
+    return int(v) if v.is_integer() and "." not in text and "e" not in text.lower() else v
+
+
+def read_compare_csv(path: Path) -> tuple[list, list[dict]]:
+    """(columns, rows) of a compare.csv (values as numbers where they are; empty: None)."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if not header or header[:3] != ["group", "a", "b"]:
+            raise InputError("is not a compare.csv (its header does not start with group,a,b)", source=str(path))
+        rows = []
+        for n, line in enumerate(reader, start=2):
+            if len(line) != len(header):
+                raise InputError(f"line {n}: {len(line)} values for {len(header)} columns", source=str(path))
+            rows.append({h: (_cell(v) if h not in ("group", "a", "b") else v) for h, v in zip(header, line)})
+    return header, rows
+
+
+def comparison_panels(spec, folder: Path, name: str, columns: list, rows: list[dict]) -> dict:
+    """One compare.csv as the report shows it: A and B, the pooled row, its difference
+    heatmaps as interactive panels (the figures ``apfjax compare`` drew, by
+    :func:`apfjax.compare.plan_figures`) and the rows for the table."""
+    import types
+
+    from apfjax import compare
+
+    stat = list(compare.STAT_COLUMNS)
+    params = [c for c in columns if c not in ("group", "a", "b", *stat)]
+    settings = [r for r in rows if r["group"] != compare.POOLED]
+    pooled_row = next((r for r in rows if r["group"] == compare.POOLED), None)
+    if not settings:
+        raise InputError("holds no matched setting", source=str(folder / name))
+    for r in settings:
+        r["_only_a"], r["_only_b"] = (), ()
+    comp = types.SimpleNamespace(rows=settings, columns=params, heatmap=(spec.heatmap_x, spec.heatmap_y), named=set())
+    figures = compare.plan_figures(comp)
+    panels = []
+    by_layout: dict = {}
+    for fig in figures:
+        by_layout.setdefault((fig.x, fig.y, fig.xs, fig.ys, tuple(fig.fixed)), []).append(fig)
+    for (x, y, xs, ys, others), members in by_layout.items():
+        values = {n: list(dict.fromkeys(f.fixed[n] for f in members)) for n in others}
+        selectors = [{"name": n, "values": [_json_number(v) for v in values[n]],
+                      "labels": plots.tick_labels(values[n]) if all(isinstance(v, (int, float)) for v in values[n]) else [str(v) for v in values[n]]}
+                     for n in others]
+        cells, titles = [], {}
+        for fig in members:
+            sel = [values[n].index(fig.fixed[n]) for n in others]
+            for k in fig.rows:
+                r = settings[k]
+                i = ys.index(r[y]) if y else 0
+                j = xs.index(r[x])
+                cells.append([*sel, j, i, _json_number(r["difference"]), _json_number(r["diff_ci_low"]), _json_number(r["diff_ci_high"]),
+                              r["n"], f"{r['difference']:+.2f}", _json_number(r["success_a"]), _json_number(r["success_b"]),
+                              r["only_a"], r["only_b"], _json_number(r["mcnemar_p"])])
+            titles[",".join(map(str, sel))] = ", ".join(f"{c}={_describe(v)}" for c, v in {**fig.fixed, **fig.constants}.items())
+        panels.append({
+            "id": f"difference-{name.replace('/', '-')}-{len(panels)}", "x": x, "y": y,
+            "xlabel": plots.axis_label(x, xs) if x else "", "ylabel": plots.axis_label(y, ys) if y and ys != (None,) else "",
+            "xs": plots.tick_labels(list(xs)) if all(isinstance(v, (int, float)) for v in xs) else [str(v) for v in xs],
+            "ys": (plots.tick_labels(list(ys)) if all(isinstance(v, (int, float)) for v in ys) else [str(v) for v in ys]) if y else [""],
+            "selectors": selectors, "titles": titles,
+            "fields": [s["name"] for s in selectors] + ["xi", "yi", "value", "lo", "hi", "runs", "text", "a", "b", "only_a", "only_b", "p"],
+            "cells": cells,
+        })
+    varying = [c for c in params if len({r[c] for r in settings if r[c] is not None}) > 1]
+    table_cols = [*varying, *stat]
+    ranked = sorted(settings, key=lambda r: (-abs(r["difference"]), r["mcnemar_p"]))
+    return {
+        "name": name, "a": settings[0]["a"], "b": settings[0]["b"], "settings": len(settings),
+        "pooled": {k: _json_number(pooled_row[k]) for k in stat} if pooled_row else None,
+        "panels": panels, "table": {"columns": table_cols, "rows": [[_json_number(r[c]) for c in table_cols] for r in ranked],
+                                    "total": len(ranked), "kept": len(ranked), "rates": []},
+    }
+
+
+def parameters_of(point: dict, swept: list[str]) -> str:
+    """``sigma=0.5, w2=100``: a grid point's swept parameters its variant reads."""
+    return ", ".join(f"{k}={_describe(point[k])}" for k in swept if point.get(k) is not None)
+

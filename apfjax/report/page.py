@@ -1,0 +1,150 @@
+"""report.html as text: the static parts written here (overview, gallery, where the files
+are), the interactive parts drawn in the browser by ``page.js`` from the data embedded
+as JSON, Vega's scripts and the styles inlined, so that the file needs nothing else."""
+
+from __future__ import annotations
+
+import json
+from html import escape
+from importlib import resources
+
+SECTIONS = (("overview", "Overview"), ("heatmaps", "Heatmaps"), ("table", "Best and worst settings"),
+            ("distributions", "Distributions"), ("gallery", "Failure gallery"), ("comparisons", "Comparisons"),
+            ("further", "How to look further"))
+OUTCOME_CSS = {"reached": "rgb(46,160,67)", "collided": "rgb(220,50,47)", "timeout": "rgb(255,153,0)"}
+
+
+def _asset(name: str) -> str:
+    return resources.files("apfjax.report").joinpath(name).read_text(encoding="utf-8")
+
+
+def _script(text: str) -> str:
+    """``text`` safe inside a <script> element (a ``</script`` in it would end it)."""
+    return text.replace("</script", "<\\/script").replace("</SCRIPT", "<\\/SCRIPT")
+
+
+def _kv(rows) -> str:
+    return '<table class="kv">' + "".join(f"<tr><th>{escape(str(k))}</th><td>{escape(str(v))}</td></tr>" for k, v in rows) + "</table>"
+
+
+def _seconds(s) -> str:
+    return "-" if s is None else (f"{s:.2f} s" if s < 100 else f"{s / 60:.1f} min")
+
+
+def _overview(o: dict) -> str:
+    n = o["runs"]
+    cards = [("runs", f"{n:,}", ""), ("grid points", f"{o['grid_points']:,}", ""), ("scenarios", f"{o['scenarios']:,}", "")]
+    for name, count in o["counts"].items():
+        cards.append((f"{name} ({count / max(n, 1):.1%})", f"{count:,}", name))
+    out = ['<div class="cards">' + "".join(f'<div class="card {cls}"><div class="v">{escape(v)}</div><div class="k">{escape(k)}</div></div>'
+                                           for k, v, cls in cards) + "</div>"]
+    if o["description"]:
+        out.append(f"<p>{escape(o['description'])}</p>")
+    grid = [(a["name"], ", ".join(a["values"])) for a in o["grid"]] or [("(none)", "no swept axis")]
+    fixed = list(o["params"].items()) or [("(none)", "defaults")]
+    sources = "".join(f"<tr><td>{escape(s['label'])}</td><td>{escape(s['what'])}</td><td>{escape(', '.join(f'{k}={v}' for k, v in s['args'].items()))}</td></tr>"
+                      for s in o["sources"])
+    totals = "".join(f"<tr><td>{escape(t['source'])}</td><td class=n>{t['runs']:,}</td><td class=n>{t['success']:.3f}</td><td class=n>{t['collided']:.3f}</td>"
+                     f"<td class=n>{t['timeout']:.3f}</td><td class=n>{t['feasible']:.3f}</td></tr>" for t in o["totals"])
+    total = o["total_s"] or sum(s for _, s in o["timings"]) or 1.0
+    phases = "".join(f'<tr><td>{escape(k[:-2].replace("_", " "))}</td><td class=n>{_seconds(s)}</td><td><span class="bar" style="width:{max(1, 240 * s / total):.0f}px"></span></td></tr>'
+                     for k, s in o["timings"])
+    out.append('<div class="columns">')
+    run = [("variants", ", ".join(o["variants"])), ("dtype", o["dtype"]), ("max_steps", f"{o['max_steps']:,}"),
+           ("chunk size", f"{o['chunk_size']:,}"), ("started", o["started"]), ("finished", o["finished"]), ("sessions", o["sessions"])]
+    out.append(f"<div><h3>Swept axes</h3>{_kv(grid)}<h3>Fixed parameters</h3>{_kv(fixed)}<h3>Run</h3>{_kv(run)}</div>")
+    out.append("<div><h3>Scenario sources</h3><table><tr><th>label</th><th>from</th><th>arguments</th></tr>" + sources + "</table>"
+               "<h3>Outcomes per source (share of runs over the whole grid)</h3><table><tr><th>source</th><th>runs</th><th>reached</th>"
+               "<th>collided</th><th>timeout</th><th>feasible</th></tr>" + totals + "</table></div>")
+    versions = [(k, v) for k, v in o["versions"].items()]
+    execution = ", ".join(f"{k} {v}" for k, v in o["execution"].items() if isinstance(v, (str, int, float)))
+    out.append(f"<div><h3>Wall time by phase (total {_seconds(o['total_s'])})</h3><table>{phases}</table>"
+               f"<h3>Versions</h3>{_kv(versions)}<h3>Devices</h3><p>{escape(', '.join(o['devices']) or '-')}"
+               f"{('; ' + escape(execution)) if execution else ''}</p></div>")
+    out.append("</div>")
+    out.append("<h3>Reproduce</h3><p class=note>From the folder that holds this run folder (its <code>sweep.toml</code> is the resolved "
+               "sweep, scenario files named by absolute path); the same chunk size and device count on the same kind of machine "
+               f"give the same table bit for bit:</p><pre class=command>{escape(o['command'])}</pre>")
+    return "".join(out)
+
+
+def _gallery(g: dict) -> str:
+    legend = ('<p class="legend">' + "".join(f'<span><i class="swatch" style="background:{c}"></i>{n}</span>' for n, c in OUTCOME_CSS.items())
+              + '<span><i class="swatch" style="background:rgb(150,80,210)"></i>shortest free path (dashed)</span>'
+              '<span>grey discs: obstacles; blue disc: start (robot radius); green circle: goal tolerance; ring: where the run ended</span></p>')
+    if not g["settings"]:
+        return f"<p class=note>{escape(g['note'])}</p>"
+    out = [f"<p class=note>{escape(g['note'])}</p>", legend]
+    for s in g["settings"]:
+        out.append(f'<div class="gallery-setting" data-grid-index="{s["grid_index"]}"><h3>{escape(s["title"])}</h3><div class="drawings">')
+        for d in s["drawings"]:
+            out.append(f'<figure class="run" data-status="{d["status"]}">{d["svg"]}<figcaption>{escape(d["caption"])}</figcaption></figure>')
+        out.append("</div></div>")
+    return "".join(out)
+
+
+def _comparisons(comparisons: list) -> str:
+    if not comparisons:
+        return ("<p class=note>No comparison in this folder. <code>apfjax compare DIR --axis AXIS</code> compares the runs at two "
+                "values of an axis, scene by scene; then <code>apfjax report DIR</code> adds it here.</p>")
+    out = []
+    for k, c in enumerate(comparisons):
+        out.append(f'<div class="comparison" id="comparison-{k}"><h3>{escape(c["name"])}: A = {escape(c["a"])}, B = {escape(c["b"])}</h3>')
+        if c.get("error"):
+            out.append(f'<p class="warning">{escape(c["error"])}</p></div>')
+            continue
+        p = c["pooled"]
+        if p:
+            out.append(f"<p>{c['settings']} matched settings. Pooled over {p['n']:,} pairs: A {p['success_a']:.3f}, B {p['success_b']:.3f}, "
+                       f"A \u2212 B {p['difference']:+.3f} [{p['diff_ci_low']:+.3f}, {p['diff_ci_high']:+.3f}]; only A reached {p['only_a']:,}, "
+                       f"only B {p['only_b']:,}, McNemar p {p['mcnemar_p']:.3g} (a scene recurs in every setting, so pooled pairs "
+                       "are not independent: descriptive). Blue: A succeeds more often; red: B does.</p>")
+        out.append('<div class="maps"></div><h3>Settings by |A \u2212 B|</h3><div class="rows"></div></div>')
+    return "".join(out)
+
+
+def _files(files: list) -> str:
+    rows = "".join(f"<tr><td><code>{escape(name)}</code></td><td class=n>{escape(size)}</td><td>{escape(what)}</td></tr>" for name, size, what in files)
+    return f"<table><tr><th>file</th><th>size</th><th>what it holds</th></tr>{rows}</table>"
+
+
+def render(report: dict) -> str:
+    """The whole page. ``report``: what :func:`apfjax.report.build.gather` returns."""
+    o = report["overview"]
+    data = {"heatmaps": report["heatmaps"], "table": report["table"], "distributions": report["distributions"],
+            "comparisons": [{"panels": c["panels"], "table": c["table"]} for c in report["comparisons"] if not c.get("error")]}
+    # comparisons with an error have no element to draw into: keep the indices of page.js and the HTML the same
+    shown = [c for c in report["comparisons"] if not c.get("error")] + [c for c in report["comparisons"] if c.get("error")]
+    title = f"apfjax report: {o['name']}"
+    nav = "".join(f'<a href="#{k}">{escape(v)}</a>' for k, v in SECTIONS)
+    heat_note = ("<p class=note>Every heatmap the sweep defines, one panel per variant: choose the metric"
+                 + (", the scenario source" if len(o["sources"]) > 1 else "") + " and the values of the other axes; hover a cell for its "
+                 "parameters, value, 95% Wilson interval (rates) and runs. Rates are on a fixed 0\u20131 scale, other metrics on one scale shared "
+                 "by all of their maps, as in the PNG files.</p>")
+    if report["heatmaps"]["truncated"]:
+        heat_note += f'<p class="warning">{report["heatmaps"]["truncated"]} maps are left out of this page (it holds at most 400,000 cells); their PNG files are in heatmaps/.</p>'
+    if not report["heatmaps"]["panels"]:
+        heat_note = "<p class=note>This sweep sweeps no axis, so it has no heatmap.</p>"
+    further = report["further"]
+    body = f"""
+<header><h1>{escape(title)}</h1><p>{escape(report['generated'])}</p></header>
+<nav>{nav}</nav>
+<main>
+<section id="overview"><h2>Overview</h2>{_overview(o)}</section>
+<section id="heatmaps"><h2>Heatmaps</h2>{heat_note}<div id="heatmap-panels"></div></section>
+<section id="table"><h2>Best and worst settings</h2><p class=note>The summary, one row per grid point (source <code>all</code>) and per scenario
+source: click a column to sort by it (rates start best first; click again for worst first), type in the box to filter
+(<code>source=all</code>, <code>success_rate&gt;0.5</code>, <code>restore=gradual</code>, or any words).</p><div id="summary-table"></div></section>
+<section id="distributions"><h2>Distributions</h2><p class=note>Over every run of the sweep, by outcome, per scenario source and variant: histograms
+(stacked by outcome) or the empirical cumulative distribution (at the bin edges: the fraction of an outcome's runs at or below x).</p>
+<div id="distribution-charts"></div></section>
+<section id="gallery"><h2>Failure gallery</h2>{_gallery(report['gallery'])}</section>
+<section id="comparisons"><h2>Comparisons</h2>{_comparisons(shown)}</section>
+<section id="further"><h2>How to look further</h2>{further}{_files(report['files'])}</section>
+</main>"""
+    payload = _script(json.dumps(data, separators=(",", ":"), allow_nan=False))
+    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">'
+            f"<title>{escape(title)}</title><style>{_asset('page.css')}</style></head><body>{body}"
+            f'<script type="application/json" id="apfjax-data">{payload}</script>'
+            f"<script>{_script(report['bundle'])}</script><script>{_script(_asset('page.js'))}</script></body></html>\n")
+

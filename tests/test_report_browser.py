@@ -1,0 +1,167 @@
+"""report.html in a real browser: Debian's Chromium, driven by Playwright for Python
+(``.ci/run`` installs both; elsewhere these tests skip, saying what is missing).
+
+The page is opened from ``file://`` as a user opens it: no console error, no request
+beyond the file itself, every section there, every heatmap drawn with a size, a hover
+that shows a cell's value, selectors that switch maps, a table that sorts and filters, the
+gallery's drawings, and a screenshot that is not blank."""
+
+import json
+import os
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from tests.test_report import _expected_gallery, page_data, reported  # noqa: F401  (the fixture)
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = os.environ.get("APFJAX_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+# What the browser needs on a machine with no network (and as root, in CI): no sandbox, no GPU, no background connections.
+ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        "--no-first-run", "--disable-default-apps"]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    playwright = pytest.importorskip("playwright.sync_api", reason="Playwright for Python is not installed (pip install playwright)")
+    if not CHROMIUM:
+        pytest.skip("no Chromium on this machine (Debian: apt-get install chromium; or set APFJAX_CHROMIUM to a Chromium binary)")
+    with playwright.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture()
+def opened(browser, reported):  # noqa: F811
+    """(page, folder, console messages and page errors, requests) with the report loaded."""
+    _, out = reported
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    problems, requests = [], []
+    page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type in ("error", "warning") else None)
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    page.on("request", lambda r: requests.append(r.url))
+    url = (out / "report.html").as_uri()
+    page.goto(url)
+    page.wait_for_selector("body[data-ready]", timeout=30_000)
+    assert page.get_attribute("body", "data-ready") == "1", problems
+    yield page, out, problems, requests, url
+    page.close()
+
+
+def test_loads_offline_without_errors(opened):
+    page, out, problems, requests, url = opened
+    assert problems == []
+    assert requests == [url], "the page asked for something besides itself"
+    for section in ("overview", "heatmaps", "table", "distributions", "gallery", "comparisons", "further"):
+        box = page.locator(f"section#{section}").bounding_box()
+        assert box and box["height"] > 40, section
+
+
+def test_every_heatmap_panel_is_drawn_and_hover_shows_the_value(opened):
+    page, out, problems, _, _ = opened
+    data, _ = page_data(out / "report.html")
+    panels = data["heatmaps"]["panels"] + [p for c in data["comparisons"] for p in c["panels"]]
+    assert len(panels) == 3  # adaptive, traditional, one difference layout
+    for p in panels:
+        svg = page.locator(f"#{p['id']} .chart svg").first
+        box = svg.bounding_box()
+        assert box and box["width"] > 100 and box["height"] > 30, p["id"]
+        cells = page.locator(f"#{p['id']} .chart g.mark-rect.role-mark path")
+        f = {name: i for i, name in enumerate(p["fields"])}
+        first = [c for c in p["cells"] if all(c[k] == 0 for k in range(len(p["selectors"])))]
+        assert cells.count() == len(first), p["id"]
+    # hover the adaptive panel's cell at the first x and the first y value (drawn at the bottom left)
+    p = data["heatmaps"]["panels"][0]
+    f = {name: i for i, name in enumerate(p["fields"])}
+    cell = next(c for c in p["cells"] if all(c[k] == 0 for k in range(len(p["selectors"]))) and c[f["xi"]] == 0 and c[f["yi"]] == 0)
+    rects = page.locator(f"#{p['id']} .chart g.mark-rect.role-mark path")
+    boxes = [rects.nth(i).bounding_box() for i in range(rects.count())]
+    target = min(range(len(boxes)), key=lambda i: (boxes[i]["x"], -boxes[i]["y"]))
+    page.locator(f"#{p['id']}").scroll_into_view_if_needed()
+    page.evaluate("window.scrollBy(0, -120)")  # clear of the sticky navigation bar
+    box = rects.nth(target).bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)  # the cell's centre, over its text: both show the tooltip
+    tip = page.locator("#vg-tooltip-element")
+    tip.wait_for(state="visible", timeout=5000)
+    text = tip.inner_text()
+    assert f"{cell[f['value']]:.3f}" in text, text
+    assert "95% Wilson interval" in text and f"[{cell[f['lo']]:.3f}, {cell[f['hi']]:.3f}]" in text
+    assert re.search(rf"runs\s+{cell[f['runs']]}\b", text), text
+    assert re.search(rf"sigma\s+{p['xs'][0]}\b", text) and re.search(rf"w2\s+{p['ys'][0]}\b", text), text
+    assert problems == []
+
+
+def test_selectors_switch_the_map(opened):
+    page, out, problems, _, _ = opened
+    data, _ = page_data(out / "report.html")
+    p = data["heatmaps"]["panels"][0]
+    f = {name: i for i, name in enumerate(p["fields"])}
+    texts = lambda: sorted(t for t in page.locator(f"#{p['id']} .chart g.mark-text.role-mark text").all_text_contents())
+    title = page.locator(f"#{p['id']} pre.map-title")
+    names = [s["name"] for s in p["selectors"]]
+    assert names == ["metric", "source", "restore", "lam"]
+    state = [0] * len(names)
+    for name, index in (("metric", 1), ("source", 2), ("lam", 1), ("restore", 1)):  # each choice kept as the next is made
+        page.select_option(f"#{p['id']} select[name={name}]", str(index))
+        state[names.index(name)] = index
+        expected = sorted(c[f["text"]] for c in p["cells"] if c[: len(names)] == state)
+        page.wait_for_function(f"document.querySelector('#{p['id']} pre.map-title').textContent === {json.dumps(p['titles'][','.join(map(str, state))])}")
+        page.wait_for_function(f"document.querySelectorAll('#{p['id']} .chart g.mark-text.role-mark text').length === {len(expected)}")
+        assert texts() == expected, name
+    assert problems == []
+
+
+def test_table_sorts_and_filters(opened):
+    page, out, problems, _, _ = opened
+    data, _ = page_data(out / "report.html")
+    table = data["table"]
+    col = table["columns"].index("success_rate")
+    header = page.locator("#summary th[data-column=success_rate]")
+
+    def column():
+        return [float(t) for t in page.locator(f"#summary tbody tr td:nth-child({col + 1})").all_text_contents()]
+
+    header.click()
+    values = column()
+    assert values == sorted(values, reverse=True) and len(values) == len(table["rows"])
+    assert header.get_attribute("aria-sort") == "descending"
+    header.click()
+    assert column() == sorted(values)
+    page.fill("#summary input[type=search]", "source=clutter success_rate>0.5")
+    expected = [r for r in table["rows"] if r[table["columns"].index("source")] == "clutter" and r[col] > 0.5]
+    assert len(column()) == len(expected)
+    assert page.locator("#summary .count").inner_text().startswith(f"{len(expected)} of {len(table['rows'])} rows")
+    assert problems == []
+
+
+def test_distributions_and_gallery(opened):
+    page, out, problems, _, _ = opened
+    data, _ = page_data(out / "report.html")
+    for m in data["distributions"]["metrics"]:
+        box = page.locator(f"#distribution-{m['name']} svg").first.bounding_box()
+        assert box and box["width"] > 100 and box["height"] > 100, m["name"]
+    page.select_option("#distribution-charts select[name=show]", "1")  # ECDF
+    page.wait_for_selector("#distribution-steps g.mark-line path")
+    assert page.locator("#distribution-steps g.mark-line path").count() >= 1
+    expected = _expected_gallery(out)
+    figures = page.locator("#gallery figure.run")
+    assert figures.count() == sum(len(runs) for _, runs in expected) > 0
+    box = figures.first.locator("svg").bounding_box()
+    assert box["width"] == box["height"] == 200
+    assert problems == []
+
+
+def test_screenshot_is_not_blank(opened, tmp_path):
+    page, *_ = opened
+    path = tmp_path / "report.png"
+    page.screenshot(path=str(path), full_page=True)
+    from matplotlib import image
+
+    pixels = image.imread(path)[..., :3]
+    assert pixels.shape[0] > 2000 and pixels.shape[1] == 1400
+    assert pixels.std() > 0.05  # a blank or one-colour page has none
+    assert len(np.unique((pixels[::7, ::7] * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 50
