@@ -313,8 +313,8 @@ def _run_sweep(args: argparse.Namespace) -> int:
 
 
 def _print_sweep_summary(outcome, spec) -> None:
-    from apfjax.tables import format_table
     from apfjax.sweep.outputs import by_source, pooled
+    from apfjax.tables import format_table
 
     rows = sorted(pooled(outcome.summary), key=lambda r: (-r["success_rate"], -r["success_ci_low"], r["grid_index"]))
     swept = [a.name for a in spec.grid]

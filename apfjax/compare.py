@@ -55,10 +55,10 @@ from apfjax.errors import InputError, short
 from apfjax.limits import is_number
 from apfjax.params import UNUSED_BY_VARIANT
 from apfjax.plots import slug
-from apfjax.tables import format_table, format_value
 from apfjax.stats import paired_comparison, paired_counts
 from apfjax.sweep import folder as runfolder
 from apfjax.sweep.spec import ALL_PARAMS
+from apfjax.tables import format_table, format_value
 
 CSV = "compare.csv"
 MARKER = "compare.json"  # in an --out folder outside any run folder: the files apfjax compare wrote there

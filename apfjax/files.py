@@ -38,6 +38,16 @@ def is_temporary_of(candidate: str, name: str) -> bool:
     return re.fullmatch(rf"\.{re.escape(p.stem)}\.tmp-\d+{re.escape(p.suffix)}", candidate) is not None
 
 
+def temporary_target(candidate: str) -> str | None:
+    """The final name a temporary named ``candidate`` stands for (None: not a temporary);
+    ``is_temporary_of(candidate, name)`` exactly when it returns ``name``."""
+    m = re.fullmatch(r"\.(.*)\.tmp-\d+(\.[^./]*)?", candidate)
+    if not m:
+        return None
+    name = m.group(1) + (m.group(2) or "")
+    return name if is_temporary_of(candidate, name) else None
+
+
 def _fsync(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:

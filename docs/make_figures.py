@@ -1,7 +1,10 @@
 """Regenerate the README's figures: run the bundled paper sweep, copy its two heatmaps
 at lambda 0.1, kappa 0.5 (reset and gradual) into docs/, compare the restore rules
 (``apfjax compare DIR --axis restore``) and copy that comparison's difference heatmap at
-lambda 0.1, kappa 0.5; print the comparison's pooled line, which the README quotes.
+lambda 0.1, kappa 0.5; print the comparison's pooled line, which the README quotes. Then
+write the folder's report.html again (with the comparison) and take ``docs/report.png``,
+the top of the page with a cell's tooltip showing, in headless Chromium (Playwright; see
+apfjax/report/browser.py).
 
     python docs/make_figures.py
 """
@@ -29,7 +32,27 @@ def main() -> None:
         for target, source in FIGURES.items():
             shutil.copyfile(outcome.out / source, docs / target)
             print(f"docs/{target} <- {source}")
-        print(compare.format_report(comparison, written).splitlines()[-2])
+        print(compare.format_report(comparison, written).splitlines()[-3])
+        screenshot(outcome.out, docs / "report.png")
+
+
+def screenshot(folder: Path, target: Path) -> None:
+    """``target``: the top of ``folder``'s report, hovering a heatmap cell."""
+    from apfjax.report import browser, write_report
+
+    path, info = write_report(folder)
+    why = browser.missing()
+    if why:
+        raise SystemExit(f"docs/report.png not made: {why}")
+    with browser.launched() as b:
+        page, seconds = browser.load(b, path, width=1280, height=1500)
+        cell = page.locator("#heatmap-0 .chart g.mark-rect.role-mark path").nth(8)
+        box = cell.bounding_box()
+        page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        page.locator("#vg-tooltip-element").wait_for(state="visible")
+        page.screenshot(path=str(target), clip={"x": 0, "y": 0, "width": 1280, "height": 1500})
+        page.close()
+    print(f"docs/{target.name} <- {path.name} ({info['bytes'] / 1e6:.2f} MB, drawn in {seconds:.2f} s)")
 
 
 if __name__ == "__main__":

@@ -217,3 +217,25 @@ def test_force_never_writes_or_removes_through_a_linked_folder(tiny, tmp_path, n
         run_sweep(load_sweep(path), out, force=True, chunk_runs=8, progress=False)
     assert sorted(p.name for p in mine.iterdir()) == ["chunk-000000.parquet", "success.png"]
     assert (mine / "chunk-000000.parquet").read_text() == "keep"
+
+
+def test_resume_removes_what_a_killed_process_left_half_written(tiny, tmp_path):
+    """A SIGKILL while a file is written leaves its temporary (``.NAME.tmp-PID.SUFFIX``);
+    the next run on the folder (holding its lock) removes those of the files the manifest
+    lists, and nothing else."""
+    path, ref, table = tiny
+    out = _copy(ref, tmp_path / "killed")
+    _unfinish(out)
+    left = [out / ".results.tmp-999999.parquet", out / "chunks" / ".chunk-000002.tmp-999999.parquet",
+            out / ".manifest.tmp-999999.json", out / "heatmaps" / ".success_rate.tmp-999999.png"]
+    listed = json.loads((out / "manifest.json").read_text())["files"]
+    left[-1] = out / "heatmaps" / ("." + next(n for n in listed if n.startswith("heatmaps/"))[len("heatmaps/"):-4] + ".tmp-999999.png")
+    for p in left:
+        p.write_bytes(b"half")
+    mine = [out / ".notes.tmp-1.txt", out / "chunks" / ".bundle.tmp-5.js"]  # named like temporaries, of no listed file
+    for p in mine:
+        p.write_text("mine")
+    run_sweep(load_sweep(path), out, resume=True, chunk_runs=8, progress=False, log=lambda _: None)
+    assert [p.name for p in left if p.exists()] == []
+    assert all(p.read_text() == "mine" for p in mine)
+    assert tables_equal(pq.read_table(out / "results.parquet"), table)

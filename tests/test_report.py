@@ -178,7 +178,7 @@ def test_gallery_draws_the_worst_settings_failures(reported):
     found = re.findall(r'<div class="gallery-setting" data-grid-index="(\d+)">(.*?)</div></div>', text, re.S)
     assert [int(g) for g, _ in found] == [g for g, _ in expected]
     names = pq.read_table(out / "results.parquet", columns=["scenario"]).column("scenario").to_pylist()
-    for (g, body), (_, runs) in zip(found, expected):
+    for (_, body), (_, runs) in zip(found, expected):
         captions = re.findall(r"<figcaption>(.*?)</figcaption>", body)
         assert [c.split(":")[0] for c in captions] == [f"{names[s]} #{s}" for s, _ in runs]
         assert [re.search(r"data-status=\"(\w+)\"", f).group(1) for f in re.findall(r"<figure[^>]*>", body)] == [st for _, st in runs]

@@ -7,32 +7,24 @@ that shows a cell's value, selectors that switch maps, a table that sorts and fi
 gallery's drawings, and a screenshot that is not blank."""
 
 import json
-import os
 import re
-import shutil
 
 import numpy as np
 import pytest
 
+from apfjax.report import browser as report_browser
 from tests.test_report import _expected_gallery, page_data, reported  # noqa: F401  (the fixture)
 
 pytestmark = pytest.mark.slow
 
-CHROMIUM = os.environ.get("APFJAX_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
-# What the browser needs on a machine with no network (and as root, in CI): no sandbox, no GPU, no background connections.
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--no-first-run", "--disable-default-apps"]
-
 
 @pytest.fixture(scope="module")
 def browser():
-    playwright = pytest.importorskip("playwright.sync_api", reason="Playwright for Python is not installed (pip install playwright)")
-    if not CHROMIUM:
-        pytest.skip("no Chromium on this machine (Debian: apt-get install chromium; or set APFJAX_CHROMIUM to a Chromium binary)")
-    with playwright.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+    why = report_browser.missing()
+    if why:
+        pytest.skip(why)
+    with report_browser.launched() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture()
@@ -101,7 +93,6 @@ def test_selectors_switch_the_map(opened):
     p = data["heatmaps"]["panels"][0]
     f = {name: i for i, name in enumerate(p["fields"])}
     texts = lambda: sorted(t for t in page.locator(f"#{p['id']} .chart g.mark-text.role-mark text").all_text_contents())
-    title = page.locator(f"#{p['id']} pre.map-title")
     names = [s["name"] for s in p["selectors"]]
     assert names == ["metric", "source", "restore", "lam"]
     state = [0] * len(names)
@@ -125,12 +116,16 @@ def test_table_sorts_and_filters(opened):
     def column():
         return [float(t) for t in page.locator(f"#summary tbody tr td:nth-child({col + 1})").all_text_contents()]
 
-    header.click()
-    values = column()
+    values = column()  # the page opens with the best first
     assert values == sorted(values, reverse=True) and len(values) == len(table["rows"])
     assert header.get_attribute("aria-sort") == "descending"
     header.click()
-    assert column() == sorted(values)
+    assert column() == sorted(values) and header.get_attribute("aria-sort") == "ascending"
+    page.locator("#summary th[data-column=grid_index]").click()
+    grid = [int(t) for t in page.locator("#summary tbody tr td:nth-child(1)").all_text_contents()]
+    assert grid == sorted(grid)
+    header.click()  # a rate starts best first
+    assert column() == sorted(values, reverse=True)
     page.fill("#summary input[type=search]", "source=clutter success_rate>0.5")
     expected = [r for r in table["rows"] if r[table["columns"].index("source")] == "clutter" and r[col] > 0.5]
     assert len(column()) == len(expected)

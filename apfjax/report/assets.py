@@ -44,6 +44,8 @@ def _folder() -> Path | None:
     if root is None:
         return None
     folder = root / FOLDER
+    if root.exists() and compile_cache._refuse(root):  # before anything is made in it
+        return None
     try:
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     except OSError:

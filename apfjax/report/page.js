@@ -278,11 +278,12 @@
   const heatmaps = document.getElementById("heatmap-panels");
   D.heatmaps.panels.forEach(function (p) { pending.push(heatmapPanel(p, heatmaps, "heatmap")); });
   window.apfjaxReport.summary = table(D.table, document.getElementById("summary-table"), "summary", D.table.rates);
+  window.apfjaxReport.summary.sortBy("success_rate", -1);  // best first
   pending.push(distributions(document.getElementById("distribution-charts")));
   D.comparisons.forEach(function (c, k) {
     const box = document.getElementById("comparison-" + k);
     c.panels.forEach(function (p) { pending.push(heatmapPanel(p, box.querySelector(".maps"), "difference")); });
-    table(c.table, box.querySelector(".rows"), "comparison-table-" + k, ["success_a", "success_b"]);
+    table(c.table, box.querySelector(".rows"), "comparison-table-" + k, ["success_a", "success_b", "difference", "diff_ci_low", "diff_ci_high"]);
   });
   Promise.all(pending).then(
     function () { document.body.setAttribute("data-ready", "1"); },

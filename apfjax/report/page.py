@@ -8,6 +8,8 @@ import json
 from html import escape
 from importlib import resources
 
+from apfjax.report.content import MAX_CELLS
+
 SECTIONS = (("overview", "Overview"), ("heatmaps", "Heatmaps"), ("table", "Best and worst settings"),
             ("distributions", "Distributions"), ("gallery", "Failure gallery"), ("comparisons", "Comparisons"),
             ("further", "How to look further"))
@@ -47,8 +49,8 @@ def _overview(o: dict) -> str:
     totals = "".join(f"<tr><td>{escape(t['source'])}</td><td class=n>{t['runs']:,}</td><td class=n>{t['success']:.3f}</td><td class=n>{t['collided']:.3f}</td>"
                      f"<td class=n>{t['timeout']:.3f}</td><td class=n>{t['feasible']:.3f}</td></tr>" for t in o["totals"])
     total = o["total_s"] or sum(s for _, s in o["timings"]) or 1.0
-    phases = "".join(f'<tr><td>{escape(k[:-2].replace("_", " "))}</td><td class=n>{_seconds(s)}</td><td><span class="bar" style="width:{max(1, 240 * s / total):.0f}px"></span></td></tr>'
-                     for k, s in o["timings"])
+    phases = "".join(f'<tr><td>{escape(k[:-2].replace("_", " "))}</td><td class=n>{_seconds(s)}</td>'
+                     f'<td><span class="bar" style="width:{max(1, 240 * s / total):.0f}px"></span></td></tr>' for k, s in o["timings"])
     out.append('<div class="columns">')
     run = [("variants", ", ".join(o["variants"])), ("dtype", o["dtype"]), ("max_steps", f"{o['max_steps']:,}"),
            ("chunk size", f"{o['chunk_size']:,}"), ("started", o["started"]), ("finished", o["finished"]), ("sessions", o["sessions"])]
@@ -122,7 +124,8 @@ def render(report: dict) -> str:
                  "parameters, value, 95% Wilson interval (rates) and runs. Rates are on a fixed 0\u20131 scale, other metrics on one scale shared "
                  "by all of their maps, as in the PNG files.</p>")
     if report["heatmaps"]["truncated"]:
-        heat_note += f'<p class="warning">{report["heatmaps"]["truncated"]} maps are left out of this page (it holds at most 400,000 cells); their PNG files are in heatmaps/.</p>'
+        heat_note += (f'<p class="warning">{report["heatmaps"]["truncated"]} maps are left out of this page (it holds at most '
+                      f'{MAX_CELLS:,} cells); their PNG files are in heatmaps/.</p>')
     if not report["heatmaps"]["panels"]:
         heat_note = "<p class=note>This sweep sweeps no axis, so it has no heatmap.</p>"
     further = report["further"]

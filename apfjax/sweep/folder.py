@@ -21,7 +21,7 @@ import re
 from pathlib import Path
 
 from apfjax.errors import InputError, OutputError, short
-from apfjax.files import atomic_write, is_temporary_of, sha256_bytes
+from apfjax.files import atomic_write, sha256_bytes, temporary_target
 
 FORMAT = "apfjax-sweep"
 FORMAT_VERSION = 1
@@ -181,17 +181,37 @@ def remove_owned(out: Path, manifest: dict) -> int:
         if path.is_file() and not path.is_symlink():
             _unlink(path)
             removed += 1
-    for folder, finals in by_folder.items():
-        if not folder.is_dir():
-            continue
-        for entry in folder.iterdir():
-            if entry.is_file() and any(is_temporary_of(entry.name, f) for f in finals):
-                _unlink(entry)
+    _remove_temporaries(by_folder)
     parents = {"/".join(parts[:i]) for parts in (n.split("/") for n in names) for i in range(1, len(parts))}
     for name in [*sorted(parents, key=lambda p: -p.count("/")), *FOLDERS]:
         with contextlib.suppress(OSError):
             (out / name).rmdir()  # only if empty
     return removed  # the manifest stays until the next one replaces it: the folder stays ours
+
+
+def _remove_temporaries(by_folder: dict) -> int:
+    """Remove the temporaries of the files ``by_folder`` ({folder: {file names}}) names."""
+    n = 0
+    for folder, finals in by_folder.items():
+        if not folder.is_dir() or folder.is_symlink():
+            continue
+        for entry in folder.iterdir():
+            if entry.is_file() and not entry.is_symlink() and temporary_target(entry.name) in finals:
+                _unlink(entry)
+                n += 1
+    return n
+
+
+def remove_stale_temporaries(out: Path, manifest: dict) -> int:
+    """Remove the temporaries of the files the manifest lists that a process killed while
+    writing them left (only apfjax names files so; the caller holds the folder's lock, so
+    no other apfjax process is writing them). Returns how many were removed."""
+    by_folder: dict[Path, set[str]] = {}
+    for name in owned_files(manifest):
+        if name not in (MANIFEST, LOCK) and _through_folders(out, name):
+            by_folder.setdefault((out / name).parent, set()).add((out / name).name)
+    by_folder.setdefault(out, set()).add(MANIFEST)
+    return _remove_temporaries(by_folder)
 
 
 def _unlink(path: Path) -> None:

@@ -209,6 +209,7 @@ def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype
             if n:
                 log(f"force: removed the {n} files of the previous sweep in {out} (nothing else)")
             return lock, None
+        runfolder.remove_stale_temporaries(out, previous)  # a killed process's half-written files
         return lock, previous
     except BaseException:
         lock.release()
