@@ -94,6 +94,10 @@ def heatmap_panels(spec, rows: list[dict]) -> dict:
         ys = list(axes[y]) if y else [None]
         cells, titles = [], {}
         keys = [n for n, _ in members[0].axes]
+        index = {}  # (source, the point's swept values) -> summary row: built once, not once a map
+        for r in rows:
+            if r["variant"] == variant:
+                index[(r["source"], *(r[k] for k in keys))] = r
         for m in members:
             if cells_total + len(xs) * len(ys) > MAX_CELLS:
                 left += 1
@@ -101,15 +105,19 @@ def heatmap_panels(spec, rows: list[dict]) -> dict:
             sel = [metrics.index(m.metric)] + ([sources.index(m.source or POOLED)] if len(sources) > 1 else [])
             sel += [list(axes[n]).index(m.fixed[n]) for n in others]
             wanted = m.source or POOLED
-            by_point = {tuple(r[k] for k in keys): r for r in rows if r["source"] == wanted and r["variant"] == m.variant}
-            grid, runs = plots.map_cells(rows, m)
+            runs = np.zeros((len(ys), len(xs)), dtype=int)
             for i, yv in enumerate(ys):
                 for j, xv in enumerate(xs):
-                    if runs[i, j] == 0:
-                        continue
                     point = {**m.fixed, **({x: xv} if x else {}), **({y: yv} if y else {})}
-                    r = by_point[tuple(point[k] for k in keys)]
-                    value = _json_number(grid[i, j])
+                    r = index.get((wanted, *(point[k] for k in keys)))
+                    if r is None:
+                        continue
+                    # as plots.map_cells reads a map's cell (the PNG's), from the same row
+                    runs[i, j] = r["feasible_runs"] if m.metric.endswith("_feasible") and "feasible_runs" in r else r["runs"]
+                    if runs[i, j] == 0:  # no run counts for this metric here: the cell stays empty
+                        continue
+                    raw = r.get(m.metric)
+                    value = _json_number(math.nan if raw is None else float(raw))
                     lo, hi = _interval(m.metric, r)
                     text = "no value" if value is None else (f"{value:.2f}" if plots.is_rate(m.metric) else format_value(value))
                     cells.append([*sel, j, i, value, _json_number(lo), _json_number(hi), int(runs[i, j]), text])
@@ -175,6 +183,7 @@ def scan_results(path: Path, spec, S: int, wanted: set) -> dict:
     hi = dict.fromkeys(names, -math.inf)
     found: dict = {}
     offset = 0
+    wanted_rows = np.array(sorted(g * S + s for g, s in wanted), dtype=np.int64)
     for batch in pf.iter_batches(columns=["grid_index", "scenario_index", "status", "steps", *names[1:]], batch_size=65536):
         g = batch.column("grid_index").to_numpy()
         s = batch.column("scenario_index").to_numpy()
@@ -187,13 +196,12 @@ def scan_results(path: Path, spec, S: int, wanted: set) -> dict:
             v = v[np.isfinite(v)]
             if v.size:
                 lo[c], hi[c] = min(lo[c], float(v.min())), max(hi[c], float(v.max()))
-        if wanted:
-            mine = [(int(a), int(b), k) for k, (a, b) in enumerate(zip(g, s)) if (int(a), int(b)) in wanted] if len(wanted) < 10**6 else []
-            if mine:
-                status = batch.column("status").to_pylist()
-                steps = batch.column("steps").to_numpy()
-                for a, b, k in mine:
-                    found[a, b] = (status[k], int(steps[k]))
+        mine = np.flatnonzero(np.isin(rows, wanted_rows)) if len(wanted_rows) else ()
+        if len(mine):
+            status = batch.column("status").take(mine).to_pylist()
+            steps = batch.column("steps").to_numpy()[mine]
+            for k, st, n in zip(mine, status, steps):
+                found[int(g[k]), int(s[k])] = (st, int(n))
     if offset != spec.grid_size * S:
         raise InputError(f"holds {offset:,} rows, not the sweep's {spec.grid_size * S:,}", source=str(path))
     return {"lo": lo, "hi": hi, "found": found}
@@ -202,42 +210,56 @@ def scan_results(path: Path, spec, S: int, wanted: set) -> dict:
 def distributions(path: Path, spec, ranges: dict) -> dict:
     """Histograms (and the ECDF at their bin edges) of DISTRIBUTIONS by outcome, per
     scenario source (and pooled) and per variant (and both), from ``results.parquet``
-    streamed batch by batch. {"metrics": [{name, label, covers, edges, integer}],
-    "sources": [...], "variants": [...], "counts": {"source|variant|metric|outcome": [...]}}."""
+    streamed batch by batch (each bin as :func:`numpy.histogram` counts it: the last bin
+    holds its right edge). {"metrics": [{name, label, covers, edges, integer}], "sources",
+    "variants", "outcomes", "counts": {"source|variant|metric|outcome": [per bin]}}."""
     import pyarrow.parquet as pq
 
     names = [c for c, *_ in DISTRIBUTIONS]
     edges = {c: _edges(ranges["lo"][c], ranges["hi"][c], c in INTEGER) for c in names}
-    sources = [POOLED, *spec.source_labels] if len(spec.source_labels) > 1 else [POOLED]
+    labels = list(spec.source_labels)
     variants = list(dict.fromkeys(b.variant for b in spec.blocks))
-    variants = [POOLED, *variants] if len(variants) > 1 else variants
-    counts: dict = {}
-
-    def add(key, values, e):
-        h = np.histogram(values, bins=e)[0] if values.size else np.zeros(len(e) - 1, dtype=np.int64)
-        counts[key] = counts.get(key, 0) + h
-
+    shape = (len(labels), len(variants), len(OUTCOMES))
+    fine = {c: np.zeros((*shape, len(edges[c]) - 1), dtype=np.int64) for c in names}
     pf = pq.ParquetFile(path)
     for batch in pf.iter_batches(columns=["source", "variant", "status", *names], batch_size=65536):
-        status = np.asarray(batch.column("status").to_pylist(), dtype=object)
-        source = np.asarray(batch.column("source").to_pylist(), dtype=object)
-        variant = np.asarray(batch.column("variant").to_pylist(), dtype=object)
-        values = {c: batch.column(c).to_numpy(zero_copy_only=False).astype(float) for c in names}
+        codes = [np.asarray(pa_codes(batch.column(k), vocabulary)) for k, vocabulary in
+                 (("source", labels), ("variant", variants), ("status", OUTCOMES))]
+        group = (codes[0] * shape[1] + codes[1]) * shape[2] + codes[2]
+        for c in names:
+            v = batch.column(c).to_numpy(zero_copy_only=False).astype(float)
+            e = edges[c]
+            nb = len(e) - 1
+            b = np.minimum(np.searchsorted(e, v, side="right") - 1, nb - 1)
+            ok = np.isfinite(v) & (v >= e[0]) & (v <= e[-1])
+            fine[c] += np.bincount(group[ok] * nb + b[ok], minlength=int(np.prod(shape)) * nb).reshape(*shape, nb)
+    sources = [POOLED, *labels] if len(labels) > 1 else [POOLED]
+    shown_variants = [POOLED, *variants] if len(variants) > 1 else variants
+    counts = {}
+    for c in names:
         for src in sources:
-            in_src = np.ones(len(status), bool) if src == POOLED else source == src
-            for var in variants:
-                mask = in_src & (np.ones(len(status), bool) if var == POOLED else variant == var)
-                for outcome in OUTCOMES:
-                    sel = mask & (status == outcome)
-                    for c in names:
-                        v = values[c][sel]
-                        add(f"{src}|{var}|{c}|{outcome}", v[np.isfinite(v)], edges[c])
+            by_src = fine[c].sum(axis=0) if src == POOLED else fine[c][labels.index(src)]
+            for var in shown_variants:
+                by_var = by_src.sum(axis=0) if var == POOLED else by_src[variants.index(var)]
+                for k, outcome in enumerate(OUTCOMES):
+                    counts[f"{src}|{var}|{c}|{outcome}"] = [int(x) for x in by_var[k]]
     return {
         "metrics": [{"name": c, "label": label, "covers": covers, "edges": [float(e) for e in edges[c]], "integer": c in INTEGER}
                     for c, label, covers in DISTRIBUTIONS],
-        "sources": sources, "variants": variants, "outcomes": list(OUTCOMES),
-        "counts": {k: [int(x) for x in v] for k, v in counts.items()},
+        "sources": sources, "variants": shown_variants, "outcomes": list(OUTCOMES), "counts": counts,
     }
+
+
+def pa_codes(column, vocabulary: list) -> np.ndarray:
+    """(n,) the index in ``vocabulary`` of each value of a string column (InputError-free:
+    the results table was verified; a value outside it is a bug)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    codes = pc.index_in(column, value_set=pa.array(vocabulary, pa.string()))
+    if codes.null_count:
+        raise ValueError(f"results.parquet holds a value outside {vocabulary}")
+    return codes.to_numpy(zero_copy_only=False)
 
 
 # ----------------------------------------------------------------------------- overview
