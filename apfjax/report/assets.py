@@ -69,14 +69,55 @@ def _read(path: Path, sums: Path) -> str | None:
         return None
 
 
+def _key() -> str:
+    from importlib.metadata import version
+
+    return f"vega-bundle-vl-convert-{version('vl-convert-python')}"
+
+
+def make_in_background():
+    """When the bundle is not cached yet (and can be), start a process that makes and
+    caches it (``subprocess.Popen``, ended on an interrupt with this process), so that a
+    sweep's report need not wait the 2 to 3 s it takes; None when there is nothing to do."""
+    import subprocess
+    import sys
+
+    from apfjax import interrupts
+
+    key = _key()
+    folder = _folder()
+    if key in _memo or folder is None or _read(folder / f"{key}.js", folder / f"{key}.json") is not None:
+        return None
+    proc = subprocess.Popen([sys.executable, "-c", "from apfjax.report.assets import vega_bundle; vega_bundle()"],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    interrupts.add_child(proc)
+    return proc
+
+
+def finish_background(proc, timeout_s: float = 120.0) -> None:
+    """Wait for :func:`make_in_background`'s process (None: nothing to wait for); one that
+    does not end in time is ended (:func:`vega_bundle` then makes the bundle itself)."""
+    import subprocess
+
+    from apfjax import interrupts
+
+    if proc is None:
+        return
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    finally:
+        interrupts.remove_child(proc)
+
+
 def vega_bundle() -> str:
     """The JavaScript that defines ``vegaEmbed``, ``vegaLite`` and ``vega`` on ``window``
     (about 0.9 MB), from the disk cache when it holds a verified copy."""
-    from importlib.metadata import version
-
     import vl_convert as vlc
 
-    key = f"vega-bundle-vl-convert-{version('vl-convert-python')}"
+    key = _key()
     if key in _memo:
         return _memo[key]
     folder = _folder()

@@ -565,6 +565,9 @@ def run_sweep(
     lock, previous = open_folder(out, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype,
                                  chunk_runs=asked, log=log)
     session = {"started": _now(), "resumed": previous is not None}
+    from apfjax.report import assets as report_assets
+
+    bundling = report_assets.make_in_background() if report else None  # the page's scripts, made beside the chunks
     try:
         heatmaps = [m.name(figure_format) for m in spec.heatmaps()]
         done = verified_done(out, previous, plan, log)
@@ -573,6 +576,7 @@ def run_sweep(
             if not stale:
                 page = _existing(out / REPORT)
                 if report and not _report_intact(out, previous):
+                    report_assets.finish_background(bundling)
                     log(f"{out}: the sweep is complete and every file checks out against the manifest; writing {REPORT}, "
                         "which is missing or changed")
                     page, _ = write_report(out, lock=False)
@@ -632,9 +636,13 @@ def run_sweep(
         _record(out, manifest, done)
         page = None
         if report:
+            report_assets.finish_background(bundling)
             page, _ = write_report(out, lock=False)
             manifest = runfolder.read_manifest(out)
     finally:
+        if bundling is not None and bundling.poll() is None:  # the sweep stopped early: the cache is only a cache
+            bundling.kill()
+            report_assets.finish_background(bundling)
         lock.release()
     return SweepOutcome(out, rows, out / "results.parquet", out / "summary.csv", heatmap_paths, recording, manifest,
                         computed=True, report=page)
