@@ -59,6 +59,7 @@ def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int
     """(gallery for the page, the runs to look up in results.parquet, a check to run with
     what the lookup found)."""
     from apfjax.report import gallery
+    from apfjax.report.content import describe
     from apfjax.sweep.outputs import pooled, used_params
 
     rec = folder / "trajectories.rrd"
@@ -78,7 +79,7 @@ def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int
     settings = []
     for g, runs in chosen:
         point = used_params(spec.grid_point(g))
-        params = ", ".join(f"{k}={html_value(point[k])}" for k in dict.fromkeys(["variant", *swept]) if point.get(k) is not None)
+        params = ", ".join(f"{k}={describe(point[k])}" for k in dict.fromkeys(["variant", *swept]) if point.get(k) is not None)
         logged_failed = sum(1 for (gg, _), r in logged.items() if gg == g and r.status != "reached")
         drawings = []
         for run in runs:
@@ -106,12 +107,6 @@ def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int
                                  f"{run.status} in {len(run.path) - 1} steps, the table {status} in {steps} steps)", source=str(rec))
 
     return {"settings": settings, "note": note}, set(logged), check
-
-
-def html_value(v) -> str:
-    from apfjax.report.content import _describe
-
-    return _describe(v)
 
 
 def _comparisons(folder: Path, manifest: dict, spec) -> list:
@@ -154,7 +149,7 @@ def _files(folder: Path, manifest: dict) -> list:
     out = []
     heatmaps = [n for n in names if n.startswith("heatmaps/")]
     for n in names:
-        if n.startswith("heatmaps/") or (folder / n).is_file() is False and n != REPORT:
+        if n.startswith("heatmaps/") or not ((folder / n).is_file() or n == REPORT):  # the page lists itself before it exists
             continue
         note = FILE_NOTES.get(n) or ("a comparison's table: apfjax compare" if n.endswith("compare.csv") else
                                      "a difference heatmap: apfjax compare" if n.startswith("compare/") else "")

@@ -223,7 +223,7 @@ def distributions(path: Path, spec, ranges: dict) -> dict:
     fine = {c: np.zeros((*shape, len(edges[c]) - 1), dtype=np.int64) for c in names}
     pf = pq.ParquetFile(path)
     for batch in pf.iter_batches(columns=["source", "variant", "status", *names], batch_size=65536):
-        codes = [np.asarray(pa_codes(batch.column(k), vocabulary)) for k, vocabulary in
+        codes = [np.asarray(_codes(batch.column(k), vocabulary)) for k, vocabulary in
                  (("source", labels), ("variant", variants), ("status", OUTCOMES))]
         group = (codes[0] * shape[1] + codes[1]) * shape[2] + codes[2]
         for c in names:
@@ -250,9 +250,9 @@ def distributions(path: Path, spec, ranges: dict) -> dict:
     }
 
 
-def pa_codes(column, vocabulary: list) -> np.ndarray:
-    """(n,) the index in ``vocabulary`` of each value of a string column (InputError-free:
-    the results table was verified; a value outside it is a bug)."""
+def _codes(column, vocabulary: list) -> np.ndarray:
+    """(n,) the index in ``vocabulary`` of each value of a string column (the table was
+    verified, so a value outside it is a bug: ValueError)."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -275,7 +275,7 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
             what, args = f"file {Path(src.file).name}", {}
         else:
             what, args = f"generator {src.generator}", {k: v for k, v in src.args.items()}
-        sources.append({"label": src.label, "what": what, "args": {k: _describe(v) for k, v in args.items()}})
+        sources.append({"label": src.label, "what": what, "args": {k: describe(v) for k, v in args.items()}})
     timings = manifest.get("timings") or {}
     phases = [(k, float(v)) for k, v in timings.items() if k.endswith("_s") and k != "total_s" and isinstance(v, (int, float))]
     chunk_size = manifest["chunks"]["chunk_size"]
@@ -284,7 +284,7 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
     return {
         "name": spec.name, "description": spec.description, "folder": folder.name,
         "dtype": spec.dtype, "max_steps": spec.max_steps, "grid": grid,
-        "params": {k: _describe(v) for k, v in spec.params.items()},
+        "params": {k: describe(v) for k, v in spec.params.items()},
         "variants": list(dict.fromkeys(b.variant for b in spec.blocks)),
         "sources": sources, "grid_points": spec.grid_size, "scenarios": manifest.get("scenarios"),
         "runs": sum(r["runs"] for r in pooled_rows), "totals": totals,
@@ -298,9 +298,10 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
     }
 
 
-def _describe(v) -> str:
+def describe(v) -> str:
+    """A parameter's value as the tables print it (lists bracketed)."""
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_describe(x) for x in v) + "]"
+        return "[" + ", ".join(describe(x) for x in v) + "]"
     return format_value(v) if isinstance(v, (float, int)) and not isinstance(v, bool) else str(v)
 
 
@@ -369,7 +370,7 @@ def comparison_panels(spec, folder: Path, name: str, columns: list, rows: list[d
                 cells.append([*sel, j, i, _json_number(r["difference"]), _json_number(r["diff_ci_low"]), _json_number(r["diff_ci_high"]),
                               r["n"], f"{r['difference']:+.2f}", _json_number(r["success_a"]), _json_number(r["success_b"]),
                               r["only_a"], r["only_b"], _json_number(r["mcnemar_p"])])
-            titles[",".join(map(str, sel))] = ", ".join(f"{c}={_describe(v)}" for c, v in {**fig.fixed, **fig.constants}.items())
+            titles[",".join(map(str, sel))] = ", ".join(f"{c}={describe(v)}" for c, v in {**fig.fixed, **fig.constants}.items())
         panels.append({
             "id": f"difference-{name.replace('/', '-')}-{len(panels)}", "x": x, "y": y,
             "xlabel": plots.axis_label(x, xs) if x else "", "ylabel": plots.axis_label(y, ys) if y and ys != (None,) else "",
@@ -388,9 +389,3 @@ def comparison_panels(spec, folder: Path, name: str, columns: list, rows: list[d
         "panels": panels, "table": {"columns": table_cols, "rows": [[_json_number(r[c]) for c in table_cols] for r in ranked],
                                     "total": len(ranked), "kept": len(ranked), "rates": []},
     }
-
-
-def parameters_of(point: dict, swept: list[str]) -> str:
-    """``sigma=0.5, w2=100``: a grid point's swept parameters its variant reads."""
-    return ", ".join(f"{k}={_describe(point[k])}" for k in swept if point.get(k) is not None)
-
