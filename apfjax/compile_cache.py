@@ -288,6 +288,14 @@ def load_executable(key, args):
     return compiled
 
 
+def forget_executable(key, args) -> None:
+    """Remove the kept executable of ``key`` and ``args`` (one that failed to run)."""
+    path = _executable_path((key, _signature(args)))
+    if path is not None:
+        with contextlib.suppress(OSError):
+            path.unlink(missing_ok=True)
+
+
 def store_executable(key, args, compiled) -> None:
     """Keep ``compiled`` for :func:`load_executable` (best effort: a failure is ignored)."""
     path = _executable_path((key, _signature(args)))

@@ -43,6 +43,51 @@ def test_a_second_process_compiles_nothing_new(tmp_path):
     assert tables_equal(pq.read_table(tmp_path / "a" / "results.parquet"), pq.read_table(tmp_path / "c" / "results.parquet"))
 
 
+def test_kept_executables_gone_while_jaxs_entries_stay(tmp_path):
+    """What an apfjax upgrade does (the kept executables' key names apfjax's sources; JAX's
+    entries stay): the kernels come from JAX's cache, and are not kept from there (such an
+    executable lost code when serialized, and every later sweep failed); every run works."""
+    cache = tmp_path / "cache"
+    first, _ = _sweep(tmp_path, tmp_path / "a", cache)
+    folder = first["compile_cache"]["folder"]
+    for p in os.listdir(folder):
+        if p.startswith("apfjax-executable-"):
+            os.unlink(os.path.join(folder, p))
+    for name in ("b", "c", "d"):
+        _sweep(tmp_path, tmp_path / name, cache)
+        assert tables_equal(pq.read_table(tmp_path / "a" / "results.parquet"), pq.read_table(tmp_path / name / "results.parquet"))
+
+
+def test_a_kept_executable_that_fails_to_run_is_compiled_again(tiny, monkeypatch):
+    """A kept executable that loads but fails when run (JaxRuntimeError) is forgotten and
+    its program compiled in this process; the chunk's results are the same."""
+    import jax
+
+    from apfjax import compile_cache
+    from apfjax.sweep import chunks, kernel, load_sweep
+
+    path, _, _ = tiny
+    spec = load_sweep(path)
+    scenarios = spec.load_scenarios()
+    spec = spec.with_max_steps(scenarios)
+    plan = chunks.plan_chunks(spec, len(scenarios), 8)
+    inputs = chunks.chunk_inputs(spec, plan.chunks[0], scenarios)
+
+    def broken(*_):
+        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_broadcast.2 not found (type id: 1)")
+
+    forgotten = []
+    monkeypatch.setattr(compile_cache, "load_executable", lambda key, args: broken)
+    monkeypatch.setattr(compile_cache, "forget_executable", lambda key, args: forgotten.append(key))
+    k = kernel.Kernel()
+    out = k.run(inputs)
+    assert len(forgotten) == 1 and len(out["status"]) == plan.chunks[0].runs
+    monkeypatch.undo()
+    again = kernel.Kernel().run(inputs)
+    for name, values in out.items():
+        assert (values == again[name]).all(), name
+
+
 def test_the_environment_switches_it_off(tmp_path):
     manifest, _ = _sweep(tmp_path, tmp_path / "a", "off")
     assert manifest["compile_cache"]["folder"] is None

@@ -51,6 +51,7 @@ class Kernel:
         compile_cache.listen()
         self.lanes = lanes
         self._compiled = {}
+        self._loaded: set = set()  # the programs loaded as kept executables
         self.compile_s = 0.0
         self.kernel_s = 0.0
 
@@ -68,8 +69,9 @@ class Kernel:
             args += (jnp.asarray(np.int32(0)),)  # first_run
         return (*args, gradual)
 
-    def compile(self, inputs: ChunkInputs):
-        """The compiled program for ``inputs`` (compiled on first use)."""
+    def compile(self, inputs: ChunkInputs, *, kept: bool = True):
+        """The compiled program for ``inputs`` (compiled on first use; ``kept``: or loaded
+        from the compile cache's kept executables)."""
         key = self.programs(inputs)
         if key in self._compiled:
             return self._compiled[key]
@@ -77,11 +79,12 @@ class Kernel:
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
             args = self.arguments(inputs, 0, kind)
-            kept = compile_cache.load_executable((key, self.lanes), args)
-            if kept is not None:  # the very executable an earlier process compiled: nothing traced or compiled
-                self._compiled[key] = kept
+            loaded = compile_cache.load_executable((key, self.lanes), args) if kept else None
+            if loaded is not None:  # the very executable an earlier process compiled: nothing traced or compiled
+                self._compiled[key] = loaded
+                self._loaded.add(key)
                 self.compile_s += time.perf_counter() - t
-                return kept
+                return loaded
             devices = tuple(jax.devices())
             if kind == "block":
                 lowered = sweep_kernel.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, record=record,
@@ -91,8 +94,12 @@ class Kernel:
                                                                         devices=devices)
             else:
                 lowered = sweep_kernel.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
+            hits = compile_cache.counts()["hits"]
             self._compiled[key] = lowered.compile()
-            compile_cache.store_executable((key, self.lanes), args, self._compiled[key])
+            # An executable JAX took from its own persistent cache serializes without all of its code (XLA CPU: it
+            # loads, then fails with "Function ... not found"), so only one compiled here is kept.
+            if compile_cache.counts()["hits"] == hits:
+                compile_cache.store_executable((key, self.lanes), args, self._compiled[key])
         self.compile_s += time.perf_counter() - t
         return self._compiled[key]
 
@@ -103,11 +110,24 @@ class Kernel:
         the chunk's program keeps trajectories."""
         chunk = inputs.chunk
         program = self.compile(inputs)
-        kind = self.programs(inputs)[-2]
+        key = self.programs(inputs)
+        kind = key[-2]
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
             args = self.arguments(inputs, chunk.runs, kind)  # padding is never run
-            result = jax.block_until_ready(program(*args))
+            try:
+                result = jax.block_until_ready(program(*args))
+            except jax.errors.JaxRuntimeError:
+                if key not in self._loaded:
+                    raise
+                # a kept executable that does not run here: forgotten, and the program compiled in this process
+                compile_cache.forget_executable((key, self.lanes), self.arguments(inputs, 0, kind))
+                self._compiled.pop(key)
+                self._loaded.discard(key)
+                self.kernel_s += time.perf_counter() - t
+                program = self.compile(inputs, kept=False)
+                t = time.perf_counter()
+                result = jax.block_until_ready(program(*args))
             metrics, trajectories = result if kind == "block" else (result, None)
             metrics = jax.tree.map(np.asarray, metrics)
             trajectories = None if trajectories is None else jax.tree.map(np.asarray, trajectories)
