@@ -33,6 +33,7 @@ _FLAG_WORDS = (
     (r"leave chunk_runs and memory_mb out", "leave --chunk-size and --memory-mb out"),
     (r"dtype='float64'", "--x64"), (r"dtype='float32'", "without --x64"), (r"limits=Limits\.lifted\(\)", "--allow-large"),
     (r"sweep_recorder\(N\)", "--trajectories N"), (r"another out folder", "another --out"), (r"^force:", "--force:"),
+    (r"\breport=False\b", "--no-report"),
 )
 _FLAG_FIELDS = {"out": "--out", "resume": "--resume", "force": "--force", "chunk_runs": "--chunk-size", "record": "--trajectories",
                 "figure_format": "--figure-format", "dpi": "--dpi"}
@@ -285,7 +286,7 @@ def _run_sweep(args: argparse.Namespace) -> int:
         interrupts.set_message("apfjax: interrupted (a dry run: nothing was written)")
         report = dry_run(spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
                          chunk_runs=args.chunk_size, record=record, limits=Limits.lifted() if args.allow_large else DEFAULT,
-                         figure_format=args.figure_format, dpi=args.dpi, **kwargs)
+                         figure_format=args.figure_format, dpi=args.dpi, report=not args.no_report, **kwargs)
         print(_in_flags(format_dry_run(report)))
         return 0
     try:

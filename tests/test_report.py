@@ -196,6 +196,8 @@ def test_page_is_self_contained(reported):
     assert not re.search(r"""<(script|link|img|iframe|object|embed)\b[^>]*\b(src|href|data)\s*=""", markup, re.I), "an external resource"
     assert not re.search(r"""\b(src|href)\s*=\s*["']?(https?:)?//""", markup, re.I)
     assert markup.count("<script></script>") == 3  # the data, Vega's bundle, page.js: all inline (the browser test sees no request)
+    payload = re.search(r'<script type="application/json" id="apfjax-data">(.*?)</script>', text, re.S).group(1)
+    assert "<" not in payload and ">" not in payload and "&" not in payload  # escaped: nothing in the data can end the element
     assert "vegaEmbed" in text and len(text) < 10e6
     for section in ("overview", "heatmaps", "table", "distributions", "gallery", "comparisons", "further"):
         assert f'<section id="{section}">' in text
@@ -252,6 +254,51 @@ def test_bad_input_is_one_line_and_writes_nothing(reported, tmp_path):
 
 
 @slow
+@slow
+def test_a_report_html_apfjax_did_not_write_is_never_replaced(reported, tmp_path):
+    import shutil
+
+    _, out = reported
+    copy = shutil.copytree(out, tmp_path / "mine")
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["files"].remove("report.html")
+    manifest.pop("report")
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    (copy / "report.html").write_text("<h1>my own notes</h1>")
+    path = tmp_path / "reported.toml"
+    path.write_text(REPORTED)
+    for args in (("report", str(copy)), ("sweep", str(path), "--out", str(copy), "--resume", "--quiet"),
+                 ("sweep", str(path), "--out", str(copy), "--force", "--quiet")):
+        done = cli(*args)
+        assert done.returncode == 2, (args, done.stderr)
+        assert "report.html: is not a file apfjax wrote" in done.stderr and done.stderr.count("\n") == 1, done.stderr
+        assert (copy / "report.html").read_text() == "<h1>my own notes</h1>"
+    assert "--no-report" in done.stderr
+    done = cli("sweep", str(path), "--out", str(copy), "--resume", "--quiet", "--no-report")  # leaves it be
+    assert done.returncode == 0, done.stderr
+    assert (copy / "report.html").read_text() == "<h1>my own notes</h1>"
+
+
+@slow
+def test_damaged_manifest_values_and_names_needing_quotes(reported, tmp_path):
+    import shlex
+    import shutil
+
+    from apfjax.report import gather
+
+    _, out = reported
+    copy = shutil.copytree(out, tmp_path / "my run;x")
+    o = gather(copy)["overview"]
+    words = shlex.split(o["command"])
+    assert words[:3] == ["apfjax", "sweep", str((copy / "sweep.toml").resolve())] and words[4] == str(copy.resolve()) + "-again"
+    for key, value in (("scenarios", "9"), ("scenarios", 0), ("grid_points", None)):
+        manifest = json.loads((out / "manifest.json").read_text())
+        manifest[key] = value
+        (copy / "manifest.json").write_text(json.dumps(manifest))
+        done = cli("report", str(copy))
+        assert done.returncode == 2 and f"({key}: must be a positive integer" in done.stderr and done.stderr.count("\n") == 1, done.stderr
+
+
 def test_no_report_and_force(tmp_path):
     path = tmp_path / "tiny.toml"
     path.write_text(REPORTED.replace("count = 6", "count = 1").replace('restore = ["reset", "gradual"]\n', ""))
@@ -290,6 +337,17 @@ def test_pick_orders_settings_and_runs():
     logged[2, 1].differs = True
     chosen = gallery.pick([(2, 9), (0, 5), (1, 1), (3, 1)], logged, settings=2, per_setting=1)
     assert [(g, [(r.scenario_index, r.status) for r in runs]) for g, runs in chosen] == [(2, [(5, "timeout")]), (0, [(1, "collided")])]
+
+
+def test_embedded_json_and_scripts_cannot_break_out():
+    from apfjax.report.page import _json, _script
+
+    tricky = {"name": "<!--<script></ScRipt><img onerror=x>&\u2028", "n": [1.5, None]}
+    text = _json(tricky)
+    assert not re.search(r"[<>&\u2028\u2029]", text) and json.loads(text) == tricky
+    for bad in ("a</script>b", "x = '<!--';", "</SCRIPT", "<ScRiPt>"):
+        with pytest.raises(ValueError, match="would break"):
+            _script(bad)
 
 
 def test_drawing_rounds_and_keeps_the_path():

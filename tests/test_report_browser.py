@@ -160,3 +160,23 @@ def test_screenshot_is_not_blank(opened, tmp_path):
     assert pixels.shape[0] > 2000 and pixels.shape[1] == 1400
     assert pixels.std() > 0.05  # a blank or one-colour page has none
     assert len(np.unique((pixels[::7, ::7] * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 50
+
+
+def test_a_comparison_named_to_break_the_page_does_not(browser, reported, tmp_path):  # noqa: F811
+    """A compare folder whose name would end the data's <script> element (found by a helper)."""
+    import shutil
+
+    from apfjax.report import browser as rb
+    from tests.helpers import cli
+
+    _, out = reported
+    copy = shutil.copytree(out, tmp_path / "copy")
+    done = cli("compare", str(copy), "--axis", "restore", "--out", str(copy / "compare" / "<!--<script>"))
+    assert done.returncode == 0, done.stderr
+    assert cli("report", str(copy)).returncode == 0
+    page, _ = rb.load(browser, copy / "report.html")
+    try:
+        assert page.locator("#comparisons h3").first.inner_text().startswith("compare/")
+        assert page.locator("#comparisons .panel").count() >= 2
+    finally:
+        page.close()

@@ -31,6 +31,12 @@ FILE_NOTES = {
 }
 
 
+def _name(folder: Path) -> str:
+    """The folder's own name, as the page calls it (the path, for the root)."""
+    resolved = folder.resolve()
+    return resolved.name or str(resolved)
+
+
 def _size(path: Path) -> str:
     try:
         n = path.stat().st_size
@@ -118,9 +124,13 @@ def _comparisons(folder: Path, manifest: dict, spec) -> list:
     for name in manifest["files"]:
         m = COMPARE_CSV.fullmatch(name)
         path = folder / name
-        if not m or not path.is_file():
+        if not m:
             continue
         label = name.rpartition("/")[0]
+        if not path.is_file():
+            out.append({"name": label, "a": "?", "b": "?", "error": f"left out: {path} is missing (apfjax compare wrote it; run it again)",
+                        "panels": [], "table": None})
+            continue
         try:
             if name in recorded and sha256_file(path) != recorded[name]:
                 raise InputError("changed since apfjax compare wrote it (its SHA-256 is not the one in manifest.json); run apfjax compare "
@@ -141,7 +151,7 @@ def _further(folder: Path, has_recording: bool) -> str:
     return (rec + "<p>The tables: <code>pyarrow.parquet.read_table(\"DIR/results.parquet\")</code> (or pandas' <code>read_parquet</code>), "
             "<code>summary.csv</code> in any spreadsheet. <code>apfjax compare DIR --axis AXIS</code> pairs the runs at two values of an axis "
             "scene by scene; <code>apfjax report DIR</code> writes this page again (with the comparisons made since).</p>"
-            f"<p>Files in <code>{html.escape(folder.name)}/</code>:</p>")
+            f"<p>Files in <code>{html.escape(_name(folder))}/</code>:</p>")
 
 
 def _files(folder: Path, manifest: dict) -> list:
@@ -154,18 +164,22 @@ def _files(folder: Path, manifest: dict) -> list:
         note = FILE_NOTES.get(n) or ("a comparison's table: apfjax compare" if n.endswith("compare.csv") else
                                      "a difference heatmap: apfjax compare" if n.startswith("compare/") else "")
         out.append((n, _size(folder / n), note))
-    if heatmaps:
-        total = sum((folder / n).stat().st_size for n in heatmaps if (folder / n).is_file())
-        out.append(("heatmaps/", f"{total / 1e6:.1f} MB", f"{len(heatmaps)} heatmap images, one per map of the Heatmaps section"))
-    done = manifest["chunks"]["done"]
-    if done:
-        out.append(("chunks/", f"{len(done)} files", "the finished chunks, kept for --resume"))
+    there = [n for n in heatmaps if (folder / n).is_file()]
+    if there:
+        total = sum((folder / n).stat().st_size for n in there)
+        out.append(("heatmaps/", f"{total / 1e6:.1f} MB", f"{len(there)} heatmap images" + (f" (of the {len(heatmaps)} the sweep wrote)"
+                    if len(there) < len(heatmaps) else "") + ", one per map of the Heatmaps section"))
+    kept = [r for r in manifest["chunks"]["done"] if (folder / runfolder.chunk_file(r["index"])).is_file()]
+    if kept:
+        out.append(("chunks/", f"{len(kept)} files", "the finished chunks, kept for --resume"))
     return out
 
 
 def gather(folder, *, manifest: dict | None = None) -> dict:
     """Everything the page shows, from finished run folder ``folder`` (read and verified).
     InputError (naming the file and field) for a folder that is not a finished apfjax sweep."""
+    import pyarrow as pa
+
     from apfjax import __version__
     from apfjax.report import assets, content
     from apfjax.sweep.outputs import summarise
@@ -178,20 +192,28 @@ def gather(folder, *, manifest: dict | None = None) -> dict:
     results = runfolder.verified_output(folder, "results.parquet", manifest)
     spec = load_sweep(sweep_file, files_must_exist=False)
     S = int(manifest["scenarios"])
-    rows = summarise(results, spec)
-    names = _first_names(results, S)
-    gallery, wanted, check = _gallery(folder, manifest, spec, rows, names, S)
-    scan = content.scan_results(results, spec, S, wanted)
-    check(scan["found"])
+    try:
+        rows = summarise(results, spec)
+        names = _first_names(results, S)
+        if len(names) != S:
+            raise InputError(f"holds {len(names)} scenarios, not the {S} manifest.json says", source=str(results))
+        gallery, wanted, check = _gallery(folder, manifest, spec, rows, names, S)
+        scan = content.scan_results(results, spec, S, wanted)
+        check(scan["found"])
+        dist = content.distributions(results, spec, scan)
+    except (pa.ArrowException, OSError, KeyError, ValueError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"cannot be read as the sweep's results table ({str(exc).splitlines()[0][:160]})", source=str(results)) from None
     v = assets.versions()
     generated = (f"Written by apfjax {__version__} on {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC from the run folder "
-                 f"{folder.name}/ (sweep finished {manifest.get('finished') or '?'}); charts by Vega-Lite {v['vega-lite']} "
+                 f"{_name(folder)}/ (sweep finished {manifest.get('finished') or '?'}); charts by Vega-Lite {v['vega-lite']} "
                  f"(Vega {v['vega']}, inlined: the page needs no network).")
     return {
         "overview": content.overview(spec, manifest, rows, folder),
         "heatmaps": content.heatmap_panels(spec, rows),
         "table": content.summary_table(spec, rows),
-        "distributions": content.distributions(results, spec, scan),
+        "distributions": dist,
         "gallery": gallery,
         "comparisons": _comparisons(folder, manifest, spec),
         "further": _further(folder, "trajectories.rrd" in (manifest.get("outputs") or {})),
@@ -201,17 +223,38 @@ def gather(folder, *, manifest: dict | None = None) -> dict:
     }
 
 
-def finished_manifest(folder: Path) -> dict:
-    """The validated manifest of a finished sweep in ``folder``; InputError otherwise."""
+def _for_report(exc: InputError) -> InputError:
+    """A refusal worded for ``apfjax sweep`` (advice about its out folder) as one for
+    ``apfjax report``, which has none."""
+    head, _, tail = exc.detail.rpartition("; ")
+    detail = head if head and "out folder" in tail else exc.detail
+    return InputError(detail, source=exc.source)
+
+
+def finished_manifest(folder: Path, *, unlocked: bool = True) -> dict:
+    """The validated manifest of a finished sweep in ``folder``; InputError otherwise
+    (with ``unlocked``: another process working there included)."""
     if not folder.exists():
         raise InputError("no such folder", source=str(folder))
     if not folder.is_dir():
         raise InputError("is not a folder", source=str(folder))
-    manifest = runfolder.read_manifest(folder)
+    try:
+        manifest = runfolder.read_manifest(folder)
+    except InputError as exc:
+        raise _for_report(exc) from None
     if manifest is None:
         raise InputError(f"holds no {runfolder.MANIFEST}, so it is not an apfjax sweep folder", source=str(folder))
+    try:
+        if unlocked:
+            runfolder.check_unlocked(folder)
+    except InputError as exc:
+        raise _for_report(exc) from None
     if not manifest["complete"]:
         raise InputError("holds an unfinished sweep; finish it first (apfjax sweep SWEEP.toml --out DIR --resume)", source=str(folder))
+    for key in ("scenarios", "grid_points"):
+        value = manifest.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise InputError(f"is damaged ({key}: must be a positive integer, got {value!r})", source=str(folder / runfolder.MANIFEST))
     return manifest
 
 
@@ -224,10 +267,18 @@ def write_report(folder, *, lock: bool = True) -> tuple[Path, dict]:
 
     t = time.perf_counter()
     folder = Path(folder)
-    finished_manifest(folder)  # refused before the lock is taken (a missing folder gets no lock file)
-    held = runfolder.FolderLock(folder) if lock else None
+    finished_manifest(folder, unlocked=lock)  # refused before the lock is taken (a missing folder gets no lock file)
     try:
-        manifest = finished_manifest(folder)  # again, under the lock
+        held = runfolder.FolderLock(folder) if lock else None
+    except InputError as exc:
+        raise _for_report(exc) from None
+    try:
+        manifest = runfolder.read_manifest(folder)  # again, under the lock
+        if manifest is None or not manifest["complete"]:
+            raise InputError("changed while apfjax report waited for it; run apfjax report again", source=str(folder))
+        from apfjax.sweep.runner import check_report_is_ours
+
+        check_report_is_ours(folder, manifest)
         report = gather(folder, manifest=manifest)
         if REPORT not in manifest["files"]:
             manifest["files"] = [*manifest["files"], REPORT]

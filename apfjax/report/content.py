@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import math
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -281,6 +282,7 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
     chunk_size = manifest["chunks"]["chunk_size"]
     devices = manifest.get("devices") or []
     pooled_rows = pooled(rows)
+    resolved = folder.resolve()
     return {
         "name": spec.name, "description": spec.description, "folder": folder.name,
         "dtype": spec.dtype, "max_steps": spec.max_steps, "grid": grid,
@@ -294,7 +296,9 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
         "started": manifest.get("started"), "finished": manifest.get("finished"),
         "versions": manifest.get("versions") or {}, "devices": devices, "execution": manifest.get("execution") or {},
         "chunk_size": chunk_size,
-        "command": f"apfjax sweep {folder.name}/sweep.toml --out {folder.name}-again --chunk-size {chunk_size}",
+        "command": f"apfjax sweep {shlex.quote(str(resolved / 'sweep.toml'))} --out {shlex.quote(str(resolved) + '-again')} "
+                   f"--chunk-size {chunk_size}",
+        "moved": [Path(src.file).name for src in spec.sources if src.file is not None and not Path(src.file).is_file()],
     }
 
 

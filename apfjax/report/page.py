@@ -5,6 +5,7 @@ as JSON, Vega's scripts and the styles inlined, so that the file needs nothing e
 from __future__ import annotations
 
 import json
+import re
 from html import escape
 from importlib import resources
 
@@ -21,8 +22,22 @@ def _asset(name: str) -> str:
 
 
 def _script(text: str) -> str:
-    """``text`` safe inside a <script> element (a ``</script`` in it would end it)."""
-    return text.replace("</script", "<\\/script").replace("</SCRIPT", "<\\/SCRIPT")
+    """Script ``text`` as it is, checked safe inside a <script> element: nothing in it may
+    end the element or switch the parser's state (``</script``, ``<!--``, ``<script``, in
+    any case). ValueError otherwise: the page would break."""
+    found = re.search(r"</script|<!--|<script", text, re.I)
+    if found:
+        raise ValueError(f"a script holds {found.group(0)!r} at {found.start()}, which would break report.html")
+    return text
+
+
+def _json(data) -> str:
+    """``data`` as JSON that no HTML parser reads anything into: every ``<``, ``>`` and
+    ``&`` (and the line separators JavaScript once refused) as ``\\uXXXX`` escapes."""
+    text = json.dumps(data, separators=(",", ":"), allow_nan=False)
+    for ch in "<>&\u2028\u2029":
+        text = text.replace(ch, f"\\u{ord(ch):04x}")
+    return text
 
 
 def _kv(rows) -> str:
@@ -64,9 +79,12 @@ def _overview(o: dict) -> str:
                f"<h3>Versions</h3>{_kv(versions)}<h3>Devices</h3><p>{escape(', '.join(o['devices']) or '-')}"
                f"{('; ' + escape(execution)) if execution else ''}</p></div>")
     out.append("</div>")
-    out.append("<h3>Reproduce</h3><p class=note>From the folder that holds this run folder (its <code>sweep.toml</code> is the resolved "
-               "sweep, scenario files named by absolute path); the same chunk size and device count on the same kind of machine "
-               f"give the same table bit for bit:</p><pre class=command>{escape(o['command'])}</pre>")
+    moved = (f'<p class="warning">The scenario file{"s" if len(o["moved"]) > 1 else ""} {escape(", ".join(o["moved"]))} named in '
+             "sweep.toml is no longer where the sweep read it: put it back (or edit the path in sweep.toml) to run this again.</p>"
+             if o["moved"] else "")
+    out.append("<h3>Reproduce</h3><p class=note>The run folder's <code>sweep.toml</code> is the resolved sweep (scenario files named by "
+               "absolute path); the same chunk size and device count on the same kind of machine give the same table bit for bit:</p>"
+               f"<pre class=command>{escape(o['command'])}</pre>{moved}")
     return "".join(out)
 
 
@@ -145,7 +163,7 @@ source: click a column to sort by it (rates start best first; click again for wo
 <section id="comparisons"><h2>Comparisons</h2>{_comparisons(shown)}</section>
 <section id="further"><h2>How to look further</h2>{further}{_files(report['files'])}</section>
 </main>"""
-    payload = _script(json.dumps(data, separators=(",", ":"), allow_nan=False))
+    payload = _json(data)
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">'
             f"<title>{escape(title)}</title><style>{_asset('page.css')}</style></head><body>{body}"
             f'<script type="application/json" id="apfjax-data">{payload}</script>'

@@ -63,12 +63,14 @@ class DryRun:
 
 def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bool = False, dtype: str | None = None,
             chunk_runs: int | None = None, memory_mb: float = chunking.DEFAULT_MEMORY_MB, record=None,
-            limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200, calibrate: bool = True) -> DryRun:
+            limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200, calibrate: bool = True,
+            report: bool = True) -> DryRun:
     """The sweep :func:`apfjax.sweep.run_sweep` would run with these arguments, checked the
     same way (InputError for what it would refuse); nothing is written to ``out``."""
     out = Path(out)
     ready = runner.prepare_sweep(spec, out, resume=resume, force=force, dtype=dtype, chunk_runs=chunk_runs,
-                                 memory_mb=memory_mb, record=record, limits=limits, figure_format=figure_format, dpi=dpi)
+                                 memory_mb=memory_mb, record=record, limits=limits, figure_format=figure_format, dpi=dpi,
+                                 report=report)
     if ready.previous is not None:
         check_unlocked(out)  # refused, as the run would be, while another process works there
     spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan

@@ -149,9 +149,12 @@ def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: L
 
 
 def check_folder(out: Path, manifest: dict, *, resume: bool, force: bool, fingerprint: str, dtype: str,
-                 chunk_runs: int | None) -> None:
+                 chunk_runs: int | None, report: bool = False) -> None:
     """Refuse (InputError) to start in a folder holding the apfjax sweep ``manifest``
-    unless ``force``, or ``resume`` of the same sweep in the same dtype and chunk size."""
+    unless ``force``, or ``resume`` of the same sweep in the same dtype and chunk size;
+    with ``report``, also a folder whose report.html apfjax did not write."""
+    if report:
+        check_report_is_ours(out, manifest)
     if force:
         return
     if not resume:
@@ -173,6 +176,15 @@ def check_folder(out: Path, manifest: dict, *, resume: bool, force: bool, finger
                          source=str(out), field="chunk_runs")
 
 
+def check_report_is_ours(out: Path, manifest: dict) -> None:
+    """InputError when ``out/report.html`` exists and the manifest does not list it: a file
+    apfjax did not write, which it never replaces."""
+    path = out / "report.html"
+    if (path.exists() or path.is_symlink()) and "report.html" not in manifest["files"]:
+        raise InputError("is not a file apfjax wrote (the folder's manifest.json does not list it), so it is not replaced; "
+                         "move it away, or run without a report (report=False)", source=str(path))
+
+
 def inspect_folder(out: Path) -> dict | None:
     """Check ``out`` before anything is written: the manifest of the apfjax sweep there,
     None for an empty or new folder. A folder that is not apfjax's is refused."""
@@ -192,7 +204,7 @@ def inspect_folder(out: Path) -> dict | None:
 
 
 def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype: str, chunk_runs: int | None,
-                log: Callable[[str], None]) -> tuple[FolderLock, dict | None]:
+                log: Callable[[str], None], report: bool = False) -> tuple[FolderLock, dict | None]:
     """Lock ``out`` and decide how to start (the caller has already refused, with
     :func:`inspect_folder` and :func:`check_folder`, what it could before the lock).
     Returns (the lock, the manifest to resume from or None for a fresh start). With
@@ -203,7 +215,8 @@ def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype
         previous = inspect_folder(out)  # again, under the lock: another process may have written it
         if previous is None:
             return lock, None
-        check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=dtype, chunk_runs=chunk_runs)
+        check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=dtype, chunk_runs=chunk_runs,
+                     report=report)
         if force:
             n = runfolder.remove_owned(out, previous)
             if n:
@@ -480,7 +493,7 @@ class PreparedSweep:
 
 def prepare_sweep(spec: SweepSpec, out: Path, *, resume: bool = False, force: bool = False, dtype: str | None = None,
                   chunk_runs: int | None = None, memory_mb: float = chunking.DEFAULT_MEMORY_MB, record=None,
-                  limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200) -> PreparedSweep:
+                  limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200, report: bool = False) -> PreparedSweep:
     """Everything :func:`run_sweep` checks before it writes (arguments, limits, the out
     folder as it is now, the scenarios), and what follows from it; writes nothing, takes
     no lock. Raises :class:`InputError` as :func:`run_sweep` does."""
@@ -501,7 +514,8 @@ def prepare_sweep(spec: SweepSpec, out: Path, *, resume: bool = False, force: bo
     # The sweep as written (before max_steps is resolved, which follows from it); the dtype is checked on its own.
     fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()
     if previous is not None:  # refused before any scenario is generated and before the lock file is made
-        check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype, chunk_runs=chunk_runs)
+        check_folder(out, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype, chunk_runs=chunk_runs,
+                     report=report)
     t = time.perf_counter()
     scenarios, sources = spec.load_sources()
     spec = spec.with_max_steps(scenarios)
@@ -559,11 +573,11 @@ def run_sweep(
     out = Path(out)
     log = log or (lambda msg: print(msg, file=sys.stderr))
     ready = prepare_sweep(spec, out, resume=resume, force=force, dtype=dtype, chunk_runs=chunk_runs, memory_mb=memory_mb,
-                          record=record, limits=limits, figure_format=figure_format, dpi=dpi)
+                          record=record, limits=limits, figure_format=figure_format, dpi=dpi, report=report)
     spec, scenarios, sources, plan, fingerprint = ready.spec, ready.scenarios, ready.sources, ready.plan, ready.fingerprint
     scenarios_s, asked = ready.scenarios_s, chunk_runs
     lock, previous = open_folder(out, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype,
-                                 chunk_runs=asked, log=log)
+                                 chunk_runs=asked, log=log, report=report)
     session = {"started": _now(), "resumed": previous is not None}
     from apfjax.report import assets as report_assets
 
