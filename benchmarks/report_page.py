@@ -78,6 +78,7 @@ def main() -> None:
     parser.add_argument("--sweeps", nargs="+", default=["paper", "random", "traps"])
     args = parser.parse_args()
     common.setup()
+    from apfjax import recording
     from apfjax.report import browser as rb
     from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 
@@ -88,7 +89,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp, rb.launched() as browser:
         tmp = Path(tmp)
         for name in args.sweeps:
-            outcome = run_sweep(load_sweep(bundled_sweep(name)), tmp / name, progress=False, log=lambda _: None)
+            record = recording.sweep_recorder(20, log=lambda _: None)  # as the command line records: 20 runs a grid point
+            outcome = run_sweep(load_sweep(bundled_sweep(name)), tmp / name, progress=False, log=lambda _: None, record=record)
             info = outcome.manifest["report"]
             times = _load_times(browser, outcome.report)
             rows.append({"sweep": name, "runs": outcome.manifest["runs"], "MB": round(info["bytes"] / 1e6, 2),

@@ -332,11 +332,18 @@ def test_scenario_of_a_label(name):
 def test_pick_orders_settings_and_runs():
     path = np.zeros((3, 2))
     logged = {(g, s): gallery.LoggedRun(g, s, st, path) for g, s, st in
-              [(0, 0, "timeout"), (0, 1, "collided"), (0, 2, "reached"), (1, 0, "timeout"), (2, 5, "timeout"),
-               (2, 1, "timeout", )]}
+              [(0, 0, "timeout"), (0, 1, "collided"), (0, 2, "reached"), (1, 0, "timeout"), (2, 5, "timeout"), (2, 1, "timeout")]}
     logged[2, 1].differs = True
-    chosen = gallery.pick([(2, 9), (0, 5), (1, 1), (3, 1)], logged, settings=2, per_setting=1)
+    asked = []
+
+    def runs_of(g):
+        asked.append(g)
+        return [r for (gg, _), r in logged.items() if gg == g]
+
+    chosen, seen = gallery.pick([(2, 9), (3, 4), (0, 5), (1, 1)], runs_of, settings=2, per_setting=1)
     assert [(g, [(r.scenario_index, r.status) for r in runs]) for g, runs in chosen] == [(2, [(5, "timeout")]), (0, [(1, "collided")])]
+    assert asked == [2, 3, 0]  # no further than needed
+    assert set(seen) == {(2, 5), (2, 1), (0, 0), (0, 1), (0, 2)}
 
 
 def test_embedded_json_and_scripts_cannot_break_out():

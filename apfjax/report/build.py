@@ -74,11 +74,11 @@ def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int
                else "trajectories.rrd is not one of this sweep's outputs")
         return {"settings": [], "note": f"No drawings: {why}."}, set(), lambda found: None
     runfolder.verified_output(folder, "trajectories.rrd", manifest)
-    logged, scenes = gallery.read_recording(rec, names)
+    recording = gallery.Recording(rec, names)
     failures = sorted(((r["grid_index"], r["runs"] - int(round(r["success_rate"] * r["runs"]))) for r in pooled(rows)),
                       key=lambda t: (-t[1], t[0]))
     failures = [f for f in failures if f[1] > 0]
-    chosen = gallery.pick(failures, logged)
+    chosen, logged = gallery.pick(failures, recording.runs_of)
     swept = [a.name for a in spec.grid]
     failed_at = dict(failures)
     runs_at = {r["grid_index"]: r["runs"] for r in pooled(rows)}
@@ -91,7 +91,7 @@ def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int
         for run in runs:
             caption = f"{names[run.scenario_index]} #{run.scenario_index}: {run.status} after {len(run.path) - 1} steps"
             drawings.append({"status": run.status, "caption": caption,
-                             "svg": gallery.svg(scenes[run.scenario_index], run, f"{caption} ({params})")})
+                             "svg": gallery.svg(recording.scene(run.scenario_index), run, f"{caption} ({params})")})
         settings.append({"grid_index": g, "title": f"grid point {g}: {params}: {failed_at[g]:,} of {runs_at[g]:,} runs failed"
                          f" (drawn: {len(drawings)} of the {logged_failed} failed runs the recording logs)", "drawings": drawings})
     if settings:

@@ -54,58 +54,59 @@ def _cells(batch, name):
     return batch.column(name).to_pylist() if name in batch.schema.names else []
 
 
-def read_recording(path, names: list) -> tuple[dict, dict]:
-    """({(grid index, scenario index): LoggedRun}, {scenario index: Scene}) of recording
-    ``path``. names: (S,) scenario names by index. InputError (naming the file) for a
-    path whose label names no scenario, or a logged scenario without its scene."""
-    from rerun.chunk import RrdReader
+class Recording:
+    """The logged runs and scenes of recording ``path``, decoded on demand (a sweep's
+    recording holds thousands of paths; the gallery draws a few dozen). names: (S,)
+    scenario names by index. InputError (naming the file) for a file the Rerun SDK cannot
+    read, a path whose label names no scenario, or a logged scenario without its scene."""
 
-    source = str(path)
-    try:
-        chunks = list(RrdReader(source).store().stream())
-    except Exception as exc:  # noqa: BLE001 (the SDK raises its own types for a damaged file)
-        raise InputError(f"cannot be read as a Rerun recording ({str(exc).splitlines()[0][:200]})", source=source) from None
-    runs: dict = {}
-    scenes: dict = {}
-    parts: dict = {}
-    for chunk in chunks:
-        entity = chunk.entity_path
-        m = re.fullmatch(r"/grid/g(\d+)/paths|/scenes/s(\d+)(/shortest_path)?", entity)
-        if m:
-            parts.setdefault(entity, []).append(chunk.to_record_batch())
-    for entity, batches in parts.items():
-        m = re.fullmatch(r"/grid/g(\d+)/paths", entity)
-        if m:
-            g = int(m.group(1))
-            for b in batches:
-                for strips, labels in zip(_cells(b, "LineStrips2D:strips"), _cells(b, "LineStrips2D:labels")):
-                    for strip, label in zip(strips or [], labels or []):
-                        s, status = _scenario_of(label, names, source)
-                        runs[g, s] = LoggedRun(g, s, status, np.asarray(strip, dtype=np.float64).reshape(-1, 2),
-                                               "[replay differs from the table" in label)
-    for entity, batches in parts.items():
-        m = re.fullmatch(r"/scenes/s(\d+)", entity)
-        if not m:
-            continue
-        s = int(m.group(1))
+    def __init__(self, path, names: list):
+        from rerun.chunk import RrdReader
+
+        self.source = str(path)
+        self.names = names
+        try:
+            chunks = list(RrdReader(self.source).store().stream())
+        except Exception as exc:  # noqa: BLE001 (the SDK raises its own types for a damaged file)
+            raise InputError(f"cannot be read as a Rerun recording ({str(exc).splitlines()[0][:200]})", source=self.source) from None
+        self._parts: dict = {}
+        for chunk in chunks:
+            if re.fullmatch(r"/grid/g\d+/paths|/scenes/s\d+(/shortest_path)?", chunk.entity_path):
+                self._parts.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+        self._scenes: dict = {}
+
+    def runs_of(self, g: int) -> list:
+        """[LoggedRun] of grid point ``g`` (empty: none logged), in the recording's order."""
+        runs = []
+        for b in self._parts.get(f"/grid/g{g:06d}/paths", []):
+            for strips, labels in zip(_cells(b, "LineStrips2D:strips"), _cells(b, "LineStrips2D:labels")):
+                for strip, label in zip(strips or [], labels or []):
+                    s, status = _scenario_of(label, self.names, self.source)
+                    runs.append(LoggedRun(g, s, status, np.asarray(strip, dtype=np.float64).reshape(-1, 2),
+                                          "[replay differs from the table" in label))
+        return runs
+
+    def scene(self, s: int) -> Scene:
+        """Scenario ``s`` as the recording logged it."""
+        if s in self._scenes:
+            return self._scenes[s]
+        entity = f"/scenes/s{s:06d}"
+        batches = self._parts.get(entity, [])
         centres = [c for b in batches for c in _cells(b, "Ellipses2D:centers") if c]
         half = [c for b in batches for c in _cells(b, "Ellipses2D:half_sizes") if c]
         points = [c for b in batches for c in _cells(b, "Points2D:positions") if c]
         radii = [c for b in batches for c in _cells(b, "Points2D:radii") if c]
         if not (centres and half and points and radii) or len(points[0]) != 2:
-            raise InputError(f"scene {s} is incomplete (entity {entity})", source=source)
+            raise InputError(f"logs runs of scenario {s} without its scene (entity {entity})", source=self.source)
         c, h = np.asarray(centres[0], float).reshape(-1, 2), np.asarray(half[0], float).reshape(-1, 2)
         shortest = None
-        for b in parts.get(f"{entity}/shortest_path", []):
+        for b in self._parts.get(f"{entity}/shortest_path", []):
             strips = [x for x in _cells(b, "LineStrips2D:strips") if x]
             if strips:
                 shortest = np.asarray(strips[0][0], float).reshape(-1, 2)
-        scenes[s] = Scene(np.c_[c[:-1], h[:-1, 0]], np.asarray(points[0][0], float), np.asarray(points[0][1], float),
-                          float(h[-1, 0]), float(radii[0][0]), shortest)
-    missing = sorted({s for _, s in runs} - set(scenes))
-    if missing:
-        raise InputError(f"logs runs of scenario {missing[0]} without its scene", source=source)
-    return runs, scenes
+        self._scenes[s] = Scene(np.c_[c[:-1], h[:-1, 0]], np.asarray(points[0][0], float), np.asarray(points[0][1], float),
+                                float(h[-1, 0]), float(radii[0][0]), shortest)
+        return self._scenes[s]
 
 
 def _scenario_of(label: str, names: list, source: str) -> tuple[int, str]:
@@ -121,24 +122,24 @@ def _scenario_of(label: str, names: list, source: str) -> tuple[int, str]:
     raise InputError(f"holds a path labelled {label[:80]!r}, which names no scenario of results.parquet", source=source)
 
 
-def pick(failures: list, logged: dict, settings: int = SETTINGS, per_setting: int = PER_SETTING) -> list:
-    """What the gallery shows: [(grid index, [LoggedRun])] for the ``settings`` grid points
-    with the most failures (``failures``: [(grid index, failed runs)], sorted most first)
-    that have failed runs logged, each with at most ``per_setting`` of them, collided
-    before timeout, then by scenario index."""
+def pick(failures: list, runs_of, settings: int = SETTINGS, per_setting: int = PER_SETTING) -> tuple[list, dict]:
+    """What the gallery shows: ([(grid index, [LoggedRun])], {(grid index, scenario index):
+    LoggedRun} of every run decoded on the way) for the ``settings`` grid points with the
+    most failures (``failures``: [(grid index, failed runs)], most first) that have failed
+    runs logged (``runs_of(g)``: the logged runs of g), each with at most ``per_setting``
+    of them, collided before timeout, then by scenario index. A float32 replay that came
+    out otherwise than the table is not drawn."""
     order = {"collided": 0, "timeout": 1}
-    by_point: dict = {}
-    for (g, _), run in logged.items():
-        if run.status != "reached" and not run.differs:
-            by_point.setdefault(g, []).append(run)
-    out = []
+    out, seen = [], {}
     for g, _ in failures:
-        runs = sorted(by_point.get(g, []), key=lambda r: (order[r.status], r.scenario_index))
+        logged = runs_of(g)
+        seen.update({(r.grid_index, r.scenario_index): r for r in logged})
+        runs = sorted((r for r in logged if r.status != "reached" and not r.differs), key=lambda r: (order[r.status], r.scenario_index))
         if runs:
             out.append((g, runs[:per_setting]))
         if len(out) == settings:
             break
-    return out
+    return out, seen
 
 
 def _points(xy: np.ndarray, quantum: float) -> str:
