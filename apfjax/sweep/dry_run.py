@@ -25,6 +25,8 @@ from apfjax.sweep.spec import SweepSpec
 CALIBRATION_RUNS = 64  # runs of each program's first chunk timed to estimate its speed
 HEATMAP_S = 0.1  # about what one heatmap costs one core here (drawn by HeatmapWorkers)
 RECORDED_RUN_S = 2e-4  # about what logging one run's trajectory to the recording costs
+REPORT_S = 0.2  # about what report.html costs whatever the sweep (the bundled sweeps: 0.13 to 0.38 s)
+REPORT_RUN_S = 2e-6  # and per run (its tables stream results.parquet)
 REFILL_IDLE_STEPS = 3.5  # steps a queue lane idles, on average, between a run's end and its refill (every 8 steps)
 
 
@@ -143,6 +145,8 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
         "reference": 0.0 if resume and ready.previous and ready.previous.get("reference") else 5e-4 * len(scenarios),
         "heatmaps and recording": max(heatmaps * HEATMAP_S / 2, ready.logged_runs * RECORDED_RUN_S),
     }
+    if report:  # its tables stream the results; the gallery reads a few dozen logged runs back
+        estimate["report"] = REPORT_S + REPORT_RUN_S * spec.grid_size * len(scenarios)
     return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
                   plan.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
 
