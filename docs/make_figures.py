@@ -13,7 +13,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from apfjax import compare
+from apfjax import compare, recording
 from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 
 FIGURES = {
@@ -26,7 +26,8 @@ FIGURES = {
 def main() -> None:
     docs = Path(__file__).resolve().parent
     with tempfile.TemporaryDirectory() as tmp:
-        outcome = run_sweep(load_sweep(bundled_sweep("paper")), Path(tmp) / "paper", progress=False)
+        record = recording.sweep_recorder(20)  # as `apfjax sweep` records, for the report's gallery
+        outcome = run_sweep(load_sweep(bundled_sweep("paper")), Path(tmp) / "paper", progress=False, record=record)
         comparison = compare.compare([outcome.out], axis="restore")
         written = compare.write(comparison)
         for target, source in FIGURES.items():

@@ -199,6 +199,7 @@ def test_page_is_self_contained(reported):
     payload = re.search(r'<script type="application/json" id="apfjax-data">(.*?)</script>', text, re.S).group(1)
     assert "<" not in payload and ">" not in payload and "&" not in payload  # escaped: nothing in the data can end the element
     assert "vegaEmbed" in text and len(text) < 10e6
+    assert str(out.parent) not in text  # the page, sent to a colleague, says nothing of where the folder lay
     for section in ("overview", "heatmaps", "table", "distributions", "gallery", "comparisons", "further"):
         assert f'<section id="{section}">' in text
     assert len(data["comparisons"]) == 1
@@ -290,7 +291,9 @@ def test_damaged_manifest_values_and_names_needing_quotes(reported, tmp_path):
     copy = shutil.copytree(out, tmp_path / "my run;x")
     o = gather(copy)["overview"]
     words = shlex.split(o["command"])
-    assert words[:3] == ["apfjax", "sweep", str((copy / "sweep.toml").resolve())] and words[4] == str(copy.resolve()) + "-again"
+    assert words[:5] == ["apfjax", "sweep", "my run;x/sweep.toml", "--out", "my run;x-again"]  # from the folder holding it
+    dash = shutil.copytree(out, tmp_path / "-dash")
+    assert shlex.split(gather(dash)["overview"]["command"])[2:5] == ["./-dash/sweep.toml", "--out", "./-dash-again"]
     for key, value in (("scenarios", "9"), ("scenarios", 0), ("grid_points", None)):
         manifest = json.loads((out / "manifest.json").read_text())
         manifest[key] = value

@@ -282,7 +282,9 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
     chunk_size = manifest["chunks"]["chunk_size"]
     devices = manifest.get("devices") or []
     pooled_rows = pooled(rows)
-    resolved = folder.resolve()
+    resolved = folder.resolve()  # named, from its parent folder: the page says nothing of where it lies on this machine
+    name = resolved.name if resolved.name else str(resolved)
+    name = f"./{name}" if name.startswith("-") else name
     return {
         "name": spec.name, "description": spec.description, "folder": folder.name,
         "dtype": spec.dtype, "max_steps": spec.max_steps, "grid": grid,
@@ -296,8 +298,7 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
         "started": manifest.get("started"), "finished": manifest.get("finished"),
         "versions": manifest.get("versions") or {}, "devices": devices, "execution": manifest.get("execution") or {},
         "chunk_size": chunk_size,
-        "command": f"apfjax sweep {shlex.quote(str(resolved / 'sweep.toml'))} --out {shlex.quote(str(resolved) + '-again')} "
-                   f"--chunk-size {chunk_size}",
+        "command": f"apfjax sweep {shlex.quote(name + '/sweep.toml')} --out {shlex.quote(name + '-again')} --chunk-size {chunk_size}",
         "moved": [Path(src.file).name for src in spec.sources if src.file is not None and not Path(src.file).is_file()],
     }
 

@@ -82,8 +82,9 @@ def _overview(o: dict) -> str:
     moved = (f'<p class="warning">The scenario file{"s" if len(o["moved"]) > 1 else ""} {escape(", ".join(o["moved"]))} named in '
              "sweep.toml is no longer where the sweep read it: put it back (or edit the path in sweep.toml) to run this again.</p>"
              if o["moved"] else "")
-    out.append("<h3>Reproduce</h3><p class=note>The run folder's <code>sweep.toml</code> is the resolved sweep (scenario files named by "
-               "absolute path); the same chunk size and device count on the same kind of machine give the same table bit for bit:</p>"
+    out.append("<h3>Reproduce</h3><p class=note>From the folder that holds this run folder (its <code>sweep.toml</code> is the resolved "
+               "sweep, scenario files named by absolute path); the same chunk size and device count on the same kind of machine give "
+               "the same table bit for bit:</p>"
                f"<pre class=command>{escape(o['command'])}</pre>{moved}")
     return "".join(out)
 
