@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from apfjax import potentials
 from apfjax.metrics import COLLIDED, METRIC_NAMES, REACHED, STATUS_NAMES, TIMEOUT, Metrics
@@ -233,19 +234,31 @@ def _min_clearance(dist, scenario: ScenarioBatch):
     return jnp.min(clear, initial=jnp.inf)
 
 
-def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True, grid: bool = False):
+def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True, grid: bool = False,
+                   devices: tuple | None = None):
     """``simulate`` over ``S`` scenarios and, when ``grid``, ``G`` parameter points.
 
-    Outputs lead with ``(G, S)`` (grid) or ``(S,)``.
+    Outputs lead with ``(G, S)`` (grid) or ``(S,)``. ``devices``: split the scenarios over
+    these JAX devices (``shard_map``), ``S`` a multiple of their number; each device runs
+    the same vectorised program on its share (None or one device: not split).
     """
     run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
     over_scenarios = jax.vmap(run, in_axes=(0, None))
-    if grid:
-        return jax.vmap(over_scenarios, in_axes=(None, 0))(batch, params)
-    return over_scenarios(batch, params)
+
+    def batched(b, p):
+        return jax.vmap(over_scenarios, in_axes=(None, 0))(b, p) if grid else over_scenarios(b, p)
+
+    if devices is None or len(devices) < 2:
+        return batched(batch, params)
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(np.array(devices), ("d",))
+    return jax.shard_map(batched, mesh=mesh, in_specs=(P("d"), P()), out_specs=P(None, "d") if grid else P("d"),
+                         check_vma=False)(batch, params)
 
 
-simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("max_steps", "trajectories", "grid"))
+simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("max_steps", "trajectories", "grid", "devices"))
 
 
 def simulate_runs(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True):

@@ -75,6 +75,12 @@ def rollout(
     budget decides). dtype: "float32" or "float64" (float64 is enabled for this call
     only). trajectories: keep positions / w2cur / headings (set ``False`` for metrics
     only, which needs far less memory).
+
+    With several JAX devices (one per CPU core: :func:`apfjax.use_all_cores` before JAX
+    starts) the scenarios are split over all of them, each device running the same
+    vectorised program on its share: the decisions (status, steps, stalls) are those of
+    one device in float64 (tested); a distance may differ in its last unit, and in float32
+    a near-tie between two headings can in principle go the other way.
     """
     params = (params or Params()).validate()
     if dtype not in ("float32", "float64"):
@@ -85,13 +91,21 @@ def rollout(
     max_steps = int(max_steps)
     limits.check_max_steps(max_steps, "rollout")
     grid = params.grid_size is not None
+    devices = tuple(jax.devices())
+    S = len(scenarios)
+    split = len(devices) > 1 and S > 1  # every device takes a share of the scenarios
     with jax.enable_x64(dtype == "float64"):
+        batch = scenarios.batch(dtype)
+        if split:
+            pad = -S % len(devices)  # the last scenario again, its copies' results dropped
+            batch = jax.tree.map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]), batch)
         metrics, recs = simulate_batch_jit(
-            scenarios.batch(dtype), params.as_arrays(dtype),
-            max_steps=max_steps, trajectories=trajectories, grid=grid,
+            batch, params.as_arrays(dtype),
+            max_steps=max_steps, trajectories=trajectories, grid=grid, devices=devices if split else None,
         )
-        metrics = jax.tree.map(np.asarray, metrics)
-        recs = jax.tree.map(np.asarray, recs) if recs is not None else None
+        keep = (lambda a: np.asarray(a)[:, :S]) if grid else (lambda a: np.asarray(a)[:S])
+        metrics = jax.tree.map(keep, metrics)
+        recs = jax.tree.map(keep, recs) if recs is not None else None
     return RolloutResult(
         names=scenarios.names,
         params=params,

@@ -38,3 +38,39 @@ SCRIPT = textwrap.dedent(
 def test_two_devices_equal_one():
     done = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-3000:]
+
+
+ROLLOUT = textwrap.dedent(
+    """
+    import jax, numpy as np
+    jax.config.update("jax_num_cpu_devices", 2)
+    import apfjax
+    from apfjax import planner
+    from apfjax.generators import generate
+    assert len(jax.devices()) == 2
+    # an odd count (padded), with and without a grid, in both dtypes; one scenario (not split)
+    for count, grid, dtype in ((37, False, "float64"), (37, True, "float64"), (37, False, "float32"), (1, False, "float64")):
+        sc = generate("random", {"count": count, "seed": 6, "obstacles": [0, 12]})
+        p = apfjax.Params(sigma=np.array([0.5, 2.0]), w2=np.array([100.0, 50.0])) if grid else apfjax.Params(restore="gradual")
+        r = apfjax.rollout(sc, p, dtype=dtype, max_steps=150)
+        with jax.enable_x64(dtype == "float64"):  # the same program on one device, unsplit
+            m, rec = planner.simulate_batch_jit(sc.batch(dtype), p.validate().as_arrays(dtype), max_steps=150, grid=grid)
+        assert r.steps.shape == ((2, count) if grid else (count,))
+        rtol = 1e-14 if dtype == "float64" else 1e-5
+        for name in apfjax.METRIC_NAMES:
+            a, b = getattr(r, name), np.asarray(getattr(m, name))
+            assert a.shape == b.shape, name
+            if name in ("status", "steps", "stall_events"):  # the decisions: the same
+                assert np.array_equal(a, b), (count, grid, dtype, name)
+            else:  # a distance may differ in its last unit (a differently vectorised program)
+                assert np.allclose(a, b, rtol=rtol, atol=0, equal_nan=True), (count, grid, dtype, name)
+        assert np.allclose(r.positions, np.asarray(rec.position), rtol=rtol, atol=1e-12), (count, grid, dtype)
+    print("ok")
+    """
+)
+
+
+def test_rollout_splits_the_scenarios_over_every_device():
+    """apfjax.rollout on two devices: the scenarios split, the results of one device."""
+    done = subprocess.run([sys.executable, "-c", ROLLOUT], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-3000:]
