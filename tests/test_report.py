@@ -149,21 +149,27 @@ def test_table_and_distributions_from_the_results(reported):
 def _expected_gallery(out):
     """[(grid index, [(scenario index, status)])] the gallery must show, from
     results.parquet and the recording's selection rule, independently of the report."""
+    import itertools
+
     t = pq.read_table(out / "results.parquet").to_pydict()
     g = np.array(t["grid_index"])
     s = np.array(t["scenario_index"])
+    steps = np.array(t["steps"])
     code = {"reached": 0, "collided": 1, "timeout": 2}
     status = np.array([code[x] for x in t["status"]])
     logged = select_runs(g, s, status, PER_POINT)
     failures = sorted(((int(p), int((status[g == p] != 0).sum())) for p in np.unique(g)), key=lambda x: (-x[1], x[0]))
-    out_ = []
+    out_, shown = [], set()
     for p, n in failures:
         if n == 0:
             break
-        runs = [(int(s[r]), t["status"][r]) for r in logged if g[r] == p and status[r] != 0]
-        runs.sort(key=lambda x: (0 if x[1] == "collided" else 1, x[0]))
-        if runs:
-            out_.append((p, runs[: gallery.PER_SETTING]))
+        mine = [r for r in logged if g[r] == p]
+        kinds = [sorted((r for r in mine if t["status"][r] == kind), key=lambda r: s[r]) for kind in ("collided", "timeout")]
+        rows = [r for pair in itertools.zip_longest(*kinds) for r in pair if r is not None][: gallery.PER_SETTING]
+        signature = tuple((int(s[r]), t["status"][r], int(steps[r])) for r in rows)
+        if rows and signature not in shown:
+            out_.append((p, [(int(s[r]), t["status"][r]) for r in rows]))
+            shown.add(signature)
         if len(out_) == gallery.SETTINGS:
             break
     return out_
@@ -335,7 +341,8 @@ def test_scenario_of_a_label(name):
 def test_pick_orders_settings_and_runs():
     path = np.zeros((3, 2))
     logged = {(g, s): gallery.LoggedRun(g, s, st, path) for g, s, st in
-              [(0, 0, "timeout"), (0, 1, "collided"), (0, 2, "reached"), (1, 0, "timeout"), (2, 5, "timeout"), (2, 1, "timeout")]}
+              [(0, 0, "timeout"), (0, 1, "collided"), (0, 2, "reached"), (0, 3, "timeout"), (0, 4, "collided"), (1, 0, "timeout"),
+               (2, 5, "timeout"), (2, 1, "timeout"), (4, 5, "timeout")]}
     logged[2, 1].differs = True
     asked = []
 
@@ -343,10 +350,12 @@ def test_pick_orders_settings_and_runs():
         asked.append(g)
         return [r for (gg, _), r in logged.items() if gg == g]
 
-    chosen, seen = gallery.pick([(2, 9), (3, 4), (0, 5), (1, 1)], runs_of, settings=2, per_setting=1)
-    assert [(g, [(r.scenario_index, r.status) for r in runs]) for g, runs in chosen] == [(2, [(5, "timeout")]), (0, [(1, "collided")])]
-    assert asked == [2, 3, 0]  # no further than needed
-    assert set(seen) == {(2, 5), (2, 1), (0, 0), (0, 1), (0, 2)}
+    chosen, seen = gallery.pick([(2, 9), (4, 9), (3, 4), (0, 5), (1, 1)], runs_of, settings=2, per_setting=3)
+    assert [(g, [(r.scenario_index, r.status) for r in runs]) for g, runs in chosen] == [
+        (2, [(5, "timeout")]),  # the replay that differs is not drawn
+        (0, [(1, "collided"), (0, "timeout"), (4, "collided")])]  # in turn; grid point 4 would repeat grid point 2's drawing
+    assert asked == [2, 4, 3, 0]  # no further than needed
+    assert (0, 2) in seen and (4, 5) in seen
 
 
 def test_embedded_json_and_scripts_cannot_break_out():

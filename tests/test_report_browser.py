@@ -116,8 +116,10 @@ def test_table_sorts_and_filters(opened):
     def column():
         return [float(t) for t in page.locator(f"#summary tbody tr td:nth-child({col + 1})").all_text_contents()]
 
+    source = table["columns"].index("source")
+    assert page.input_value("#summary input[type=search]") == "source=all"  # several sources: the pooled rows first
     values = column()  # the page opens with the best first
-    assert values == sorted(values, reverse=True) and len(values) == len(table["rows"])
+    assert values == sorted(values, reverse=True) and len(values) == sum(r[source] == "all" for r in table["rows"])
     assert header.get_attribute("aria-sort") == "descending"
     header.click()
     assert column() == sorted(values) and header.get_attribute("aria-sort") == "ascending"
@@ -126,10 +128,17 @@ def test_table_sorts_and_filters(opened):
     assert grid == sorted(grid)
     header.click()  # a rate starts best first
     assert column() == sorted(values, reverse=True)
-    page.fill("#summary input[type=search]", "source=clutter success_rate>0.5")
-    expected = [r for r in table["rows"] if r[table["columns"].index("source")] == "clutter" and r[col] > 0.5]
+    page.fill("#summary input[type=search]", "source=clutter success_rate >= 0.5")
+    expected = [r for r in table["rows"] if r[source] == "clutter" and r[col] >= 0.5]
     assert len(column()) == len(expected)
     assert page.locator("#summary .count").inner_text().startswith(f"{len(expected)} of {len(table['rows'])} rows")
+    assert page.locator("#summary .problem").inner_text() == ""
+    page.fill("#summary input[type=search]", "source!=all foo>1 w2<x")
+    assert len(column()) == sum(r[source] != "all" for r in table["rows"])
+    assert page.locator("#summary .problem").inner_text() == "not understood, left out: foo>1 (no column foo), w2<x (needs a number)"
+    page.locator("#summary th[data-column=collision_rate]").click()  # a bad rate starts best (lowest) first
+    collisions = [float(t) for t in page.locator(f"#summary tbody tr td:nth-child({table['columns'].index('collision_rate') + 1})").all_text_contents()]
+    assert collisions == sorted(collisions)
     assert problems == []
 
 

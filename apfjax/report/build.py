@@ -27,7 +27,7 @@ FILE_NOTES = {
     "trajectories.rrd": "the logged runs, scenes and heatmaps for the Rerun viewer",
     "sweep.toml": "the resolved sweep: reruns as it is",
     "manifest.json": "what apfjax wrote here, with checksums, timings, versions and devices",
-    REPORT: "this page",
+    REPORT: "the page you are reading (apfjax report DIR writes it again)",
 }
 
 
@@ -93,11 +93,12 @@ def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int
             drawings.append({"status": run.status, "caption": caption,
                              "svg": gallery.svg(recording.scene(run.scenario_index), run, f"{caption} ({params})")})
         settings.append({"grid_index": g, "title": f"grid point {g}: {params}: {failed_at[g]:,} of {runs_at[g]:,} runs failed"
-                         f" (drawn: {len(drawings)} of the {logged_failed} failed runs the recording logs)", "drawings": drawings})
+                         f"; the recording logged {logged_failed} of the failed runs, {len(drawings)} drawn", "drawings": drawings})
     if settings:
-        note = (f"The {len(settings)} settings with the most failed runs among those the recording logs failed runs of (the recording "
-                f"logs up to its --trajectories count of runs per grid point, failures first), with up to {gallery.PER_SETTING} of them "
-                "each, collisions first. Hover a drawing for its parameters.")
+        note = (f"Failed runs of the {len(settings)} grid points with the most failures, up to {gallery.PER_SETTING} drawings each "
+                "(collided and timed-out runs in turn); a grid point whose drawings would repeat an earlier one's is passed over. "
+                "The drawings are the runs the recording logged: up to its --trajectories count per grid point, failures first "
+                "by scenario index. Hover a drawing for its parameters.")
     elif not failures:
         note = "No drawings: every run reached its goal."
     else:
@@ -163,7 +164,7 @@ def _files(folder: Path, manifest: dict) -> list:
             continue
         note = FILE_NOTES.get(n) or ("a comparison's table: apfjax compare" if n.endswith("compare.csv") else
                                      "a difference heatmap: apfjax compare" if n.startswith("compare/") else "")
-        out.append((n, _size(folder / n), note))
+        out.append((n, "this page" if n == REPORT else _size(folder / n), note))
     there = [n for n in heatmaps if (folder / n).is_file()]
     if there:
         total = sum((folder / n).stat().st_size for n in there)

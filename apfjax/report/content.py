@@ -21,7 +21,7 @@ from apfjax import plots
 from apfjax.errors import InputError
 from apfjax.metrics import STATUS_NAMES
 from apfjax.sweep.outputs import by_source, pooled, wilson_interval
-from apfjax.sweep.spec import POOLED
+from apfjax.sweep.spec import ALL_PARAMS, POOLED
 from apfjax.tables import format_value
 
 MAX_CELLS = 400_000  # heatmap cells embedded at most (a sweep of more keeps its PNGs for the rest)
@@ -132,8 +132,10 @@ def heatmap_panels(spec, rows: list[dict]) -> dict:
             "selectors": selectors, "fields": [s["name"] for s in selectors] + ["xi", "yi", "value", "lo", "hi", "runs", "text"],
             "cells": cells, "titles": titles,
         })
+    drawn = {p["variant"] for p in panels}
+    without = [v for v in dict.fromkeys(b.variant for b in spec.blocks) if v not in drawn]
     return {"panels": panels, "scales": {k: list(v) for k, v in scales.items()}, "rates": [k for k in scales if plots.is_rate(k)],
-            "truncated": left}
+            "truncated": left, "without": without}
 
 
 # ----------------------------------------------------------------------------- the table
@@ -289,6 +291,7 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
         "name": spec.name, "description": spec.description, "folder": folder.name,
         "dtype": spec.dtype, "max_steps": spec.max_steps, "grid": grid,
         "params": {k: describe(v) for k, v in spec.params.items()},
+        "in_use": _parameters_in_use(spec),
         "variants": list(dict.fromkeys(b.variant for b in spec.blocks)),
         "sources": sources, "grid_points": spec.grid_size, "scenarios": manifest.get("scenarios"),
         "runs": sum(r["runs"] for r in pooled_rows), "totals": totals,
@@ -301,6 +304,25 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
         "command": f"apfjax sweep {shlex.quote(name + '/sweep.toml')} --out {shlex.quote(name + '-again')} --chunk-size {chunk_size}",
         "moved": [Path(src.file).name for src in spec.sources if src.file is not None and not Path(src.file).is_file()],
     }
+
+
+def _parameters_in_use(spec) -> list:
+    """[(parameter, value, which variants read it)] of every parameter the sweep does not
+    sweep: fixed in the file or at its default, and read by at least one of its variants."""
+    from apfjax.params import UNUSED_BY_VARIANT
+
+    swept = {a.name for a in spec.grid}
+    variants = list(dict.fromkeys(b.variant for b in spec.blocks))
+    point = spec.grid_point(0)
+    out = []
+    for name in ALL_PARAMS:
+        if name in swept or name == "variant":
+            continue
+        readers = [v for v in variants if name not in UNUSED_BY_VARIANT[v]]
+        if readers:
+            origin = "fixed" if name in spec.params else "default"
+            out.append((name, describe(point[name]), origin + ("" if len(readers) == len(variants) else f", {' and '.join(readers)} only")))
+    return out
 
 
 def describe(v) -> str:

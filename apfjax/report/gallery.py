@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import html
+import itertools
 import re
 
 import numpy as np
@@ -127,16 +128,21 @@ def pick(failures: list, runs_of, settings: int = SETTINGS, per_setting: int = P
     LoggedRun} of every run decoded on the way) for the ``settings`` grid points with the
     most failures (``failures``: [(grid index, failed runs)], most first) that have failed
     runs logged (``runs_of(g)``: the logged runs of g), each with at most ``per_setting``
-    of them, collided before timeout, then by scenario index. A float32 replay that came
-    out otherwise than the table is not drawn."""
-    order = {"collided": 0, "timeout": 1}
-    out, seen = [], {}
+    of them: collided and timed-out runs taken in turn (so that both show when both
+    occur), each kind by scenario index. A grid point whose drawings would repeat those of
+    one already chosen (the same scenarios, outcomes and steps) is passed over for the next.
+    A float32 replay that came out otherwise than the table is not drawn."""
+    out, seen, shown = [], {}, set()
     for g, _ in failures:
         logged = runs_of(g)
         seen.update({(r.grid_index, r.scenario_index): r for r in logged})
-        runs = sorted((r for r in logged if r.status != "reached" and not r.differs), key=lambda r: (order[r.status], r.scenario_index))
-        if runs:
-            out.append((g, runs[:per_setting]))
+        kinds = [sorted((r for r in logged if r.status == kind and not r.differs), key=lambda r: r.scenario_index)
+                 for kind in ("collided", "timeout")]
+        runs = [r for pair in itertools.zip_longest(*kinds) for r in pair if r is not None][:per_setting]
+        signature = tuple((r.scenario_index, r.status, len(r.path)) for r in runs)
+        if runs and signature not in shown:
+            out.append((g, runs))
+            shown.add(signature)
         if len(out) == settings:
             break
     return out, seen

@@ -68,7 +68,7 @@
       r.ci = lo === null || hi === null ? "\u2013" : "[" + num(lo, true) + ", " + num(hi, true) + "]";
       if (kind === "difference") {
         r.a = num(c[at.a], true); r.b = num(c[at.b], true); r.only_a = c[at.only_a]; r.only_b = c[at.only_b];
-        r.p = c[at.p] === null ? "\u2013" : c[at.p].toPrecision(3);
+        r.p = pvalue(c[at.p]);
         r.vtext = c[at.value] === null ? "\u2013" : (c[at.value] >= 0 ? "+" : "") + c[at.value].toFixed(3);
       } else {
         r.vtext = c[at.value] === null ? "no value" : num(c[at.value], D.heatmaps.rates.indexOf(panel.selectors[0].values[state[0]]) >= 0);
@@ -144,7 +144,15 @@
 
   // ------------------------------------------------------------------ sortable, filterable tables
 
-  function table(spec, parent, id, rateColumns) {
+  // A rate sorts best first: high success, low collision / timeout; other columns ascending.
+  function firstDirection(c) {
+    if (/^(collision_rate|timeout_rate|below_reference_runs)$/.test(c)) return 1;
+    return /(rate|success|_a|_b)/.test(c) && !/ci_/.test(c) ? -1 : 1;
+  }
+
+  function pvalue(p) { return p === null ? "\u2013" : (p === 0 ? "< 1e-300" : p.toPrecision(3)); }
+
+  function table(spec, parent, id, rateColumns, initialFilter) {
     const SHOWN = 300;
     const box = el("div", { class: "table-box", id: id });
     const filter = el("input", { type: "search", placeholder: "filter: words, or column=value, column>0.5, column<10", "aria-label": "filter rows" });
@@ -162,28 +170,46 @@
     let sortCol = -1, sortDir = 1;
     cols.forEach(function (c, j) {
       const th = el("th", { scope: "col", "data-column": c, tabindex: "0", title: "sort by " + c }, [el("span", { text: c })]);
-      th.addEventListener("click", function () { sortDir = sortCol === j ? -sortDir : (rates.has(c) ? -1 : 1); sortCol = j; render(); });
+      th.addEventListener("click", function () { sortDir = sortCol === j ? -sortDir : firstDirection(c); sortCol = j; render(); });
       th.addEventListener("keydown", function (e) { if (e.key === "Enter") th.click(); });
       head.appendChild(th);
     });
-    const text = spec.rows.map(function (r) { return r.map(function (v, j) { return num(v, rates.has(cols[j])); }); });
-    function matches(i) {
-      const q = filter.value.trim().toLowerCase();
-      if (!q) return true;
-      return q.split(/\s+/).every(function (tok) {
-        const m = tok.match(/^([a-z0-9_]+)(=|<|>)(.+)$/);
-        if (m && cols.indexOf(m[1]) >= 0) {
-          const j = cols.indexOf(m[1]), v = spec.rows[i][j], t = m[3];
-          if (m[2] === "=") return String(text[i][j]).toLowerCase() === t || (typeof v === "number" && v === +t);
-          if (typeof v !== "number" || isNaN(+t)) return false;
-          return m[2] === "<" ? v < +t : v > +t;
-        }
-        return text[i].some(function (s) { return String(s).toLowerCase().indexOf(tok) >= 0; });
+    const text = spec.rows.map(function (r) {
+      return r.map(function (v, j) { return cols[j] === "mcnemar_p" ? pvalue(v) : num(v, rates.has(cols[j])); });
+    });
+    const problem = el("span", { class: "problem" });
+    box.querySelector(".controls").appendChild(problem);
+    if (initialFilter) filter.value = initialFilter;
+    // The filter: words (in any cell), or COLUMN OP VALUE with OP one of = != < <= > >= (spaces allowed around OP).
+    function parse() {
+      const q = filter.value.trim().toLowerCase().replace(/\s*(!=|<=|>=|=|<|>)\s*/g, "$1");
+      const terms = [], bad = [];
+      for (const tok of q ? q.split(/\s+/) : []) {
+        const m = tok.match(/^([a-z0-9_]+)(!=|<=|>=|=|<|>)(.*)$/);
+        if (!m) { terms.push({ word: tok }); continue; }
+        const j = cols.indexOf(m[1]);
+        if (j < 0) { bad.push(tok + " (no column " + m[1] + ")"); continue; }
+        if (m[3] === "" || (m[2] !== "=" && m[2] !== "!=" && isNaN(+m[3]))) { bad.push(tok + " (needs a number)"); continue; }
+        terms.push({ j: j, op: m[2], value: m[3] });
+      }
+      problem.textContent = bad.length ? "not understood, left out: " + bad.join(", ") : "";
+      return terms;
+    }
+    function matches(i, terms) {
+      return terms.every(function (t) {
+        if (t.word !== undefined) return text[i].some(function (s) { return String(s).toLowerCase().indexOf(t.word) >= 0; });
+        const v = spec.rows[i][t.j], x = +t.value;
+        const equal = String(text[i][t.j]).toLowerCase() === t.value || (typeof v === "number" && !isNaN(x) && v === x);
+        if (t.op === "=") return equal;
+        if (t.op === "!=") return !equal;
+        if (typeof v !== "number") return false;
+        return t.op === "<" ? v < x : t.op === "<=" ? v <= x : t.op === ">" ? v > x : v >= x;
       });
     }
     function render() {
+      const terms = parse();
       let order = [];
-      for (let i = 0; i < spec.rows.length; i++) if (matches(i)) order.push(i);
+      for (let i = 0; i < spec.rows.length; i++) if (matches(i, terms)) order.push(i);
       if (sortCol >= 0) {
         order.sort(function (a, b) {
           const x = spec.rows[a][sortCol], y = spec.rows[b][sortCol];
@@ -254,17 +280,20 @@
     }
     function spec(m) {
       const color = { field: "outcome", type: "nominal", scale: { domain: dist.outcomes, range: dist.outcomes.map(function (o) { return COLORS[o]; }) } };
-      const title = { text: m.label, subtitle: m.covers };
+      const data = values(m);
+      const title = { text: m.label, subtitle: data.length ? m.covers : m.covers + ": none in this selection" };
+      const xscale = { domain: [m.edges[0], m.edges[m.edges.length - 1]], nice: false, zero: false };
+      const xaxis = { labelOverlap: true, labelFlush: true };
       if (state.mode === "histogram") {
-        return { $schema: "https://vega.github.io/schema/vega-lite/v6.json", width: 300, height: 160, title: title, data: { values: values(m) },
+        return { $schema: "https://vega.github.io/schema/vega-lite/v6.json", width: 300, height: 160, title: title, data: { values: data },
           mark: { type: "bar", binSpacing: 0 },
-          encoding: { x: { field: "b0", type: "quantitative", bin: { binned: true }, title: m.name }, x2: { field: "b1" },
+          encoding: { x: { field: "b0", type: "quantitative", bin: { binned: true }, title: m.label, scale: xscale, axis: xaxis }, x2: { field: "b1" },
             y: { field: "count", type: "quantitative", stack: true, title: "runs" }, color: color,
             tooltip: [{ field: "outcome" }, { field: "b0", title: "from", format: ".4~g" }, { field: "b1", title: "to", format: ".4~g" }, { field: "count", title: "runs" }] } };
       }
-      return { $schema: "https://vega.github.io/schema/vega-lite/v6.json", width: 300, height: 160, title: title, data: { values: values(m) },
+      return { $schema: "https://vega.github.io/schema/vega-lite/v6.json", width: 300, height: 160, title: title, data: { values: data },
         mark: { type: "line", interpolate: "step-after" },
-        encoding: { x: { field: "x", type: "quantitative", title: m.name, scale: { zero: false } }, y: { field: "p", type: "quantitative", title: "fraction of runs \u2264 x" },
+        encoding: { x: { field: "x", type: "quantitative", title: m.label, scale: xscale, axis: xaxis }, y: { field: "p", type: "quantitative", title: "fraction of runs \u2264 x" },
           color: color, tooltip: [{ field: "outcome" }, { field: "x", format: ".4~g" }, { field: "p", title: "fraction", format: ".3f" }, { field: "runs" }] } };
     }
     function draw() {
@@ -277,7 +306,8 @@
 
   const heatmaps = document.getElementById("heatmap-panels");
   D.heatmaps.panels.forEach(function (p) { pending.push(heatmapPanel(p, heatmaps, "heatmap")); });
-  window.apfjaxReport.summary = table(D.table, document.getElementById("summary-table"), "summary", D.table.rates);
+  const pooledFirst = D.table.columns.indexOf("source") >= 0 ? "source=all" : "";  // several sources: the pooled rows first
+  window.apfjaxReport.summary = table(D.table, document.getElementById("summary-table"), "summary", D.table.rates, pooledFirst);
   window.apfjaxReport.summary.sortBy("success_rate", -1);  // best first
   pending.push(distributions(document.getElementById("distribution-charts")));
   D.comparisons.forEach(function (c, k) {

@@ -58,9 +58,9 @@ def _overview(o: dict) -> str:
     if o["description"]:
         out.append(f"<p>{escape(o['description'])}</p>")
     grid = [(a["name"], ", ".join(a["values"])) for a in o["grid"]] or [("(none)", "no swept axis")]
-    fixed = list(o["params"].items()) or [("(none)", "defaults")]
-    sources = "".join(f"<tr><td>{escape(s['label'])}</td><td>{escape(s['what'])}</td><td>{escape(', '.join(f'{k}={v}' for k, v in s['args'].items()))}</td></tr>"
-                      for s in o["sources"])
+    fixed = [(k, f"{v} ({why})") for k, v, why in o["in_use"]] or [("(none)", "every parameter is swept")]
+    sources = "".join(f"<tr><td>{escape(s['label'])}</td><td>{escape(s['what'])}</td>"
+                      f"<td class=args>{escape(', '.join(f'{k}={v}' for k, v in s['args'].items()))}</td></tr>" for s in o["sources"])
     totals = "".join(f"<tr><td>{escape(t['source'])}</td><td class=n>{t['runs']:,}</td><td class=n>{t['success']:.3f}</td><td class=n>{t['collided']:.3f}</td>"
                      f"<td class=n>{t['timeout']:.3f}</td><td class=n>{t['feasible']:.3f}</td></tr>" for t in o["totals"])
     total = o["total_s"] or sum(s for _, s in o["timings"]) or 1.0
@@ -69,13 +69,15 @@ def _overview(o: dict) -> str:
     out.append('<div class="columns">')
     run = [("variants", ", ".join(o["variants"])), ("dtype", o["dtype"]), ("max_steps", f"{o['max_steps']:,}"),
            ("chunk size", f"{o['chunk_size']:,}"), ("started", o["started"]), ("finished", o["finished"]), ("sessions", o["sessions"])]
-    out.append(f"<div><h3>Swept axes</h3>{_kv(grid)}<h3>Fixed parameters</h3>{_kv(fixed)}<h3>Run</h3>{_kv(run)}</div>")
+    out.append(f"<div><h3>Swept axes</h3>{_kv(grid)}<h3>Parameters not swept</h3>{_kv(fixed)}<h3>Run</h3>{_kv(run)}</div>")
     out.append("<div><h3>Scenario sources</h3><table><tr><th>label</th><th>from</th><th>arguments</th></tr>" + sources + "</table>"
                "<h3>Outcomes per source (share of runs over the whole grid)</h3><table><tr><th>source</th><th>runs</th><th>reached</th>"
                "<th>collided</th><th>timeout</th><th>feasible</th></tr>" + totals + "</table></div>")
     versions = [(k, v) for k, v in o["versions"].items()]
     execution = ", ".join(f"{k} {v}" for k, v in o["execution"].items() if isinstance(v, (str, int, float)))
     out.append(f"<div><h3>Wall time by phase (total {_seconds(o['total_s'])})</h3><table>{phases}</table>"
+               "<p class=note>Phases overlap (the reference is computed while the first chunk compiles, the heatmaps are drawn while "
+               "the recording is written), so they can add up to more than the total.</p>"
                f"<h3>Versions</h3>{_kv(versions)}<h3>Devices</h3><p>{escape(', '.join(o['devices']) or '-')}"
                f"{('; ' + escape(execution)) if execution else ''}</p></div>")
     out.append("</div>")
@@ -147,6 +149,9 @@ def render(report: dict) -> str:
                       f'{MAX_CELLS:,} cells); their PNG files are in heatmaps/.</p>')
     if not report["heatmaps"]["panels"]:
         heat_note = "<p class=note>This sweep sweeps no axis, so it has no heatmap.</p>"
+    elif report["heatmaps"]["without"]:
+        heat_note += (f"<p class=note>No panel for variant {escape(', '.join(report['heatmaps']['without']))}: the sweep sweeps no axis "
+                      "that it reads, so it has one setting; its rates are in the table below (filter <code>variant=...</code>).</p>")
     further = report["further"]
     body = f"""
 <header><h1>{escape(title)}</h1><p>{escape(report['generated'])}</p></header>
@@ -155,8 +160,9 @@ def render(report: dict) -> str:
 <section id="overview"><h2>Overview</h2>{_overview(o)}</section>
 <section id="heatmaps"><h2>Heatmaps</h2>{heat_note}<div id="heatmap-panels"></div></section>
 <section id="table"><h2>Best and worst settings</h2><p class=note>The summary, one row per grid point (source <code>all</code>) and per scenario
-source: click a column to sort by it (rates start best first; click again for worst first), type in the box to filter
-(<code>source=all</code>, <code>success_rate&gt;0.5</code>, <code>restore=gradual</code>, or any words).</p><div id="summary-table"></div></section>
+source, best success rate first: click a column to sort by it (a rate starts best first: success high, collision and timeout
+low; click again for the other way), type in the box to filter (<code>source=all</code>, <code>success_rate&gt;=0.5</code>,
+<code>restore!=reset</code>, <code>w2&lt;300</code>, or any words).</p><div id="summary-table"></div></section>
 <section id="distributions"><h2>Distributions</h2><p class=note>Over every run of the sweep, by outcome, per scenario source and variant: histograms
 (stacked by outcome) or the empirical cumulative distribution (at the bin edges: the fraction of an outcome's runs at or below x).</p>
 <div id="distribution-charts"></div></section>
