@@ -46,12 +46,12 @@ def screenshot(folder: Path, target: Path) -> None:
     if why:
         raise SystemExit(f"docs/report.png not made: {why}")
     with browser.launched() as b:
-        page, seconds = browser.load(b, path, width=1280, height=1500)
+        page, seconds = browser.load(b, path, width=1280, height=2000)
         cell = page.locator("#heatmap-0 .chart g.mark-rect.role-mark path").nth(8)
         box = cell.bounding_box()
         page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
         page.locator("#vg-tooltip-element").wait_for(state="visible")
-        page.screenshot(path=str(target), clip={"x": 0, "y": 0, "width": 1280, "height": 1500})
+        page.screenshot(path=str(target), clip={"x": 0, "y": 0, "width": 1280, "height": 2000})
         page.close()
     print(f"docs/{target.name} <- {path.name} ({info['bytes'] / 1e6:.2f} MB, drawn in {seconds:.2f} s)")
 
