@@ -823,11 +823,16 @@ def _write_files(comp: Comparison, out: Path, figures: list) -> None:
 # ----------------------------------------------------------------------------- report
 
 
+def p_value(p: float) -> str:
+    """A p-value as printed: 3 significant digits; one that underflowed to 0 as ``< 1e-300``."""
+    return "< 1e-300" if p == 0 else f"{p:.3g}"
+
+
 def _stat_cells(r: dict) -> dict:
     return {
         "n": r["n"], "A": f"{r['success_a']:.3f}", "B": f"{r['success_b']:.3f}",
         "A-B [95% CI]": f"{r['difference']:+.3f} [{r['diff_ci_low']:+.3f}, {r['diff_ci_high']:+.3f}]",
-        "only_a": r["only_a"], "only_b": r["only_b"], "McNemar p": f"{r['mcnemar_p']:.3g}",
+        "only_a": r["only_a"], "only_b": r["only_b"], "McNemar p": p_value(r["mcnemar_p"]),
     }
 
 
@@ -855,7 +860,7 @@ def format_report(comp: Comparison, written: Written | None = None, top: int = T
     if p:
         lines.append(f"pooled over {p['n']:,} pairs ({len(rows)} settings): A {p['success_a']:.3f}, B {p['success_b']:.3f}, "
                      f"A-B {p['difference']:+.3f} [{p['diff_ci_low']:+.3f}, {p['diff_ci_high']:+.3f}]; only A reached "
-                     f"{p['only_a']:,}, only B {p['only_b']:,}, McNemar p {p['mcnemar_p']:.3g} (a scene recurs in every "
+                     f"{p['only_a']:,}, only B {p['only_b']:,}, McNemar p {p_value(p['mcnemar_p'])} (a scene recurs in every "
                      "setting, so pooled pairs are not independent: descriptive)")
     if written is not None:
         figs = len(written.figures)

@@ -381,3 +381,9 @@ def test_drawing_rounds_and_keeps_the_path():
     first, last = (tuple(map(float, p.split(","))) for p in (points[0], points[-1]))
     assert first == (0.0, 0.0) and last == (9.0, 9.0)
     assert root.find(f"{ns}title").text == "t <&>"
+
+
+def test_a_p_value_that_underflowed_is_not_printed_as_zero():
+    from apfjax.compare import p_value
+
+    assert p_value(0.0) == "< 1e-300" and p_value(6.717643646e-31) == "6.72e-31" and p_value(1.0) == "1"

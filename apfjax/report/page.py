@@ -9,6 +9,7 @@ import re
 from html import escape
 from importlib import resources
 
+from apfjax.compare import p_value
 from apfjax.report.content import MAX_CELLS
 
 SECTIONS = (("overview", "Overview"), ("heatmaps", "Heatmaps"), ("table", "Best and worst settings"),
@@ -120,7 +121,7 @@ def _comparisons(comparisons: list) -> str:
         if p:
             out.append(f"<p>{c['settings']} matched settings. Pooled over {p['n']:,} pairs: A {p['success_a']:.3f}, B {p['success_b']:.3f}, "
                        f"A \u2212 B {p['difference']:+.3f} [{p['diff_ci_low']:+.3f}, {p['diff_ci_high']:+.3f}]; only A reached {p['only_a']:,}, "
-                       f"only B {p['only_b']:,}, McNemar p {p['mcnemar_p']:.3g} (a scene recurs in every setting, so pooled pairs "
+                       f"only B {p['only_b']:,}, McNemar p {p_value(p['mcnemar_p'])} (a scene recurs in every setting, so pooled pairs "
                        "are not independent: descriptive). Blue: A succeeds more often; red: B does.</p>")
         out.append('<div class="maps"></div><h3>Settings by |A \u2212 B|</h3><div class="rows"></div></div>')
     return "".join(out)
