@@ -199,25 +199,51 @@ def plan_maps(groups: list[tuple[str, dict, list]], x: str | None, y: str | None
     return out
 
 
-def map_cells(rows: list[dict], m: Map):
-    """(values (ny, nx), runs (ny, nx)) of map ``m`` from summary ``rows`` (NaN: no run)."""
+class RowIndex:
+    """Summary rows found by map cell: indexed once for each set of map axes (a sweep's
+    maps share a few), not scanned once a map."""
+
+    def __init__(self, rows: list[dict]):
+        self.rows = rows
+        self._by: dict = {}
+
+    def row(self, m: Map, point: dict) -> dict | None:
+        """The row of map ``m``'s source and variant at ``point`` ({axis: value}), or None."""
+        keys = tuple(n for n, _ in m.axes)
+        if keys not in self._by:
+            self._by[keys] = {(r.get("source", "all"), r.get("variant"), *(r[k] for k in keys)): r for r in self.rows}
+        by, at = self._by[keys], tuple(point[k] for k in keys)
+        found = by.get((m.source or "all", m.variant, *at))
+        return found if found is not None else by.get((m.source or "all", None, *at))  # rows that name no variant
+
+
+def cell_runs(row: dict, metric: str) -> int:
+    """The runs a map cell of ``metric`` counts in summary ``row`` (a rate among feasible
+    scenarios counts those)."""
+    return row["feasible_runs"] if metric.endswith("_feasible") and "feasible_runs" in row else row["runs"]
+
+
+def map_rows(rows: list[dict], m: Map, index: RowIndex | None = None) -> list[list]:
+    """(ny, nx) the summary row of each cell of map ``m`` (None: no run); ``index``: a
+    :class:`RowIndex` of ``rows`` to share over maps."""
+    index = index or RowIndex(rows)
     values = dict(m.axes)
     xs = values[m.x] if m.x else (None,)
     ys = values[m.y] if m.y else (None,)
-    keys = [n for n, _ in m.axes]
-    wanted = m.source or "all"
-    by_point = {tuple(r[k] for k in keys): r for r in rows
-                if r.get("source", "all") == wanted and r.get("variant", m.variant) == m.variant}
-    grid = np.full((len(ys), len(xs)), np.nan)
-    runs = np.zeros((len(ys), len(xs)), dtype=int)
-    for i, yv in enumerate(ys):
-        for j, xv in enumerate(xs):
-            point = {**m.fixed, **({m.x: xv} if m.x else {}), **({m.y: yv} if m.y else {})}
-            r = by_point.get(tuple(point[k] for k in keys))
+    return [[index.row(m, {**m.fixed, **({m.x: xv} if m.x else {}), **({m.y: yv} if m.y else {})}) for xv in xs] for yv in ys]
+
+
+def map_cells(rows: list[dict], m: Map, index: RowIndex | None = None):
+    """(values (ny, nx), runs (ny, nx)) of map ``m`` from summary ``rows`` (NaN: no run)."""
+    cells = map_rows(rows, m, index)
+    grid = np.full((len(cells), len(cells[0])), np.nan)
+    runs = np.zeros(grid.shape, dtype=int)
+    for i, line in enumerate(cells):
+        for j, r in enumerate(line):
             if r is not None:
                 value = r.get(m.metric)
                 grid[i, j] = math.nan if value is None else float(value)
-                runs[i, j] = r["feasible_runs"] if m.metric.endswith("_feasible") and "feasible_runs" in r else r["runs"]
+                runs[i, j] = cell_runs(r, m.metric)
     return grid, runs
 
 
@@ -364,13 +390,13 @@ class Painter:
     def __init__(self):
         self.drawn: dict[tuple, _Drawn] = {}
 
-    def _plan(self, m: Map, rows: list[dict], fixed_params: dict, title: str, scales: dict, dpi: int):
+    def _plan(self, m: Map, rows: list[dict], fixed_params: dict, title: str, scales: dict, dpi: int, index: RowIndex):
         values = dict(m.axes)
         xs = values[m.x] if m.x else ("",)
         ys = values[m.y] if m.y else ("",)
         w = max(4.2, 1.6 + 0.75 * len(xs))
         width_chars = int((w - 0.3) * 72 / (0.56 * FONT_SIZE))  # title characters that fit the figure's width
-        grid, runs = map_cells(rows, m)
+        grid, runs = map_cells(rows, m, index)
         title_text = heatmap_title(title, m.fixed, fixed_params, m.x, m.y, runs, list(m.axes), width=width_chars,
                                    metric=m.metric, source=m.source)
         title_lines = title_text.count("\n") + 1
@@ -396,11 +422,12 @@ class Painter:
         import matplotlib
 
         made = 0
+        index = RowIndex(rows)
         with matplotlib.rc_context(_RC):
             for m in maps:
                 if not is_rate(m.metric) or (m.metric.endswith("_feasible") and not any("feasible_runs" in r for r in rows)):
                     continue
-                layout, grid, title_text, xs, ys, labels, size = self._plan(m, rows, fixed_params, title, {m.metric: (0.0, 1.0)}, dpi)
+                layout, grid, title_text, xs, ys, labels, size = self._plan(m, rows, fixed_params, title, {m.metric: (0.0, 1.0)}, dpi, index)
                 if layout in self.drawn:
                     continue
                 drawn = self._new(layout, grid, title_text, xs, ys, labels, size, m, (0.0, 1.0), dpi)
@@ -421,9 +448,10 @@ class Painter:
         folder.mkdir(parents=True, exist_ok=True)
         scales = metric_scales(rows, {m.metric for m in maps})
         paths = []
+        index = RowIndex(rows)
         with matplotlib.rc_context(_RC):
             for m in maps:
-                layout, grid, title_text, xs, ys, labels, size = self._plan(m, rows, fixed_params, title, scales, dpi)
+                layout, grid, title_text, xs, ys, labels, size = self._plan(m, rows, fixed_params, title, scales, dpi, index)
                 path = folder / m.name(fmt)
                 drawn = self.drawn.get(layout)
                 if drawn is not None:

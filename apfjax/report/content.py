@@ -82,6 +82,7 @@ def heatmap_panels(spec, rows: list[dict]) -> dict:
     for m in maps:
         groups.setdefault((m.variant, m.x, m.y, tuple(n for n, _ in m.axes)), []).append(m)
     panels, cells_total, left = [], 0, 0
+    index = plots.RowIndex(rows)  # shared by every map
     for (variant, x, y, _), members in groups.items():
         axes = dict(members[0].axes)
         others = [n for n, _ in members[0].axes if n not in (x, y)]
@@ -94,34 +95,19 @@ def heatmap_panels(spec, rows: list[dict]) -> dict:
         xs = list(axes[x]) if x else [None]
         ys = list(axes[y]) if y else [None]
         cells, titles = [], {}
-        keys = [n for n, _ in members[0].axes]
-        index = {}  # (source, the point's swept values) -> summary row: built once, not once a map
-        for r in rows:
-            if r["variant"] == variant:
-                index[(r["source"], *(r[k] for k in keys))] = r
         for m in members:
             if cells_total + len(xs) * len(ys) > MAX_CELLS:
                 left += 1
                 continue
             sel = [metrics.index(m.metric)] + ([sources.index(m.source or POOLED)] if len(sources) > 1 else [])
             sel += [list(axes[n]).index(m.fixed[n]) for n in others]
-            wanted = m.source or POOLED
-            runs = np.zeros((len(ys), len(xs)), dtype=int)
-            for i, yv in enumerate(ys):
-                for j, xv in enumerate(xs):
-                    point = {**m.fixed, **({x: xv} if x else {}), **({y: yv} if y else {})}
-                    r = index.get((wanted, *(point[k] for k in keys)))
-                    if r is None:
-                        continue
-                    # as plots.map_cells reads a map's cell (the PNG's), from the same row
-                    runs[i, j] = r["feasible_runs"] if m.metric.endswith("_feasible") and "feasible_runs" in r else r["runs"]
-                    if runs[i, j] == 0:  # no run counts for this metric here: the cell stays empty
-                        continue
-                    raw = r.get(m.metric)
-                    value = _json_number(math.nan if raw is None else float(raw))
-                    lo, hi = _interval(m.metric, r)
-                    text = "no value" if value is None else (f"{value:.2f}" if plots.is_rate(m.metric) else format_value(value))
-                    cells.append([*sel, j, i, value, _json_number(lo), _json_number(hi), int(runs[i, j]), text])
+            grid, runs = plots.map_cells(rows, m, index)  # the PNG's cells
+            found = plots.map_rows(rows, m, index)
+            for i, j in zip(*np.nonzero(runs)):  # a cell no run counts for stays empty
+                value = _json_number(grid[i, j])
+                lo, hi = _interval(m.metric, found[i][j])
+                text = "no value" if value is None else (f"{value:.2f}" if plots.is_rate(m.metric) else format_value(value))
+                cells.append([*sel, int(j), int(i), value, _json_number(lo), _json_number(hi), int(runs[i, j]), text])
             cells_total += len(xs) * len(ys)
             titles[",".join(map(str, sel))] = plots.heatmap_title(spec.name, m.fixed, spec.params, x, y, runs, list(m.axes),
                                                                   width=100, metric=m.metric, source=m.source)
