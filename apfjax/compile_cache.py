@@ -120,6 +120,26 @@ def _refuse(path: Path) -> str | None:
     return None
 
 
+def make_private_folder(root: Path, folder: Path) -> str | None:
+    """Make ``folder`` (inside cache root ``root``) for this user alone (0700), unless
+    either is refused (:func:`_refuse`; the root before anything is made in it). Returns
+    why it is refused (naming the folder), or None when it can be used."""
+    for where in (root, folder):
+        if where.exists() and not where.is_dir():
+            return f"{where}: it is not a folder"
+    if root.exists() and (why := _refuse(root)):  # before anything is made in it
+        return f"{root}: {why}"
+    try:
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot make {folder} ({exc.strerror or exc})"
+    for where in (root, folder):
+        why = _refuse(where)
+        if why:
+            return f"{where}: {why}"
+    return None
+
+
 def listen() -> None:
     """Count this process's cache hits and writes (:func:`counts`); imports JAX. The
     sweep's kernel calls it when it starts; idempotent."""
@@ -174,19 +194,9 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, max_mb: f
     if root is None:
         return None
     folder = root / _version_folder()
-    for where in (root, folder):
-        if where.exists() and not where.is_dir():
-            return off(f"{where}: it is not a folder")
-    if root.exists() and (why := _refuse(root)):  # before anything is made in it
-        return off(f"{root}: {why}")
-    try:
-        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    except OSError as exc:
-        return off(f"cannot make {folder} ({exc.strerror or exc})")
-    for where in (root, folder):
-        why = _refuse(where)
-        if why:
-            return off(f"{where}: {why}")
+    why = make_private_folder(root, folder)
+    if why:
+        return off(why)
     settings = _settings(folder, mb)
     if "jax" not in sys.modules:
         for name, value in settings.items():

@@ -44,15 +44,7 @@ def _folder() -> Path | None:
     if root is None:
         return None
     folder = root / FOLDER
-    if root.exists() and compile_cache._refuse(root):  # before anything is made in it
-        return None
-    try:
-        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    except OSError:
-        return None
-    if any(compile_cache._refuse(where) for where in (root, folder)):
-        return None
-    return folder
+    return None if compile_cache.make_private_folder(root, folder) else folder  # refused as the compile cache refuses
 
 
 def _read(path: Path, sums: Path) -> str | None:
