@@ -77,8 +77,14 @@ def make_in_background():
     from apfjax import interrupts
 
     key = _key()
+    if key in _memo:
+        return None
     folder = _folder()
-    if key in _memo or folder is None or _read(folder / f"{key}.js", folder / f"{key}.json") is not None:
+    if folder is None:
+        return None
+    text = _read(folder / f"{key}.js", folder / f"{key}.json")
+    if text is not None:  # read and verified once: the report takes it from here
+        _memo[key] = text
         return None
     proc = subprocess.Popen([sys.executable, "-c", "from apfjax.report.assets import vega_bundle; vega_bundle()"],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
