@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from apfjax import potentials
+from apfjax import culling, potentials
 from apfjax.metrics import COLLIDED, METRIC_NAMES, REACHED, STATUS_NAMES, TIMEOUT, Metrics
 from apfjax.params import Params, register_pytree
 from apfjax.scenarios import ScenarioBatch
@@ -76,10 +76,13 @@ def heading_constant(K: int, dtype):
     return jnp.asarray(potentials.heading_table(K), dtype=dtype)
 
 
-def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
-    """The state before the first step of one run (one scenario, one parameter point)."""
+def init_state(scenario: ScenarioBatch, params: Params, clearance=None) -> PlanState:
+    """The state before the first step of one run (one scenario, one parameter point).
+
+    clearance: () the start's clearance (:func:`start_clearance`), when known; else
+    computed from the scenario's obstacles."""
     dtype = scenario.start.dtype
-    clear = _min_clearance(potentials.obstacle_distances(scenario.start, scenario), scenario)
+    clear = start_clearance(scenario) if clearance is None else clearance
     return PlanState(
         p=scenario.start,
         p_prev=scenario.start,
@@ -92,6 +95,12 @@ def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
         last_heading=jnp.asarray(-1, jnp.int32),
         min_clearance=clear,
     )
+
+
+def start_clearance(scenario: ScenarioBatch):
+    """() the clearance of one scenario's start: min over present obstacles of
+    ``|start - o_i| - r_i - R`` (+inf without obstacles)."""
+    return _min_clearance(potentials.obstacle_distances(scenario.start, scenario), scenario)
 
 
 def total_potential(p, w2cur, scenario: ScenarioBatch, params: Params, headings):
@@ -235,17 +244,23 @@ def _min_clearance(dist, scenario: ScenarioBatch):
 
 
 def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True, grid: bool = False,
-                   devices: tuple | None = None):
+                   devices: tuple | None = None, cull="auto"):
     """``simulate`` over ``S`` scenarios and, when ``grid``, ``G`` parameter points.
 
     Outputs lead with ``(G, S)`` (grid) or ``(S,)``. ``devices``: split the scenarios over
     these JAX devices (``shard_map``), ``S`` a multiple of their number; each device runs
-    the same vectorised program on its share (None or one device: not split).
+    the same vectorised program on its share (None or one device: not split). ``cull``:
+    obstacle culling (:func:`apfjax.culling.capacity_for`; the same results either way).
     """
-    run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
-    over_scenarios = jax.vmap(run, in_axes=(0, None))
+    S, M = batch.obstacle_mask.shape
+    lanes = S * (params.w2.shape[0] if grid else 1) // (len(devices) if devices else 1)
+    cull_plan = culling.plan(M, lanes, cull)
 
     def batched(b, p):
+        if cull_plan is not None:
+            return _simulate_culled(b, p, max_steps=max_steps, trajectories=trajectories, grid=grid, cull_plan=cull_plan)
+        run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
+        over_scenarios = jax.vmap(run, in_axes=(0, None))
         return jax.vmap(over_scenarios, in_axes=(None, 0))(b, p) if grid else over_scenarios(b, p)
 
     if devices is None or len(devices) < 2:
@@ -258,7 +273,58 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
                          check_vma=False)(batch, params)
 
 
-simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("max_steps", "trajectories", "grid", "devices"))
+CULL_BLOCK = 8  # steps per block of near obstacles in _simulate_culled
+
+
+def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool, grid: bool,
+                     cull_plan: culling.Plan):
+    """:func:`simulate_batch` (one device) as one batch of lanes stepped in blocks of
+    ``CULL_BLOCK`` steps on their near obstacles (:func:`apfjax.culling.advance`): the
+    same steps as ``simulate``, lane by lane."""
+    S = batch.start.shape[0]
+    if grid:
+        G = params.w2.shape[0]
+        scenario = jax.tree.map(lambda a: jnp.broadcast_to(a[None], (G,) + a.shape).reshape((G * S,) + a.shape[1:]), batch)
+        lane_params = jax.tree.map(lambda a: jnp.repeat(a, S, axis=0), params)
+    else:
+        scenario = batch
+        lane_params = jax.tree.map(lambda a: jnp.broadcast_to(a, (S,) + jnp.shape(a)), params)
+    T = CULL_BLOCK
+    headings = heading_constant(params.K, batch.start.dtype)
+    budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, lane_params)
+    step = jax.vmap(lambda st, t, sc, pa, bu: plan_step(st, t, sc, pa, headings, bu), in_axes=(0, None, 0, 0, 0))
+
+    def block(state, b):
+        def run(sc, lanes):
+            state, pa, bu = lanes
+
+            def one(st, j):
+                st, rec = step(st, b * T + j, sc, pa, bu)
+                return st, (rec if trajectories else None)
+
+            state, recs = jax.lax.scan(one, state, jnp.arange(T, dtype=jnp.int32))
+            return state, jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)  # lanes first
+
+        running = (state.status == RUNNING) & (state.steps < budget)
+        return culling.advance(run, scenario, (state, lane_params, budget), state.p, lane_params, running, steps=T,
+                               plan=cull_plan, slots=slots)
+
+    slots = culling.slot_major(scenario)  # once: the scenarios do not change
+    state0 = jax.vmap(init_state)(scenario, lane_params)
+    final, recs = jax.lax.scan(block, state0, jnp.arange(-(-max_steps // T), dtype=jnp.int32))
+    metrics = jax.vmap(run_metrics)(final, scenario)
+    lead = (G, S) if grid else (S,)
+    shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731
+    if not trajectories:
+        return jax.tree.map(shaped, metrics), None
+    # (blocks, lanes, T, ...) -> (lanes, max_steps, ...)
+    per_step = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1).reshape((a.shape[1], -1) + a.shape[3:])[:, :max_steps], recs)
+    positions = jnp.concatenate([scenario.start[:, None, :], per_step.position], axis=1)
+    records = StepRecord(position=positions, w2cur=per_step.w2cur, heading=per_step.heading)
+    return jax.tree.map(shaped, metrics), jax.tree.map(shaped, records)
+
+
+simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("max_steps", "trajectories", "grid", "devices", "cull"))
 
 
 def simulate_runs(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True):

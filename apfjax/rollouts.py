@@ -67,6 +67,7 @@ def rollout(
     max_steps: int | None = None,
     dtype: str = "float32",
     trajectories: bool = True,
+    cull: str | int = "auto",
 ) -> RolloutResult:
     """Roll out every scenario at every parameter point.
 
@@ -74,7 +75,9 @@ def rollout(
     max_steps: the static scan length (default: the largest step budget, so that the
     budget decides). dtype: "float32" or "float64" (float64 is enabled for this call
     only). trajectories: keep positions / w2cur / headings (set ``False`` for metrics
-    only, which needs far less memory).
+    only, which needs far less memory). cull: exact obstacle culling (docs/method.md,
+    "Culling"): ``"auto"`` (above 32 obstacle slots), ``0`` (never) or a near-slot capacity;
+    the results are the same bits either way, only the speed differs.
 
     With several JAX devices (one per CPU core: :func:`apfjax.use_all_cores` before JAX
     starts) the scenarios are split over all of them, each device running the same
@@ -83,6 +86,8 @@ def rollout(
     a near-tie between two headings can in principle go the other way.
     """
     params = (params or Params()).validate()
+    if not (cull == "auto" or (isinstance(cull, int) and not isinstance(cull, bool) and cull >= 0)):
+        raise ValueError(f"cull must be 'auto', 0 or a positive near-slot capacity, got {cull!r}")
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
     limits.check_numerics(scenarios, {f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, source="rollout")
@@ -101,7 +106,7 @@ def rollout(
             batch = jax.tree.map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]), batch)
         metrics, recs = simulate_batch_jit(
             batch, params.as_arrays(dtype),
-            max_steps=max_steps, trajectories=trajectories, grid=grid, devices=devices if split else None,
+            max_steps=max_steps, trajectories=trajectories, grid=grid, devices=devices if split else None, cull=cull,
         )
         keep = (lambda a: np.asarray(a)[:, :S]) if grid else (lambda a: np.asarray(a)[:S])
         metrics = jax.tree.map(keep, metrics)

@@ -22,9 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from apfjax import culling
 from apfjax.metrics import TIMEOUT, Metrics, check_dtypes
 from apfjax.params import RESTORES, Params
-from apfjax.planner import RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, step_budget
+from apfjax.planner import (RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, start_clearance,
+                            step_budget)
 from apfjax.scenarios import ScenarioBatch, Scenarios
 
 REPLAY_BATCH = 1024  # runs per replay call (padded, so one compile per program)
@@ -35,7 +37,8 @@ class _Queue(NamedTuple):
 
     run: jax.Array  # (B,) int32 run held by each lane; N when idle
     state: PlanState  # (B,) leaves
-    scenario: ScenarioBatch  # (B,) leaves: each lane's scenario
+    scenario: ScenarioBatch  # (B,) leaves: each lane's scenario (no obstacle slots when culled: see slots)
+    slots: culling.Slots | None  # (M, B) leaves: each lane's obstacles, slot-major, when culled
     params: Params  # (B,) numeric leaves: each lane's parameter point
     budget: jax.Array  # (B,) int32
     next_run: jax.Array  # () int32 first run not yet started
@@ -51,7 +54,7 @@ def _select(mask, new, old):
 
 
 def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, gradual=None, *, max_steps: int,
-                   lanes: int, refill_every: int = 8):
+                   lanes: int, refill_every: int = 8, cull="auto"):
     """Metrics of every (grid point, scenario) run, computed by ``lanes`` lanes that each
     take the next pending run as soon as theirs finishes (a work queue).
 
@@ -63,31 +66,43 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     Returns Metrics with leaves ``(G, S)``. Unlike a fixed-length scan over the whole batch, finished
     runs cost nothing: the loop ends when the last run does, and a lane never idles
     while runs are pending. Each run follows exactly the steps of :func:`apfjax.planner.simulate`.
+    cull: obstacle culling (:func:`apfjax.culling.plan`; the same results either way): the
+    lanes' obstacles are then kept slot-major and each block of ``refill_every`` steps runs
+    on the lanes' near slots (:func:`apfjax.culling.advance`).
     """
-    S = batch.start.shape[0]
+    S, M = batch.obstacle_mask.shape
     G = params.w2.shape[0]
     N = G * S
     B = min(lanes, N)
+    cull_plan = culling.plan(M, B, cull)
+    if cull_plan is not None:
+        all_slots = culling.slot_major(batch)  # (M, S)
+        clearance = jax.vmap(start_clearance)(batch)  # (S,)
+        lite = culling.without_obstacles(batch)
 
     def load(run):
-        """(B,) runs -> their scenarios, parameters, initial states and budgets."""
+        """(B,) runs -> their scenarios, slots, parameters, initial states and budgets."""
         safe = jnp.minimum(run, N - 1)
-        sc = _take(batch, safe % S)
         pa = _take(params, safe // S)
-        state = jax.vmap(init_state)(sc, pa)
+        if cull_plan is None:
+            sc, sl = _take(batch, safe % S), None
+            state = jax.vmap(init_state)(sc, pa)
+        else:
+            sc, sl = _take(lite, safe % S), jax.tree.map(lambda a: a[:, safe % S], all_slots)
+            state = jax.vmap(init_state)(sc, pa, clearance[safe % S])
         budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(sc, pa)
-        return sc, pa, state, budget
+        return sc, sl, pa, state, budget
 
     n_runs = jnp.asarray(N if n_runs is None else n_runs, jnp.int32)
     first_run = jnp.asarray(first_run, jnp.int32)
     run0 = first_run + jnp.arange(B, dtype=jnp.int32)
     run0 = jnp.where(run0 < n_runs, run0, N)
-    sc0, pa0, st0, bu0 = load(run0)
+    sc0, sl0, pa0, st0, bu0 = load(run0)
     # The output buffers take each metric's dtype from what the step computes (checked
     # against its kind in apfjax.metrics), never from a list kept in step with Metrics.
     lane_metrics = check_dtypes(jax.eval_shape(jax.vmap(run_metrics), st0, sc0), batch.start.dtype)
     out0 = jax.tree.map(lambda m: jnp.zeros((N,), m.dtype), lane_metrics)
-    carry = _Queue(run0, st0, sc0, pa0, bu0, first_run + B, out0)
+    carry = _Queue(run0, st0, sc0, sl0, pa0, bu0, first_run + B, out0)
 
     headings = heading_constant(params.K, batch.start.dtype)
     step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu, gradual)[0])
@@ -95,11 +110,21 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     def cond(q: _Queue):
         return jnp.any(q.run < N)
 
+    def steps(sc, lanes):
+        st, pa, bu = lanes
+        return jax.lax.fori_loop(0, refill_every, lambda _, st: step(st, sc, pa, bu), st)
+
     def body(q: _Queue):
         # Several steps between refills: a finished run idles at most refill_every - 1
         # steps, and the gathers and scatters of a refill are paid once per block.
-        state = jax.lax.fori_loop(0, refill_every, lambda _, st: step(st, q.scenario, q.params, q.budget), q.state)
         holding = q.run < N
+        if cull_plan is None:
+            state = steps(q.scenario, (q.state, q.params, q.budget))
+        else:
+            running = holding & (q.state.status == RUNNING) & (q.state.steps < q.budget)
+            state = culling.advance(steps, q.scenario, (q.state, q.params, q.budget), q.state.p, q.params, running,
+                                    steps=refill_every, plan=cull_plan, slots=q.slots,
+                                    full=lambda: culling.lane_major(q.scenario, q.slots))
         finished = holding & ((state.status != RUNNING) | (state.steps >= q.budget))
         metrics = jax.vmap(run_metrics)(state, q.scenario)
         out = jax.tree.map(lambda o, m: o.at[jnp.where(finished, q.run, N)].set(m, mode="drop"), q.out, metrics)
@@ -107,11 +132,12 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
         candidate = q.next_run + rank
         new_run = jnp.where(finished, jnp.where(candidate < n_runs, candidate, N), q.run)
         refill = finished & (new_run < N)
-        sc_new, pa_new, st_new, bu_new = load(new_run)
+        sc_new, sl_new, pa_new, st_new, bu_new = load(new_run)
         return _Queue(
             run=new_run,
             state=_select(refill, st_new, state),
             scenario=_select(refill, sc_new, q.scenario),
+            slots=None if sl_new is None else jax.tree.map(lambda n, o: jnp.where(refill[None, :], n, o), sl_new, q.slots),
             params=_select(refill, pa_new, q.params),
             budget=jnp.where(refill, bu_new, q.budget),
             next_run=(q.next_run + jnp.sum(finished.astype(jnp.int32))).astype(jnp.int32),
@@ -122,11 +148,11 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     return jax.tree.map(lambda a: a.reshape(G, S), final.out)
 
 
-simulate_queue_jit = jax.jit(simulate_queue, static_argnames=("max_steps", "lanes", "refill_every"))
+simulate_queue_jit = jax.jit(simulate_queue, static_argnames=("max_steps", "lanes", "refill_every", "cull"))
 
 
 def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, gradual=None, *, max_steps: int, lanes: int,
-                           devices, refill_every: int = 8):
+                           devices, refill_every: int = 8, cull="auto"):
     """:func:`simulate_queue` with the runs split over ``devices`` (for example the host
     CPU devices that ``jax_num_cpu_devices`` makes, one per core): each device works
     through a contiguous share with its own lanes, so every core stays busy, small
@@ -142,7 +168,8 @@ def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, gradual
         per = (n_runs + D - 1) // D
         lo = jnp.minimum(d * per, n_runs)
         hi = jnp.minimum(lo + per, n_runs)
-        m = simulate_queue(batch, params, hi, lo, gradual, max_steps=max_steps, lanes=lanes, refill_every=refill_every)
+        m = simulate_queue(batch, params, hi, lo, gradual, max_steps=max_steps, lanes=lanes, refill_every=refill_every,
+                           cull=cull)
         return jax.tree.map(lambda a: a[None], m)
 
     parts = jax.shard_map(share, mesh=mesh, in_specs=(P(), P(), P(), P()), out_specs=P("d"), check_vma=False)(
@@ -154,7 +181,8 @@ def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, gradual
     return jax.tree.map(lambda a: jnp.take_along_axis(a, owner[None], axis=0)[0], parts)
 
 
-simulate_queue_sharded_jit = jax.jit(simulate_queue_sharded, static_argnames=("max_steps", "lanes", "devices", "refill_every"))
+simulate_queue_sharded_jit = jax.jit(simulate_queue_sharded,
+                                     static_argnames=("max_steps", "lanes", "devices", "refill_every", "cull"))
 
 
 class Trajectories(NamedTuple):
@@ -169,16 +197,17 @@ def _lane_axis(x):
 
 
 def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, max_steps: int, record: bool,
-              refill_every: int = 8):
+              refill_every: int = 8, cull="auto"):
     """Step ``B`` runs together, one per lane, from their first step until every live
     lane has finished (or ``max_steps``): no queue, one shared step index, so the
-    trajectories are written with one slice update per step.
+    trajectories are written with one slice update per block of ``refill_every`` steps.
 
     scenario, params: ``(B,)`` leaves (each lane's own); live: (B,) bool (a lane that is
     not live is idle from the start); gradual: () or (B,) bool, the restore rule as a
     traced value (default ``params.restore``). Returns ``(Metrics (B,), Trajectories or
     None)``. Each live run follows exactly the steps of :func:`apfjax.planner.simulate`
-    and its trajectory is what ``simulate`` records.
+    and its trajectory is what ``simulate`` records. cull: obstacle culling
+    (:func:`apfjax.culling.plan`; the same results either way).
     """
     B = live.shape[0]
     dtype = scenario.start.dtype
@@ -186,8 +215,11 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
     state = state._replace(status=jnp.where(live, state.status, TIMEOUT).astype(jnp.int32))
     budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, params)
     headings = heading_constant(params.K, dtype)
+    per_lane = _lane_axis(gradual) == 0
     step = jax.vmap(lambda st, t, sc, pa, bu, g: plan_step(st, t, sc, pa, headings, bu, g),
-                    in_axes=(0, None, 0, 0, 0, _lane_axis(gradual)))
+                    in_axes=(0, None, 0, 0, 0, 0 if per_lane else None))
+    cull_plan = culling.plan(scenario.obstacle_mask.shape[-1], B, cull)
+    slots = culling.slot_major(scenario) if cull_plan is not None else None
     width = max_steps + refill_every  # room for the last block's (inactive) steps
     if record:
         positions = jnp.zeros((B, width + 1, 2), dtype).at[:, 0].set(scenario.start)
@@ -198,18 +230,26 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
     def running(st, t):
         return (st.status == RUNNING) & (st.steps < budget) & (t < max_steps)
 
-    def one(j, carry):
+    def block(carry):
         t0, st, pos, w = carry
-        t = t0 + j
-        st, rec = step(st, t, scenario, params, budget, gradual)
+
+        def steps(sc, lanes):
+            st, pa, bu, g = lanes
+
+            def one(st, j):
+                st, rec = step(st, t0 + j, sc, pa, bu, g if per_lane else gradual)
+                return st, ((rec.position, rec.w2cur) if record else None)
+
+            st, recs = jax.lax.scan(one, st, jnp.arange(refill_every, dtype=jnp.int32))
+            return st, (None if recs is None else jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs))  # lanes first
+
+        lanes = (st, params, budget, gradual if per_lane else jnp.zeros((B,), bool))
+        st, recs = culling.advance(steps, scenario, lanes, st.p, params, running(st, t0), steps=refill_every, plan=cull_plan,
+                                   slots=slots)
         if record:
             zero = jnp.zeros((), jnp.int32)
-            pos = jax.lax.dynamic_update_slice(pos, rec.position[:, None, :], (zero, t + 1, zero))
-            w = jax.lax.dynamic_update_slice(w, rec.w2cur[:, None], (zero, t))
-        return t0, st, pos, w
-
-    def block(carry):
-        t0, st, pos, w = jax.lax.fori_loop(0, refill_every, one, carry)
+            pos = jax.lax.dynamic_update_slice(pos, recs[0], (zero, t0 + 1, zero))
+            w = jax.lax.dynamic_update_slice(w, recs[1], (zero, t0))
         return t0 + refill_every, st, pos, w
 
     t_end, state, positions, w2 = jax.lax.while_loop(lambda c: jnp.any(running(c[1], c[0])), block,
@@ -226,7 +266,7 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
 
 
 def simulate_block(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, gradual=None, *, max_steps: int,
-                   lanes: int, record: bool, refill_every: int = 8):
+                   lanes: int, record: bool, refill_every: int = 8, cull="auto"):
     """Metrics (and, with ``record``, trajectories) of the runs ``first_run <= r < n_runs``
     of a chunk small enough to hold all its runs at once: run ``first_run + i`` in lane
     ``i`` of ``lanes``, all stepping together (:func:`run_lanes`), as the work queue
@@ -238,11 +278,11 @@ def simulate_block(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     run = jnp.asarray(first_run, jnp.int32) + jnp.arange(lanes, dtype=jnp.int32)
     safe = jnp.minimum(run, N - 1)
     return run_lanes(_take(batch, safe % S), _take(params, safe // S), run < n_runs, gradual, max_steps=max_steps,
-                     record=record, refill_every=refill_every)
+                     record=record, refill_every=refill_every, cull=cull)
 
 
 def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=None, *, max_steps: int, record: bool,
-                        devices=None, refill_every: int = 8):
+                        devices=None, refill_every: int = 8, cull="auto"):
     """:func:`simulate_block` over the whole chunk, split over ``devices`` (contiguous
     shares, as :func:`simulate_queue_sharded` splits them; None: one device). Returns
     ``(Metrics (G, S), Trajectories (G, S, ...) or None)``."""
@@ -251,7 +291,7 @@ def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=No
     N = G * S
     if not devices or len(devices) == 1:
         metrics, trajectories = simulate_block(batch, params, n_runs, 0, gradual, max_steps=max_steps, lanes=N, record=record,
-                                               refill_every=refill_every)
+                                               refill_every=refill_every, cull=cull)
     else:
         from jax.sharding import Mesh
         from jax.sharding import PartitionSpec as P
@@ -262,7 +302,7 @@ def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=No
         def share(batch, params, n_runs, gradual):
             d = jax.lax.axis_index("d")
             return simulate_block(batch, params, n_runs, d * per, gradual, max_steps=max_steps, lanes=per, record=record,
-                                  refill_every=refill_every)
+                                  refill_every=refill_every, cull=cull)
 
         metrics, trajectories = jax.shard_map(share, mesh=Mesh(np.array(devices), ("d",)), in_specs=(P(), P(), P(), P()),
                                               out_specs=P("d"), check_vma=False)(batch, params, n_runs, gradual)
@@ -270,8 +310,9 @@ def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=No
     return jax.tree.map(shaped, metrics), (None if trajectories is None else jax.tree.map(shaped, trajectories))
 
 
-simulate_block_grid_jit = jax.jit(simulate_block_grid, static_argnames=("max_steps", "record", "devices", "refill_every"))
-run_lanes_jit = jax.jit(run_lanes, static_argnames=("max_steps", "record", "refill_every"))
+simulate_block_grid_jit = jax.jit(simulate_block_grid,
+                                  static_argnames=("max_steps", "record", "devices", "refill_every", "cull"))
+run_lanes_jit = jax.jit(run_lanes, static_argnames=("max_steps", "record", "refill_every", "cull"))
 
 
 def without_restore(params: Params) -> tuple[Params, jax.Array]:

@@ -1,0 +1,314 @@
+"""Exact obstacle culling: the few obstacle slots that can decide any of a block's steps.
+
+A step's obstacle term needs only the obstacles that can win the min (adaptive) or add a
+non-zero term to the sum (traditional) at some heading, and its status and clearance only
+those that can be touched or be the nearest. Over a block of ``T`` steps the robot stays
+within ``T * lam`` of where the block starts, and every candidate within ``T * lam`` of
+there too, so bounds over that disc, widened by more than the rounding of the step's own
+arithmetic, give a set of slots that always holds every obstacle that decides a step of
+the block (docs/method.md, "Culling"). The block is then stepped on a scenario of just
+those slots (gathered in slot order, the rest padding), which gives the same bits as all
+of them: a min is exact in any order, a sum in slot order with exact zeros left out is
+the same sum, and padding slots change nothing.
+
+Shapes are fixed under ``vmap``: each lane keeps its first ``capacity`` near slots in slot
+order. When some running lane has more, the whole batch steps that block on every slot
+(:func:`advance`), so results never depend on the capacity; only the speed does.
+
+Pure functions of one lane (:func:`near_mask`, :func:`first_slots`, :func:`gather_slots`)
+and of ``B`` lanes (:func:`advance`).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from apfjax import potentials
+
+if TYPE_CHECKING:
+    from apfjax.params import Params
+    from apfjax.scenarios import ScenarioBatch
+
+CULL_ABOVE = 32  # obstacle capacities above this are culled (below, every slot is cheaper)
+CAPACITY = 16  # near slots every lane keeps
+SPILL_CAPACITY = 64  # near slots of a lane that has more than CAPACITY
+SPILL_SHARE = 64  # up to one lane in SPILL_SHARE (at least MIN_SPILL_LANES) may spill
+MIN_SPILL_LANES = 8
+REACH_SLACK = 1e-4  # relative widening of the block's reach and of the distance bounds
+WORD = 32  # slots per bit word in first_slots
+
+
+class Plan(NamedTuple):
+    """How :func:`advance` culls a batch (its keyword arguments)."""
+
+    capacity: int
+    spill_capacity: int
+    spill_lanes: int
+
+
+def plan(M: int, lanes: int, cull="auto") -> Plan | None:
+    """How to cull ``lanes`` lanes of ``M`` obstacle slots, or None for no culling.
+
+    cull: ``"auto"`` (cull above :data:`CULL_ABOVE` slots with the default capacities),
+    ``0`` / ``None`` / ``False`` (never), or a capacity (cull whenever it is below ``M``;
+    spill to four times as many slots).
+    """
+    if cull == "auto":
+        capacity = CAPACITY if M > CULL_ABOVE else None
+    elif not cull:
+        capacity = None
+    elif isinstance(cull, bool) or not isinstance(cull, int) or cull < 1:
+        raise ValueError(f"cull must be 'auto', 0 or a positive capacity, got {cull!r}")
+    else:
+        capacity = cull if cull < M else None
+    if capacity is None:
+        return None
+    spill_capacity = min(M, SPILL_CAPACITY if cull == "auto" else 4 * capacity)
+    return Plan(capacity, spill_capacity, max(MIN_SPILL_LANES, lanes // SPILL_SHARE) if spill_capacity > capacity else 0)
+
+
+class Slots(NamedTuple):
+    """``B`` lanes' obstacle slots, slot-major: each leaf (M, B), so that a pass over the
+    slots is a loop over rows of lanes (XLA:CPU vectorises over the lanes and reduces over
+    the slots without a horizontal reduction)."""
+
+    x: jax.Array
+    y: jax.Array
+    radius: jax.Array
+    influence: jax.Array
+    mask: jax.Array  # bool
+
+
+def slot_major(scenario: ScenarioBatch) -> Slots:
+    """:class:`Slots` (M, B) of a (B,)-leading scenario."""
+    return Slots(scenario.obstacle_xy[..., 0].T, scenario.obstacle_xy[..., 1].T, scenario.obstacle_radius.T,
+                 scenario.obstacle_influence.T, scenario.obstacle_mask.T)
+
+
+def lane_major(scenario: ScenarioBatch, slots: Slots) -> ScenarioBatch:
+    """The (B,)-leading scenario with its obstacle leaves from :class:`Slots` (M, B)."""
+    return scenario._replace(obstacle_xy=jnp.stack([slots.x.T, slots.y.T], axis=-1), obstacle_radius=slots.radius.T,
+                             obstacle_influence=slots.influence.T, obstacle_mask=slots.mask.T)
+
+
+def without_obstacles(scenario: ScenarioBatch) -> ScenarioBatch:
+    """The scenario with zero obstacle slots (its obstacles kept apart, as :class:`Slots`)."""
+    return scenario._replace(obstacle_xy=scenario.obstacle_xy[..., :0, :], obstacle_radius=scenario.obstacle_radius[..., :0],
+                             obstacle_influence=scenario.obstacle_influence[..., :0],
+                             obstacle_mask=scenario.obstacle_mask[..., :0])
+
+
+def _near_rule(p, slots: Slots, robot_radius, params: Params, steps: int):
+    """The near rule of ``B`` lanes' next ``steps`` steps from p (B, 2): a function of rows
+    of slots (n, B) (the :class:`Slots` leaves in order) to (n, B) bool, and those leaves.
+    robot_radius: (B,), params: (B,) leaves.
+
+    A slot is near when it can win the adaptive min at some candidate within
+    ``steps * lam`` of p, or (the traditional variant) is within reach of one, or can be
+    the nearest obstacle, or be touched, at a position within that distance. Each bound is
+    widened by far more than the rounding of the step's arithmetic in the working dtype.
+    Two passes over the slots: the bounds' minima (folded over groups of rows, so that the
+    slots are reduced lane-wise), then the mask.
+    """
+    adaptive = params.variant == "adaptive"
+    eps = jnp.finfo(p.dtype).eps
+    lam = params.lam
+    px, py = p[:, 0], p[:, 1]
+    # Where the floats of the block's positions can be: steps of lam (headings are unit up
+    # to rounding) plus the rounding of each position update.
+    reach = steps * lam * (1 + REACH_SLACK) + 4 * steps * eps * (jnp.abs(px) + jnp.abs(py) + steps * lam + 1)  # (B,)
+    R = robot_radius
+
+    def bounds(x, y, r, s, mask):  # (G, B) rows of slots -> their bounds
+        dx, dy = px - x, py - y  # as the step's p - o
+        dist = jnp.sqrt(dx * dx + dy * dy)
+        slack = REACH_SLACK * (dist + reach + r + R + lam)  # rounding of distances and clearances, widely
+        near = jnp.maximum(dist - reach - slack, 0.0)
+        far = dist + reach + slack
+        gap = r + R
+        out = {"clear_lo": jnp.where(mask, near - gap, jnp.inf), "clear_hi": jnp.where(mask, far - gap, jnp.inf),
+               "touched": near <= gap}
+        if adaptive:
+            inv = 1.0 / (params.sigma * s) ** 2  # as potentials.adaptive_exponent
+            rr = R * R + r * r
+            tol = 64 * eps * (far * far + rr) * inv  # the exponents' rounding, with room
+            out["lo"] = jnp.where(mask, (near * near - rr) * inv - tol, jnp.inf)
+            out["hi"] = jnp.where(mask, (far * far - rr) * inv + tol, jnp.inf)
+        else:
+            out["decides"] = near - gap <= params.rho0 * s * (1 + REACH_SLACK)  # rho0 s as traditional_obstacle
+        return out
+
+    columns = tuple(slots)
+
+    def minima(carry, *rows):
+        b = bounds(*rows)
+        h = [potentials.tree_min(potentials.rows(b["clear_hi"]))]
+        if adaptive:
+            h.append(potentials.tree_min(potentials.rows(b["hi"])))
+        return tuple(potentials.select_min(c, v) for c, v in zip(carry, h))
+
+    inf = jnp.full(px.shape, jnp.inf, p.dtype)
+    h = _fold_rows(minima, (inf, inf) if adaptive else (inf,), columns)
+
+    def near(x, y, r, s, mask):
+        b = bounds(x, y, r, s, mask)
+        decides = b["lo"] <= h[1] if adaptive else b["decides"]
+        return mask & (decides | (b["clear_lo"] <= h[0]) | b["touched"])
+
+    return near, columns
+
+
+def near_mask(p, slots: Slots, robot_radius, params: Params, steps: int):
+    """(M, B) bool: the present slots that can decide one of ``B`` lanes' next ``steps``
+    steps from p (B, 2) (:func:`near_words` unpacked; for tests)."""
+    words, _ = near_words(p, slots, robot_radius, params, steps)
+    M = slots.mask.shape[0]
+    bits = (words[:, None, :] >> jnp.arange(WORD, dtype=jnp.uint32)[None, :, None]) & jnp.uint32(1)
+    return bits.reshape(-1, words.shape[1])[:M].astype(bool)
+
+
+def near_words(p, slots: Slots, robot_radius, params: Params, steps: int):
+    """((G, B) uint32, (B,) int32): the near slots of :func:`near_mask` packed 32 to a word
+    (slot ``32 g + i`` is bit ``i`` of word ``g``), and how many there are per lane, made
+    group by group without an (M, B) mask in memory."""
+    near, columns = _near_rule(p, slots, robot_radius, params, steps)
+    M, B = slots.mask.shape
+    G = -(-M // WORD)
+    weights = jnp.left_shift(jnp.uint32(1), jnp.arange(WORD, dtype=jnp.uint32))
+
+    def pack(rows):  # (n, B) bool -> (B,) word, (B,) count
+        word = functools.reduce(jnp.bitwise_or, [jnp.where(row, w, jnp.uint32(0)) for row, w in zip(potentials.rows(rows), weights)])
+        return word, jax.lax.population_count(word).astype(jnp.int32)
+
+    def group(g, carry):
+        words, count = carry
+        word, n = pack(near(*(jax.lax.dynamic_slice_in_dim(a, g * WORD, WORD) for a in columns)))
+        return jax.lax.dynamic_update_index_in_dim(words, word, g, 0), count + n
+
+    carry = (jnp.zeros((G, B), jnp.uint32), jnp.zeros((B,), jnp.int32))
+    full = M // WORD
+    if full:
+        carry = jax.lax.fori_loop(0, full, group, carry)
+    words, count = carry
+    if M % WORD:
+        word, n = pack(near(*(a[full * WORD:] for a in columns)))
+        words, count = words.at[full].set(word), count + n
+    return words, count
+
+
+def first_slots(words, capacity: int, M: int):
+    """(capacity, B) int32: per lane, the first ``capacity`` near slots in slot order
+    (``M`` where there are fewer), from words (G, B) of :func:`near_words`. Each pick takes
+    the lowest set bit of the first non-zero word: ``G`` operations, not ``M``."""
+    G, B = words.shape
+
+    def pick(j, carry):
+        words, picked = carry
+        slot = jnp.full((B,), M, jnp.int32)
+        found = jnp.zeros((B,), bool)
+        new = []
+        for g in range(G):
+            w = words[g]
+            take = ~found & (w != 0)
+            low = w & (jnp.uint32(0) - w)  # the lowest set bit
+            bit = (WORD - 1) - jax.lax.clz(low).astype(jnp.int32)
+            slot = jnp.where(take, g * WORD + bit, slot)
+            new.append(jnp.where(take, w ^ low, w))
+            found = found | take
+        return jnp.stack(new), picked.at[j].set(slot)
+
+    _, picked = jax.lax.fori_loop(0, capacity, pick, (words, jnp.full((capacity, B), M, jnp.int32)))
+    return picked
+
+
+def gather_slots(scenario: ScenarioBatch, slots: Slots, picked) -> ScenarioBatch:
+    """``B`` lanes' scenarios (B,) with only the obstacle slots ``picked`` (C, B) int32
+    (``M``: a padding slot), taken from their :class:`Slots`; obstacle leaves (B, C)."""
+    M = slots.mask.shape[0]
+    safe = jnp.minimum(picked, M - 1)
+    take = lambda a: jnp.take_along_axis(a, safe, axis=0).T  # noqa: E731
+    return scenario._replace(
+        obstacle_xy=jnp.stack([take(slots.x), take(slots.y)], axis=-1),
+        obstacle_radius=take(slots.radius),
+        obstacle_influence=take(slots.influence),
+        obstacle_mask=take(slots.mask) & (picked < M).T,
+    )
+
+
+def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *, steps: int, plan: Plan | None,
+            slots: Slots | None = None, full=None):
+    """``block(scenario, lanes)``, ``B`` lanes' next ``steps`` steps, on the lanes' near
+    obstacles; the same outputs as on all of them.
+
+    scenario: (B,) leaves (each lane's own, M slots); lanes: a pytree of (B,)-leading
+    arrays, whatever else ``block`` takes per lane; block returns a pytree of (B,)-leading
+    arrays and must work for any number of lanes. p: (B, 2) positions at the block's start,
+    params: (B,) leaves, running: (B,) bool, the lanes still stepping (a finished lane's
+    steps are discarded, so its near slots do not matter). slots: the scenario's
+    :class:`Slots`, when the caller keeps them (else made here); then the scenario's own
+    obstacle leaves may be empty, and full: a function that gives the scenario with them
+    (for the blocks stepped on every slot; default: the scenario).
+
+    Every lane gets its first ``plan.capacity`` near slots. Up to ``spill_lanes`` running
+    lanes with more are stepped again, on their first ``spill_capacity``, and their outputs
+    put in place; when more lanes overflow, or one overflows the spill capacity too, the
+    whole batch steps the block on every slot (``plan``: the capacities, from :func:`plan`;
+    None: just ``block(scenario, lanes)``). Each of the three ways is a compiled copy of
+    the block (a fourth, every lane on its spill capacity, was measured to cost about 2 s
+    more compile time a program).
+    """
+    everything = (lambda: block(scenario, lanes)) if full is None else (lambda: block(full(), lanes))
+    if plan is None:
+        return everything()
+    capacity, spill_capacity, spill_lanes = plan
+    B = p.shape[0]
+    slots = slot_major(scenario) if slots is None else slots
+    M = slots.mask.shape[0]
+    words, count = near_words(p, slots, scenario.robot_radius, params, steps)  # (G, B), (B,)
+    picked = first_slots(words, capacity, M)
+    over = running & (count > capacity)
+    n_over = jnp.sum(over.astype(jnp.int32))
+    spill = spill_lanes > 0 and spill_capacity > capacity
+
+    def culled():
+        out = block(gather_slots(scenario, slots, picked), lanes)
+        if not spill:
+            return out
+
+        def respill(out):
+            idx = jnp.nonzero(over, size=spill_lanes, fill_value=B)[0]
+            safe = jnp.minimum(idx, B - 1)
+            sub_slots = jax.tree.map(lambda a: a[:, safe], slots)
+            wide = first_slots(words[:, safe], spill_capacity, M)
+            again = block(gather_slots(_take(scenario, safe), sub_slots, wide), _take(lanes, safe))
+            return jax.tree.map(lambda o, a: o.at[idx].set(a, mode="drop"), out, again)
+
+        return jax.lax.cond(n_over > 0, respill, lambda out: out, out)
+
+    if spill:
+        fits = (n_over <= spill_lanes) & jnp.all(~over | (count <= spill_capacity))
+    else:
+        fits = n_over == 0
+    return jax.lax.cond(fits, culled, everything)
+
+
+def _fold_rows(fn, init, columns, size: int = WORD):
+    """``fn(carry, *rows)`` folded over groups of ``size`` rows of columns (M, B) in order
+    (a ``fori_loop`` over whole groups, then the rest), without copying the columns."""
+    M = columns[0].shape[0]
+    n = M // size
+    carry = init
+    if n:
+        carry = jax.lax.fori_loop(
+            0, n, lambda g, c: fn(c, *(jax.lax.dynamic_slice_in_dim(a, g * size, size) for a in columns)), carry)
+    if M % size:
+        carry = fn(carry, *(a[n * size:] for a in columns))
+    return carry
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda a: a[index], tree)

@@ -1,0 +1,207 @@
+"""Exact obstacle culling (apfjax.culling): the near-slot rule is sound, the culled kernels give
+the same bits as the unculled ones, and the results agree with the NumPy reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import apfjax
+from apfjax import culling, planner, sweep_kernel
+from apfjax.generators import generate
+from tests import reference
+from tests.test_agreement import _replay_check
+
+ADAPTIVE = dict(restore="gradual", sigma=1.2, w2=150.0)
+TRADITIONAL = dict(variant="traditional", eta=100.0, rho0=1.0, lam=0.25)
+
+
+def _clutter(count, obstacles, seed, arena=60.0):
+    return generate("random", {"count": count, "seed": seed, "obstacles": obstacles, "min_distance": 12.0,
+                               "arena": [0, 0, arena, arena]})
+
+
+def _ring(count, n, seed):
+    """Scenes where every obstacle is near at the start: ``n`` equal discs on a circle
+    around the start, a gap towards the goal."""
+    rng = np.random.default_rng(seed)
+    records = []
+    for i in range(count):
+        start = rng.uniform(20, 30, 2)
+        angle = np.linspace(0.3, 2 * np.pi - 0.3, n)
+        ring = [[float(start[0] + 1.6 * np.cos(a)), float(start[1] + 1.6 * np.sin(a)), 0.1] for a in angle]
+        records.append({"name": f"ring{i}", "start": start.tolist(), "goal": (start + [12.0, 0.0]).tolist(),
+                        "robot_radius": 0.3, "obstacles": ring})
+    return apfjax.Scenarios.from_records(records, source="ring")
+
+
+def _equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def _near_counts(scenarios, point, positions, steps=planner.CULL_BLOCK, dtype="float64"):
+    """(S,) near-slot counts of each scenario at positions (S, 2)."""
+    with jax.enable_x64(dtype == "float64"):
+        batch = scenarios.batch(dtype)
+        S = len(scenarios)
+        params = jax.tree.map(lambda a: jnp.broadcast_to(a, (S,)), apfjax.Params(**point).as_arrays(dtype))
+        _, count = culling.near_words(jnp.asarray(positions, dtype), culling.slot_major(batch), batch.robot_radius, params,
+                                      steps)
+        return np.asarray(count)
+
+
+def test_plan_rules():
+    assert culling.plan(32, 4096) is None  # few slots: every slot is cheaper
+    assert culling.plan(100, 4096) == culling.Plan(culling.CAPACITY, culling.SPILL_CAPACITY, 4096 // culling.SPILL_SHARE)
+    assert culling.plan(33, 4096).spill_capacity == 33  # never more than every slot
+    assert culling.plan(40, 16).spill_lanes == culling.MIN_SPILL_LANES
+    assert culling.plan(1000, 64, 0) is None and culling.plan(1000, 64, None) is None
+    assert culling.plan(10, 64, 4) == culling.Plan(4, 10, culling.MIN_SPILL_LANES)
+    assert culling.plan(10, 64, 12) is None  # a capacity at or above M culls nothing
+    for bad in (-1, 1.5, True, "yes"):
+        with pytest.raises(ValueError):
+            culling.plan(100, 64, bad)
+    with pytest.raises(ValueError, match="cull"):
+        apfjax.rollout(_clutter(2, 40, 0), max_steps=5, cull="sometimes")
+
+
+def test_first_slots_are_the_first_near_slots_in_order():
+    rng = np.random.default_rng(0)
+    for M in (1, 31, 32, 33, 70, 200):
+        mask = rng.random((M, 64)) < rng.choice([0.01, 0.05, 0.3], size=64)
+        mask[:, 0] = False  # a lane with none
+        mask[:, 1] = True  # and one with all
+        words = np.zeros((-(-M // 32), 64), np.uint32)
+        for i in range(M):
+            words[i // 32] |= mask[i].astype(np.uint32) << np.uint32(i % 32)
+        for capacity in (1, 5, 16):
+            picked = np.asarray(culling.first_slots(jnp.asarray(words), capacity, M))
+            for lane in range(64):
+                want = np.flatnonzero(mask[:, lane])[:capacity]
+                assert picked[: len(want), lane].tolist() == want.tolist()
+                assert (picked[len(want):, lane] == M).all()
+
+
+@pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
+def test_near_rule_keeps_every_obstacle_that_decides(point):
+    """Brute force in float64 over candidates in the block's reach: the obstacle that wins
+    the adaptive min (or any with a non-zero traditional term), the nearest one and any
+    touched one are always near."""
+    rng = np.random.default_rng(1)
+    sc = _clutter(40, [60, 300], seed=3, arena=40.0)
+    prm = {**reference.DEFAULTS, **point}
+    steps = planner.CULL_BLOCK
+    p0 = rng.uniform(5, 35, (len(sc), 2))
+    with jax.enable_x64(True):
+        batch = sc.batch("float64")
+        params = jax.tree.map(lambda a: jnp.broadcast_to(a, (len(sc),)), apfjax.Params(**point).as_arrays("float64"))
+        near = np.asarray(culling.near_mask(jnp.asarray(p0), culling.slot_major(batch), batch.robot_radius, params, steps))
+    assert near.sum(axis=0).mean() < 0.3 * sc.obstacle_mask.sum(axis=1).mean()  # it does cull
+    reach = steps * prm["lam"]
+    for i in range(len(sc)):
+        m = sc.obstacle_mask[i]
+        o, r, s = sc.obstacle_xy[i][m], sc.obstacle_radius[i][m], sc.obstacle_influence[i][m]
+        R = sc.robot_radius[i]
+        ang, rad = rng.uniform(0, 2 * np.pi, 4000), reach * np.sqrt(rng.uniform(0, 1, 4000))
+        ang[:200], rad[:200] = np.linspace(0, 2 * np.pi, 200), reach  # the rim too
+        c = p0[i] + np.column_stack([rad * np.cos(ang), rad * np.sin(ang)])
+        dist = np.hypot(*(c[:, None, :] - o[None]).transpose(2, 0, 1))  # (points, obstacles)
+        ok = near[: len(m), i][m]
+        if point.get("variant") == "traditional":
+            rho = np.maximum(dist - r - R, 1e-9)
+            assert ok[(rho <= prm["rho0"] * s).any(axis=0)].all(), i
+        else:
+            x = (dist**2 - R**2 - r**2) / (prm["sigma"] * s) ** 2
+            assert ok[np.unique(np.argmin(x, axis=1))].all(), i
+        assert ok[np.unique(np.argmin(dist - r - R, axis=1))].all(), i
+        assert ok[(dist < r + R).any(axis=0)].all(), i
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
+def test_float64_matches_reference_with_hundreds_of_obstacles(point):
+    """200-500 obstacles, culled (and the culled path is the one taken): the headings are
+    exactly the NumPy reference's."""
+    scenarios = _clutter(6, [200, 500], seed=5)
+    assert culling.plan(scenarios.capacity, len(scenarios)) is not None
+    result = apfjax.rollout(scenarios, apfjax.Params(**point), max_steps=120, dtype="float64")
+    statuses = set()
+    for i, sc in enumerate(reference.scenario_dicts(scenarios)):
+        ref = reference.plan(sc, point, 120)
+        n = ref["steps"]
+        statuses.add(ref["status"])
+        assert result.status_names[i] == ref["status"] and result.steps[i] == n, i
+        np.testing.assert_array_equal(result.heading[i, :n], ref["headings"], err_msg=f"scenario {i}")
+        np.testing.assert_allclose(result.positions[i, : n + 1], ref["positions"], rtol=0, atol=1e-9)
+        assert abs(result.min_clearance[i] - ref["min_clearance"]) <= 1e-9
+    if point is ADAPTIVE:  # (the traditional field traps the robot in every such clutter: all time out)
+        assert len(statuses) >= 2, statuses
+    # Every block of every running scene fitted the capacity or spilled: none fell back to all slots.
+    plan = culling.plan(scenarios.capacity, len(scenarios))
+    for b0 in range(0, 120, planner.CULL_BLOCK):
+        counts = _near_counts(scenarios, point, result.positions[:, b0])[result.steps > b0]
+        assert (counts <= plan.spill_capacity).all() and (counts > plan.capacity).sum() <= plan.spill_lanes, (b0, counts)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
+def test_culled_rollout_is_bit_identical(point):
+    """simulate_batch culled and not: the same bits. float64 at 33-71 slots over a grid with a
+    capacity of 3 (so that lanes spill and blocks fall back), float32 at 200-500 slots."""
+    w2 = {"w2": np.array([100.0, 400.0])} if point is ADAPTIVE else {}
+    cases = [(_clutter(24, [33, 71], seed=7, arena=30.0), apfjax.Params(**{**point, **w2}), "float64", 3),
+             (_clutter(8, [200, 500], seed=8), apfjax.Params(**point), "float32", "auto")]
+    for scenarios, params, dtype, cull in cases:
+        want = apfjax.rollout(scenarios, params, max_steps=90, dtype=dtype, cull=0)
+        got = apfjax.rollout(scenarios, params, max_steps=90, dtype=dtype, cull=cull)
+        for field in ("positions", "w2cur", "heading", "status", "steps", "path_length", "min_clearance", "turning"):
+            np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=f"{field} {dtype}")
+
+
+@pytest.mark.parametrize("point", [ADAPTIVE, pytest.param(TRADITIONAL, marks=pytest.mark.slow)], ids=["adaptive", "traditional"])
+def test_fallback_when_every_obstacle_is_near(point):
+    """Ring scenes: all 40 obstacles are near at the start, in every lane, so the first block
+    steps on every slot; the results equal the unculled ones and the reference."""
+    scenarios = _ring(12, 40, seed=2)
+    counts = _near_counts(scenarios, point, scenarios.start)
+    assert (counts == 40).all(), counts
+    params = apfjax.Params(**point)
+    want = apfjax.rollout(scenarios, params, max_steps=60, dtype="float64", cull=0)
+    got = apfjax.rollout(scenarios, params, max_steps=60, dtype="float64")
+    assert _equal(tuple(got.metrics().values()) + (got.positions, got.heading), tuple(want.metrics().values()) + (want.positions, want.heading))
+    for i, sc in enumerate(reference.scenario_dicts(scenarios)):
+        ref = reference.plan(sc, point, 60)
+        n = ref["steps"]
+        assert got.status_names[i] == ref["status"] and got.steps[i] == n
+        np.testing.assert_array_equal(got.heading[i, :n], ref["headings"])
+
+
+@pytest.mark.slow
+def test_sweep_kernels_culled_are_bit_identical():
+    """The work queue and the block kernel with its trajectories, culled (a capacity of 2:
+    lanes spill and blocks fall back) and not, in float32."""
+    dtype = "float32"
+    scenarios = _clutter(40, [40, 120], seed=9, arena=40.0)
+    with jax.enable_x64(dtype == "float64"):
+        batch = scenarios.batch(dtype)
+        params, gradual = sweep_kernel.without_restore(apfjax.Params(restore="gradual", sigma=np.array([0.5, 1.0, 1.5])))
+        params = params.as_arrays(dtype)
+        runs = {}
+        for cull in (0, 2):
+            queue = sweep_kernel.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=150, lanes=48, cull=cull)
+            block = sweep_kernel.simulate_block_grid_jit(batch, params, 120, gradual, max_steps=150, record=True, cull=cull)
+            runs[cull] = (queue, block)
+        assert _equal(runs[2], runs[0])
+    statuses = np.bincount(np.asarray(runs[0][0].status).ravel(), minlength=3)
+    assert (statuses > 0).sum() >= 2, statuses
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
+def test_float32_replay_culled(point):
+    scenarios = _clutter(6, [200, 400], seed=12)
+    result = apfjax.rollout(scenarios, apfjax.Params(**point), max_steps=160, dtype="float32")  # as _replay_check
+    for i in range(len(scenarios)):
+        _replay_check(result, scenarios, point, i)
