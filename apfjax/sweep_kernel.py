@@ -25,8 +25,7 @@ import numpy as np
 from apfjax import culling
 from apfjax.metrics import TIMEOUT, Metrics, check_dtypes
 from apfjax.params import RESTORES, Params
-from apfjax.planner import (RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, start_clearance,
-                            step_budget)
+from apfjax.planner import RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, start_clearance, step_budget
 from apfjax.scenarios import ScenarioBatch, Scenarios
 
 REPLAY_BATCH = 1024  # runs per replay call (padded, so one compile per program)
