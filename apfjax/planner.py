@@ -253,8 +253,7 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
     obstacle culling (:func:`apfjax.culling.capacity_for`; the same results either way).
     """
     S, M = batch.obstacle_mask.shape
-    lanes = S * (params.w2.shape[0] if grid else 1) // (len(devices) if devices else 1)
-    cull_plan = culling.plan(M, lanes, cull)
+    cull_plan = culling.plan(M, S * (params.w2.shape[0] if grid else 1), cull)
 
     def batched(b, p):
         if cull_plan is not None:
@@ -265,10 +264,15 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
 
     if devices is None or len(devices) < 2:
         return batched(batch, params)
-    from jax.sharding import Mesh
+    from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
     mesh = Mesh(np.array(devices), ("d",))
+    if cull_plan is not None:
+        # The culled program is split by XLA's partitioner (the batch's lanes laid over the
+        # devices), not by shard_map: measured at 100 obstacles, 4,096 scenarios on two
+        # devices, 4.5 M scenario-steps/s against 2.7 through shard_map (one device: 2.3).
+        return batched(jax.lax.with_sharding_constraint(batch, NamedSharding(mesh, P("d"))), params)
     return jax.shard_map(batched, mesh=mesh, in_specs=(P("d"), P()), out_specs=P(None, "d") if grid else P("d"),
                          check_vma=False)(batch, params)
 

@@ -186,3 +186,72 @@ def numpy_batched(sc, params: dict, steps: int, dtype=np.float32):
 
 def scenario_steps_per_s(runs: int, steps: int, seconds: float) -> float:
     return runs * steps / seconds if seconds > 0 else math.inf
+
+
+def numpy_careful(sc, params: dict, steps: int, dtype=np.float32, chunk: int = 1024):
+    """The best batched NumPy of the adaptive method written here: headings on the last
+    axis, the one-``exp``-per-heading min form with ``|c - o|^2`` expanded (docs/method.md,
+    numerics), the min over obstacles folded one obstacle at a time into (chunk, K)
+    buffers with in-place operations (no (S, K, M) temporary at all; ``chunk`` scenarios at a
+    time so that the buffers stay in cache), every buffer allocated once.
+    Same outputs as :func:`numpy_batched` (status codes, steps taken)."""
+    from apfjax.potentials import heading_table
+
+    u = heading_table(K).astype(dtype)
+    ux, uy = u[:, 0].copy(), u[:, 1].copy()
+    f = lambda v: np.asarray(v, dtype)  # noqa: E731
+    lam, w_a, w2, sigma = (f(params[k]) for k in ("lam", "w_a", "w2", "sigma"))
+    kappa, floor, stall_ratio, goal_ratio = (f(params[k]) for k in ("kappa", "w2_floor_ratio", "stall_ratio", "goal_ratio"))
+    mask = sc.obstacle_mask
+    o, r, infl = f(sc.obstacle_xy), f(sc.obstacle_radius), f(sc.obstacle_influence)
+    R, g = f(sc.robot_radius), f(sc.goal)
+    S, M = mask.shape
+    p = f(sc.start).copy()
+    prev = p.copy()
+    w2cur = np.full(S, w2, dtype)
+    status = np.full(S, -1)
+    taken = np.zeros(S, dtype=int)
+    inv = np.where(mask, 1.0 / (sigma * np.where(mask, infl, 1)) ** 2, 0).astype(dtype)  # (S, M)
+    shift = (lam * lam - (R * R)[:, None] - r * r).astype(dtype)  # (S, M)
+    two_lam = dtype(2) * lam
+    x = np.empty((S, K), dtype)
+    term = np.empty((S, K), dtype)
+    total = np.empty((S, K), dtype)
+    total_tmp = np.empty((S, K), dtype)
+    for t in range(steps):
+        gd = g - p  # (S, 2)
+        # attractive: w_a (|g - p|^2 + lam^2) - 2 w_a lam u.(g - p)
+        np.multiply((-two_lam * w_a) * gd[:, 0:1], ux, out=total)
+        np.multiply((-two_lam * w_a) * gd[:, 1:2], uy, out=term)
+        total += term
+        total += (w_a * ((gd * gd).sum(axis=1) + lam * lam))[:, None]
+        d = p[:, None, :] - o  # (S, M, 2)
+        base = np.where(mask, ((d * d).sum(axis=2) + shift) * inv, np.inf).astype(dtype)  # (S, M)
+        sx, sy = two_lam * d[..., 0] * inv, two_lam * d[..., 1] * inv
+        x.fill(np.inf)
+        for c0 in range(0, S, chunk):
+            xc, tc, tc2 = x[c0:c0 + chunk], term[c0:c0 + chunk], total_tmp[c0:c0 + chunk]
+            for m in range(M):
+                np.multiply(sx[c0:c0 + chunk, m:m + 1], ux, out=tc)
+                tc += base[c0:c0 + chunk, m:m + 1]
+                np.multiply(sy[c0:c0 + chunk, m:m + 1], uy, out=tc2)
+                tc += tc2
+                np.minimum(xc, tc, out=xc)
+        np.negative(x, out=x)
+        np.exp(x, out=x)
+        x *= w2cur[:, None]
+        total += x
+        k = np.argmin(total, axis=1)
+        nxt = p + lam * u[k]
+        running = status < 0
+        stall = (t > 0) & (np.hypot(*(nxt - prev).T) < stall_ratio * lam)
+        w2next = np.where(stall, np.maximum(kappa * w2cur, floor * w2), w2)
+        dn = nxt[:, None, :] - o
+        hit = (mask & ((dn * dn).sum(axis=2) < ((R[:, None] + r) ** 2))).any(axis=1)
+        home = np.hypot(*(nxt - g).T) <= goal_ratio * lam
+        prev = np.where(running[:, None], p, prev)
+        p = np.where(running[:, None], nxt, p)
+        w2cur = np.where(running, w2next, w2cur).astype(dtype)
+        taken = np.where(running, t + 1, taken)
+        status = np.where(running & hit, 1, np.where(running & home, 0, status))
+    return np.where(status < 0, 2, status), taken

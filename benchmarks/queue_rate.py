@@ -71,12 +71,13 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=65536)
     ap.add_argument("--obstacles", type=int, nargs="+", default=[10, 100])
     ap.add_argument("--lanes", type=int, default=LANES, help="lanes per device (the sweep's: 4096)")
+    ap.add_argument("--arena", type=float, default=20.0, help="side of the square arena (default 20, the bundled random sweep's)")
     args = ap.parse_args()
     devices = tuple(jax.devices())
     rows = []
     for M in args.obstacles:
         S = args.runs // 16
-        sc = generate("random", {"count": S, "seed": 5, "obstacles": M, "radius": [0.3, 1.0], "arena": [0, 0, 20, 20],
+        sc = generate("random", {"count": S, "seed": 5, "obstacles": M, "radius": [0.3, 1.0], "arena": [0, 0, args.arena, args.arena],
                                  "min_distance": 10.0})
         sigma, w2 = np.meshgrid(np.linspace(0.25, 2.0, 4), np.geomspace(50, 1000, 4))
         params = apfjax.Params(sigma=sigma.ravel(), w2=w2.ravel()).as_arrays("float32")  # natural step budgets
@@ -98,7 +99,7 @@ def main() -> None:
         plan = schedule(steps, args.lanes, len(devices), REFILL)
         lane_rate = plan["lane_steps"] / seconds  # lane steps per second the queue ran at
         rows.append({
-            "obstacles": M, "runs": len(steps), "mean_steps": round(float(steps.mean()), 1), "queue_s": round(seconds, 3),
+            "obstacles": M, "arena": args.arena, "runs": len(steps), "mean_steps": round(float(steps.mean()), 1), "queue_s": round(seconds, 3),
             "useful_M_s": round(useful_rate / 1e6, 3), "fixed_M_s": round(scan_rate / 1e6, 3),
             "useful_over_fixed": round(useful_rate / scan_rate, 3),
             "idle_share": round(plan["idle"] / plan["lane_steps"], 3), "tail_share": round(plan["tail"] / plan["lane_steps"], 3),

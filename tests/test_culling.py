@@ -205,3 +205,46 @@ def test_float32_replay_culled(point):
     result = apfjax.rollout(scenarios, apfjax.Params(**point), max_steps=160, dtype="float32")  # as _replay_check
     for i in range(len(scenarios)):
         _replay_check(result, scenarios, point, i)
+
+
+CLUTTER_SWEEP = """
+name = "clutter"
+max_steps = 120
+dtype = "float64"
+[[scenarios]]
+generator = "random"
+count = 12
+seed = 4
+obstacles = [40, 90]
+arena = [0, 0, 30, 30]
+min_distance = 10.0
+[grid]
+variant = ["adaptive", "traditional"]
+sigma = [0.6, 1.2]
+restore = ["reset", "gradual"]
+"""
+
+
+@pytest.mark.slow
+def test_sweep_results_unchanged_by_culling(tmp_path, monkeypatch):
+    """A float64 sweep of 40-90 obstacles, its adaptive chunk (48 runs) through the work queue
+    (16 lanes), its traditional one (12 runs) through the block kernel: results.parquet is the
+    same with culling and without."""
+    import pyarrow.parquet as pq
+
+    from apfjax.sweep import kernel
+    from apfjax.sweep.runner import run_sweep
+    from apfjax.sweep.spec import load_sweep
+    from tests.helpers import tables_equal
+
+    path = tmp_path / "clutter.toml"
+    path.write_text(CLUTTER_SWEEP)
+    monkeypatch.setattr(kernel.Kernel.__init__, "__defaults__", (16,))
+    tables = {}
+    for name, above in (("culled", culling.CULL_ABOVE), ("all", 10**9)):
+        monkeypatch.setattr(culling, "CULL_ABOVE", above)
+        out = tmp_path / name
+        run_sweep(load_sweep(path), out, chunk_runs=96, progress=False)
+        tables[name] = pq.read_table(out / "results.parquet")
+    assert tables["culled"].num_rows == 12 * 5
+    assert tables_equal(tables["culled"], tables["all"])

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from apfjax import compile_cache, sweep_kernel
+from apfjax import compile_cache, culling, sweep_kernel
 from apfjax.sweep.chunks import ChunkInputs
 
 RECORD_BYTES = 64 * 2**20  # a small chunk keeps its trajectories when they take at most this
@@ -65,9 +65,20 @@ class Kernel:
         """The program's arguments: (batch, params, n_runs[, first_run], gradual)."""
         params, gradual = sweep_kernel.without_restore(inputs.params)
         args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jnp.asarray(np.int32(n_runs)))
-        if kind == "queue" and len(jax.devices()) == 1:
+        if kind == "queue" and len(self.devices(inputs)) == 1:
             args += (jnp.asarray(np.int32(0)),)  # first_run
         return (*args, gradual)
+
+    def devices(self, inputs: ChunkInputs) -> tuple:
+        """The JAX devices a chunk's program runs on: every one, split by shard_map, except
+        for culled capacities (above 32 obstacle slots, :mod:`apfjax.culling`), whose
+        one-device program XLA spreads over the cores itself: measured at 100 obstacles
+        (16,384 runs, two cores), 3.5 M useful scenario-steps/s on one device against 1.9 on
+        two."""
+        devices = tuple(jax.devices())
+        if len(devices) > 1 and culling.plan(inputs.scenarios.capacity, self.lanes) is not None:
+            return devices[:1]
+        return devices
 
     def compile(self, inputs: ChunkInputs, *, kept: bool = True):
         """The compiled program for ``inputs`` (compiled on first use; ``kept``: or loaded
@@ -85,7 +96,7 @@ class Kernel:
                 self._loaded.add(key)
                 self.compile_s += time.perf_counter() - t
                 return loaded
-            devices = tuple(jax.devices())
+            devices = self.devices(inputs)
             if kind == "block":
                 lowered = sweep_kernel.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, record=record,
                                                                      devices=devices if len(devices) > 1 else None)
