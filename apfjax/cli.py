@@ -162,6 +162,14 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("folder", metavar="DIR", help="a finished apfjax sweep folder")
     report.set_defaults(run=_run_report)
 
+    export = sub.add_parser("export", help="write a finished run folder's runs in another tool's format (an OMPL benchmark "
+                                           "database, for Planner Arena)")
+    export.add_argument("folder", metavar="DIR", help="a finished apfjax sweep folder")
+    export.add_argument("--ompl", required=True, metavar="FILE.db",
+                        help="write an OMPL benchmark database (SQLite) that Planner Arena opens")
+    export.add_argument("--force", action="store_true", help="replace FILE.db if it exists")
+    export.set_defaults(run=_run_export)
+
     view = sub.add_parser("view", help="open a run folder's trajectories.rrd in the Rerun viewer (needs a display)")
     view.add_argument("folder", metavar="DIR", help="a run folder (or an .rrd file)")
     view.set_defaults(run=_run_view)
@@ -490,6 +498,15 @@ def _run_report(args: argparse.Namespace) -> int:
 
     path, info = write_report(Path(args.folder))
     print(f"wrote {path} ({info['bytes'] / 1e6:.1f} MB, in {info['seconds']:.1f} s); open it in a browser (it needs no network)")
+    return 0
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from apfjax.ompl import export_ompl
+
+    info = export_ompl(Path(args.folder), Path(args.ompl), force=args.force)
+    print(f"wrote {args.ompl} ({info['bytes'] / 1e6:.1f} MB): {info['experiments']} experiments (one per scenario source), "
+          f"{info['planners']} planner configurations (one per grid point), {info['runs']:,} runs; open it in Planner Arena")
     return 0
 
 

@@ -9,11 +9,13 @@ arithmetic, give a set of slots that always holds every obstacle that decides a 
 the block (docs/method.md, "Culling"). The block is then stepped on a scenario of just
 those slots (gathered in slot order, the rest padding), which gives the same bits as all
 of them: a min is exact in any order, a sum in slot order with exact zeros left out is
-the same sum, and padding slots change nothing.
+the same sum, and padding slots change nothing. (In float32 the compiler may round the
+smaller program's arithmetic differently, so a near-tie can go the other way.)
 
 Shapes are fixed under ``vmap``: each lane keeps its first ``capacity`` near slots in slot
-order. When some running lane has more, the whole batch steps that block on every slot
-(:func:`advance`), so results never depend on the capacity; only the speed does.
+order; a few lanes with more spill to a larger capacity, and otherwise the whole batch
+steps that block on every slot (:func:`advance`), so results never depend on the
+capacities; only the speed does.
 
 Pure functions of one lane (:func:`near_mask`, :func:`first_slots`, :func:`gather_slots`)
 and of ``B`` lanes (:func:`advance`).

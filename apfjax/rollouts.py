@@ -77,7 +77,8 @@ def rollout(
     only). trajectories: keep positions / w2cur / headings (set ``False`` for metrics
     only, which needs far less memory). cull: exact obstacle culling (docs/method.md,
     "Culling"): ``"auto"`` (above 32 obstacle slots), ``0`` (never) or a near-slot capacity;
-    the results are the same bits either way, only the speed differs.
+    float64 results are the same bits either way (float32: the same but for a rare near-tie
+    that the differently compiled arithmetic rounds the other way); only the speed differs.
 
     With several JAX devices (one per CPU core: :func:`apfjax.use_all_cores` before JAX
     starts) the scenarios are split over all of them, each device running the same

@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from throughput import apfjax_runner  # noqa: E402
 
 import apfjax  # noqa: E402
-from apfjax import sweep_kernel  # noqa: E402
+from apfjax import culling, sweep_kernel  # noqa: E402
 from apfjax.generators import generate  # noqa: E402
 
 MAX_STEPS = 300
@@ -83,11 +83,13 @@ def main() -> None:
         params = apfjax.Params(sigma=sigma.ravel(), w2=w2.ravel()).as_arrays("float32")  # natural step budgets
         batch = sc.batch("float32")
         n = jnp.int32(len(sc) * 16)
-        if len(devices) > 1:
+        culled = culling.plan(sc.capacity, args.lanes) is not None  # the sweep runs culled chunks on one device
+        if len(devices) > 1 and not culled:
             compiled = sweep_kernel.simulate_queue_sharded_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes,
                                                                      devices=devices).compile()
         else:
             compiled = sweep_kernel.simulate_queue_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes).compile()
+            batch = jax.device_put(batch, devices[0])
         run = lambda: jax.block_until_ready(compiled(batch, params, n))  # noqa: E731
         steps = np.asarray(run().steps).reshape(-1)
         seconds = common.best_time(run, 3)
@@ -96,10 +98,10 @@ def main() -> None:
         scan()
         scan_rate = len(sc) * MAX_STEPS / common.best_time(scan, 3)
         useful_rate = steps.sum() / seconds
-        plan = schedule(steps, args.lanes, len(devices), REFILL)
+        plan = schedule(steps, args.lanes, 1 if culled else len(devices), REFILL)
         lane_rate = plan["lane_steps"] / seconds  # lane steps per second the queue ran at
         rows.append({
-            "obstacles": M, "arena": args.arena, "runs": len(steps), "mean_steps": round(float(steps.mean()), 1), "queue_s": round(seconds, 3),
+            "obstacles": M, "arena": args.arena, "culled": culled, "runs": len(steps), "mean_steps": round(float(steps.mean()), 1), "queue_s": round(seconds, 3),
             "useful_M_s": round(useful_rate / 1e6, 3), "fixed_M_s": round(scan_rate / 1e6, 3),
             "useful_over_fixed": round(useful_rate / scan_rate, 3),
             "idle_share": round(plan["idle"] / plan["lane_steps"], 3), "tail_share": round(plan["tail"] / plan["lane_steps"], 3),

@@ -1,0 +1,247 @@
+"""A finished sweep as an OMPL benchmark database, for Planner Arena (``apfjax export DIR --ompl FILE.db``).
+
+The schema is the one OMPL's ``scripts/ompl_benchmark_statistics.py`` creates (OMPL 1.5 and
+later) and Planner Arena's ``plannerarena/database.py`` reads:
+
+* ``experiments``: ``id, name, totaltime, timelimit, memorylimit, runcount, version,
+  hostname, cpuinfo, date, seed, setup`` (the twelve columns Planner Arena skips before the
+  experiment's own properties), then the properties: one experiment per scenario source,
+  its problem parameters as columns;
+* ``plannerConfigs``: ``id, name, settings``: one planner configuration per grid point,
+  named by its variant and swept values, every parameter in ``settings``;
+* ``runs``: ``id, experimentid, plannerid``, then the run properties: one run per (grid
+  point, scenario);
+* ``progress``: ``runid, time`` (empty: a run of this planner has no anytime progress);
+* ``enums``: ``name, value, description``: the ``status`` enum.
+
+Pure functions build the rows from the verified run folder; :func:`export_ompl` writes them
+to a temporary file beside the target and renames it into place.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+
+from apfjax.errors import InputError
+from apfjax.metrics import STATUS_NAMES
+
+# The twelve experiment columns of ompl_benchmark_statistics.py, in its order.
+EXPERIMENT_COLUMNS = (
+    ("id", "INTEGER PRIMARY KEY AUTOINCREMENT"), ("name", "VARCHAR(512)"), ("totaltime", "REAL"), ("timelimit", "REAL"),
+    ("memorylimit", "REAL"), ("runcount", "INTEGER"), ("version", "VARCHAR(128)"), ("hostname", "VARCHAR(1024)"),
+    ("cpuinfo", "TEXT"), ("date", "DATETIME"), ("seed", "VARCHAR(24)"), ("setup", "TEXT"),
+)
+# Run properties: (column, SQL type, results.parquet column or None when derived).
+RUN_COLUMNS = (
+    ("time", "REAL"), ("solved", "BOOLEAN"), ("status", "ENUM"), ("length", "REAL"), ("steps", "INTEGER"),
+    ("clearance", "REAL"), ("stall_events", "INTEGER"), ("smoothness", "REAL"), ("path_ratio", "REAL"),
+    ("final_distance", "REAL"), ("optimality", "REAL"), ("feasible", "BOOLEAN"), ("scenario_index", "INTEGER"),
+)
+# Where each status sits among OMPL's planner statuses (ompl::base::PlannerStatus), for the README.
+OMPL_STATUS = {"reached": "Exact solution", "collided": "(none: an OMPL planner never returns a colliding path)",
+               "timeout": "Timeout"}
+SCHEMA = """
+CREATE TABLE experiments ({experiments});
+CREATE TABLE plannerConfigs (id INTEGER PRIMARY KEY AUTOINCREMENT, name VARCHAR(512) NOT NULL, settings TEXT);
+CREATE TABLE enums (name VARCHAR(512), value INTEGER, description TEXT, PRIMARY KEY (name, value));
+CREATE TABLE runs (id INTEGER PRIMARY KEY AUTOINCREMENT, experimentid INTEGER, plannerid INTEGER, {runs},
+    FOREIGN KEY (experimentid) REFERENCES experiments(id) ON DELETE CASCADE,
+    FOREIGN KEY (plannerid) REFERENCES plannerConfigs(id) ON DELETE CASCADE);
+CREATE TABLE progress (runid INTEGER, time REAL, PRIMARY KEY (runid, time),
+    FOREIGN KEY (runid) REFERENCES runs(id) ON DELETE CASCADE);
+"""
+
+
+def column_name(name: str) -> str:
+    """A name as an SQL column: letters, digits and underscores (as the OMPL script makes them)."""
+    out = re.sub(r"[^0-9A-Za-z_]", "_", name.strip())
+    return out if out and not out[0].isdigit() else f"p_{out}"
+
+
+def _sql_value(value):
+    """A property value for SQLite: numbers and text as they are, lists as JSON text."""
+    if isinstance(value, bool):
+        return int(value)
+    if isinstance(value, (int, float, str)) or value is None:
+        return value
+    return json.dumps(value)
+
+
+def _sql_type(values) -> str:
+    if all(isinstance(v, bool) or v is None for v in values):
+        return "BOOLEAN"
+    if all(isinstance(v, int) and not isinstance(v, bool) or v is None for v in values):
+        return "INTEGER"
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) or v is None for v in values):
+        return "REAL"
+    return "TEXT"
+
+
+def planner_name(point: dict, swept: list[str]) -> str:
+    """A grid point's planner name: its variant and its swept values (``adaptive sigma=0.5 w2=100``)."""
+    parts = [point["variant"]] + [f"{k}={_short(point[k])}" for k in swept if k != "variant"]
+    return " ".join(parts)
+
+
+def _short(value) -> str:
+    return f"{value:.6g}" if isinstance(value, float) else str(value)
+
+
+def planner_settings(point: dict) -> str:
+    """Every parameter of a grid point, one ``name = value`` per line, each line ended by ``;``
+    as OMPL writes a planner's settings."""
+    return "".join(f"{k} = {_short(v)}\n;" for k, v in point.items())
+
+
+def experiment_rows(spec, manifest: dict, counts: dict, times: dict) -> tuple[list[tuple[str, str]], list[dict]]:
+    """(property columns [(name, SQL type)], one row per source): the experiments table.
+
+    counts: {label: scenarios}, times: {label: kernel seconds of its runs}."""
+    from apfjax import __version__
+
+    rows, props = [], []
+    for src in spec.sources:
+        args = dict(src.args) if src.generator else {}
+        seed = args.pop("seed", None)
+        problem = {"source": src.label, "generator": src.generator or "file",
+                   "scenario_file": Path(src.file).name if src.file else None, "scenarios": counts[src.label],
+                   "max_steps": spec.max_steps, "dtype": manifest.get("dtype", spec.dtype)}
+        problem.update({f"arg_{column_name(k)}": _sql_value(v) for k, v in args.items()})
+        props.append(problem)
+        rows.append({
+            "name": src.label, "totaltime": times[src.label], "timelimit": None, "memorylimit": None,
+            "runcount": counts[src.label], "version": f"apfjax {__version__}", "hostname": "",
+            "cpuinfo": ", ".join(manifest.get("devices") or []), "date": manifest.get("started"),
+            "seed": None if seed is None else str(seed), "setup": _setup_text(spec, src),
+        })
+    names = list(dict.fromkeys(k for p in props for k in p))
+    columns = [(n, _sql_type([p.get(n) for p in props])) for n in names]
+    for row, p in zip(rows, props):
+        row.update({n: p.get(n) for n in names})
+    return columns, rows
+
+
+def _setup_text(spec, src) -> str:
+    what = f"scenario file {Path(src.file).name}" if src.file else f"generator {src.generator} {json.dumps(src.args)}"
+    return f"apfjax sweep {spec.name!r}, source {src.label!r}: {what}; max_steps {spec.max_steps}"
+
+
+def build(folder: Path, manifest: dict):
+    """Every row of the database from a finished, verified run folder:
+    (experiment columns, experiments, planner configs, run columns, runs)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from apfjax.sweep import folder as runfolder
+    from apfjax.sweep.spec import load_sweep
+
+    sweep_file = runfolder.verified_output(folder, "sweep.toml", manifest)
+    results = runfolder.verified_output(folder, "results.parquet", manifest)
+    spec = load_sweep(sweep_file, files_must_exist=False)
+    try:
+        table = pq.read_table(results)
+        cols = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+        needed = ("source", "grid_index", "scenario_index", "status", "steps", "path_length", "min_clearance", "stall_events",
+                  "turning", "path_ratio", "final_distance")
+        missing = [n for n in needed if n not in cols]
+        if missing:
+            raise InputError(f"has no column {missing[0]!r}", source=str(results))
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"cannot be read as the sweep's results table ({str(exc).splitlines()[0][:160]})", source=str(results)) from None
+    if len(cols["steps"]) != int(manifest["runs"]):
+        raise InputError(f"holds {len(cols['steps'])} runs, not the {manifest['runs']} manifest.json says", source=str(results))
+    points = spec.grid_points()
+    swept = [a.name for a in spec.grid]
+    planners = [{"name": planner_name(p, swept), "settings": planner_settings(p)} for p in points]
+    steps = cols["steps"].astype(np.float64)
+    kernel_s = float((manifest.get("timings") or {}).get("kernel_s") or 0.0)
+    share = kernel_s * steps / steps.sum() if steps.sum() > 0 else np.zeros_like(steps)  # each run's share of kernel time
+    labels = spec.source_labels
+    source = cols["source"].astype(str)
+    counts = {lab: int(len(np.unique(cols["scenario_index"][source == lab]))) for lab in labels}
+    times = {lab: float(share[source == lab].sum()) for lab in labels}
+    exp_columns, experiments = experiment_rows(spec, manifest, counts, times)
+    status_code = {name: i for i, name in enumerate(STATUS_NAMES)}
+    status = np.array([status_code[s] for s in cols["status"].astype(str)])
+    run_columns = list(RUN_COLUMNS)
+    if "optimality" not in cols:
+        run_columns = [c for c in run_columns if c[0] not in ("optimality", "feasible")]
+    param_columns = [(column_name(f"param_{n}"), "TEXT" if n in ("variant", "restore") else ("INTEGER" if n == "K" else "REAL"))
+                     for n in swept]
+    values = {
+        "time": share, "solved": status == status_code["reached"], "status": status, "length": cols["path_length"],
+        "steps": cols["steps"], "clearance": cols["min_clearance"], "stall_events": cols["stall_events"],
+        "smoothness": cols["turning"], "path_ratio": cols["path_ratio"], "final_distance": cols["final_distance"],
+        "scenario_index": cols["scenario_index"],
+    }
+    if "optimality" in cols:
+        values["optimality"], values["feasible"] = cols["optimality"], cols["feasible"]
+    for (col, _), n in zip(param_columns, swept):
+        values[col] = cols[n]
+    experiment_id = {lab: i + 1 for i, lab in enumerate(labels)}
+    names = [c for c, _ in run_columns + param_columns]
+    data = [_column(values[n]) for n in names]
+    runs = [(experiment_id[s], int(g) + 1, *row) for s, g, *row in zip(source, cols["grid_index"], *data)]
+    return exp_columns, experiments, planners, run_columns + param_columns, runs
+
+
+def _column(a) -> list:
+    """A column as SQLite values: NaN and infinities as NULL (as the OMPL script stores them)."""
+    a = np.asarray(a)
+    if a.dtype.kind == "f":
+        return [None if not math.isfinite(v) else float(v) for v in a.tolist()]
+    if a.dtype.kind == "b":
+        return [int(v) for v in a.tolist()]
+    return a.tolist()
+
+
+def write_database(path: Path, exp_columns, experiments, planners, run_columns, runs) -> None:
+    """The tables, written to a new SQLite file at ``path`` (which must not exist)."""
+    experiments_sql = ", ".join(f"{n} {t}" for n, t in EXPERIMENT_COLUMNS + tuple(exp_columns))
+    runs_sql = ", ".join(f"{n} {t}" for n, t in run_columns)
+    conn = sqlite3.connect(path)
+    try:
+        conn.execute("PRAGMA foreign_keys = ON")
+        conn.executescript(SCHEMA.format(experiments=experiments_sql, runs=runs_sql))
+        names = [n for n, _ in EXPERIMENT_COLUMNS[1:]] + [n for n, _ in exp_columns]
+        conn.executemany(f"INSERT INTO experiments ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})",
+                         [tuple(_sql_value(e[n]) for n in names) for e in experiments])
+        conn.executemany("INSERT INTO plannerConfigs (name, settings) VALUES (?, ?)", [(p["name"], p["settings"]) for p in planners])
+        conn.executemany("INSERT INTO enums VALUES (?, ?, ?)", [("status", i, name) for i, name in enumerate(STATUS_NAMES)])
+        cols = ["experimentid", "plannerid"] + [n for n, _ in run_columns]
+        conn.executemany(f"INSERT INTO runs ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})", runs)
+        conn.commit()
+    finally:
+        conn.close()
+
+
+def export_ompl(folder, db, *, force: bool = False) -> dict:
+    """Write finished run folder ``folder`` as an OMPL benchmark database at ``db``.
+
+    InputError (exit 2, nothing written) for a folder that is not a finished apfjax sweep, a
+    changed file, an existing ``db`` without ``force``, a ``db`` inside the run folder or in
+    a missing folder. Returns {"experiments", "planners", "runs", "bytes"}."""
+    from apfjax import files
+    from apfjax.report.build import finished_manifest
+
+    folder, db = Path(folder), Path(db)
+    if db.exists() and db.is_dir():
+        raise InputError("is a folder; name the database file to write", source=str(db), field="--ompl")
+    if db.exists() and not force:
+        raise InputError("exists; pass --force to replace it", source=str(db), field="--ompl")
+    if not db.parent.is_dir():
+        raise InputError(f"cannot be written: no folder {db.parent}", source=str(db), field="--ompl")
+    manifest = finished_manifest(folder)
+    if folder.resolve() in db.resolve().parents:
+        raise InputError("is inside the run folder, which holds only the files apfjax lists in its manifest; write it "
+                         "elsewhere", source=str(db), field="--ompl")
+    tables = build(folder, manifest)
+    with files.atomic_write(db) as tmp:
+        write_database(tmp, *tables)
+    return {"experiments": len(tables[1]), "planners": len(tables[2]), "runs": len(tables[4]), "bytes": db.stat().st_size}
