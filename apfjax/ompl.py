@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from apfjax.errors import InputError
+from apfjax.errors import InputError, OutputError
 from apfjax.metrics import STATUS_NAMES
 
 # The twelve experiment columns of ompl_benchmark_statistics.py, in its order.
@@ -84,13 +84,19 @@ def _sql_type(values) -> str:
 
 
 def planner_name(point: dict, swept: list[str]) -> str:
-    """A grid point's planner name: its variant and its swept values (``adaptive sigma=0.5 w2=100``)."""
-    parts = [point["variant"]] + [f"{k}={_short(point[k])}" for k in swept if k != "variant"]
+    """A grid point's planner name: its variant and the swept values it reads
+    (``adaptive sigma=0.5 w2=100``); values as Python writes them (the shortest text that
+    reads back as the same number), so that two grid points never share a name."""
+    from apfjax.params import reads
+
+    parts = [point["variant"]] + [f"{k}={_short(point[k])}" for k in swept if k != "variant" and reads(point["variant"], k)]
     return " ".join(parts)
 
 
 def _short(value) -> str:
-    return f"{value:.6g}" if isinstance(value, float) else str(value)
+    if isinstance(value, float):
+        return str(int(value)) if value.is_integer() and abs(value) < 1e15 else repr(value)
+    return str(value)
 
 
 def planner_settings(point: dict) -> str:
@@ -111,7 +117,7 @@ def experiment_rows(spec, manifest: dict, counts: dict, times: dict) -> tuple[li
         seed = args.pop("seed", None)
         problem = {"source": src.label, "generator": src.generator or "file",
                    "scenario_file": Path(src.file).name if src.file else None, "scenarios": counts[src.label],
-                   "max_steps": spec.max_steps, "dtype": manifest.get("dtype", spec.dtype)}
+                   "max_steps": spec.max_steps, "dtype": spec.dtype}
         problem.update({f"arg_{column_name(k)}": _sql_value(v) for k, v in args.items()})
         props.append(problem)
         rows.append({
@@ -141,6 +147,24 @@ def build(folder: Path, manifest: dict):
     from apfjax.sweep import folder as runfolder
     from apfjax.sweep.spec import load_sweep
 
+    manifest_path = folder / runfolder.MANIFEST
+    for name in ("sweep.toml", "results.parquet"):
+        recorded = (manifest.get("outputs") or {}).get(name) if isinstance(manifest.get("outputs"), dict) else None
+        if not isinstance(recorded, str) or not re.fullmatch(r"[0-9a-f]{64}", recorded):
+            raise InputError(f"is damaged (outputs: no SHA-256 recorded for {name}, so it cannot be verified)", source=str(manifest_path))
+    runs_expected = manifest.get("runs")
+    if isinstance(runs_expected, bool) or not isinstance(runs_expected, int) or runs_expected < 1:
+        raise InputError(f"is damaged (runs: must be a positive integer, got {runs_expected!r})", source=str(manifest_path))
+    timings = manifest.get("timings")
+    kernel_s = timings.get("kernel_s") if isinstance(timings, dict) else None
+    if isinstance(kernel_s, bool) or not isinstance(kernel_s, (int, float)) or not math.isfinite(kernel_s) or kernel_s < 0:
+        raise InputError(f"is damaged (timings.kernel_s: must be a finite number of seconds, got {kernel_s!r})",
+                         source=str(manifest_path))
+    devices = manifest.get("devices")
+    if not isinstance(devices, list) or not all(isinstance(d, str) for d in devices):
+        raise InputError(f"is damaged (devices: must be a list of names, got {devices!r})", source=str(manifest_path))
+    if not isinstance(manifest.get("started"), (str, type(None))):
+        raise InputError(f"is damaged (started: must be a date, got {manifest.get('started')!r})", source=str(manifest_path))
     sweep_file = runfolder.verified_output(folder, "sweep.toml", manifest)
     results = runfolder.verified_output(folder, "results.parquet", manifest)
     spec = load_sweep(sweep_file, files_must_exist=False)
@@ -159,13 +183,31 @@ def build(folder: Path, manifest: dict):
     points = spec.grid_points()
     swept = [a.name for a in spec.grid]
     planners = [{"name": planner_name(p, swept), "settings": planner_settings(p)} for p in points]
+    seen: dict = {}
+    for i, planner in enumerate(planners):  # (names are unique by construction; a clash is told apart, never merged)
+        if planner["name"] in seen:
+            planner["name"] += f" #{i}"
+        seen[planner["name"]] = i
+    if spec.grid_size != manifest.get("grid_points"):
+        raise InputError(f"is damaged (grid_points: {manifest.get('grid_points')!r}, but sweep.toml has {spec.grid_size})",
+                         source=str(manifest_path))
+    bad = next((v for v in np.unique(cols["status"].astype(str)) if v not in STATUS_NAMES), None)
+    unknown = next((v for v in np.unique(cols["source"].astype(str)) if v not in spec.source_labels), None)
+    grid = cols["grid_index"]
+    if bad is not None or unknown is not None or len(grid) and (grid.min() < 0 or grid.max() >= len(points)):
+        what = (f"status {bad!r}" if bad is not None else f"source {unknown!r}" if unknown is not None
+                else f"grid_index outside 0..{len(points) - 1}")
+        raise InputError(f"holds a value the sweep does not have ({what})", source=str(results))
     steps = cols["steps"].astype(np.float64)
-    kernel_s = float((manifest.get("timings") or {}).get("kernel_s") or 0.0)
+    kernel_s = float(kernel_s)
     share = kernel_s * steps / steps.sum() if steps.sum() > 0 else np.zeros_like(steps)  # each run's share of kernel time
     labels = spec.source_labels
     source = cols["source"].astype(str)
     counts = {lab: int(len(np.unique(cols["scenario_index"][source == lab]))) for lab in labels}
     times = {lab: float(share[source == lab].sum()) for lab in labels}
+    if sum(counts.values()) != manifest["scenarios"]:
+        raise InputError(f"is damaged (scenarios: {manifest['scenarios']!r}, but results.parquet holds {sum(counts.values())})",
+                         source=str(manifest_path))
     exp_columns, experiments = experiment_rows(spec, manifest, counts, times)
     status_code = {name: i for i, name in enumerate(STATUS_NAMES)}
     status = np.array([status_code[s] for s in cols["status"].astype(str)])
@@ -207,6 +249,7 @@ def write_database(path: Path, exp_columns, experiments, planners, run_columns, 
     runs_sql = ", ".join(f"{n} {t}" for n, t in run_columns)
     conn = sqlite3.connect(path)
     try:
+        conn.execute("PRAGMA journal_mode = OFF")  # a new file renamed into place when complete: no journal file to leave behind
         conn.execute("PRAGMA foreign_keys = ON")
         conn.executescript(SCHEMA.format(experiments=experiments_sql, runs=runs_sql))
         names = [n for n, _ in EXPERIMENT_COLUMNS[1:]] + [n for n, _ in exp_columns]
@@ -235,6 +278,9 @@ def export_ompl(folder, db, *, force: bool = False) -> dict:
         raise InputError("is a folder; name the database file to write", source=str(db), field="--ompl")
     if db.exists() and not force:
         raise InputError("exists; pass --force to replace it", source=str(db), field="--ompl")
+    if db.is_symlink() or (db.exists() and not db.is_file()):
+        raise InputError("is not a regular file (a link, a device, a pipe); name a database file to write", source=str(db),
+                         field="--ompl")
     if not db.parent.is_dir():
         raise InputError(f"cannot be written: no folder {db.parent}", source=str(db), field="--ompl")
     manifest = finished_manifest(folder)
@@ -243,5 +289,8 @@ def export_ompl(folder, db, *, force: bool = False) -> dict:
                          "elsewhere", source=str(db), field="--ompl")
     tables = build(folder, manifest)
     with files.atomic_write(db) as tmp:
-        write_database(tmp, *tables)
+        try:
+            write_database(tmp, *tables)
+        except sqlite3.Error as exc:
+            raise OutputError(db, str(exc)) from None
     return {"experiments": len(tables[1]), "planners": len(tables[2]), "runs": len(tables[4]), "bytes": db.stat().st_size}

@@ -9,11 +9,12 @@ returns a :class:`RolloutResult` of NumPy arrays.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 import jax
 import numpy as np
 
-from apfjax import limits
+from apfjax import culling, limits
 from apfjax.limits import largest_budget  # noqa: F401  (its old home)
 from apfjax.metrics import METRIC_NAMES, STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS, Params
@@ -87,8 +88,9 @@ def rollout(
     a near-tie between two headings can in principle go the other way.
     """
     params = (params or Params()).validate()
-    if not (cull == "auto" or (isinstance(cull, int) and not isinstance(cull, bool) and cull >= 0)):
-        raise ValueError(f"cull must be 'auto', 0 or a positive near-slot capacity, got {cull!r}")
+    if isinstance(cull, numbers.Integral) and not isinstance(cull, bool):
+        cull = int(cull)
+    culling.plan(1 << 20, 1, cull)  # ValueError for anything but "auto", 0 / None / False or a positive capacity
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
     limits.check_numerics(scenarios, {f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, source="rollout")

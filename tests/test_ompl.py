@@ -145,3 +145,53 @@ def test_bad_input_exits_2_and_writes_nothing(exported, tmp_path):
     done = cli("export", str(unfinished), "--ompl", str(tmp_path / "u.db"))
     assert done.returncode == 2 and "results.parquet" in done.stderr and not (tmp_path / "u.db").exists()
     assert not list(tmp_path.glob("*.tmp*")) and not list(tmp_path.glob(".*tmp*"))
+
+
+def test_targets_that_are_not_regular_files_are_refused(exported, tmp_path):
+    import os
+
+    folder, _, _ = exported
+    fifo = tmp_path / "pipe.db"
+    os.mkfifo(fifo)
+    link = tmp_path / "link.db"
+    link.symlink_to(tmp_path / "elsewhere.db")
+    for target in (fifo, link):
+        done = cli("export", str(folder), "--ompl", str(target), "--force")
+        assert done.returncode == 2 and "not a regular file" in done.stderr, done.stderr
+    assert fifo.is_fifo() and link.is_symlink() and not (tmp_path / "elsewhere.db").exists()
+    done = cli("export", str(folder), "--ompl", "/proc/apfjax-test.db")  # the system refuses the write: one line, exit 1
+    assert done.returncode == 1 and "cannot write" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_damaged_manifest_values_and_missing_hashes(exported, tmp_path):
+    import json
+    import shutil
+
+    folder, _, _ = exported
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for name in ("manifest.json", "sweep.toml", "results.parquet"):
+        shutil.copy(folder / name, copy / name)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    damaged = [({"runs": "abc"}, "runs"), ({"runs": None}, "runs"), ({"timings": "x"}, "kernel_s"),
+               ({"timings": {"kernel_s": -5}}, "kernel_s"), ({"devices": [1, 2]}, "devices"), ({"grid_points": 3}, "grid_points"),
+               ({"scenarios": 3}, "scenarios"), ({"outputs": {}}, "SHA-256")]
+    for change, words in damaged:
+        (copy / "manifest.json").write_text(json.dumps({**manifest, **change}))
+        done = cli("export", str(copy), "--ompl", str(tmp_path / "d.db"))
+        assert done.returncode == 2 and words in done.stderr and "manifest.json" in done.stderr, (change, done.stderr)
+        assert len(done.stderr.strip().splitlines()) == 1 and not (tmp_path / "d.db").exists()
+
+
+def test_planner_names_tell_close_values_apart(tmp_path):
+    """Values alike to six digits, and a traditional point named without the parameters it does not read."""
+    path = tmp_path / "close.toml"
+    path.write_text('name = "close"\nmax_steps = 40\n[[scenarios]]\ngenerator = "paper"\n[grid]\n'
+                    'variant = ["adaptive", "traditional"]\nsigma = [0.5, 0.5000001]\nw2 = [1000000.0, 1000001.0]\n')
+    out, db = tmp_path / "out", tmp_path / "close.db"
+    assert cli("sweep", str(path), "--out", str(out), "--no-report", "--trajectories", "none").returncode == 0
+    done = cli("export", str(out), "--ompl", str(db))
+    assert done.returncode == 0, done.stderr
+    names = [r["name"] for r in _rows(db, "SELECT name FROM plannerConfigs ORDER BY id")]
+    assert names == ["adaptive sigma=0.5 w2=1000000", "adaptive sigma=0.5 w2=1000001", "adaptive sigma=0.5000001 w2=1000000",
+                     "adaptive sigma=0.5000001 w2=1000001", "traditional"]
