@@ -505,8 +505,10 @@ def _run_export(args: argparse.Namespace) -> int:
     from apfjax.ompl import export_ompl
 
     info = export_ompl(Path(args.folder), Path(args.ompl), force=args.force)
-    print(f"wrote {args.ompl} ({info['bytes'] / 1e6:.1f} MB): {info['experiments']} experiments (one per scenario source), "
-          f"{info['planners']} planner configurations (one per grid point), {info['runs']:,} runs; open it in Planner Arena")
+    from apfjax.errors import one_line
+
+    print(one_line(f"wrote {args.ompl} ({info['bytes'] / 1e6:.1f} MB): {info['experiments']} experiment{'s' if info['experiments'] != 1 else ''} (one per scenario source), "
+          f"{info['planners']} planner configurations (one per grid point), {info['runs']:,} runs; open it in Planner Arena"))
     return 0
 
 
