@@ -502,13 +502,14 @@ def _run_report(args: argparse.Namespace) -> int:
 
 
 def _run_export(args: argparse.Namespace) -> int:
+    from apfjax.errors import one_line
     from apfjax.ompl import export_ompl
 
     info = export_ompl(Path(args.folder), Path(args.ompl), force=args.force)
-    from apfjax.errors import one_line
-
-    print(one_line(f"wrote {args.ompl} ({info['bytes'] / 1e6:.1f} MB): {info['experiments']} experiment{'s' if info['experiments'] != 1 else ''} (one per scenario source), "
-          f"{info['planners']} planner configurations (one per grid point), {info['runs']:,} runs; open it in Planner Arena"))
+    n = info["experiments"]
+    print(one_line(f"wrote {args.ompl} ({info['bytes'] / 1e6:.1f} MB): {n} experiment{'s' if n != 1 else ''} (one per "
+                   f"scenario source), {info['planners']} planner configurations (one per grid point), {info['runs']:,} runs; "
+                   "open it in Planner Arena"))
     return 0
 
 
