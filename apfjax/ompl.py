@@ -20,8 +20,10 @@ to a temporary file beside the target and renames it into place.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import re
 import sqlite3
 from pathlib import Path
@@ -243,14 +245,19 @@ def _column(a) -> list:
     return a.tolist()
 
 
+APPLICATION_ID = 0x61706A78  # "apjx": SQLite's application_id of the databases apfjax writes
+
+
 def write_database(path: Path, exp_columns, experiments, planners, run_columns, runs) -> None:
-    """The tables, written to a new SQLite file at ``path`` (which must not exist)."""
+    """The tables, written to a new SQLite file at ``path`` (which must not exist), marked
+    with :data:`APPLICATION_ID`."""
     experiments_sql = ", ".join(f"{n} {t}" for n, t in EXPERIMENT_COLUMNS + tuple(exp_columns))
     runs_sql = ", ".join(f"{n} {t}" for n, t in run_columns)
     conn = sqlite3.connect(path)
     try:
         conn.execute("PRAGMA journal_mode = OFF")  # a new file renamed into place when complete: no journal file to leave behind
         conn.execute("PRAGMA foreign_keys = ON")
+        conn.execute(f"PRAGMA application_id = {APPLICATION_ID}")
         conn.executescript(SCHEMA.format(experiments=experiments_sql, runs=runs_sql))
         names = [n for n, _ in EXPERIMENT_COLUMNS[1:]] + [n for n, _ in exp_columns]
         conn.executemany(f"INSERT INTO experiments ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})",
@@ -283,14 +290,61 @@ def export_ompl(folder, db, *, force: bool = False) -> dict:
                          field="--ompl")
     if not db.parent.is_dir():
         raise InputError(f"cannot be written: no folder {db.parent}", source=str(db), field="--ompl")
+    if files.temporary_target(db.name) is not None:
+        raise InputError("is named like the temporary file apfjax writes a file under first; choose another name",
+                         source=str(db), field="--ompl")
     manifest = finished_manifest(folder)
     if folder.resolve() in db.resolve().parents:
         raise InputError("is inside the run folder, which holds only the files apfjax lists in its manifest; write it "
                          "elsewhere", source=str(db), field="--ompl")
     tables = build(folder, manifest)
+    remove_stale_temporaries(db)
+    if os.path.lexists(files.temporary(db)):  # not apfjax's (or it would have been removed): never written over
+        raise InputError(f"cannot be written: {files.temporary(db).name} beside it, the name of this process's temporary, "
+                         "is taken by a file apfjax did not write", source=str(db), field="--ompl")
     with files.atomic_write(db) as tmp:
         try:
             write_database(tmp, *tables)
         except sqlite3.Error as exc:
             raise OutputError(db, str(exc)) from None
     return {"experiments": len(tables[1]), "planners": len(tables[2]), "runs": len(tables[4]), "bytes": db.stat().st_size}
+
+
+def remove_stale_temporaries(db: Path) -> list[Path]:
+    """Remove the temporaries an earlier export to ``db`` left when it was killed: files
+    beside ``db`` named as its temporaries (``.NAME.tmp-PID.db``) whose process is gone
+    and whose SQLite header carries :data:`APPLICATION_ID`; any other file is left alone.
+    Returns what was removed."""
+    from apfjax import files
+
+    removed = []
+    for entry in os.scandir(db.parent):
+        if not files.is_temporary_of(entry.name, db.name) or not entry.is_file(follow_symlinks=False):
+            continue
+        pid = int(re.search(r"\.tmp-(\d+)", entry.name).group(1))
+        if pid == os.getpid() or _alive(pid) or not _written_here(Path(entry.path)):
+            continue
+        with contextlib.suppress(OSError):
+            os.unlink(entry.path)
+            removed.append(Path(entry.path))
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
+def _written_here(path: Path) -> bool:
+    """True when ``path`` starts as an SQLite file with apfjax's application id."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(72)
+    except OSError:
+        return False
+    return len(head) == 72 and head[:16] == b"SQLite format 3\x00" and int.from_bytes(head[68:72], "big") == APPLICATION_ID

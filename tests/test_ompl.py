@@ -195,3 +195,44 @@ def test_planner_names_tell_close_values_apart(tmp_path):
     names = [r["name"] for r in _rows(db, "SELECT name FROM plannerConfigs ORDER BY id")]
     assert names == ["adaptive sigma=0.5 w2=1000000", "adaptive sigma=0.5 w2=1000001", "adaptive sigma=0.5000001 w2=1000000",
                      "adaptive sigma=0.5000001 w2=1000001", "traditional"]
+
+
+def test_a_killed_exports_temporary_is_cleared_and_nothing_else(exported, tmp_path):
+    """What an export killed with SIGKILL leaves (its temporary, under a PID now gone) is
+    removed by the next export to the same file; a file of the same name pattern that
+    apfjax did not write, and a target named like a temporary, are left alone."""
+    import shutil
+    import subprocess
+    import sys
+
+    folder, db, _ = exported
+    def dead_pid():
+        return int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                                  text=True).stdout)
+
+    pid = dead_pid()
+    target = tmp_path / "again.db"
+    stale = tmp_path / f".again.tmp-{pid}.db"
+    shutil.copyfile(db, stale)
+    foreign = tmp_path / f".again.tmp-{dead_pid()}.db"
+    foreign.write_bytes(b"SQLite format 3\x00" + bytes(100))  # an SQLite header without apfjax's id
+    done = cli("export", str(folder), "--ompl", str(target))
+    assert done.returncode == 0, done.stderr
+    assert target.is_file() and not stale.exists() and foreign.read_bytes()[:16] == b"SQLite format 3\x00"
+    named = tmp_path / ".x.tmp-12.db"
+    done = cli("export", str(folder), "--ompl", str(named))
+    assert done.returncode == 2 and "named like the temporary" in done.stderr and not named.exists(), done.stderr
+
+
+def test_a_foreign_file_under_this_processs_temporary_name_is_not_written_over(exported, tmp_path):
+    from apfjax import files
+    from apfjax.errors import InputError
+    from apfjax.ompl import export_ompl
+
+    folder, _, _ = exported
+    target = tmp_path / "mine.db"
+    foreign = files.temporary(target)
+    foreign.write_text("not apfjax's")
+    with pytest.raises(InputError, match="apfjax did not write"):
+        export_ompl(folder, target)
+    assert foreign.read_text() == "not apfjax's" and not target.exists()
