@@ -104,7 +104,7 @@ def without_obstacles(scenario: ScenarioBatch) -> ScenarioBatch:
                              obstacle_mask=scenario.obstacle_mask[..., :0])
 
 
-def _near_rule(p, slots: Slots, robot_radius, params: Params, steps: int):
+def _near_rule(p, slots: Slots, robot_radius, params: Params, steps: int, hint=None):
     """The near rule of ``B`` lanes' next ``steps`` steps from p (B, 2): a function of rows
     of slots (n, B) (the :class:`Slots` leaves in order) to (n, B) bool, and those leaves.
     robot_radius: (B,), params: (B,) leaves.
@@ -114,7 +114,11 @@ def _near_rule(p, slots: Slots, robot_radius, params: Params, steps: int):
     the nearest obstacle, or be touched, at a position within that distance. Each bound is
     widened by far more than the rounding of the step's arithmetic in the working dtype.
     Two passes over the slots: the bounds' minima (folded over groups of rows, so that the
-    slots are reduced lane-wise), then the mask.
+    slots are reduced lane-wise), then the mask. hint: (C, B) int32 slots (``M``: none), or
+    None; given, the minima are taken over those slots only and the first pass is skipped.
+    Any present slots give upper bounds of the minima, so the rule keeps every slot it
+    keeps without a hint (and a few more when the hint misses the nearest); the last
+    block's near slots, from a position at most a block's reach away, miss seldom.
     """
     adaptive = params.variant == "adaptive"
     eps = jnp.finfo(p.dtype).eps
@@ -154,7 +158,15 @@ def _near_rule(p, slots: Slots, robot_radius, params: Params, steps: int):
         return tuple(potentials.select_min(c, v) for c, v in zip(carry, h))
 
     inf = jnp.full(px.shape, jnp.inf, p.dtype)
-    h = _fold_rows(minima, (inf, inf) if adaptive else (inf,), columns)
+    init = (inf, inf) if adaptive else (inf,)
+    if hint is None:
+        h = _fold_rows(minima, init, columns)
+    else:
+        M = slots.mask.shape[0]
+        safe = jnp.minimum(hint, M - 1)
+        rows = [jnp.take_along_axis(a, safe, axis=0) for a in columns]
+        rows[-1] = rows[-1] & (hint < M)
+        h = minima(init, *rows)
 
     def near(x, y, r, s, mask):
         b = bounds(x, y, r, s, mask)
@@ -164,20 +176,20 @@ def _near_rule(p, slots: Slots, robot_radius, params: Params, steps: int):
     return near, columns
 
 
-def near_mask(p, slots: Slots, robot_radius, params: Params, steps: int):
+def near_mask(p, slots: Slots, robot_radius, params: Params, steps: int, hint=None):
     """(M, B) bool: the present slots that can decide one of ``B`` lanes' next ``steps``
     steps from p (B, 2) (:func:`near_words` unpacked; for tests)."""
-    words, _ = near_words(p, slots, robot_radius, params, steps)
+    words, _ = near_words(p, slots, robot_radius, params, steps, hint)
     M = slots.mask.shape[0]
     bits = (words[:, None, :] >> jnp.arange(WORD, dtype=jnp.uint32)[None, :, None]) & jnp.uint32(1)
     return bits.reshape(-1, words.shape[1])[:M].astype(bool)
 
 
-def near_words(p, slots: Slots, robot_radius, params: Params, steps: int):
+def near_words(p, slots: Slots, robot_radius, params: Params, steps: int, hint=None):
     """((G, B) uint32, (B,) int32): the near slots of :func:`near_mask` packed 32 to a word
     (slot ``32 g + i`` is bit ``i`` of word ``g``), and how many there are per lane, made
-    group by group without an (M, B) mask in memory."""
-    near, columns = _near_rule(p, slots, robot_radius, params, steps)
+    group by group without an (M, B) mask in memory. hint: as :func:`_near_rule`'s."""
+    near, columns = _near_rule(p, slots, robot_radius, params, steps, hint)
     M, B = slots.mask.shape
     G = -(-M // WORD)
     weights = jnp.left_shift(jnp.uint32(1), jnp.arange(WORD, dtype=jnp.uint32))
@@ -242,7 +254,7 @@ def gather_slots(scenario: ScenarioBatch, slots: Slots, picked) -> ScenarioBatch
 
 
 def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *, steps: int, plan: Plan | None,
-            slots: Slots | None = None, full=None):
+            slots: Slots | None = None, full=None, hint=None):
     """``block(scenario, lanes)``, ``B`` lanes' next ``steps`` steps, on the lanes' near
     obstacles; the same outputs as on all of them.
 
@@ -262,40 +274,53 @@ def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *
     None: just ``block(scenario, lanes)``). Each of the three ways is a compiled copy of
     the block (a fourth, every lane on its spill capacity, was measured to cost about 2 s
     more compile time a program).
+
+    hint: None, or (picked (C, B) int32, ok (B,) bool): the near slots the last block kept
+    (:func:`first_slots`; ``M`` for none) and whether each lane has them (False at the
+    start, or for a lane given a new scenario). When every running lane has them, the
+    minima of the near rule are taken over those slots only, which halves the pass over
+    all slots (the same slots are kept, or a few more: the outputs are the same). Given,
+    advance returns ``(outputs, next hint)``, the hint for the block that follows.
     """
     everything = (lambda: block(scenario, lanes)) if full is None else (lambda: block(full(), lanes))
     if plan is None:
         return everything()
-    capacity, spill_capacity, spill_lanes = plan
-    B = p.shape[0]
     slots = slot_major(scenario) if slots is None else slots
+    if hint is None:
+        words, count = near_words(p, slots, scenario.robot_radius, params, steps)  # (G, B), (B,)
+    else:
+        hinted = lambda: near_words(p, slots, scenario.robot_radius, params, steps, hint[0])  # noqa: E731
+        unhinted = lambda: near_words(p, slots, scenario.robot_radius, params, steps)  # noqa: E731
+        words, count = jax.lax.cond(jnp.any(running & ~hint[1]), unhinted, hinted)
+    picked = first_slots(words, plan.capacity, slots.mask.shape[0])
+    out = _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked)
+    return out if hint is None else (out, (picked, jnp.ones_like(hint[1])))
+
+
+def _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked):
+    """:func:`advance` once the near slots are known."""
+    capacity, spill_capacity, spill_lanes = plan
+    B = running.shape[0]
     M = slots.mask.shape[0]
-    words, count = near_words(p, slots, scenario.robot_radius, params, steps)  # (G, B), (B,)
-    picked = first_slots(words, capacity, M)
     over = running & (count > capacity)
     n_over = jnp.sum(over.astype(jnp.int32))
     spill = spill_lanes > 0 and spill_capacity > capacity
+    # The culled block first, outside any cond; the fix-ups (few lanes, or rare) after it.
+    out = block(gather_slots(scenario, slots, picked), lanes)
+    if not spill:
+        return jax.lax.cond(n_over > 0, lambda out: everything(), lambda out: out, out)
 
-    def culled():
-        out = block(gather_slots(scenario, slots, picked), lanes)
-        if not spill:
-            return out
+    def respill(out):
+        idx = jnp.nonzero(over, size=spill_lanes, fill_value=B)[0]
+        safe = jnp.minimum(idx, B - 1)
+        wide = first_slots(words[:, safe], spill_capacity, M)
+        sub = jax.tree.map(lambda a: a[:, safe], slots)
+        again = block(gather_slots(_take(scenario, safe), sub, wide), _take(lanes, safe))
+        return jax.tree.map(lambda o, a: o.at[idx].set(a, mode="drop"), out, again)
 
-        def respill(out):
-            idx = jnp.nonzero(over, size=spill_lanes, fill_value=B)[0]
-            safe = jnp.minimum(idx, B - 1)
-            sub_slots = jax.tree.map(lambda a: a[:, safe], slots)
-            wide = first_slots(words[:, safe], spill_capacity, M)
-            again = block(gather_slots(_take(scenario, safe), sub_slots, wide), _take(lanes, safe))
-            return jax.tree.map(lambda o, a: o.at[idx].set(a, mode="drop"), out, again)
-
-        return jax.lax.cond(n_over > 0, respill, lambda out: out, out)
-
-    if spill:
-        fits = (n_over <= spill_lanes) & jnp.all(~over | (count <= spill_capacity))
-    else:
-        fits = n_over == 0
-    return jax.lax.cond(fits, culled, everything)
+    fits = (n_over <= spill_lanes) & jnp.all(~over | (count <= spill_capacity))
+    fix = lambda out: jax.lax.cond(fits, respill, lambda out: everything(), out)  # noqa: E731
+    return jax.lax.cond(n_over > 0, fix, lambda out: out, out)
 
 
 def _fold_rows(fn, init, columns, size: int = WORD):

@@ -250,7 +250,7 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
     Outputs lead with ``(G, S)`` (grid) or ``(S,)``. ``devices``: split the scenarios over
     these JAX devices (``shard_map``), ``S`` a multiple of their number; each device runs
     the same vectorised program on its share (None or one device: not split). ``cull``:
-    obstacle culling (:func:`apfjax.culling.capacity_for`; the same results either way).
+    obstacle culling (:func:`apfjax.culling.plan`; the same results either way).
     """
     S, M = batch.obstacle_mask.shape
     cull_plan = culling.plan(M, S * (params.w2.shape[0] if grid else 1), cull)
@@ -264,15 +264,13 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
 
     if devices is None or len(devices) < 2:
         return batched(batch, params)
-    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import Mesh
     from jax.sharding import PartitionSpec as P
 
     mesh = Mesh(np.array(devices), ("d",))
-    if cull_plan is not None:
-        # The culled program is split by XLA's partitioner (the batch's lanes laid over the
-        # devices), not by shard_map: measured at 100 obstacles, 4,096 scenarios on two
-        # devices, 4.5 M scenario-steps/s against 2.7 through shard_map (one device: 2.3).
-        return batched(jax.lax.with_sharding_constraint(batch, NamedSharding(mesh, P("d"))), params)
+    # The culled program too is split by shard_map (each device culls its own lanes). Measured
+    # at 1,000 obstacles, 4,096 scenarios on two devices: 1.87 M scenario-steps/s against 1.54
+    # with the batch laid over the devices by XLA's partitioner instead.
     return jax.shard_map(batched, mesh=mesh, in_specs=(P("d"), P()), out_specs=P(None, "d") if grid else P("d"),
                          check_vma=False)(batch, params)
 
@@ -298,7 +296,9 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
     budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, lane_params)
     step = jax.vmap(lambda st, t, sc, pa, bu: plan_step(st, t, sc, pa, headings, bu), in_axes=(0, None, 0, 0, 0))
 
-    def block(state, b):
+    def block(carry, b):
+        state, hint = carry
+
         def run(sc, lanes):
             state, pa, bu = lanes
 
@@ -310,12 +310,20 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
             return state, jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)  # lanes first
 
         running = (state.status == RUNNING) & (state.steps < budget)
-        return culling.advance(run, scenario, (state, lane_params, budget), state.p, lane_params, running, steps=T,
-                               plan=cull_plan, slots=slots)
+        (state, recs), hint = culling.advance(run, lite, (state, lane_params, budget), state.p, lane_params, running,
+                                              steps=T, plan=cull_plan, slots=slots, full=lambda: culling.lane_major(lite, slots),
+                                              hint=hint)
+        return (state, hint), recs
 
-    slots = culling.slot_major(scenario)  # once: the scenarios do not change
+    # Once: the scenarios do not change. The blocks see the obstacles only as slots (with
+    # the lane-major copy an operand of the loop, the culled program was measured a fifth
+    # slower at 1,000 obstacles).
+    slots = culling.slot_major(scenario)
+    lite = culling.without_obstacles(scenario)
     state0 = jax.vmap(init_state)(scenario, lane_params)
-    final, recs = jax.lax.scan(block, state0, jnp.arange(-(-max_steps // T), dtype=jnp.int32))
+    M, B = slots.mask.shape
+    hint0 = (jnp.full((cull_plan.capacity, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first block's pass is whole
+    (final, _), recs = jax.lax.scan(block, (state0, hint0), jnp.arange(-(-max_steps // T), dtype=jnp.int32))
     metrics = jax.vmap(run_metrics)(final, scenario)
     lead = (G, S) if grid else (S,)
     shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731

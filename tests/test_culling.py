@@ -119,6 +119,38 @@ def test_near_rule_keeps_every_obstacle_that_decides(point):
         assert ok[(dist < r + R).any(axis=0)].all(), i
 
 
+@pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_a_hint_keeps_every_slot_kept_without_one(point, dtype):
+    """The near rule's minima taken over hinted slots only (the last block's, some at
+    random, none but padding, or slots that are absent) keep a superset of the slots kept
+    without a hint; with the block's own near slots as the hint, the same set."""
+    rng = np.random.default_rng(4)
+    sc = _clutter(48, [40, 200], seed=9, arena=40.0)
+    S, M = len(sc), sc.capacity
+    p0 = rng.uniform(5, 35, (S, 2))
+    with jax.enable_x64(dtype == "float64"):
+        batch = sc.batch(dtype)
+        slots = culling.slot_major(batch)
+        params = jax.tree.map(lambda a: jnp.broadcast_to(a, (S,)), apfjax.Params(**point).as_arrays(dtype))
+        near = lambda p, hint=None: np.asarray(culling.near_mask(jnp.asarray(p, dtype), slots, batch.robot_radius, params,  # noqa: E731
+                                                                 planner.CULL_BLOCK, hint))
+        exact = near(p0)
+        own = np.full((M, S), M, np.int32)
+        for lane in range(S):
+            idx = np.flatnonzero(exact[:, lane])
+            own[: len(idx), lane] = idx
+        assert np.array_equal(near(p0, jnp.asarray(own)), exact)
+        moved = p0 + rng.uniform(-1, 1, (S, 2)) * planner.CULL_BLOCK * apfjax.Params(**point).lam  # the next block's start
+        last = jnp.asarray(own[: culling.CAPACITY])
+        hints = [last, jnp.asarray(rng.integers(0, M, (culling.CAPACITY, S)), jnp.int32),
+                 jnp.full((culling.CAPACITY, S), M, jnp.int32)]
+        without = near(moved)
+        for hint in hints:
+            assert (near(moved, hint) | ~without).all()
+        assert near(moved, last).sum() <= 1.5 * without.sum()  # the last block's slots are a close hint
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
 def test_float64_matches_reference_with_hundreds_of_obstacles(point):
