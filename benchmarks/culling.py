@@ -11,14 +11,16 @@ obstacles the arena grows with the count so that the density stays that of the
 10-obstacle scenes (10 in 20 x 20: 0.025 per unit area); 300 and 1,000 obstacles fill a
 100 x 100 arena (0.03 and 0.1 per unit area, the latter four times denser).
 
-    python benchmarks/culling.py [--scenarios 4096] [--steps 100] [--quick]
+    python benchmarks/culling.py [--scenarios 4096] [--steps 100] [--quick] [--markdown]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
+from pathlib import Path
 
 import common
 
@@ -58,6 +60,21 @@ def rate(run, runs: int, steps: int, repeats: int) -> float:
     return runs * steps / common.best_time(run, repeats)
 
 
+def markdown_table(result: dict) -> str:
+    """Table 8 of the README, from a result of this benchmark (``results/culling.json``)."""
+    rate = lambda v: f"{v / 1e6:.2f}" if v >= 1e5 else f"{v / 1e6:.3f}"  # noqa: E731
+    base = next(r for r in result["rows"] if r["obstacles"] == 10)["adap_all"]
+    lines = ["| obstacles | arena | adaptive, every slot | adaptive, culled | vs 10 obstacles | traditional, every slot "
+             "| traditional, culled | compile, culled |", "|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        culled = "adap_culled" in r
+        cells = [f"{r['obstacles']:,}", f"{r['arena']:.0f}", rate(r["adap_all"]), rate(r["adap_culled"]) if culled else "-",
+                 f"{r.get('adap_culled', r['adap_all']) / base:.0%}", rate(r["trad_all"]),
+                 rate(r["trad_culled"]) if culled else "-", f"{r['adap_culled_compile_s']:.1f} s" if culled else "-"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", type=int, default=4096)
@@ -65,7 +82,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--numpy-steps", type=int, default=30)
     ap.add_argument("--quick", action="store_true", help="1,024 scenarios, 50 steps")
+    ap.add_argument("--markdown", action="store_true", help="print the README's table 8 from results/culling.json, run nothing")
     args = ap.parse_args()
+    if args.markdown:
+        print(markdown_table(json.loads((Path(__file__).parent / "results" / "culling.json").read_text())))
+        return
     if args.quick:
         args.scenarios, args.steps = 1024, 50
     n, steps = args.scenarios, args.steps

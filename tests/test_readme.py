@@ -71,3 +71,21 @@ def test_every_cell_of_the_readme_paper_table(row, column, gains, expected):
     got = [(str(s), int(n)) for s, n in zip(result.status_names, result.steps)]
     assert got == expected
     assert np.all(result.steps >= 1)
+
+
+def test_table_8_is_the_recorded_culling_benchmark():
+    """Table 8 (cluttered scenes) is what benchmarks/culling.py prints from the result it
+    recorded, and the targets' ratios quoted beside it are that result's."""
+    import json
+    import subprocess
+    import sys
+
+    root = README.parent
+    table = subprocess.run([sys.executable, "benchmarks/culling.py", "--markdown"], cwd=root, capture_output=True,
+                           text=True, check=True).stdout.strip()
+    text = README.read_text()
+    assert table in text
+    result = json.loads((root / "benchmarks" / "results" / "culling.json").read_text())
+    assert f"100 obstacles culled at {result['ratio_100']:.0%} of the 10-obstacle rate" in text
+    assert f"1,000 obstacles at {result['ratio_1000']:.0%}" in text
+    assert f"is **{result['x_careful']:.1f}x** (target 30x" in text
