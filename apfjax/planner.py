@@ -76,13 +76,10 @@ def heading_constant(K: int, dtype):
     return jnp.asarray(potentials.heading_table(K), dtype=dtype)
 
 
-def init_state(scenario: ScenarioBatch, params: Params, clearance=None) -> PlanState:
-    """The state before the first step of one run (one scenario, one parameter point).
-
-    clearance: () the start's clearance (:func:`start_clearance`), when known; else
-    computed from the scenario's obstacles."""
+def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
+    """The state before the first step of one run (one scenario, one parameter point)."""
     dtype = scenario.start.dtype
-    clear = start_clearance(scenario) if clearance is None else clearance
+    clear = start_clearance(scenario)
     return PlanState(
         p=scenario.start,
         p_prev=scenario.start,

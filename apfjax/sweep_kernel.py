@@ -25,10 +25,11 @@ import numpy as np
 from apfjax import culling
 from apfjax.metrics import TIMEOUT, Metrics, check_dtypes
 from apfjax.params import RESTORES, Params
-from apfjax.planner import RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, start_clearance, step_budget
+from apfjax.planner import RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, step_budget
 from apfjax.scenarios import ScenarioBatch, Scenarios
 
 REPLAY_BATCH = 1024  # runs per replay call (padded, so one compile per program)
+REFILL_LANES = 512  # lanes of the work queue refilled at most per block
 
 
 class _Queue(NamedTuple):
@@ -76,19 +77,21 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     cull_plan = culling.plan(M, B, cull)
     if cull_plan is not None:
         all_slots = culling.slot_major(batch)  # (M, S)
-        clearance = jax.vmap(start_clearance)(batch)  # (S,)
         lite = culling.without_obstacles(batch)
 
     def load(run):
-        """(B,) runs -> their scenarios, slots, parameters, initial states and budgets."""
+        """(L,) runs -> their scenarios, slots, parameters, initial states and budgets."""
         safe = jnp.minimum(run, N - 1)
         pa = _take(params, safe // S)
         if cull_plan is None:
             sc, sl = _take(batch, safe % S), None
             state = jax.vmap(init_state)(sc, pa)
         else:
+            # The start's clearance from the lane-major obstacles, as without culling: the
+            # same expression in the same place gives the same float64 bits (computed apart,
+            # over the whole batch, it was measured 1 ulp off in 2 runs of 120).
             sc, sl = _take(lite, safe % S), jax.tree.map(lambda a: a[:, safe % S], all_slots)
-            state = jax.vmap(init_state)(sc, pa, clearance[safe % S])
+            state = jax.vmap(init_state)(_take(batch, safe % S), pa)
         budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(sc, pa)
         return sc, sl, pa, state, budget
 
@@ -106,8 +109,10 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     headings = heading_constant(params.K, batch.start.dtype)
     step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu, gradual)[0])
 
+    R = max(1, min(B, REFILL_LANES))
+
     def cond(q: _Queue):
-        return jnp.any(q.run < N)
+        return jnp.any(q.run < N) | (q.next_run < n_runs)
 
     def steps(sc, lanes):
         st, pa, bu = lanes
@@ -115,7 +120,8 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
 
     def body(q: _Queue):
         # Several steps between refills: a finished run idles at most refill_every - 1
-        # steps, and the gathers and scatters of a refill are paid once per block.
+        # steps, and the gathers and scatters of a refill are paid once per block, for at
+        # most R lanes (a free lane beyond them waits a block).
         holding = q.run < N
         if cull_plan is None:
             state = steps(q.scenario, (q.state, q.params, q.budget))
@@ -127,19 +133,22 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
         finished = holding & ((state.status != RUNNING) | (state.steps >= q.budget))
         metrics = jax.vmap(run_metrics)(state, q.scenario)
         out = jax.tree.map(lambda o, m: o.at[jnp.where(finished, q.run, N)].set(m, mode="drop"), q.out, metrics)
-        rank = (jnp.cumsum(finished.astype(jnp.int32)) - 1).astype(jnp.int32)
+        free = finished | ~holding
+        rank = (jnp.cumsum(free.astype(jnp.int32)) - 1).astype(jnp.int32)
         candidate = q.next_run + rank
-        new_run = jnp.where(finished, jnp.where(candidate < n_runs, candidate, N), q.run)
-        refill = finished & (new_run < N)
-        sc_new, sl_new, pa_new, st_new, bu_new = load(new_run)
+        take = free & (rank < R) & (candidate < n_runs)
+        run = jnp.where(take, candidate, jnp.where(free, N, q.run))
+        lane = jnp.nonzero(take, size=R, fill_value=B)[0]  # (R,) the lanes refilled, B: none
+        sc_new, sl_new, pa_new, st_new, bu_new = load(run[jnp.minimum(lane, B - 1)])
+        put = lambda old, new: old.at[lane].set(new, mode="drop")  # noqa: E731
         return _Queue(
-            run=new_run,
-            state=_select(refill, st_new, state),
-            scenario=_select(refill, sc_new, q.scenario),
-            slots=None if sl_new is None else jax.tree.map(lambda n, o: jnp.where(refill[None, :], n, o), sl_new, q.slots),
-            params=_select(refill, pa_new, q.params),
-            budget=jnp.where(refill, bu_new, q.budget),
-            next_run=(q.next_run + jnp.sum(finished.astype(jnp.int32))).astype(jnp.int32),
+            run=run,
+            state=jax.tree.map(put, state, st_new),
+            scenario=jax.tree.map(put, q.scenario, sc_new),
+            slots=None if sl_new is None else jax.tree.map(lambda o, n: o.at[:, lane].set(n, mode="drop"), q.slots, sl_new),
+            params=jax.tree.map(put, q.params, pa_new),
+            budget=put(q.budget, bu_new),
+            next_run=(q.next_run + jnp.sum(take.astype(jnp.int32))).astype(jnp.int32),
             out=out,
         )
 

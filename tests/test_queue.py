@@ -49,3 +49,18 @@ def test_queue_skips_padding_and_stops_early():
     flat_q = jax.tree.map(lambda a: a.reshape(-1), queued)
     np.testing.assert_array_equal(flat_q.steps[: 127], flat_p.steps[: 127])
     assert (flat_q.steps[127:] == 0).all()  # never run
+
+
+@pytest.mark.parametrize("cull", [0, 4])
+def test_queue_with_few_refills_a_block(random_scenarios, monkeypatch, cull):
+    """At most REFILL_LANES lanes are refilled a block, the others waiting: with 3, most
+    free lanes wait a block or more, and every run still gives the scan's result (culled
+    or not)."""
+    monkeypatch.setattr(sweep_kernel, "REFILL_LANES", 3)
+    scenarios = random_scenarios.subset(range(30))
+    with jax.enable_x64(True):
+        args = (scenarios.batch("float64"), GRID.as_arrays("float64"))
+        plain, _ = planner.simulate_batch_jit(*args, max_steps=120, trajectories=False, grid=True)
+        queued = sweep_kernel.simulate_queue(*args, max_steps=120, lanes=32, refill_every=5, cull=cull)
+    for name in ("status", "steps", "stall_events", "path_length", "min_clearance"):
+        np.testing.assert_array_equal(np.asarray(getattr(plain, name)), np.asarray(getattr(queued, name)), err_msg=name)
