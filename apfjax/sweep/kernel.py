@@ -74,7 +74,8 @@ class Kernel:
         for culled capacities (above 32 obstacle slots, :mod:`apfjax.culling`), whose
         one-device program XLA spreads over the cores itself: measured at 100 obstacles
         (16,384 runs, two cores), 3.5 M useful scenario-steps/s on one device against 1.9 on
-        two."""
+        two. (Since the queue refills at most REFILL_LANES lanes a block the two are close:
+        3.4 against 3.2 at 16,384 runs, 3.5 against 3.9 at 32,768.)"""
         devices = tuple(jax.devices())
         if len(devices) > 1 and culling.plan(inputs.scenarios.capacity, self.lanes) is not None:
             return devices[:1]
