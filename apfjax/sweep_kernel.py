@@ -64,8 +64,9 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     default all ``G * S``. gradual: () bool, the restore rule as a traced value
     (one per chunk), so that one program serves both rules; default ``params.restore``.
     Returns Metrics with leaves ``(G, S)``. Unlike a fixed-length scan over the whole batch, finished
-    runs cost nothing: the loop ends when the last run does, and a lane never idles
-    while runs are pending. Each run follows exactly the steps of :func:`apfjax.planner.simulate`.
+    runs cost nothing: the loop ends when the last run does, and a free lane takes the
+    next pending run at the end of its block (at most :data:`REFILL_LANES` lanes a block;
+    more wait a block). Each run follows exactly the steps of :func:`apfjax.planner.simulate`.
     cull: obstacle culling (:func:`apfjax.culling.plan`; the same results either way): the
     lanes' obstacles are then kept slot-major and each block of ``refill_every`` steps runs
     on the lanes' near slots (:func:`apfjax.culling.advance`).
