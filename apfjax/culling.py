@@ -168,10 +168,10 @@ def _near_rule(p, slots: Slots, robot_radius, params: Params, steps: int, hint=N
         rows[-1] = rows[-1] & (hint < M)
         h = minima(init, *rows)
 
-    def near(x, y, r, s, mask):
+    def near(x, y, r, s, mask):  # rows (n, B) -> near (n, B) and the bounds whose minima h holds
         b = bounds(x, y, r, s, mask)
         decides = b["lo"] <= h[1] if adaptive else b["decides"]
-        return mask & (decides | (b["clear_lo"] <= h[0]) | b["touched"])
+        return mask & (decides | (b["clear_lo"] <= h[0]) | b["touched"]), (b["clear_hi"], b["hi"] if adaptive else b["clear_hi"])
 
     return near, columns
 
@@ -185,10 +185,16 @@ def near_mask(p, slots: Slots, robot_radius, params: Params, steps: int, hint=No
     return bits.reshape(-1, words.shape[1])[:M].astype(bool)
 
 
-def near_words(p, slots: Slots, robot_radius, params: Params, steps: int, hint=None):
+def near_words(p, slots: Slots, robot_radius, params: Params, steps: int, hint=None, nearest: bool = False):
     """((G, B) uint32, (B,) int32): the near slots of :func:`near_mask` packed 32 to a word
     (slot ``32 g + i`` is bit ``i`` of word ``g``), and how many there are per lane, made
-    group by group without an (M, B) mask in memory. hint: as :func:`_near_rule`'s."""
+    group by group without an (M, B) mask in memory. hint: as :func:`_near_rule`'s.
+
+    nearest: also return (2, B) int32, the slots whose bounds attain the near rule's two
+    minima over every slot (the clearance's, then the adaptive exponent's; the
+    clearance's twice for the traditional variant), found in the same pass. Put in the
+    next block's hint, they keep its minima close to exact even when a lane's near slots
+    overflow its capacity (its first near slots in slot order may miss the nearest)."""
     near, columns = _near_rule(p, slots, robot_radius, params, steps, hint)
     M, B = slots.mask.shape
     G = -(-M // WORD)
@@ -198,20 +204,47 @@ def near_words(p, slots: Slots, robot_radius, params: Params, steps: int, hint=N
         word = functools.reduce(jnp.bitwise_or, [jnp.where(row, w, jnp.uint32(0)) for row, w in zip(potentials.rows(rows), weights)])
         return word, jax.lax.population_count(word).astype(jnp.int32)
 
-    def group(g, carry):
-        words, count = carry
-        word, n = pack(near(*(jax.lax.dynamic_slice_in_dim(a, g * WORD, WORD) for a in columns)))
-        return jax.lax.dynamic_update_index_in_dim(words, word, g, 0), count + n
+    def earlier_min(a, b):  # (value, slot) pairs: the smaller value, the earlier slot on ties
+        take = b[0] < a[0]
+        return jax.lax.select(take, b[0], a[0]), jax.lax.select(take, b[1], a[1])
 
-    carry = (jnp.zeros((G, B), jnp.uint32), jnp.zeros((B,), jnp.int32))
+    def best(keys, first, best_so_far):  # keys: rows (n, B) each; first: () the rows' first slot
+        out = []
+        for k, carry in zip(keys, best_so_far):
+            pairs = [(row, jnp.broadcast_to(first + i, (B,)).astype(jnp.int32)) for i, row in enumerate(potentials.rows(k))]
+            while len(pairs) > 1:
+                pairs = [earlier_min(pairs[j], pairs[j + 1]) for j in range(0, len(pairs) - 1, 2)] + (
+                    [pairs[-1]] if len(pairs) % 2 else [])
+            out.append(earlier_min(carry, pairs[0]))
+        return tuple(out)
+
+    def step(carry, rows, first):
+        words, count, g, found = carry
+        mask, keys = near(*rows)
+        word, n = pack(mask)
+        return word, count + n, (best(keys, first, found) if nearest else found)
+
+    dtype = p.dtype
+    none = (jnp.full((B,), jnp.inf, dtype), jnp.full((B,), M, jnp.int32))
+    found0 = (none, none)
+
+    def group(g, carry):
+        words, count, found = carry
+        word, count, found = step((words, count, g, found), [jax.lax.dynamic_slice_in_dim(a, g * WORD, WORD) for a in columns],
+                                  g * WORD)
+        return jax.lax.dynamic_update_index_in_dim(words, word, g, 0), count, found
+
+    carry = (jnp.zeros((G, B), jnp.uint32), jnp.zeros((B,), jnp.int32), found0)
     full = M // WORD
     if full:
         carry = jax.lax.fori_loop(0, full, group, carry)
-    words, count = carry
+    words, count, found = carry
     if M % WORD:
-        word, n = pack(near(*(a[full * WORD:] for a in columns)))
-        words, count = words.at[full].set(word), count + n
-    return words, count
+        word, count, found = step((words, count, full, found), [a[full * WORD:] for a in columns], full * WORD)
+        words = words.at[full].set(word)
+    if not nearest:
+        return words, count
+    return words, count, jnp.stack([found[0][1], found[1][1]])
 
 
 def first_slots(words, capacity: int, M: int):
@@ -275,16 +308,17 @@ def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *
     the block (a fourth, every lane on its spill capacity, was measured to cost about 2 s
     more compile time a program).
 
-    hint: None, or (picked (C, B) int32, ok (B,) bool): the near slots the last block kept
-    (:func:`first_slots`; ``M`` for none) and whether each lane has them (False at the
-    start, or for a lane given a new scenario). When every running lane has them, the
-    minima of the near rule are taken over those slots only, which halves the pass over
-    all slots (the same slots are kept, or a few more: the outputs are the same). Given,
-    advance returns ``(outputs, next hint)``, the hint for the block that follows.
+    hint: None, or (slots (C + 2, B) int32, ok (B,) bool): the near slots the last block
+    kept (:func:`first_slots`) and the two that attained its minima (``M`` for none), and
+    whether each lane has them (False at the start, or for a lane given a new scenario);
+    C = ``plan.capacity``. When every running lane has them, the minima of the near rule
+    are taken over those slots only, which halves the pass over all slots (the same slots
+    are kept, or a few more: the outputs are the same). Given, advance returns
+    ``(outputs, next hint)``, the hint for the block that follows.
     """
     everything = (lambda: block(scenario, lanes)) if full is None else (lambda: block(full(), lanes))
     if plan is None:
-        return everything()
+        return everything() if hint is None else (everything(), hint)
     slots = slot_major(scenario) if slots is None else slots
     if hint is None:
         words, count = near_words(p, slots, scenario.robot_radius, params, steps)  # (G, B), (B,)
@@ -293,22 +327,31 @@ def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *
         unhinted = lambda: near_words(p, slots, scenario.robot_radius, params, steps)  # noqa: E731
         words, count = jax.lax.cond(jnp.any(running & ~hint[1]), unhinted, hinted)
     picked = first_slots(words, plan.capacity, slots.mask.shape[0])
-    out = _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked)
-    return out if hint is None else (out, (picked, jnp.ones_like(hint[1])))
+    nearest = (p, scenario.robot_radius, params, steps)
+    out, extra, ok = _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked, nearest)
+    return out if hint is None else (out, (jnp.concatenate([picked, extra]), ok))
 
 
-def _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked):
-    """:func:`advance` once the near slots are known."""
+def _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked, nearest):
+    """:func:`advance` once the near slots are known: (outputs, (2, B) int32, (B,) bool),
+    the outputs and the rest of the next block's hint. A lane within its capacity keeps all
+    its near slots, the minima's among them. A respilled lane's first near slots may miss
+    them, so they are found again on its slots alone (:func:`near_words`, ``nearest``). A
+    lane that overflowed into the block on every slot gets no hint (the next block's near
+    rule makes both passes)."""
     capacity, spill_capacity, spill_lanes = plan
     B = running.shape[0]
     M = slots.mask.shape[0]
     over = running & (count > capacity)
     n_over = jnp.sum(over.astype(jnp.int32))
     spill = spill_lanes > 0 and spill_capacity > capacity
+    none = jnp.full((2, B), M, jnp.int32)
     # The culled block first, outside any cond; the fix-ups (few lanes, or rare) after it.
     out = block(gather_slots(scenario, slots, picked), lanes)
+    unhinted = lambda out: (everything(), none, ~over)  # noqa: E731
+    kept = lambda out: (out, none, jnp.ones((B,), bool))  # noqa: E731
     if not spill:
-        return jax.lax.cond(n_over > 0, lambda out: everything(), lambda out: out, out)
+        return jax.lax.cond(n_over > 0, unhinted, kept, out)
 
     def respill(out):
         idx = jnp.nonzero(over, size=spill_lanes, fill_value=B)[0]
@@ -316,11 +359,20 @@ def _advance_culled(block, scenario, lanes, running, everything, plan, slots, wo
         wide = first_slots(words[:, safe], spill_capacity, M)
         sub = jax.tree.map(lambda a: a[:, safe], slots)
         again = block(gather_slots(_take(scenario, safe), sub, wide), _take(lanes, safe))
-        return jax.tree.map(lambda o, a: o.at[idx].set(a, mode="drop"), out, again)
+        # Its near slots all lie within the wide ones (it fits the spill capacity), the
+        # minima's among them: found over those alone.
+        p, radius, params, steps = nearest
+        wide_slots = Slots(*(jnp.take_along_axis(a, jnp.minimum(wide, M - 1), axis=0) for a in sub[:-1]),
+                           jnp.take_along_axis(sub.mask, jnp.minimum(wide, M - 1), axis=0) & (wide < M))
+        _, _, at = near_words(p[safe], wide_slots, radius[safe], _take(params, safe), steps, nearest=True)
+        found = jnp.take_along_axis(wide, jnp.minimum(at, spill_capacity - 1), axis=0)
+        found = jnp.where(at < spill_capacity, found, M)
+        out = jax.tree.map(lambda o, a: o.at[idx].set(a, mode="drop"), out, again)
+        return out, none.at[:, idx].set(found, mode="drop"), jnp.ones((B,), bool)
 
     fits = (n_over <= spill_lanes) & jnp.all(~over | (count <= spill_capacity))
-    fix = lambda out: jax.lax.cond(fits, respill, lambda out: everything(), out)  # noqa: E731
-    return jax.lax.cond(n_over > 0, fix, lambda out: out, out)
+    fix = lambda out: jax.lax.cond(fits, respill, unhinted, out)  # noqa: E731
+    return jax.lax.cond(n_over > 0, fix, kept, out)
 
 
 def _fold_rows(fn, init, columns, size: int = WORD):

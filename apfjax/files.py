@@ -85,6 +85,11 @@ def write_bytes(path: Path, data: bytes) -> None:
         fh.write(data)
 
 
+def live_temporaries() -> set[Path]:
+    """The temporaries of this process's writes in progress."""
+    return set(_LIVE)
+
+
 def remove_live_temporaries() -> None:
     """Remove the temporaries of writes in progress (called when interrupted)."""
     for tmp in list(_LIVE):

@@ -313,16 +313,22 @@ def export_ompl(folder, db, *, force: bool = False) -> dict:
 def remove_stale_temporaries(db: Path) -> list[Path]:
     """Remove the temporaries an earlier export to ``db`` left when it was killed: files
     beside ``db`` named as its temporaries (``.NAME.tmp-PID.db``) whose process is gone
+    (or is this one, reusing a dead export's PID, without a write of its own in progress)
     and whose SQLite header carries :data:`APPLICATION_ID`; any other file is left alone.
-    Returns what was removed."""
+    A process in another PID namespace sharing the folder is not seen. Returns what was
+    removed."""
     from apfjax import files
 
     removed = []
+    name = Path(db.name)
+    pattern = re.compile(rf"\.{re.escape(name.stem)}\.tmp-(\d+){re.escape(name.suffix)}")
     for entry in os.scandir(db.parent):
-        if not files.is_temporary_of(entry.name, db.name) or not entry.is_file(follow_symlinks=False):
+        m = pattern.fullmatch(entry.name)
+        if m is None or not entry.is_file(follow_symlinks=False):
             continue
-        pid = int(re.search(r"\.tmp-(\d+)", entry.name).group(1))
-        if pid == os.getpid() or _alive(pid) or not _written_here(Path(entry.path)):
+        pid = int(m.group(1))
+        live = Path(entry.path) in files.live_temporaries() if pid == os.getpid() else _alive(pid)
+        if live or not _written_here(Path(entry.path)):  # our own PID reused: stale unless a write of ours holds it
             continue
         with contextlib.suppress(OSError):
             os.unlink(entry.path)

@@ -250,6 +250,9 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
     obstacle culling (:func:`apfjax.culling.plan`; the same results either way).
     """
     S, M = batch.obstacle_mask.shape
+    # The plan from the whole batch's lanes, also when each device culls its share: every
+    # device may then respill a 64th of the whole batch (measured at 1,000 obstacles, up to
+    # 60 of 4,096 lanes overflow a block, more than a 64th of one device's share).
     cull_plan = culling.plan(M, S * (params.w2.shape[0] if grid else 1), cull)
 
     def batched(b, p):
@@ -319,7 +322,7 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
     lite = culling.without_obstacles(scenario)
     state0 = jax.vmap(init_state)(scenario, lane_params)
     M, B = slots.mask.shape
-    hint0 = (jnp.full((cull_plan.capacity, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first block's pass is whole
+    hint0 = (jnp.full((cull_plan.capacity + 2, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first pass is whole
     (final, _), recs = jax.lax.scan(block, (state0, hint0), jnp.arange(-(-max_steps // T), dtype=jnp.int32))
     metrics = jax.vmap(run_metrics)(final, scenario)
     lead = (G, S) if grid else (S,)

@@ -106,6 +106,8 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     lane_metrics = check_dtypes(jax.eval_shape(jax.vmap(run_metrics), st0, sc0), batch.start.dtype)
     out0 = jax.tree.map(lambda m: jnp.zeros((N,), m.dtype), lane_metrics)
     carry = _Queue(run0, st0, sc0, sl0, pa0, bu0, first_run + B, out0)
+    if B == 0:  # no runs at all
+        return jax.tree.map(lambda a: a.reshape(G, S), out0)
 
     headings = heading_constant(params.K, batch.start.dtype)
     step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu, gradual)[0])

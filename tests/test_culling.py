@@ -141,6 +141,11 @@ def test_a_hint_keeps_every_slot_kept_without_one(point, dtype):
             idx = np.flatnonzero(exact[:, lane])
             own[: len(idx), lane] = idx
         assert np.array_equal(near(p0, jnp.asarray(own)), exact)
+        # The two slots near_words finds attaining the minima are a hint as good as all of them.
+        _, _, nearest = culling.near_words(jnp.asarray(p0, dtype), slots, batch.robot_radius, params, planner.CULL_BLOCK,
+                                           nearest=True)
+        assert np.array_equal(near(p0, nearest), exact)
+        assert exact[np.asarray(nearest), np.arange(S)].all()
         moved = p0 + rng.uniform(-1, 1, (S, 2)) * planner.CULL_BLOCK * apfjax.Params(**point).lam  # the next block's start
         last = jnp.asarray(own[: culling.CAPACITY])
         hints = [last, jnp.asarray(rng.integers(0, M, (culling.CAPACITY, S)), jnp.int32),
@@ -149,6 +154,31 @@ def test_a_hint_keeps_every_slot_kept_without_one(point, dtype):
         for hint in hints:
             assert (near(moved, hint) | ~without).all()
         assert near(moved, last).sum() <= 1.5 * without.sum()  # the last block's slots are a close hint
+
+
+def test_the_next_hint_holds_the_minima_of_a_respilled_lane():
+    """advance's next hint: a lane within its capacity keeps its near slots (and no more);
+    for a lane respilled past its capacity, the two slots that attain the near rule's
+    minima over every slot are added, so its next hint is never looser than exact."""
+    sc = _clutter(16, [40, 120], seed=2, arena=30.0)
+    S, M = len(sc), sc.capacity
+    with jax.enable_x64(True):
+        batch = sc.batch("float64")
+        slots = culling.slot_major(batch)
+        params = jax.tree.map(lambda a: jnp.broadcast_to(a, (S,)), apfjax.Params(**ADAPTIVE).as_arrays("float64"))
+        p = batch.start
+        words, count, nearest = culling.near_words(p, slots, batch.robot_radius, params, planner.CULL_BLOCK, nearest=True)
+        plan = culling.Plan(capacity=2, spill_capacity=M, spill_lanes=S)
+        lanes = jnp.arange(S)
+        hint0 = (jnp.full((4, S), M, jnp.int32), jnp.zeros((S,), bool))
+        out, (hint, ok) = culling.advance(lambda sc, lanes: lanes, batch, lanes, p, params, jnp.ones((S,), bool),
+                                          steps=planner.CULL_BLOCK, plan=plan, slots=slots, hint=hint0)
+    count, nearest, hint = np.asarray(count), np.asarray(nearest), np.asarray(hint)
+    assert np.array_equal(np.asarray(out), np.arange(S)) and np.asarray(ok).all()
+    spilled = count > 2
+    assert spilled.any() and (~spilled).any()
+    assert np.array_equal(hint[2:, spilled], nearest[:, spilled])
+    assert (hint[2:, ~spilled] == M).all()
 
 
 @pytest.mark.slow

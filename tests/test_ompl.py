@@ -236,3 +236,28 @@ def test_a_foreign_file_under_this_processs_temporary_name_is_not_written_over(e
     with pytest.raises(InputError, match="apfjax did not write"):
         export_ompl(folder, target)
     assert foreign.read_text() == "not apfjax's" and not target.exists()
+
+
+def test_stale_temporaries_under_this_pid_or_with_pid_like_names(exported, tmp_path):
+    """A killed export's temporary whose PID this process now has is stale (no write of
+    ours holds it) and is removed; for a target whose own name holds ``.tmp-N``, the PID is
+    read from the end of the temporary's name, so a live export's temporary is kept."""
+    import os
+    import shutil
+
+    from apfjax import files
+    from apfjax.ompl import export_ompl, remove_stale_temporaries
+
+    folder, db, _ = exported
+    target = tmp_path / "mine.db"
+    shutil.copyfile(db, files.temporary(target))  # what a killed export with this PID left
+    export_ompl(folder, target)
+    assert target.is_file() and not files.temporary(target).exists()
+    import subprocess
+    import sys
+
+    gone = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout)
+    odd = tmp_path / f"x.tmp-{gone}.db"  # a name holding a dead PID; the temporary's own PID (the parent's) is alive
+    live = tmp_path / f".x.tmp-{gone}.tmp-{os.getppid()}.db"
+    shutil.copyfile(db, live)
+    assert remove_stale_temporaries(odd) == [] and live.exists()
