@@ -327,14 +327,15 @@ def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *
         unhinted = lambda: near_words(p, slots, scenario.robot_radius, params, steps)  # noqa: E731
         words, count = jax.lax.cond(jnp.any(running & ~hint[1]), unhinted, hinted)
     picked = first_slots(words, plan.capacity, slots.mask.shape[0])
-    nearest = (p, scenario.robot_radius, params, steps)
+    nearest = None if hint is None else (p, scenario.robot_radius, params, steps)
     out, extra, ok = _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked, nearest)
     return out if hint is None else (out, (jnp.concatenate([picked, extra]), ok))
 
 
 def _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked, nearest):
     """:func:`advance` once the near slots are known: (outputs, (2, B) int32, (B,) bool),
-    the outputs and the rest of the next block's hint. A lane within its capacity keeps all
+    the outputs and the rest of the next block's hint (nearest: (p, robot radius, params,
+    steps) to find it, or None when no hint is wanted). A lane within its capacity keeps all
     its near slots, the minima's among them. A respilled lane's first near slots may miss
     them, so they are found again on its slots alone (:func:`near_words`, ``nearest``). A
     lane that overflowed into the block on every slot gets no hint (the next block's near
@@ -359,6 +360,9 @@ def _advance_culled(block, scenario, lanes, running, everything, plan, slots, wo
         wide = first_slots(words[:, safe], spill_capacity, M)
         sub = jax.tree.map(lambda a: a[:, safe], slots)
         again = block(gather_slots(_take(scenario, safe), sub, wide), _take(lanes, safe))
+        out = jax.tree.map(lambda o, a: o.at[idx].set(a, mode="drop"), out, again)
+        if nearest is None:  # no hint wanted
+            return out, none, jnp.ones((B,), bool)
         # Its near slots all lie within the wide ones (it fits the spill capacity), the
         # minima's among them: found over those alone.
         p, radius, params, steps = nearest
@@ -367,7 +371,6 @@ def _advance_culled(block, scenario, lanes, running, everything, plan, slots, wo
         _, _, at = near_words(p[safe], wide_slots, radius[safe], _take(params, safe), steps, nearest=True)
         found = jnp.take_along_axis(wide, jnp.minimum(at, spill_capacity - 1), axis=0)
         found = jnp.where(at < spill_capacity, found, M)
-        out = jax.tree.map(lambda o, a: o.at[idx].set(a, mode="drop"), out, again)
         return out, none.at[:, idx].set(found, mode="drop"), jnp.ones((B,), bool)
 
     fits = (n_over <= spill_lanes) & jnp.all(~over | (count <= spill_capacity))
