@@ -119,8 +119,8 @@ def test_near_rule_keeps_every_obstacle_that_decides(point):
         assert ok[(dist < r + R).any(axis=0)].all(), i
 
 
-@pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("point", [pytest.param(ADAPTIVE, marks=pytest.mark.slow), TRADITIONAL], ids=["adaptive", "traditional"])
+@pytest.mark.parametrize("dtype", ["float64", pytest.param("float32", marks=pytest.mark.slow)])
 def test_a_hint_keeps_every_slot_kept_without_one(point, dtype):
     """The near rule's minima taken over hinted slots only (the last block's, some at
     random, none but padding, or slots that are absent) keep a superset of the slots kept
@@ -222,7 +222,8 @@ def test_culled_rollout_is_bit_identical(point):
             np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=f"{field} {dtype}")
 
 
-@pytest.mark.parametrize("point", [ADAPTIVE, pytest.param(TRADITIONAL, marks=pytest.mark.slow)], ids=["adaptive", "traditional"])
+@pytest.mark.slow
+@pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
 def test_fallback_when_every_obstacle_is_near(point):
     """Ring scenes: all 40 obstacles are near at the start, in every lane, so the first block
     steps on every slot; the results equal the unculled ones and the reference."""

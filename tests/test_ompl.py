@@ -10,6 +10,8 @@ import pytest
 from apfjax.metrics import STATUS_NAMES
 from tests.helpers import cli
 
+pytestmark = pytest.mark.slow  # subprocesses and a sweep: left out of the quick loop (-m "not slow")
+
 
 @pytest.fixture(scope="module")
 def exported(small_run, tmp_path_factory):

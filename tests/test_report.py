@@ -308,6 +308,7 @@ def test_damaged_manifest_values_and_names_needing_quotes(reported, tmp_path):
         assert done.returncode == 2 and f"({key}: must be a positive integer" in done.stderr and done.stderr.count("\n") == 1, done.stderr
 
 
+@pytest.mark.slow
 def test_no_report_and_force(tmp_path):
     path = tmp_path / "tiny.toml"
     path.write_text(REPORTED.replace("count = 6", "count = 1").replace('restore = ["reset", "gradual"]\n', ""))
