@@ -162,11 +162,7 @@ def _near_rule(p, slots: Slots, robot_radius, params: Params, steps: int, hint=N
     if hint is None:
         h = _fold_rows(minima, init, columns)
     else:
-        M = slots.mask.shape[0]
-        safe = jnp.minimum(hint, M - 1)
-        rows = [jnp.take_along_axis(a, safe, axis=0) for a in columns]
-        rows[-1] = rows[-1] & (hint < M)
-        h = minima(init, *rows)
+        h = minima(init, *take_slots(slots, hint))
 
     def near(x, y, r, s, mask):  # rows (n, B) -> near (n, B) and the bounds whose minima h holds
         b = bounds(x, y, r, s, mask)
@@ -209,17 +205,11 @@ def near_words(p, slots: Slots, robot_radius, params: Params, steps: int, hint=N
         return jax.lax.select(take, b[0], a[0]), jax.lax.select(take, b[1], a[1])
 
     def best(keys, first, best_so_far):  # keys: rows (n, B) each; first: () the rows' first slot
-        out = []
-        for k, carry in zip(keys, best_so_far):
-            pairs = [(row, jnp.broadcast_to(first + i, (B,)).astype(jnp.int32)) for i, row in enumerate(potentials.rows(k))]
-            while len(pairs) > 1:
-                pairs = [earlier_min(pairs[j], pairs[j + 1]) for j in range(0, len(pairs) - 1, 2)] + (
-                    [pairs[-1]] if len(pairs) % 2 else [])
-            out.append(earlier_min(carry, pairs[0]))
-        return tuple(out)
+        return tuple(earlier_min(carry, potentials.tree_reduce(
+            [(row, jnp.broadcast_to(first + i, (B,)).astype(jnp.int32)) for i, row in enumerate(potentials.rows(k))],
+            earlier_min)) for k, carry in zip(keys, best_so_far))
 
-    def step(carry, rows, first):
-        words, count, g, found = carry
+    def step(count, found, rows, first):  # rows (n, B) from slot first -> their word, the counts and minima so far
         mask, keys = near(*rows)
         word, n = pack(mask)
         return word, count + n, (best(keys, first, found) if nearest else found)
@@ -230,8 +220,7 @@ def near_words(p, slots: Slots, robot_radius, params: Params, steps: int, hint=N
 
     def group(g, carry):
         words, count, found = carry
-        word, count, found = step((words, count, g, found), [jax.lax.dynamic_slice_in_dim(a, g * WORD, WORD) for a in columns],
-                                  g * WORD)
+        word, count, found = step(count, found, [jax.lax.dynamic_slice_in_dim(a, g * WORD, WORD) for a in columns], g * WORD)
         return jax.lax.dynamic_update_index_in_dim(words, word, g, 0), count, found
 
     carry = (jnp.zeros((G, B), jnp.uint32), jnp.zeros((B,), jnp.int32), found0)
@@ -240,7 +229,7 @@ def near_words(p, slots: Slots, robot_radius, params: Params, steps: int, hint=N
         carry = jax.lax.fori_loop(0, full, group, carry)
     words, count, found = carry
     if M % WORD:
-        word, count, found = step((words, count, full, found), [a[full * WORD:] for a in columns], full * WORD)
+        word, count, found = step(count, found, [a[full * WORD:] for a in columns], full * WORD)
         words = words.at[full].set(word)
     if not nearest:
         return words, count
@@ -272,18 +261,19 @@ def first_slots(words, capacity: int, M: int):
     return picked
 
 
+def take_slots(slots: Slots, picked) -> Slots:
+    """:class:`Slots` (C, B): the rows ``picked`` (C, B) int32 of each lane's slots (M, B),
+    ``M`` giving an absent slot."""
+    M = slots.mask.shape[0]
+    safe = jnp.minimum(picked, M - 1)
+    rows = [jnp.take_along_axis(a, safe, axis=0) for a in slots]
+    return Slots(*rows[:-1], rows[-1] & (picked < M))
+
+
 def gather_slots(scenario: ScenarioBatch, slots: Slots, picked) -> ScenarioBatch:
     """``B`` lanes' scenarios (B,) with only the obstacle slots ``picked`` (C, B) int32
     (``M``: a padding slot), taken from their :class:`Slots`; obstacle leaves (B, C)."""
-    M = slots.mask.shape[0]
-    safe = jnp.minimum(picked, M - 1)
-    take = lambda a: jnp.take_along_axis(a, safe, axis=0).T  # noqa: E731
-    return scenario._replace(
-        obstacle_xy=jnp.stack([take(slots.x), take(slots.y)], axis=-1),
-        obstacle_radius=take(slots.radius),
-        obstacle_influence=take(slots.influence),
-        obstacle_mask=take(slots.mask) & (picked < M).T,
-    )
+    return lane_major(scenario, take_slots(slots, picked))
 
 
 def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *, steps: int, plan: Plan | None,
@@ -366,9 +356,7 @@ def _advance_culled(block, scenario, lanes, running, everything, plan, slots, wo
         # Its near slots all lie within the wide ones (it fits the spill capacity), the
         # minima's among them: found over those alone.
         p, radius, params, steps = nearest
-        wide_slots = Slots(*(jnp.take_along_axis(a, jnp.minimum(wide, M - 1), axis=0) for a in sub[:-1]),
-                           jnp.take_along_axis(sub.mask, jnp.minimum(wide, M - 1), axis=0) & (wide < M))
-        _, _, at = near_words(p[safe], wide_slots, radius[safe], _take(params, safe), steps, nearest=True)
+        _, _, at = near_words(p[safe], take_slots(sub, wide), radius[safe], _take(params, safe), steps, nearest=True)
         found = jnp.take_along_axis(wide, jnp.minimum(at, spill_capacity - 1), axis=0)
         found = jnp.where(at < spill_capacity, found, M)
         return out, none.at[:, idx].set(found, mode="drop"), jnp.ones((B,), bool)

@@ -79,7 +79,7 @@ def heading_constant(K: int, dtype):
 def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
     """The state before the first step of one run (one scenario, one parameter point)."""
     dtype = scenario.start.dtype
-    clear = start_clearance(scenario)
+    clear = _min_clearance(potentials.obstacle_distances(scenario.start, scenario), scenario)
     return PlanState(
         p=scenario.start,
         p_prev=scenario.start,
@@ -92,12 +92,6 @@ def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
         last_heading=jnp.asarray(-1, jnp.int32),
         min_clearance=clear,
     )
-
-
-def start_clearance(scenario: ScenarioBatch):
-    """() the clearance of one scenario's start: min over present obstacles of
-    ``|start - o_i| - r_i - R`` (+inf without obstacles)."""
-    return _min_clearance(potentials.obstacle_distances(scenario.start, scenario), scenario)
 
 
 def total_potential(p, w2cur, scenario: ScenarioBatch, params: Params, headings):

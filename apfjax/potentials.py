@@ -137,8 +137,14 @@ def tree_min(terms):
     """Elementwise min of a list of equal-shape arrays as a balanced tree of
     :func:`select_min`: XLA fuses it into one loop, and the tree's dependency chains
     are ``log2(len)`` long instead of ``len``, so the CPU overlaps the links."""
+    return tree_reduce(terms, select_min)
+
+
+def tree_reduce(terms, combine):
+    """``combine`` folded over a list as a balanced tree, neighbours first (so an
+    order-sensitive combine sees the terms in order): see :func:`tree_min`."""
     while len(terms) > 1:
-        pairs = [select_min(terms[j], terms[j + 1]) for j in range(0, len(terms) - 1, 2)]
+        pairs = [combine(terms[j], terms[j + 1]) for j in range(0, len(terms) - 1, 2)]
         terms = pairs + ([terms[-1]] if len(terms) % 2 else [])
     return terms[0]
 

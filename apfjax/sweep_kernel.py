@@ -49,10 +49,6 @@ def _take(tree, index):
     return jax.tree.map(lambda a: a[index], tree)
 
 
-def _select(mask, new, old):
-    return jax.tree.map(lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o), new, old)
-
-
 def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, gradual=None, *, max_steps: int,
                    lanes: int, refill_every: int = 8, cull="auto"):
     """Metrics of every (grid point, scenario) run, computed by ``lanes`` lanes that each
