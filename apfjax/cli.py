@@ -103,9 +103,9 @@ def _compile_cache(args: argparse.Namespace) -> None:
 
 
 def _params_from_args(args: argparse.Namespace):
-    from apfjax.params import Params
+    from apfjax.params import STATIC_FIELDS, Params
 
-    given = {name: getattr(args, name) for name in (*NUMERIC_FIELDS, "K", "restore", "variant") if getattr(args, name) is not None}
+    given = {name: getattr(args, name) for name in (*NUMERIC_FIELDS, *STATIC_FIELDS) if getattr(args, name) is not None}
     with _as_flags():
         return Params(**given).validate(source="command line")
 
@@ -174,15 +174,24 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("folder", metavar="DIR", help="a run folder (or an .rrd file)")
     view.set_defaults(run=_run_view)
 
-    compare = sub.add_parser("compare", help="paired comparison of success: two settings of one sweep, or two sweeps")
+    compare = sub.add_parser("compare", help="paired comparison of outcomes or a metric: two settings of one sweep, or two sweeps")
     compare.add_argument("dirs", nargs="+", metavar="DIR",
                          help="a finished sweep folder (with --axis), or two (DIR_A DIR_B) over the same scenarios")
     compare.add_argument("--axis", default=None, metavar="AXIS", help="the swept parameter whose two values are A and B")
     compare.add_argument("--values", nargs=2, default=None, metavar=("A", "B"),
                          help="the two values of AXIS to compare (needed when it has more than two)")
     compare.add_argument("--out", default=None, metavar="OUT",
-                         help="folder for compare.csv and the difference heatmaps (default with --axis: DIR/compare/AXIS; "
-                              "needed with two folders)")
+                         help="folder for compare.csv and the difference heatmaps (default with --axis: DIR/compare/AXIS, "
+                              "with _best_METRIC and _MEASURE added when asked; needed with two folders)")
+    compare.add_argument("--outcome", default=None, metavar="OUTCOME",
+                         help="compare one outcome: reached, collided or timeout (default: all three side by side)")
+    compare.add_argument("--metric", default=None, metavar="NAME",
+                         help="compare a per-run metric of results.parquet instead (steps, path_length, optimality, "
+                              "min_clearance, ...): medians, the median paired difference, Wilcoxon's test")
+    compare.add_argument("--best", default=None, metavar="METRIC",
+                         help="compare each side's best setting by METRIC (an outcome or a metric), chosen on one half of "
+                              "the scenes and compared on the other")
+    compare.add_argument("--split-seed", default="0", metavar="N", help="the seed of --best's split of the scenes (default 0)")
     compare.set_defaults(run=_run_compare)
 
     scen = sub.add_parser("scenarios", help="write generated scenarios to a scenario file")
@@ -513,10 +522,18 @@ def _run_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _integer(text: str, flag: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise InputError(f"must be an integer, got {text!r}", source="command line", field=flag) from None
+
+
 def _run_compare(args: argparse.Namespace) -> int:
     from apfjax.compare import format_report, run_compare
 
-    comparison, written = run_compare(args.dirs, axis=args.axis, values=args.values, out=args.out)
+    comparison, written = run_compare(args.dirs, axis=args.axis, values=args.values, out=args.out, outcome=args.outcome,
+                                      metric=args.metric, best=args.best, split_seed=_integer(args.split_seed, "--split-seed"))
     print(format_report(comparison, written))
     return 0
 

@@ -161,3 +161,152 @@ def paired_comparison(a: int, b: int, c: int, d: int) -> dict:
         "only_b": c,
         "mcnemar_p": mcnemar_exact(b, c),
     }
+
+
+def sign_test(positive: int, negative: int) -> float:
+    """Two-sided exact sign test: ``positive`` units went one way, ``negative`` the other
+    (ties dropped before). The same binomial tail as :func:`mcnemar_exact` (each of the
+    ``positive + negative`` units goes either way with probability 1/2 under the null), so
+    it equals ``scipy.stats.binomtest(positive, positive + negative, 0.5).pvalue``."""
+    return mcnemar_exact(positive, negative)
+
+
+def holm(pvalues) -> list[float]:
+    """Holm's step-down adjustment of a family of p-values (same order as given).
+
+    With the ``m`` p-values sorted ascending, ``p_(1) <= ... <= p_(m)``, the adjusted value
+    of the j-th is ``max_{i <= j} min(1, (m - i + 1) p_(i))``: it controls the chance of any
+    false rejection in the family at the nominal level, whatever their dependence."""
+    p = [float(v) for v in pvalues]
+    order = sorted(range(len(p)), key=lambda i: p[i])
+    out = [math.nan] * len(p)
+    running = 0.0
+    for rank, i in enumerate(order):
+        if math.isnan(p[i]):
+            continue
+        running = max(running, min(1.0, (len(p) - rank) * p[i]))
+        out[i] = running
+    return out
+
+
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0
+
+
+def bootstrap_mean_interval(values, *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+                            level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``values`` (n,): ``resamples`` draws of
+    n values with replacement from a ``numpy.random.default_rng(seed)`` stream, so the same
+    values always give the same interval. ``(nan, nan)`` for no values; one value gives a
+    zero-width interval."""
+    import numpy as np
+
+    v = np.asarray(values, dtype=np.float64)
+    n = v.size
+    if n == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    chunk = max(1, min(resamples, 20_000_000 // n))  # at most about 160 MB of indices at once
+    for start in range(0, resamples, chunk):
+        k = min(chunk, resamples - start)
+        means[start:start + k] = v[rng.integers(0, n, size=(k, n))].mean(axis=1)
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
+    return (float(lo), float(hi))
+
+
+def median_interval(values, level: float = 0.95) -> tuple[float, float]:
+    """Distribution-free interval for the median of ``values`` (n,): the order statistics
+    ``x_(k)`` and ``x_(n - k + 1)`` with k the largest count such that
+    ``P(X < k) <= (1 - level) / 2``, ``X ~ Binomial(n, 1/2)`` (coverage at least ``level``
+    for any continuous distribution). ``(nan, nan)`` when n is too small for any such k
+    (n < 6 at 95%)."""
+    import numpy as np
+
+    x = np.sort(np.asarray(values, dtype=np.float64))
+    n = x.size
+    alpha = (1.0 - level) / 2.0
+    k = 0
+    while k + 1 <= n and binomial_half_cdf(k, n) <= alpha:  # P(X <= k) = P(X < k + 1)
+        k += 1
+    if k == 0:
+        return (math.nan, math.nan)
+    return (float(x[k - 1]), float(x[n - k]))
+
+
+def wilcoxon_p(a, b) -> float:
+    """Two-sided Wilcoxon signed-rank p of paired values (``scipy.stats.wilcoxon`` with its
+    defaults: zero differences dropped, exact or normal by size). 1.0 when every
+    difference is zero (nothing tells the two apart); nan without a pair."""
+    import warnings
+
+    import numpy as np
+    from scipy.stats import wilcoxon
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.size == 0:
+        return math.nan
+    if np.all(a == b):
+        return 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(wilcoxon(a, b).pvalue)
+
+
+def paired_values(a, b) -> dict:
+    """The statistics of one paired comparison of a per-run metric over the pairs (n,) of
+    values ``a`` and ``b`` (finite): ``n``, the medians ``value_a`` and ``value_b``, the
+    median paired difference ``difference`` = median(a - b) with its distribution-free
+    interval :func:`median_interval`, ``only_a`` (pairs where A's value is the larger),
+    ``only_b`` (B's), and the Wilcoxon signed-rank ``p`` (:func:`wilcoxon_p`)."""
+    import numpy as np
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    d = a - b
+    n = int(d.size)
+    lo, hi = median_interval(d)
+    return {
+        "n": n,
+        "value_a": float(np.median(a)) if n else math.nan,
+        "value_b": float(np.median(b)) if n else math.nan,
+        "difference": float(np.median(d)) if n else math.nan,
+        "diff_ci_low": lo,
+        "diff_ci_high": hi,
+        "only_a": int(np.count_nonzero(d > 0)),
+        "only_b": int(np.count_nonzero(d < 0)),
+        "p": wilcoxon_p(a, b),
+    }
+
+
+def pooled_by_scene(diff_sum, count, a_sum, b_sum, *, seed: int = BOOTSTRAP_SEED) -> dict:
+    """The pooled statistics of a comparison with the scene as the unit.
+
+    diff_sum, count, a_sum, b_sum: (S,) per scene, the sums over the matched settings that
+    ran it of (A - B), of 1, of A and of B (a run's 0/1 outcome, or its metric value).
+    Each scene with ``count > 0`` is one unit: its mean difference ``d_s = diff_sum /
+    count``. Returns ``n`` (scenes), ``value_a`` / ``value_b`` (the scenes' mean A and B),
+    ``difference`` (mean of d_s) with a seeded percentile bootstrap interval over scenes
+    (:func:`bootstrap_mean_interval`), ``only_a`` / ``only_b`` (scenes with d_s > 0 / < 0)
+    and ``p``, the exact two-sided sign test on the scenes with d_s != 0."""
+    import numpy as np
+
+    count = np.asarray(count, dtype=np.float64)
+    used = count > 0
+    d = np.asarray(diff_sum, dtype=np.float64)[used] / count[used]
+    a = np.asarray(a_sum, dtype=np.float64)[used] / count[used]
+    b = np.asarray(b_sum, dtype=np.float64)[used] / count[used]
+    n = int(d.size)
+    lo, hi = bootstrap_mean_interval(d, seed=seed)
+    pos, neg = int(np.count_nonzero(d > 0)), int(np.count_nonzero(d < 0))
+    return {
+        "n": n,
+        "value_a": float(a.mean()) if n else math.nan,
+        "value_b": float(b.mean()) if n else math.nan,
+        "difference": float(d.mean()) if n else math.nan,
+        "diff_ci_low": lo,
+        "diff_ci_high": hi,
+        "only_a": pos,
+        "only_b": neg,
+        "p": sign_test(pos, neg),
+    }

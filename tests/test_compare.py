@@ -11,7 +11,17 @@ import sys
 import numpy as np
 import pytest
 
-from apfjax.stats import binomial_half_cdf, mcnemar_exact, newcombe_paired_interval, paired_comparison, paired_counts
+from apfjax.stats import (
+    binomial_half_cdf,
+    bootstrap_mean_interval,
+    holm,
+    mcnemar_exact,
+    median_interval,
+    newcombe_paired_interval,
+    paired_comparison,
+    paired_counts,
+    pooled_by_scene,
+)
 
 Z = 1.959963984540054
 
@@ -105,6 +115,91 @@ def test_paired_counts_and_row():
     assert row["n"] == 6 and row["success_a"] == 0.5 and row["success_b"] == pytest.approx(1 / 3)
     assert row["difference"] == pytest.approx(1 / 6) and (row["only_a"], row["only_b"]) == (2, 1)
     assert row["mcnemar_p"] == 1.0 and row["diff_ci_low"] < row["difference"] < row["diff_ci_high"]
+
+
+def test_holm_against_a_hand_computation():
+    # sorted: 0.005 x 4 = 0.02, 0.01 x 3 = 0.03, 0.03 x 2 = 0.06, 0.04 x 1 = 0.04 -> carried up to 0.06
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02], rel=1e-15)
+    assert holm([0.5, 0.9]) == [1.0, 1.0] and holm([]) == [] and holm([0.2]) == [0.2]
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        p = list(rng.uniform(0, 0.2, size=int(rng.integers(1, 30))))
+        assert holm(p) == pytest.approx(holm_by_hand(p), rel=1e-12)
+        assert all(a >= b for a, b in zip(holm(p), p))  # never below the raw p
+
+
+def test_median_interval_is_the_binomial_order_statistic_interval():
+    from scipy.stats import binom
+
+    rng = np.random.default_rng(8)
+    for n in (6, 7, 10, 25, 101):
+        x = rng.normal(size=n)
+        lo, hi = median_interval(x)
+        k = max(j for j in range(1, n + 1) if binom.cdf(j - 1, n, 0.5) <= 0.025)  # P(X < k) <= 2.5%
+        xs = np.sort(x)
+        assert (lo, hi) == (xs[k - 1], xs[n - k]) and lo <= np.median(x) <= hi
+    assert all(math.isnan(v) for v in median_interval([1.0, 2.0, 3.0, 4.0, 5.0]))  # too few for 95%
+    # coverage: the true median (0) lies inside in at least 95% of draws
+    hits = sum(lo <= 0 <= hi for lo, hi in (median_interval(rng.normal(size=30)) for _ in range(2000)))
+    assert hits / 2000 >= 0.94
+
+
+def test_bootstrap_interval_is_seeded_and_covers_the_mean():
+    rng = np.random.default_rng(1)
+    x = rng.normal(0.3, 1.0, size=200)
+    lo, hi = bootstrap_mean_interval(x)
+    assert bootstrap_mean_interval(x) == (lo, hi) and lo < x.mean() < hi  # the same interval every time
+    half = 1.96 * x.std(ddof=1) / math.sqrt(x.size)  # about the normal interval
+    assert lo == pytest.approx(x.mean() - half, abs=0.25 * half) and hi == pytest.approx(x.mean() + half, abs=0.25 * half)
+    assert bootstrap_mean_interval([2.0]) == (2.0, 2.0) and all(math.isnan(v) for v in bootstrap_mean_interval([]))
+
+
+def test_pooled_by_scene_counts_each_scene_once():
+    from scipy.stats import binomtest
+
+    # 4 scenes; scene 0 in 3 settings (A - B = +1, +1, 0), scene 1 in 1 (-1), scene 2 in 2 (0, 0), scene 3 in none
+    diff_sum, count = np.array([2.0, -1.0, 0.0, 0.0]), np.array([3, 1, 2, 0])
+    a_sum, b_sum = np.array([3.0, 0.0, 1.0, 0.0]), np.array([1.0, 1.0, 1.0, 0.0])
+    r = pooled_by_scene(diff_sum, count, a_sum, b_sum)
+    assert r["n"] == 3 and (r["only_a"], r["only_b"]) == (1, 1)
+    assert r["difference"] == pytest.approx((2 / 3 - 1 + 0) / 3) and r["value_a"] == pytest.approx((1 + 0 + 0.5) / 3)
+    assert r["p"] == pytest.approx(binomtest(1, 2, 0.5).pvalue) and r["diff_ci_low"] <= r["difference"] <= r["diff_ci_high"]
+
+
+def scene_means(results, axis, va, vb, measure):
+    """Per scene, the mean over matched settings of A - B of one outcome, recomputed from the results table."""
+    import pyarrow.parquet as pq
+
+    from apfjax.params import UNUSED_BY_VARIANT
+    from apfjax.sweep.spec import ALL_PARAMS
+
+    runs = {}
+    for r in pq.read_table(results).to_pylist():
+        params = frozenset((c, r[c]) for c in ALL_PARAMS if c != axis and r[c] is not None and c not in UNUSED_BY_VARIANT[r["variant"]])
+        runs.setdefault(r[axis], {}).setdefault(params, {}).setdefault(r["scenario_index"], float(r["status"] == measure))
+    sums: dict = {}
+    for sa, ra in runs[va].items():
+        for sb, rb in runs[vb].items():
+            da, db = dict(sa), dict(sb)
+            if any(da[c] != db[c] for c in da.keys() & db.keys()):
+                continue
+            for s in ra.keys() & rb.keys():
+                d, n = sums.get(s, (0.0, 0))
+                sums[s] = (d + ra[s] - rb[s], n + 1)
+    return {s: d / n for s, (d, n) in sums.items()}
+
+
+def check_pooled(pooled, results, axis, va, vb):
+    """The pooled rows: the scene as the unit, n the scenes, p the sign test over the scenes' mean differences."""
+    from scipy.stats import binomtest
+
+    for measure, r in pooled.items():
+        means = scene_means(results, axis, va, vb, measure)
+        pos, neg = sum(d > 0 for d in means.values()), sum(d < 0 for d in means.values())
+        assert int(r["n"]) == len(means) and (int(r["only_a"]), int(r["only_b"])) == (pos, neg) and r["test"] == "sign"
+        assert float(r["difference"]) == pytest.approx(sum(means.values()) / len(means), rel=1e-9, abs=1e-12)
+        assert float(r["p"]) == pytest.approx(binomtest(pos, pos + neg, 0.5).pvalue if pos + neg else 1.0, rel=1e-9)
+        assert float(r["diff_ci_low"]) <= float(r["difference"]) <= float(r["diff_ci_high"])
 
 
 # ----------------------------------------------------------------------------- the command
@@ -238,32 +333,55 @@ def expected(results_a, results_b, axis=None, va=None, vb=None, differing=()):
     return got
 
 
-def csv_pairs(rows, skip=()):
-    """compare.csv's group rows as {(parameters): (n, only_a, only_b, success_a, success_b)}."""
+def csv_pairs(rows, skip=(), measure="reached"):
+    """compare.csv's group rows of one outcome as {(parameters): (n, only_a, only_b, rate_a, rate_b)}."""
     from apfjax.sweep.spec import ALL_PARAMS
 
     out = {}
     for r in rows:
-        if r["group"] == "pooled":
+        if r["group"] == "pooled" or r["measure"] != measure:
             continue
         params = {}
         for c in ALL_PARAMS:
             if c in r and r[c] != "" and c not in skip:
                 params[c] = r[c] if c in ("restore", "variant") else (int(r[c]) if c == "K" else float(r[c]))
-        out[frozenset(params.items())] = (int(r["n"]), int(r["only_a"]), int(r["only_b"]), round(float(r["success_a"]), 9),
-                                          round(float(r["success_b"]), 9))
+        out[frozenset(params.items())] = (int(r["n"]), int(r["only_a"]), int(r["only_b"]), round(float(r["value_a"]), 9),
+                                          round(float(r["value_b"]), 9))
     return out
 
 
 def check_stats(rows):
+    """Every outcome row: its difference, interval and McNemar p from its own counts; its
+    Holm p from the p-values of its measure's rows."""
     from scipy.stats import binomtest
 
-    for r in rows:
+    settings = [r for r in rows if r["group"] != "pooled"]
+    assert {r["measure"] for r in settings} == {"reached", "collided", "timeout"}
+    for r in settings:
         n, oa, ob = int(r["n"]), int(r["only_a"]), int(r["only_b"])
         d, lo, hi = float(r["difference"]), float(r["diff_ci_low"]), float(r["diff_ci_high"])
-        assert d == pytest.approx(float(r["success_a"]) - float(r["success_b"]), abs=1e-9) and d == pytest.approx((oa - ob) / n)
-        assert -1 <= lo <= d <= hi <= 1
-        assert float(r["mcnemar_p"]) == pytest.approx(binomtest(oa, oa + ob, 0.5).pvalue if oa + ob else 1.0, rel=1e-8)
+        assert d == pytest.approx(float(r["value_a"]) - float(r["value_b"]), abs=1e-9) and d == pytest.approx((oa - ob) / n)
+        assert -1 <= lo <= d <= hi <= 1 and r["test"] == "mcnemar"
+        assert float(r["p"]) == pytest.approx(binomtest(oa, oa + ob, 0.5).pvalue if oa + ob else 1.0, rel=1e-8)
+    for measure in ("reached", "collided", "timeout"):
+        mine = [r for r in settings if r["measure"] == measure]
+        assert [float(r["p_holm"]) for r in mine] == pytest.approx(holm_by_hand([float(r["p"]) for r in mine]), rel=1e-9)
+    # the three outcomes of a setting add up: a run ends in exactly one of them
+    for g in {r["group"] for r in settings}:
+        mine = {r["measure"]: r for r in settings if r["group"] == g}
+        assert sum(float(r["value_a"]) for r in mine.values()) == pytest.approx(1.0)
+        assert sum(float(r["difference"]) for r in mine.values()) == pytest.approx(0.0, abs=1e-9)
+
+
+def holm_by_hand(p):
+    """Holm's step-down adjustment, written out: sort, multiply by m - i, carry the maximum."""
+    m = len(p)
+    order = sorted(range(m), key=lambda i: p[i])
+    adjusted, running = [0.0] * m, 0.0
+    for i, k in enumerate(order):
+        running = max(running, min(1.0, (m - i) * p[k]))
+        adjusted[k] = running
+    return adjusted
 
 
 def check_figures(folder, comparison):
@@ -294,16 +412,16 @@ def test_axis_compare_writes_what_the_results_say(sweeps, jax_cache, axis, value
     _, folder = sweeps["a"]
     done = run_cli(jax_cache, "compare", str(folder), "--axis", axis)
     assert done.returncode == 0, done.stderr
-    assert f"A = {axis}={values[0]}, B = {axis}={values[1]}" in done.stdout and "McNemar p" in done.stdout
+    assert f"A = {axis}={values[0]}, B = {axis}={values[1]}" in done.stdout and "exact McNemar test" in done.stdout
     out = folder / "compare" / axis
     rows = read_csv(out / "compare.csv")
     pairs = csv_pairs(rows)
     assert pairs == expected(folder / "results.parquet", folder / "results.parquet", axis, *values)
     assert len(pairs) == 6 if axis == "restore" else 12  # adaptive (sigma, w2) x restore, each with the one traditional point
     check_stats(rows)
-    pooled = [r for r in rows if r["group"] == "pooled"]
-    assert len(pooled) == 1 and int(pooled[0]["n"]) == sum(v[0] for v in pairs.values())
-    assert int(pooled[0]["only_a"]) == sum(v[1] for v in pairs.values())
+    pooled = {r["measure"]: r for r in rows if r["group"] == "pooled"}
+    assert set(pooled) == {"reached", "collided", "timeout"}
+    check_pooled(pooled, folder / "results.parquet", axis, *values)
     comparison = compare.compare([folder], axis=axis)
     assert a_only <= set(comparison.only_a) and (axis != "variant" or set(comparison.only_b) == {"eta", "rho0"})
     figures = check_figures(out, comparison)
@@ -326,7 +444,7 @@ def test_two_folders(sweeps, jax_cache, tmp_path):
     assert len(pairs) == 12  # A's traditional point has no counterpart in B (adaptive only)
     assert pairs == expected(folder_a / "results.parquet", folder_b / "results.parquet", differing=("kappa",))
     check_stats(rows)
-    assert len(list(out.glob("difference_*.png"))) == 2  # one per restore rule
+    assert len(list(out.glob("difference_*.png"))) == 6  # one per restore rule and outcome
     assert not (folder_b / "compare").exists()  # nothing written into the compared folders
 
 
@@ -404,6 +522,12 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
         ([str(folder_a), str(apart), "--out", str(out)], "nothing to compare: no value of sigma is in both sweeps"),
         ([str(folder_b), "--axis", "restore", "--out", str(a_file)], "--out: exists and is not a folder"),
         ([str(linked), "--axis", "restore"], "is a symbolic link or not a folder"),
+        ([str(folder_b), "--axis", "restore", "--outcome", "success"], "--outcome: 'success' is not an outcome"),
+        ([str(folder_b), "--axis", "restore", "--metric", "speed"], "--metric: 'speed' is not a per-run metric"),
+        ([str(folder_b), "--axis", "restore", "--metric", "steps", "--outcome", "reached"], "--metric: give --outcome or --metric"),
+        ([str(folder_b), "--axis", "restore", "--best", "fastest"], "--best: 'fastest' is neither an outcome"),
+        ([str(folder_b), "--axis", "restore", "--best", "steps", "--split-seed", "x"], "--split-seed: must be an integer"),
+        ([str(folder_b), "--axis", "restore", "--best", "steps", "--split-seed", "-1"], "--split-seed: must be an integer >= 0"),
     ]
     folders = [folder_a, folder_b, plain, unfinished, renamed, moved, apart, linked, tmp_path / "elsewhere"]
     before = {str(f): tree(f) for f in folders}
@@ -464,3 +588,139 @@ def test_an_out_folder_holding_files_compare_did_not_write_is_refused(sweeps, ja
     link.symlink_to(folder_b)
     same = run_cli(jax_cache, "compare", str(folder_b), str(link), "--out", str(tmp_path / "x"))
     assert same.returncode == 2 and "DIR_A itself" in same.stderr and not (tmp_path / "x").exists()
+
+
+# ----------------------------------------------------------------------------- every outcome, metrics, best against best
+
+# Feasible U-shaped traps: the traditional field times out in them, the adaptive one collides.
+TRAPS = """
+name = "utraps"
+max_steps = 300
+[[scenarios]]
+generator = "trap"
+count = 24
+seed = 21
+require_feasible = true
+[grid]
+variant = ["adaptive", "traditional"]
+restore = ["reset", "gradual"]
+sigma = [0.5, 2.0]
+w2 = [100.0, 1000.0]
+eta = [10.0, 100.0]
+[heatmap]
+x = "sigma"
+y = "w2"
+"""
+
+
+@pytest.fixture(scope="module")
+def traps(tmp_path_factory, jax_cache):
+    root = tmp_path_factory.mktemp("traps")
+    (root / "traps.toml").write_text(TRAPS)
+    done = run_cli(jax_cache, "sweep", str(root / "traps.toml"), "--out", str(root / "run"), "--trajectories", "none", "--quiet")
+    assert done.returncode == 0, done.stderr
+    return root / "run"
+
+
+@pytest.mark.slow
+def test_traps_show_the_shift_from_timeouts_to_collisions(traps, jax_cache):
+    import pyarrow.parquet as pq
+
+    done = run_cli(jax_cache, "compare", str(traps), "--axis", "variant")
+    assert done.returncode == 0, done.stderr
+    for words in ("collided A/B", "timeout A/B", "p_holm", "pooled with the scene as the unit"):
+        assert words in done.stdout
+    rows = read_csv(traps / "compare" / "variant" / "compare.csv")
+    check_stats(rows)
+    settings = [r for r in rows if r["group"] != "pooled"]
+    # adaptation turns the traditional field's timeouts into collisions: nonzero discordant counts both ways
+    assert sum(int(r["only_a"]) for r in settings if r["measure"] == "collided") > 0
+    assert sum(int(r["only_b"]) for r in settings if r["measure"] == "timeout") > 0
+    assert any(float(r["p"]) < 1e-3 for r in settings if r["measure"] == "collided")
+    table = pq.read_table(traps / "results.parquet").to_pylist()
+    trad = [r for r in table if r["variant"] == "traditional"]
+    assert trad and all(r["status"] == "timeout" for r in trad)  # the finding this test stands on
+    pooled = {r["measure"]: r for r in rows if r["group"] == "pooled"}
+    assert all(int(r["n"]) == 24 for r in pooled.values())  # each scene once, however many settings it meets
+    check_pooled(pooled, traps / "results.parquet", "variant", "adaptive", "traditional")
+    assert float(pooled["collided"]["difference"]) > 0 and float(pooled["timeout"]["difference"]) < 0
+    figures = sorted(p.name for p in (traps / "compare" / "variant").glob("*.png"))
+    assert {f.split("_")[1] for f in figures} == {"reached", "collided", "timeout"}
+
+
+@pytest.mark.slow
+def test_metric_steps_is_wilcoxon_on_the_pairs(sweeps, jax_cache):
+    import pyarrow.parquet as pq
+    from scipy.stats import wilcoxon
+
+    _, folder = sweeps["a"]
+    done = run_cli(jax_cache, "compare", str(folder), "--axis", "restore", "--metric", "steps")
+    assert done.returncode == 0, done.stderr
+    assert "Wilcoxon p" in done.stdout and "median A-B [95% CI]" in done.stdout
+    rows = read_csv(folder / "compare" / "restore_steps" / "compare.csv")
+    assert {r["measure"] for r in rows} == {"steps"}
+    runs = {}
+    for r in pq.read_table(folder / "results.parquet").to_pylist():
+        if r["variant"] == "adaptive":
+            runs[(r["restore"], r["sigma"], r["w2"], r["scenario_index"])] = r["steps"]
+    settings = [r for r in rows if r["group"] != "pooled"]
+    assert len(settings) == 6
+    for r in settings:
+        sigma, w2 = float(r["sigma"]), float(r["w2"])
+        a = np.array([runs[("reset", sigma, w2, s)] for s in range(8)], float)
+        b = np.array([runs[("gradual", sigma, w2, s)] for s in range(8)], float)
+        p = 1.0 if np.all(a == b) else wilcoxon(a, b).pvalue
+        assert float(r["p"]) == pytest.approx(p, rel=1e-12) and r["test"] == "wilcoxon"
+        assert float(r["value_a"]) == np.median(a) and float(r["difference"]) == np.median(a - b)
+        assert (int(r["only_a"]), int(r["only_b"])) == (int((a > b).sum()), int((a < b).sum()))
+        lo, hi = median_interval(a - b)
+        assert (float(r["diff_ci_low"]), float(r["diff_ci_high"])) == (lo, hi)
+    assert [float(r["p_holm"]) for r in settings] == pytest.approx(holm_by_hand([float(r["p"]) for r in settings]))
+    (pooled,) = [r for r in rows if r["group"] == "pooled"]
+    assert int(pooled["n"]) == 8
+
+
+@pytest.mark.slow
+def test_best_chooses_on_one_half_and_compares_on_the_other(traps, jax_cache):
+    import pyarrow.parquet as pq
+
+    from apfjax import compare
+
+    comp = compare.compare([traps], axis="variant", best="collided", split_seed=5)
+    info = comp.best
+    table = pq.read_table(traps / "results.parquet").to_pylist()
+    run = compare.load_run(traps)
+    choose = compare.split_scenes(run.sources, run.present.any(axis=0), 5)
+    assert info["chosen_on"] == int(choose.sum()) == 12 and info["compared_on"] == 12  # half each, no scene in both
+    # each side's choice is its lowest collision rate on the choosing half (the first setting by grid index on ties)
+    for variant, side in (("adaptive", "a"), ("traditional", "b")):
+        rates = {}
+        for r in table:
+            if r["variant"] == variant and choose[r["scenario_index"]]:
+                key = (r["grid_index"], tuple((c, r[c]) for c in ("sigma", "w2", "restore", "eta") if r[c] is not None))
+                rates.setdefault(key, []).append(r["status"] == "collided")
+        best_key = min(rates, key=lambda k: (sum(rates[k]) / len(rates[k]), k[0]))
+        assert {c: v for c, v in best_key[1]} == {c: v for c, v in info[side].items() if c in ("sigma", "w2", "restore", "eta")}
+        assert info["score_" + side] == pytest.approx(sum(rates[best_key]) / len(rates[best_key]))
+    (setting,) = comp.settings
+    used = np.flatnonzero(setting["_rows_a"] >= 0)
+    assert not choose[used].any() and len(used) == 12  # compared only on the other half
+    assert {r["measure"] for r in comp.rows} == {"reached", "collided", "timeout"} and all(r["n"] == 12 for r in comp.rows)
+    # another seed, another split; the command line names the choice and the split
+    assert not np.array_equal(compare.split_scenes(run.sources, run.present.any(axis=0), 6), choose)
+    done = run_cli(jax_cache, "compare", str(traps), "--axis", "variant", "--best", "collided", "--split-seed", "5")
+    assert done.returncode == 0, done.stderr
+    assert "chosen on 12 scenes, compared on 12 others (split seed 5, by source)" in done.stdout and "A chose " in done.stdout
+    rows = read_csv(traps / "compare" / "variant_best_collided" / "compare.csv")
+    assert {r["measure"] for r in rows} == {"reached", "collided", "timeout"} and all(r["n"] == "12" for r in rows)
+
+
+def test_split_is_stratified_by_source():
+    from apfjax.compare import split_scenes
+
+    sources = ["t"] * 10 + ["c"] * 7 + ["g"] * 1
+    present = np.ones(18, bool)
+    present[3] = False
+    choose = split_scenes(sources, present, 0)
+    assert choose[:10].sum() == 4 and choose[10:17].sum() == 3 and choose[17:].sum() == 0 and not choose[3]
+    assert np.array_equal(choose, split_scenes(sources, present, 0))

@@ -213,7 +213,7 @@ def test_page_is_self_contained(reported):
     pngs = sorted(p.name for p in (out / "compare" / "restore").glob("difference_*.png"))
     assert sum(1 for p in comp["panels"] for _ in {tuple(c[: len(p["selectors"])]) for c in p["cells"]}) == len(pngs)
     csv_rows = (out / "compare" / "restore" / "compare.csv").read_text().splitlines()
-    assert comp["table"]["total"] == len(csv_rows) - 2  # header, pooled
+    assert comp["table"]["total"] == len(csv_rows) - 4  # header, a pooled row per outcome
     manifest = json.loads((out / "manifest.json").read_text())
     assert "report.html" in manifest["files"] and manifest["report"]["bytes"] == (out / "report.html").stat().st_size
 

@@ -57,7 +57,7 @@ def test_every_heatmap_panel_is_drawn_and_hover_shows_the_value(opened):
     page, out, problems, _, _ = opened
     data, _ = page_data(out / "report.html")
     panels = data["heatmaps"]["panels"] + [p for c in data["comparisons"] for p in c["panels"]]
-    assert len(panels) == 3  # adaptive, traditional, one difference layout
+    assert len(panels) == 5  # adaptive, traditional, one difference layout per outcome
     for p in panels:
         svg = page.locator(f"#{p['id']} .chart svg").first
         box = svg.bounding_box()

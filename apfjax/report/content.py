@@ -347,45 +347,57 @@ def read_compare_csv(path: Path) -> tuple[list, list[dict]]:
 
 
 def comparison_panels(spec, folder: Path, name: str, columns: list, rows: list[dict]) -> dict:
-    """One compare.csv as the report shows it: A and B, the pooled row, its difference
-    heatmaps as interactive panels (the figures ``apfjax compare`` drew, by
-    :func:`apfjax.compare.plan_figures`) and the rows for the table."""
+    """One compare.csv as the report shows it: A and B, the pooled rows (one per measure),
+    its difference heatmaps as interactive panels (the figures ``apfjax compare`` drew, by
+    :func:`apfjax.compare.plan_figures`, one panel per measure and layout) and the rows for
+    the table."""
     import types
 
     from apfjax import compare
 
+    if tuple(columns[: len(compare.ROW_LABELS)]) != compare.ROW_LABELS or not set(compare.STAT_COLUMNS) <= set(columns):
+        raise InputError("was written by another version of apfjax compare (its columns are not "
+                         f"{', '.join(compare.ROW_LABELS)}, ...); run apfjax compare again", source=str(folder / name))
     stat = list(compare.STAT_COLUMNS)
-    params = [c for c in columns if c not in ("group", "a", "b", *stat)]
+    params = [c for c in columns if c not in (*compare.ROW_LABELS, *stat)]
     settings = [r for r in rows if r["group"] != compare.POOLED]
-    pooled_row = next((r for r in rows if r["group"] == compare.POOLED), None)
+    pooled_rows = [r for r in rows if r["group"] == compare.POOLED]
     if not settings:
         raise InputError("holds no matched setting", source=str(folder / name))
     for r in settings:
         r["_only_a"], r["_only_b"] = (), ()
+        if r["measure"] not in (*compare.OUTCOMES, *compare.METRICS):
+            raise InputError(f"a row's measure is {r['measure']!r}, which apfjax compare does not write", source=str(folder / name))
     comp = types.SimpleNamespace(rows=settings, columns=params, heatmap=(spec.heatmap_x, spec.heatmap_y), named=set())
     figures = compare.plan_figures(comp)
     panels = []
     by_layout: dict = {}
     for fig in figures:
-        by_layout.setdefault((fig.x, fig.y, fig.xs, fig.ys, tuple(fig.fixed)), []).append(fig)
-    for (x, y, xs, ys, others), members in by_layout.items():
+        by_layout.setdefault((fig.measure, fig.x, fig.y, fig.xs, fig.ys, tuple(fig.fixed)), []).append(fig)
+    for (measure, x, y, xs, ys, others), members in by_layout.items():
         values = {n: list(dict.fromkeys(f.fixed[n] for f in members)) for n in others}
         selectors = [{"name": n, "values": [_json_number(v) for v in values[n]],
                       "labels": plots.tick_labels(values[n]) if all(isinstance(v, (int, float)) for v in values[n]) else [str(v) for v in values[n]]}
                      for n in others]
-        cells, titles = [], {}
+        cells, titles, diffs = [], {}, []
         for fig in members:
             sel = [values[n].index(fig.fixed[n]) for n in others]
             for k in fig.rows:
                 r = settings[k]
                 i = ys.index(r[y]) if y else 0
                 j = xs.index(r[x])
-                cells.append([*sel, j, i, _json_number(r["difference"]), _json_number(r["diff_ci_low"]), _json_number(r["diff_ci_high"]),
-                              r["n"], f"{r['difference']:+.2f}", _json_number(r["success_a"]), _json_number(r["success_b"]),
-                              r["only_a"], r["only_b"], _json_number(r["mcnemar_p"])])
+                d = r["difference"]
+                diffs.append(d if isinstance(d, (int, float)) else math.nan)
+                cells.append([*sel, j, i, _json_number(d), _json_number(r["diff_ci_low"]), _json_number(r["diff_ci_high"]),
+                              r["n"], compare.cell_text(measure, d) if isinstance(d, (int, float)) else "no pair",
+                              _json_number(r["value_a"]), _json_number(r["value_b"]), r["only_a"], r["only_b"], _json_number(r["p"])])
             titles[",".join(map(str, sel))] = ", ".join(f"{c}={describe(v)}" for c, v in {**fig.fixed, **fig.constants}.items())
+        limit = compare.colour_limit(measure, np.array(diffs, dtype=float))
         panels.append({
-            "id": f"difference-{name.replace('/', '-')}-{len(panels)}", "x": x, "y": y,
+            "id": f"difference-{name.replace('/', '-')}-{len(panels)}", "x": x, "y": y, "measure": measure,
+            "legend": f"{compare.measure_label(measure)} A \u2212 B", "rate": compare.is_outcome(measure),
+            "domain": [-limit, limit], "reverse": not compare.higher_is_better(measure),
+            "test": "McNemar p" if compare.is_outcome(measure) else "Wilcoxon p",
             "xlabel": plots.axis_label(x, xs) if x else "", "ylabel": plots.axis_label(y, ys) if y and ys != (None,) else "",
             "xs": plots.tick_labels(list(xs)) if all(isinstance(v, (int, float)) for v in xs) else [str(v) for v in xs],
             "ys": (plots.tick_labels(list(ys)) if all(isinstance(v, (int, float)) for v in ys) else [str(v) for v in ys]) if y else [""],
@@ -394,11 +406,18 @@ def comparison_panels(spec, folder: Path, name: str, columns: list, rows: list[d
             "cells": cells,
         })
     varying = [c for c in params if len({r[c] for r in settings if r[c] is not None}) > 1]
-    table_cols = [*varying, *stat]
-    ranked = sorted(settings, key=lambda r: (-abs(r["difference"]), r["mcnemar_p"]))
+    table_cols = ["measure", *varying, *stat]
+
+    def order(r):
+        p, d = r["p_holm"], r["difference"]
+        return (1.0 if not isinstance(p, (int, float)) or math.isnan(p) else p, -abs(d) if isinstance(d, (int, float)) and math.isfinite(d) else 0.0)
+
+    ranked = sorted(settings, key=order)
     return {
-        "name": name, "a": settings[0]["a"], "b": settings[0]["b"], "settings": len(settings),
-        "pooled": {k: _json_number(pooled_row[k]) for k in stat} if pooled_row else None,
+        "name": name, "a": settings[0]["a"], "b": settings[0]["b"], "settings": len({r["group"] for r in settings}),
+        "measures": list(dict.fromkeys(r["measure"] for r in settings)),
+        "pooled": [{"measure": r["measure"], "rate": compare.is_outcome(r["measure"]), **{k: _json_number(r[k]) for k in stat}}
+                   for r in pooled_rows],
         "panels": panels, "table": {"columns": table_cols, "rows": [[_json_number(r[c]) for c in table_cols] for r in ranked],
                                     "total": len(ranked), "kept": len(ranked), "rates": []},
     }

@@ -67,9 +67,10 @@
       const lo = c[at.lo], hi = c[at.hi];
       r.ci = lo === null || hi === null ? "\u2013" : "[" + num(lo, true) + ", " + num(hi, true) + "]";
       if (kind === "difference") {
-        r.a = num(c[at.a], true); r.b = num(c[at.b], true); r.only_a = c[at.only_a]; r.only_b = c[at.only_b];
+        r.ci = lo === null || hi === null ? "\u2013" : "[" + num(lo, panel.rate) + ", " + num(hi, panel.rate) + "]";
+        r.a = num(c[at.a], panel.rate); r.b = num(c[at.b], panel.rate); r.only_a = c[at.only_a]; r.only_b = c[at.only_b];
         r.p = pvalue(c[at.p]);
-        r.vtext = c[at.value] === null ? "\u2013" : (c[at.value] >= 0 ? "+" : "") + c[at.value].toFixed(3);
+        r.vtext = c[at.value] === null ? "\u2013" : (c[at.value] >= 0 ? "+" : "") + num(c[at.value], panel.rate);
       } else {
         r.vtext = c[at.value] === null ? "no value" : num(c[at.value], D.heatmaps.rates.indexOf(panel.selectors[0].values[state[0]]) >= 0);
       }
@@ -81,9 +82,10 @@
 
   function heatmapSpec(panel, state, kind) {
     const rows = cellRows(panel, state, kind);
-    let domain, scheme, legend, valueTitle;
+    let domain, scheme, legend, valueTitle, reverse = false;
     if (kind === "difference") {
-      domain = [-1, 1]; scheme = "redblue"; legend = "success rate A \u2212 B"; valueTitle = "A \u2212 B";
+      // blue where A is better: the scale runs red to blue, reversed where lower is better
+      domain = panel.domain; scheme = "redblue"; legend = panel.legend; valueTitle = "A \u2212 B"; reverse = panel.reverse;
     } else {
       const metric = panel.selectors[0].values[state[0]];
       domain = D.heatmaps.scales[metric]; scheme = "viridis"; legend = panel.selectors[0].labels[state[0]]; valueTitle = legend;
@@ -94,14 +96,16 @@
     panel.selectors.forEach(function (s, k) { if (s.name !== "metric") tooltip.push({ field: "s" + k, title: s.name }); });
     tooltip.push({ field: "vtext", title: valueTitle });
     if (kind === "difference") {
-      tooltip.push({ field: "ci", title: "95% interval (Newcombe)" }, { field: "a", title: "success A" }, { field: "b", title: "success B" },
-        { field: "runs", title: "paired scenes" }, { field: "only_a", title: "only A reached" }, { field: "only_b", title: "only B reached" },
-        { field: "p", title: "McNemar p" });
+      const what = panel.rate ? panel.measure + " rate " : "median " + panel.measure + " ";
+      tooltip.push({ field: "ci", title: panel.rate ? "95% interval (Newcombe)" : "95% interval (median of A \u2212 B)" },
+        { field: "a", title: what + "A" }, { field: "b", title: what + "B" }, { field: "runs", title: "paired scenes" },
+        { field: "only_a", title: panel.rate ? "only A " + panel.measure : "A higher" },
+        { field: "only_b", title: panel.rate ? "only B " + panel.measure : "B higher" }, { field: "p", title: panel.test });
     } else {
       tooltip.push({ field: "ci", title: "95% Wilson interval" }, { field: "runs", title: "runs" });
     }
     const light = kind === "difference"
-      ? "datum.value !== null && abs(datum.value) < 0.5"
+      ? "datum.value !== null && abs(datum.value) < " + 0.6 * domain[1]
       : "datum.value !== null && (datum.value - " + domain[0] + ") / " + (domain[1] - domain[0]) + " > 0.6";
     const nx = panel.xs.length, ny = panel.ys.length;
     return {
@@ -116,7 +120,7 @@
       layer: [
         { mark: { type: "rect" },
           encoding: { color: { condition: { test: "datum.value === null", value: "#d3d3d3" }, field: "value", type: "quantitative",
-            scale: { domain: domain, scheme: scheme }, title: legend } } },
+            scale: { domain: domain, scheme: scheme, reverse: reverse }, title: legend } } },
         { mark: { type: "text", fontSize: 11 },
           encoding: { text: { field: "text" }, color: { condition: { test: light, value: "black" }, value: "white" } } },
       ],
@@ -126,7 +130,7 @@
 
   function heatmapPanel(panel, parent, kind) {
     const box = el("div", { class: "panel", id: panel.id, "data-kind": kind });
-    const heading = el("h3", { text: kind === "difference" ? "" : "variant " + panel.variant });
+    const heading = el("h3", { text: kind === "difference" ? panel.legend : "variant " + panel.variant });
     const title = el("pre", { class: "map-title" });
     const chart = el("div", { class: "chart" });
     const controls = selectorsOf(panel, draw);
@@ -175,7 +179,7 @@
       head.appendChild(th);
     });
     const text = spec.rows.map(function (r) {
-      return r.map(function (v, j) { return cols[j] === "mcnemar_p" ? pvalue(v) : num(v, rates.has(cols[j])); });
+      return r.map(function (v, j) { return cols[j] === "p" || cols[j] === "p_holm" ? pvalue(v) : num(v, rates.has(cols[j])); });
     });
     const problem = el("span", { class: "problem" });
     box.querySelector(".controls").appendChild(problem);
@@ -313,7 +317,7 @@
   D.comparisons.forEach(function (c, k) {
     const box = document.getElementById("comparison-" + k);
     c.panels.forEach(function (p) { pending.push(heatmapPanel(p, box.querySelector(".maps"), "difference")); });
-    table(c.table, box.querySelector(".rows"), "comparison-table-" + k, ["success_a", "success_b", "difference", "diff_ci_low", "diff_ci_high"]);
+    table(c.table, box.querySelector(".rows"), "comparison-table-" + k, []);
   });
   Promise.all(pending).then(
     function () { document.body.setAttribute("data-ready", "1"); },

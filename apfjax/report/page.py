@@ -117,14 +117,38 @@ def _comparisons(comparisons: list) -> str:
         if c.get("error"):
             out.append(f'<p class="warning">{escape(c["error"])}</p></div>')
             continue
-        p = c["pooled"]
-        if p:
-            out.append(f"<p>{c['settings']} matched settings. Pooled over {p['n']:,} pairs: A {p['success_a']:.3f}, B {p['success_b']:.3f}, "
-                       f"A \u2212 B {p['difference']:+.3f} [{p['diff_ci_low']:+.3f}, {p['diff_ci_high']:+.3f}]; only A reached {p['only_a']:,}, "
-                       f"only B {p['only_b']:,}, McNemar p {p_value(p['mcnemar_p'])} (a scene recurs in every setting, so pooled pairs "
-                       "are not independent: descriptive). Blue: A succeeds more often; red: B does.</p>")
-        out.append('<div class="maps"></div><h3>Settings by |A \u2212 B|</h3><div class="rows"></div></div>')
+        out.append(f"<p>{c['settings']} matched setting{'s' if c['settings'] != 1 else ''}. Blue: A better, red: B better "
+                   "(the scale is reversed for collisions, timeouts and metrics where lower is better); hover a cell for its "
+                   "counts and test.</p>")
+        if c["pooled"]:
+            out.append(_pooled_table(c["pooled"]))
+        out.append('<div class="maps"></div><h3>Settings by Holm-adjusted p</h3><div class="rows"></div></div>')
     return "".join(out)
+
+
+def _signed(v, rate: bool) -> str:
+    if v is None:
+        return "\u2013"
+    return f"{v:+.3f}" if rate else f"{v:+.4g}"
+
+
+def _plain(v, rate: bool) -> str:
+    if v is None:
+        return "\u2013"
+    return f"{v:.3f}" if rate else f"{v:.4g}"
+
+
+def _pooled_table(pooled: list) -> str:
+    """The pooled rows of one comparison: the scene as the unit."""
+    rows = "".join(
+        f"<tr><td>{escape(r['measure'])}</td><td class=n>{r['n']:,}</td><td class=n>{_plain(r['value_a'], r['rate'])}</td>"
+        f"<td class=n>{_plain(r['value_b'], r['rate'])}</td><td class=n>{_signed(r['difference'], r['rate'])} "
+        f"[{_signed(r['diff_ci_low'], r['rate'])}, {_signed(r['diff_ci_high'], r['rate'])}]</td><td class=n>{r['only_a']:,}</td>"
+        f"<td class=n>{r['only_b']:,}</td><td class=n>{p_value(r['p'])}</td></tr>" for r in pooled)
+    return ("<p class=note>Pooled with the scene as the unit: per scene the mean of A \u2212 B over its matched settings, so no run "
+            "counts twice; the interval is a bootstrap over scenes, the p-value an exact sign test over the scenes where A or B is "
+            "higher.</p><table class=pooled><tr><th>measure</th><th>scenes</th><th>A</th><th>B</th><th>mean A \u2212 B [95%]</th>"
+            f"<th>A higher</th><th>B higher</th><th>sign p</th></tr>{rows}</table>")
 
 
 def _files(files: list) -> str:
