@@ -1161,22 +1161,23 @@ def _marked_p(p) -> str:
     return p_value(p) + ("*" if p is not None and not math.isnan(p) and p < ALPHA else "")
 
 
-def _setting_cells(rows: list, measures) -> dict:
-    """The printed cells of one setting (``rows``: its row of each measure, in order)."""
+def _setting_cells(rows: list, measures, single: bool) -> dict:
+    """The printed cells of one setting (``rows``: its row of each measure, in order;
+    ``single``: the comparison's only setting, whose Holm p is its p)."""
     if len(measures) > 1:  # the outcomes side by side
         cells = {"n": rows[0]["n"]}
         for r in rows:
             m = r["measure"]
             cells[f"{m} A/B"] = f"{_num(r['value_a'], True)}/{_num(r['value_b'], True)}"
             cells[f"{m} only"] = f"{r['only_a']}/{r['only_b']}"
-            cells[f"{m} p_holm"] = _marked_p(r["p_holm"])
+            cells[f"{m} p" if single else f"{m} p_holm"] = _marked_p(r["p_holm"])
         return cells
     (r,) = rows
     rate = is_outcome(r["measure"])
     head = ("A", "B", "A-B [95% CI]", "only_a", "only_b", "McNemar p") if rate else \
         ("median A", "median B", "median A-B [95% CI]", "A>B", "B>A", "Wilcoxon p")
     values = (_num(r["value_a"], rate), _num(r["value_b"], rate), _interval(r, rate), r["only_a"], r["only_b"], p_value(r["p"]))
-    return {"n": r["n"], **dict(zip(head, values)), "p_holm": _marked_p(r["p_holm"])}
+    return {"n": r["n"], **dict(zip(head, values)), **({} if single else {"p_holm": _marked_p(r["p_holm"])})}
 
 
 def _setting_order(rows: list) -> tuple:
@@ -1247,9 +1248,9 @@ def format_report(comp: Comparison, written: Written | None = None, top: int = T
         lines.append(f"settings where A and B differ most ({len(shown)} of {len(settings)}, by Holm-adjusted p over the "
                      f"{len(settings)} settings; {test} test; * p_holm < {ALPHA}):")
     else:
-        lines.append(f"the matched setting ({test} test):")
+        lines.append(f"the matched setting ({test} test; * p < {ALPHA}):")
     cells = [{**{c: "-" if settings[rows[0]["group"]][c] is None else settings[rows[0]["group"]][c] for c in varying},
-              **_setting_cells(rows, comp.measures)} for rows in shown]
+              **_setting_cells(rows, comp.measures, len(settings) == 1)} for rows in shown]
     lines.append(format_table(cells, list(cells[0])))
     lines += _pooled_lines(comp)
     if written is not None:

@@ -207,14 +207,15 @@ def test_chunks_cover_every_run_once():
 
 
 PAPER_TABLE = [
-    # (variant, restore, kappa, lam, w2, sigma) -> statuses of case1..3
-    (("adaptive", "reset", 0.5, 0.2, 300.0, 0.75), ["reached"] * 3, [67, 66, 76]),
-    (("adaptive", "reset", 1.0, 0.2, 300.0, 0.75), ["reached", "timeout", "timeout"], None),
-    (("traditional", None, None, 0.2, None, None), ["reached", "timeout", "timeout"], None),  # reads none of them
-    (("adaptive", "gradual", 0.5, 0.1, 100.0, 2.0), ["reached"] * 3, [161, 151, 127]),
-    (("adaptive", "gradual", 1.0, 0.1, 100.0, 2.0), ["timeout"] * 3, None),
-    (("adaptive", "reset", 0.5, 0.1, 100.0, 2.0), ["reached", "timeout", "timeout"], None),
-    (("adaptive", "reset", 1.0, 0.1, 100.0, 2.0), ["timeout"] * 3, None),
+    # (variant, restore, kappa, lam, w2, sigma, eta, rho0) -> statuses of case1..3
+    (("adaptive", "reset", 0.5, 0.2, 300.0, 0.75, None, None), ["reached"] * 3, [67, 66, 76]),
+    (("adaptive", "reset", 1.0, 0.2, 300.0, 0.75, None, None), ["reached", "timeout", "timeout"], None),
+    (("traditional", None, None, 0.2, None, None, 10.0, 2.0), ["reached", "timeout", "timeout"], None),  # reads none of the others
+    (("traditional", None, None, 0.1, None, None, 100.0, 5.0), ["timeout"] * 3, None),
+    (("adaptive", "gradual", 0.5, 0.1, 100.0, 2.0, None, None), ["reached"] * 3, [161, 151, 127]),
+    (("adaptive", "gradual", 1.0, 0.1, 100.0, 2.0, None, None), ["timeout"] * 3, None),
+    (("adaptive", "reset", 0.5, 0.1, 100.0, 2.0, None, None), ["reached", "timeout", "timeout"], None),
+    (("adaptive", "reset", 1.0, 0.1, 100.0, 2.0, None, None), ["timeout"] * 3, None),
 ]
 
 
@@ -222,7 +223,7 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
     spec = load_sweep(bundled_sweep("paper"))
     outcome = run_sweep(spec, tmp_path / "paper", progress=False)
     table = pq.read_table(outcome.results).to_pydict()
-    keys = ("variant", "restore", "kappa", "lam", "w2", "sigma")
+    keys = ("variant", "restore", "kappa", "lam", "w2", "sigma", "eta", "rho0")
     found = {}
     for i in range(len(table["scenario"])):
         found.setdefault(tuple(table[k][i] for k in keys), {})[table["scenario"][i]] = (table["status"][i], table["steps"][i])
@@ -232,10 +233,11 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
         if steps:
             assert [got[c][1] for c in ("case1", "case2", "case3")] == steps, point
     # 3 metrics (the file leaves out success_rate_feasible: every paper scene is feasible): adaptive over
-    # sigma x w2 at each (restore, kappa, lam), traditional over lam (all it sweeps)
-    assert len(outcome.heatmaps) == 3 * (2 * 2 * 2 + 1)
+    # sigma x w2 at each (restore, kappa, lam), traditional over its own eta x rho0 at each lam
+    assert len(outcome.heatmaps) == 3 * (2 * 2 * 2 + 2)
     assert all(r["feasible_runs"] == r["runs"] for r in outcome.summary)
-    assert len(table["scenario"]) == 3 * (2 * 2 * 2 * 36 + 2)  # 290 grid points, not the full product's 576
+    assert len(table["scenario"]) == 3 * (2 * 2 * 2 * 36 + 2 * 9)  # 306 grid points, not the full product's 5,184
+    assert spec.dtype == "float32"  # the dtype of the counts quoted below
     # The counts that docs/method.md and sweeps/paper.toml quote: case 3 escaped at how many of
     # the 36 sigma x w2 points (adaptive, kappa 0.5).
     escaped = {}
@@ -248,11 +250,12 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
     from apfjax import compare
 
     comparison = compare.compare([outcome.out], axis="restore")
-    pooled = comparison.pooled
-    assert len(comparison.rows) == 144 and (pooled["only_a"], pooled["only_b"]) == (1, 107)
+    reached = comparison.rows_of("reached")
+    assert len(reached) == 144 and (sum(r["only_a"] for r in reached), sum(r["only_b"] for r in reached)) == (1, 107)
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert f"McNemar p {pooled['mcnemar_p']:.3g}" in readme and "**107** (setting, case)" in readme and "reset in **1**" in readme
-    assert f"A − B {pooled['difference']:.3f} [{pooled['diff_ci_low']:.3f}, {pooled['diff_ci_high']:.3f}]".replace("-", "−") in readme
+    assert "**107** (setting, case)" in readme and "reset in **1**" in readme
+    table_lines = compare._pooled_lines(comparison)[1].splitlines()  # the pooled table as the tool prints it
+    assert table_lines[0] in readme and next(line for line in table_lines if line.startswith("reached")) in readme
 
 
 def test_scenarios_command_writes_a_shareable_file(tmp_path):
@@ -362,3 +365,36 @@ def test_max_steps_defaults_to_the_largest_step_budget(tmp_path):
     for lam, scenario, status, n in zip(steps["lam"], steps["scenario_index"], steps["status"], steps["steps"]):
         if status == "timeout":
             assert n == budgets[lam][scenario]  # the budget ended the run, not the scan
+
+
+def case3_escapes(results) -> dict:
+    """{(restore, lam): the sigma x w2 points (adaptive, kappa 0.5) at which case 3 was reached}."""
+    table = pq.read_table(results).to_pylist()
+    escaped = {}
+    for r in table:
+        if r["scenario"] == "case3" and r["variant"] == "adaptive" and r["kappa"] == 0.5:
+            key = (r["restore"], r["lam"])
+            escaped[key] = escaped.get(key, 0) + (r["status"] == "reached")
+    return escaped
+
+
+def test_paper_sweep_counts_in_float64(tmp_path):
+    """docs/method.md quotes the float64 counts too: near-ties decide a few points."""
+    outcome = run_sweep(load_sweep(bundled_sweep("paper")), tmp_path / "paper64", dtype="float64", progress=False, report=False)
+    assert case3_escapes(outcome.results) == {("reset", 0.2): 9, ("reset", 0.1): 0, ("gradual", 0.2): 32, ("gradual", 0.1): 29}
+    method = (Path(__file__).resolve().parents[1] / "docs" / "method.md").read_text()
+    assert "float64, `--x64`, near-ties go the other way at a few points: 9 and 0, 32\n  and 29" in method
+
+
+def test_readme_best_against_best_on_the_bundled_traps(tmp_path):
+    """The README's --best example, as the tool prints it (float32, the sweep's dtype)."""
+    from apfjax import compare
+
+    spec = load_sweep(bundled_sweep("traps"))
+    assert spec.dtype == "float32"
+    outcome = run_sweep(spec, tmp_path / "traps", progress=False, report=False)
+    comparison = compare.compare([outcome.out], axis="variant", best="reached")
+    printed = compare.format_report(comparison).splitlines()
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    quoted = [line for line in printed if line.startswith(("best by", "  A chose", "  B chose", "n  ", "300 "))]
+    assert len(quoted) == 5 and all(line in readme for line in quoted), quoted
