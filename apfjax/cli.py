@@ -18,12 +18,12 @@ from pathlib import Path
 from typing import Sequence
 
 from apfjax.errors import InputError, OutputError, SweepError
-from apfjax.params import NUMERIC_FIELDS, RESTORES, VARIANTS
+from apfjax.params import COLLISION_CHECKS, NUMERIC_FIELDS, RESTORES, VARIANTS
 from apfjax.plots import FORMATS as FIGURE_FORMATS
 
 MIN_MEMORY_MB = 16  # about what a chunk of 4,096 runs (one per kernel lane) needs: 14 MB at K = 120, 10 obstacles
 PLAN_COLUMNS = ("scenario", "status", "steps", "path_length", "path_ratio", "feasible", "shortest_length", "optimality", "min_clearance",
-                "stall_events", "final_distance", "turning")
+                "stall_events", "final_distance", "turning", "max_cut", "cut_steps")
 
 
 # The library names parameters (``force=True``, ``chunk_runs=16``); the command line says
@@ -79,6 +79,7 @@ def _add_param_flags(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--K", dest="K", type=int, default=None, metavar="N", help=f"number of headings [{defaults.K}]")
     group.add_argument("--restore", choices=RESTORES, default=None, help=f"[{defaults.restore}]")
     group.add_argument("--variant", choices=VARIANTS, default=None, help=f"[{defaults.variant}]")
+    _add_flag(group, "collision_check", dest="collision_check", choices=COLLISION_CHECKS, default=None, help=f"[{defaults.collision_check}]")
 
 
 def _add_cache_flag(parser: argparse.ArgumentParser) -> None:

@@ -37,6 +37,8 @@ class Metrics(NamedTuple):
     stall_events: Count  # (...) steps that undid the previous one
     final_distance: Real  # (...) |p - goal| at the end
     turning: Real  # (...) radians, sum of the heading changes
+    max_cut: Real  # (...) max over steps and obstacles of (R + r_i - dist(o_i, step segment))+; 0 for a clean path
+    cut_steps: Count  # (...) steps whose segment comes closer than R + r_i to an obstacle centre
 
 
 METRIC_NAMES: tuple[str, ...] = Metrics._fields

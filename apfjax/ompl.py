@@ -32,6 +32,7 @@ import numpy as np
 
 from apfjax.errors import InputError, OutputError
 from apfjax.metrics import STATUS_NAMES
+from apfjax.params import NUMERIC_FIELDS
 
 # The twelve experiment columns of ompl_benchmark_statistics.py, in its order.
 EXPERIMENT_COLUMNS = (
@@ -43,7 +44,8 @@ EXPERIMENT_COLUMNS = (
 RUN_COLUMNS = (
     ("time", "REAL"), ("solved", "BOOLEAN"), ("status", "ENUM"), ("length", "REAL"), ("steps", "INTEGER"),
     ("clearance", "REAL"), ("stall_events", "INTEGER"), ("smoothness", "REAL"), ("path_ratio", "REAL"),
-    ("final_distance", "REAL"), ("optimality", "REAL"), ("feasible", "BOOLEAN"), ("scenario_index", "INTEGER"),
+    ("final_distance", "REAL"), ("max_cut", "REAL"), ("cut_steps", "INTEGER"), ("optimality", "REAL"), ("feasible", "BOOLEAN"),
+    ("scenario_index", "INTEGER"),
 )
 # Where each status sits among OMPL's planner statuses (ompl::base::PlannerStatus), for the README.
 OMPL_STATUS = {"reached": "Exact solution", "collided": "(none: an OMPL planner never returns a colliding path)",
@@ -216,7 +218,9 @@ def build(folder: Path, manifest: dict):
     run_columns = list(RUN_COLUMNS)
     if "optimality" not in cols:
         run_columns = [c for c in run_columns if c[0] not in ("optimality", "feasible")]
-    param_columns = [(column_name(f"param_{n}"), "TEXT" if n in ("variant", "restore") else ("INTEGER" if n == "K" else "REAL"))
+    if "max_cut" not in cols or "cut_steps" not in cols:  # a folder written before these metrics
+        run_columns = [c for c in run_columns if c[0] not in ("max_cut", "cut_steps")]
+    param_columns = [(column_name(f"param_{n}"), "REAL" if n in NUMERIC_FIELDS else ("INTEGER" if n == "K" else "TEXT"))
                      for n in swept]
     values = {
         "time": share, "solved": status == status_code["reached"], "status": status, "length": cols["path_length"],
@@ -226,6 +230,8 @@ def build(folder: Path, manifest: dict):
     }
     if "optimality" in cols:
         values["optimality"], values["feasible"] = cols["optimality"], cols["feasible"]
+    if "max_cut" in cols and "cut_steps" in cols:
+        values["max_cut"], values["cut_steps"] = cols["max_cut"], cols["cut_steps"]
     for (col, _), n in zip(param_columns, swept):
         values[col] = cols[n]
     experiment_id = {lab: i + 1 for i, lab in enumerate(labels)}

@@ -1,9 +1,9 @@
 """Planner parameters (docs/method.md): a pytree whose numbers are leaves and whose
-program-changing choices (``K``, ``restore``, ``variant``) are static.
+program-changing choices (``K``, ``restore``, ``variant``, ``collision_check``) are static.
 
 Every numeric field may be a scalar or a 1-D array over a leading grid axis; all
 grid-shaped fields must share that length ``G``. A new numeric value never
-recompiles; a new ``K``, ``restore`` or ``variant`` compiles once.
+recompiles; a new ``K``, ``restore``, ``variant`` or ``collision_check`` compiles once.
 """
 
 from __future__ import annotations
@@ -31,8 +31,11 @@ NUMERIC_FIELDS = (
     "eta",
     "rho0",
 )
-STATIC_FIELDS = ("K", "restore", "variant")
+STATIC_FIELDS = ("K", "restore", "variant", "collision_check")
 VARIANTS = ("adaptive", "traditional")
+# "positions": a step collides when its end position overlaps an obstacle (the paper's rule);
+# "swept": when the segment from its start to its end comes closer than R + r_i.
+COLLISION_CHECKS = ("positions", "swept")
 # Parameters a variant never reads (the method's definition, docs/method.md): a sweep does
 # not sweep them for that variant, its tables leave them empty and its heatmap titles leave
 # them out. stall_ratio is read by both: the traditional variant only counts stalls with it,
@@ -88,6 +91,9 @@ class Params:
     eta, rho0: Khatib potential gain and influence distance (traditional variant).
     K: number of headings (static).  restore: "reset" | "gradual" (static).
     variant: "adaptive" | "traditional" (static).
+    collision_check: "positions" (a step collides when its end position overlaps an
+        obstacle) | "swept" (when the segment it moves along comes closer than R + r_i)
+        (static; read by both variants).
     """
 
     w_a: Any = 1.0
@@ -104,6 +110,7 @@ class Params:
     K: int = dataclasses.field(default=120, metadata=dict(static=True))
     restore: str = dataclasses.field(default="reset", metadata=dict(static=True))
     variant: str = dataclasses.field(default="adaptive", metadata=dict(static=True))
+    collision_check: str = dataclasses.field(default="positions", metadata=dict(static=True))
 
     def replace(self, **changes: Any) -> "Params":
         return dataclasses.replace(self, **changes)
@@ -126,6 +133,9 @@ class Params:
             raise InputError(f"must be one of {RESTORES}, got {short(self.restore)}", source=source, field="restore")
         if self.variant not in VARIANTS:
             raise InputError(f"must be one of {VARIANTS}, got {short(self.variant)}", source=source, field="variant")
+        if self.collision_check not in COLLISION_CHECKS:
+            raise InputError(f"must be one of {COLLISION_CHECKS}, got {short(self.collision_check)}", source=source,
+                             field="collision_check")
         for name in NUMERIC_FIELDS:
             value = getattr(self, name)
             try:
@@ -168,11 +178,11 @@ class Params:
     def stack(cls, points) -> "Params":
         """Grid points (dicts of every parameter, as a sweep's ``grid_point`` gives them)
         as one Params whose numeric fields are ``(G,)`` float64 arrays. The points must
-        share ``K``, ``restore`` and ``variant`` (one compiled program)."""
+        share ``K``, ``restore``, ``variant`` and ``collision_check`` (one compiled program)."""
         points = list(points)
         statics = {f: points[0][f] for f in STATIC_FIELDS}
         if any(p[f] != statics[f] for p in points for f in STATIC_FIELDS):
-            raise ValueError("grid points of one Params must share K, restore and variant")
+            raise ValueError(f"grid points of one Params must share {', '.join(STATIC_FIELDS)}")
         numeric = {f: np.array([p[f] for p in points], dtype=np.float64) for f in NUMERIC_FIELDS}
         return cls(**numeric, **statics)
 
@@ -189,8 +199,8 @@ _registered = False
 
 
 def register_pytree() -> None:
-    """Make :class:`Params` a JAX pytree (numeric fields the leaves, K / restore / variant
-    static), once. Called by every apfjax module that hands Params to JAX, and here at
+    """Make :class:`Params` a JAX pytree (numeric fields the leaves, K / restore / variant /
+    collision_check static), once. Called by every apfjax module that hands Params to JAX, and here at
     import when JAX is already loaded; this module does not import JAX itself, so that
     reading and checking parameters costs no JAX start-up."""
     global _registered

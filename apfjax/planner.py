@@ -7,8 +7,10 @@ NumPy results) is :func:`apfjax.rollouts.rollout`, the sweep's work-queue kernel
 :mod:`apfjax.sweep_kernel`, and the metrics are defined in :mod:`apfjax.metrics`.
 
 Per scenario and parameter point (docs/method.md): pick the heading of least total
-potential (ties to the lowest index), step, test collision then arrival, count a stall
-when the step undoes the previous one, adapt ``w2cur``. A finished run is frozen.
+potential (ties to the lowest index), step, test collision (at the new position, or along
+the step's segment with ``collision_check = "swept"``) then arrival, count a stall when
+the step undoes the previous one, adapt ``w2cur``, and keep the deepest cut of a step's
+segment into an obstacle whichever rule decides. A finished run is frozen.
 Nothing raises inside ``jit``; statuses come back as integer codes.
 """
 
@@ -51,6 +53,9 @@ class PlanState(NamedTuple):
     turning: jax.Array  # () radians
     last_heading: jax.Array  # () int32, -1 before the first step
     min_clearance: jax.Array  # () over visited positions; +inf without obstacles
+    p_cut: jax.Array  # () max over present obstacles of (R + r_i - |p - o_i|)+, the cut at p
+    max_cut: jax.Array  # () max over the steps taken of their segments' cuts
+    cut_steps: jax.Array  # () int32 steps whose segment has a positive cut
 
 
 class StepRecord(NamedTuple):
@@ -79,7 +84,8 @@ def heading_constant(K: int, dtype):
 def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
     """The state before the first step of one run (one scenario, one parameter point)."""
     dtype = scenario.start.dtype
-    clear = _min_clearance(potentials.obstacle_distances(scenario.start, scenario), scenario)
+    dist = potentials.obstacle_distances(scenario.start, scenario)
+    clear = _min_clearance(dist, scenario)
     return PlanState(
         p=scenario.start,
         p_prev=scenario.start,
@@ -91,6 +97,9 @@ def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
         turning=jnp.asarray(0, dtype),
         last_heading=jnp.asarray(-1, jnp.int32),
         min_clearance=clear,
+        p_cut=_deepest_cut(scenario.robot_radius + scenario.obstacle_radius - dist, scenario),
+        max_cut=jnp.asarray(0, dtype),
+        cut_steps=jnp.asarray(0, jnp.int32),
     )
 
 
@@ -146,7 +155,16 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
     p_next = state.p + params.lam * chosen[:2]
 
     dist = potentials.obstacle_distances(p_next, scenario)
-    collided = jnp.any(scenario.obstacle_mask & (dist < scenario.robot_radius + scenario.obstacle_radius))
+    gap = scenario.robot_radius + scenario.obstacle_radius  # (M,)
+    # The segment's cut: its closest point to an obstacle is p, p_next or a point between
+    # (where the projection falls inside), so its deepest cut is the largest of the three;
+    # p's was kept from the step that arrived there (or the start's).
+    end_cut = _deepest_cut(gap - dist, scenario)
+    step_cut = jnp.maximum(jnp.maximum(state.p_cut, end_cut), _interior_cut(state.p, p_next, gap, scenario))
+    if params.collision_check == "swept":
+        collided = step_cut > 0
+    else:
+        collided = jnp.any(scenario.obstacle_mask & (dist < gap))
     reached = _norm(p_next - scenario.goal) <= params.goal_ratio * params.lam
     status = jnp.where(collided, COLLIDED, jnp.where(reached, REACHED, RUNNING)).astype(jnp.int32)
 
@@ -177,6 +195,9 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
         turning=state.turning + turn.astype(state.turning.dtype),
         last_heading=k,
         min_clearance=jnp.minimum(state.min_clearance, clear),
+        p_cut=end_cut,
+        max_cut=jnp.maximum(state.max_cut, step_cut),
+        cut_steps=state.cut_steps + (step_cut > 0).astype(jnp.int32),
     )
     record = StepRecord(position=jnp.where(active, p_next, state.p), w2cur=state.w2cur, heading=jnp.where(active, k, -1))
     state = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, state)
@@ -221,6 +242,8 @@ def run_metrics(state: PlanState, scenario: ScenarioBatch) -> Metrics:
         stall_events=state.stall_events,
         final_distance=_norm(state.p - scenario.goal),
         turning=state.turning,
+        max_cut=state.max_cut,
+        cut_steps=state.cut_steps,
     )
 
 
@@ -232,6 +255,28 @@ def _min_clearance(dist, scenario: ScenarioBatch):
     """() min over present obstacles of ``dist - r_i - R``; +inf without obstacles. dist: (M,)."""
     clear = jnp.where(scenario.obstacle_mask, dist - scenario.obstacle_radius - scenario.robot_radius, jnp.inf)
     return jnp.min(clear, initial=jnp.inf)
+
+
+def _deepest_cut(cut, scenario: ScenarioBatch):
+    """() ``max(0, max over present obstacles of cut)``; 0 without obstacles. cut: (M,)."""
+    deepest = jnp.max(jnp.where(scenario.obstacle_mask, cut, -jnp.inf), initial=-jnp.inf)
+    return jnp.maximum(deepest, 0.0).astype(cut.dtype)
+
+
+def _interior_cut(p, p_next, gap, scenario: ScenarioBatch):
+    """() the deepest cut ``max(0, gap_i - dist(o_i, line))`` over present obstacles whose
+    projection onto the step from p to p_next (2,) falls strictly inside it; gap: (M,).
+
+    ``dist(o, line) = |(o - p) x d| / |d|`` with ``d = p_next - p``: no square root per
+    obstacle (the endpoints' distances are the step's others), and no cancellation. Where
+    the projection falls outside the step the closest point is an endpoint."""
+    d = p_next - p
+    dd = d[0] * d[0] + d[1] * d[1]
+    a = scenario.obstacle_xy - p  # (M, 2)
+    along = a[:, 0] * d[0] + a[:, 1] * d[1]
+    across = jnp.abs(a[:, 0] * d[1] - a[:, 1] * d[0]) * (1.0 / jnp.sqrt(dd))
+    inside = (along > 0) & (along < dd)
+    return _deepest_cut(jnp.where(inside, gap - across, -jnp.inf), scenario)
 
 
 def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True, grid: bool = False,

@@ -103,7 +103,7 @@ def map_variant(fixed: dict, fixed_params: dict, x: str | None, y: str | None) -
 
 def is_rate(metric: str) -> bool:
     """Rates and their interval bounds lie in [0, 1] and are drawn on that fixed scale."""
-    return metric.endswith(("_rate", "_rate_feasible", "_ci_low", "_ci_high"))
+    return metric.endswith(("_rate", "_rate_feasible", "_rate_clean", "_ci_low", "_ci_high"))
 
 
 def metric_label(metric: str) -> str:

@@ -9,7 +9,7 @@ steps them together until all have finished, writing their trajectories as it go
 (:func:`run_lanes`), so that a small sweep's recording needs no second program.
 :func:`replay` rolls chosen runs out again with :func:`run_lanes`, for the runs of larger
 chunks. Every program takes the restore rule as a traced value (one program serves both
-rules); the variant and ``K`` stay static. No I/O: the sweep writes the tables
+rules); the variant, ``K`` and the collision check stay static. No I/O: the sweep writes the tables
 (:mod:`apfjax.sweep.chunks`) and the recording logs the trajectories
 (:mod:`apfjax.recording`).
 """
@@ -333,7 +333,7 @@ def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray,
            *, max_steps: int, dtype: str = "float32"):
     """Roll out the chosen runs again, keeping their trajectories (:func:`run_lanes`).
 
-    Runs are grouped by program (``K``, ``variant``; the restore rule is a traced value)
+    Runs are grouped by program (``K``, ``variant``, ``collision_check``; the restore rule is a traced value)
     and replayed in padded batches of at most REPLAY_BATCH. Returns (positions (R,
     max_steps + 1, 2), w2cur (R, max_steps), status (R,), steps (R,)) in the order given.
     """
@@ -345,7 +345,7 @@ def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray,
     programs = {}
     for r, g in enumerate(grid_index):
         p = points[g]
-        programs.setdefault((p["K"], p["variant"]), []).append(r)
+        programs.setdefault((p["K"], p["variant"], p["collision_check"]), []).append(r)
     for rows in programs.values():
         rows = np.asarray(rows)
         size = min(REPLAY_BATCH, 1 << (len(rows) - 1).bit_length())  # one padded shape per program

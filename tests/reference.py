@@ -3,7 +3,9 @@
 Written straight from the method's text (docs/method.md), without importing apfjax, so that the tests compare
 two implementations rather than one with itself. Direct forms throughout: candidates
 ``c = p + lam u``, ``|c - o|`` from coordinates, the max over obstacles of the ``exp``
-values (not the one-``exp`` shortcut).
+values (not the one-``exp`` shortcut), a step's cut from the closest point of its segment
+(the projection clamped to [0, 1]; the planner takes the larger of its ends' and its
+interior's instead).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 DEFAULTS = dict(
     w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, K=120, kappa=0.5, stall_ratio=1.5, goal_ratio=1.0,
     w2_floor_ratio=1e-3, restore="reset", budget_ratio=10.0, eta=10.0, rho0=2.0, variant="adaptive",
+    collision_check="positions",
 )
 
 
@@ -72,6 +75,20 @@ def clearance_at(p, scenario):
     return min((math.hypot(p[0] - ox, p[1] - oy) - r - R for ox, oy, r, _ in scenario["obstacles"]), default=math.inf)
 
 
+def segment_cut(p, q, scenario):
+    """max(0, max over obstacles of R + r - dist(o, [p, q])): the deepest penetration of the
+    step from p to q, from the closest point of the segment (projection clamped to [0, 1])."""
+    R = scenario["robot_radius"]
+    d = q - p
+    deepest = 0.0
+    for ox, oy, r, _ in scenario["obstacles"]:
+        o = np.array([ox, oy])
+        t = min(max(float(np.dot(o - p, d)) / float(np.dot(d, d)), 0.0), 1.0)
+        closest = p + t * d
+        deepest = max(deepest, R + r - math.hypot(*(o - closest)))
+    return deepest
+
+
 def next_w2(w2cur, stall, prm):
     if prm["variant"] != "adaptive":
         return w2cur
@@ -96,6 +113,7 @@ def plan(scenario: dict, params: dict, max_steps: int) -> dict:
     status = "timeout"
     chosen, w2_used, positions = [], [], [start.copy()]
     stalls, length, turning = 0, 0.0, 0.0
+    max_cut, cut_steps = 0.0, 0
     clearance = clearance_at(start, scenario)
     for _ in range(budget):
         u = potential(p, w2cur, scenario, prm, table)
@@ -110,10 +128,13 @@ def plan(scenario: dict, params: dict, max_steps: int) -> dict:
             dk = abs(k - chosen[-2]) % prm["K"]
             turning += min(dk, prm["K"] - dk) * 2 * math.pi / prm["K"]
         clearance = min(clearance, clearance_at(p_next, scenario))
+        cut = segment_cut(p, p_next, scenario)
+        max_cut = max(max_cut, cut)
+        cut_steps += int(cut > 0)
         w2cur = next_w2(w2cur, stall, prm)
         p_prev, p = p, p_next
         positions.append(p.copy())
-        if collided_at(p, scenario):
+        if cut > 0 if prm["collision_check"] == "swept" else collided_at(p, scenario):
             status = "collided"
             break
         if math.hypot(*(p - goal)) <= prm["goal_ratio"] * lam:
@@ -132,6 +153,8 @@ def plan(scenario: dict, params: dict, max_steps: int) -> dict:
         min_clearance=clearance,
         final_distance=math.hypot(*(p - goal)),
         turning=turning,
+        max_cut=max_cut,
+        cut_steps=cut_steps,
     )
 
 

@@ -21,6 +21,7 @@ pytestmark = pytest.mark.slow  # compiles both kernels: left out of the quick lo
 DOCUMENTED = {
     "status": pa.string(), "steps": pa.int32(), "path_length": pa.float64(), "path_ratio": pa.float64(),
     "min_clearance": pa.float64(), "stall_events": pa.int32(), "final_distance": pa.float64(), "turning": pa.float64(),
+    "max_cut": pa.float64(), "cut_steps": pa.int32(),
 }
 
 

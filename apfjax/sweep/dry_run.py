@@ -17,6 +17,7 @@ import numpy as np
 
 from apfjax import limits as sizing
 from apfjax.limits import Limits
+from apfjax.params import Params
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep import runner
 from apfjax.sweep.folder import check_unlocked
@@ -35,6 +36,7 @@ class Program:
     kind: str  # "block" or "queue"
     variant: str
     K: int
+    collision_check: str
     chunks: int
     runs: int
     cached: bool | None  # None: the compile cache is off
@@ -131,7 +133,7 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
                 else:  # the lanes work through the runs' steps together
                     lane_steps = chunk.runs * (float(steps.mean()) + REFILL_IDLE_STEPS)
                     estimate_s += per_loop_step * lane_steps / min(kernel.lanes, chunk.shape[0] * chunk.shape[1])
-        programs.append(Program(kind, key[1], key[0], len(members), sum(c.runs for c, _ in members), cached, compile_s, n,
+        programs.append(Program(kind, key[1], key[0], key[2], len(members), sum(c.runs for c, _ in members), cached, compile_s, n,
                                 calibration_s, estimate_s))
     shape_runs = plan.chunks[0].shape[0] * plan.chunks[0].shape[1]
     memory = chunking.bytes_per_run(max(spec.values("K")), scenarios.capacity) * shape_runs
@@ -178,7 +180,8 @@ def format_dry_run(d: DryRun) -> str:
         state = "" if p.cached is None else (" cached," if p.cached else " compiled now,")
         calibration = (f"; {p.calibration_runs} runs in {p.calibration_s:.3f} s, chunks about {p.estimate_s:.2f} s"
                        if p.calibration_runs and p.calibration_s else "")
-        lines.append(f"  {p.kind} {p.variant} K={p.K}: {p.chunks:,} chunks, {p.runs:,} runs;{state} {p.compile_s:.2f} s"
+        check = "" if p.collision_check == Params().collision_check else f" collision_check={p.collision_check}"
+        lines.append(f"  {p.kind} {p.variant} K={p.K}{check}: {p.chunks:,} chunks, {p.runs:,} runs;{state} {p.compile_s:.2f} s"
                      f"{calibration}")
     lines.append(f"working memory: about {d.memory_mb:,.0f} MB per chunk; recording: {d.logged_runs:,} runs logged "
                  f"(about {d.recording_mb:,.0f} MB); heatmaps: {d.heatmaps}")

@@ -43,7 +43,7 @@ def program_of(inputs: ChunkInputs, lanes: int) -> tuple:
 
 
 class Kernel:
-    """Compiles and runs chunks; one compiled program per (variant, K, dtype, shape, program kind)."""
+    """Compiles and runs chunks; one compiled program per (variant, K, collision check, dtype, shape, program kind)."""
 
     LANES = 4096
 
@@ -58,7 +58,7 @@ class Kernel:
     def programs(self, inputs: ChunkInputs) -> tuple:
         """The key of the program that runs ``inputs`` (chunks with equal keys share one)."""
         params = inputs.params
-        return (params.K, params.variant, inputs.dtype, inputs.max_steps, inputs.chunk.shape, inputs.scenarios.capacity,
+        return (params.K, params.variant, params.collision_check, inputs.dtype, inputs.max_steps, inputs.chunk.shape, inputs.scenarios.capacity,
                 *program_of(inputs, self.lanes))
 
     def arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):

@@ -36,7 +36,7 @@ def below_reference(reached: np.ndarray, path_length: np.ndarray, final_distance
 
 def param_types() -> dict[str, pa.DataType]:
     types = {f: pa.float64() for f in NUMERIC_FIELDS}
-    types.update(K=pa.int32(), restore=pa.string(), variant=pa.string())
+    types.update(K=pa.int32(), restore=pa.string(), variant=pa.string(), collision_check=pa.string())
     return {f: types[f] for f in ALL_PARAMS}
 
 
@@ -131,6 +131,7 @@ def _summary_row(c: dict, dtype: str) -> dict:
     flo, fhi = wilson_interval(kf, nf)
     below = below_reference(ok, c["path_length"], c["final_distance"], c["shortest_length"], dtype)
     optimal = c["optimality"][ok & feasible]
+    cut = c["max_cut"] > 0 if "max_cut" in c else None  # (a results table written before max_cut has none)
     return dict(
         runs=n,
         success_rate=k / n,
@@ -146,6 +147,8 @@ def _summary_row(c: dict, dtype: str) -> dict:
         success_feasible_ci_high=fhi,
         median_optimality_success=float(np.median(optimal)) if len(optimal) else math.nan,
         below_reference_runs=int(below.sum()),
+        cut_runs=int(cut.sum()) if cut is not None else None,
+        success_rate_clean=float((ok & ~cut).mean()) if cut is not None else math.nan,
     )
 
 
@@ -161,7 +164,9 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     labels = spec.source_labels
     rows: list[dict] = []
     columns = ["grid_index", "source", "status", "steps", "path_ratio", "path_length", "final_distance", "feasible",
-               "shortest_length", "optimality"]
+               "shortest_length", "optimality", "max_cut"]
+    pf = pq.ParquetFile(results_path)
+    columns = [c for c in columns if c != "max_cut" or c in pf.schema_arrow.names]  # (not in a table written before it)
     values = columns[2:]
     state: dict = {"g": None}
 
@@ -178,7 +183,6 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
                     rows.append({"grid_index": state["g"], **params, "source": label,
                                  **_summary_row({k: v[mine] for k, v in c.items()}, spec.dtype)})
 
-    pf = pq.ParquetFile(results_path)
     for batch in pf.iter_batches(columns=columns, batch_size=65536):
         g = batch.column("grid_index").to_numpy()
         arrays = {k: (np.asarray(batch.column(k).to_pylist(), dtype=object) if k in ("status", "source")

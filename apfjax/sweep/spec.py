@@ -17,6 +17,7 @@ kappa = 0.5
 sigma = [0.5, 1.0, 2.0]                # (of the axes that variant reads)
 w2 = {start = 50, stop = 800, num = 5, scale = "log"}
 restore = ["reset", "gradual"]
+collision_check = ["positions", "swept"]   # or fixed in [params]; default "positions"
 [heatmap]                              # optional: the two axes of the heatmaps
 x = "sigma"
 y = "w2"
@@ -41,7 +42,7 @@ import numpy as np
 from apfjax.errors import InputError, short
 from apfjax.generators import GENERATORS, check_args, generate
 from apfjax.limits import MAX_STEPS, finite_float, is_number
-from apfjax.params import NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params, reads
+from apfjax.params import COLLISION_CHECKS, NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params, reads
 from apfjax.scenarios import Scenarios, load_scenarios, read_text_file
 
 TOP_KEYS = ("name", "description", "max_steps", "dtype", "scenarios", "params", "grid", "heatmap")
@@ -52,7 +53,7 @@ SUMMARY_COLUMNS = (  # summary.csv's metrics per grid point and source (any of t
     "runs", "success_rate", "collision_rate", "timeout_rate", "success_ci_low", "success_ci_high",
     "median_steps_success", "median_path_ratio_success",
     "feasible_runs", "success_rate_feasible", "success_feasible_ci_low", "success_feasible_ci_high", "median_optimality_success",
-    "below_reference_runs",
+    "below_reference_runs", "cut_runs", "success_rate_clean",
 )
 DEFAULT_HEATMAP_METRICS = ("success_rate", "collision_rate", "timeout_rate", "success_rate_feasible")
 MAX_STEPS_LIMIT = MAX_STEPS
@@ -395,6 +396,9 @@ def _check_param_value(name, value, path, key):
     elif name == "variant":
         if value not in VARIANTS:
             raise _fail(path, key, f"must be one of {', '.join(VARIANTS)}, got {short(value)}")
+    elif name == "collision_check":
+        if value not in COLLISION_CHECKS:
+            raise _fail(path, key, f"must be one of {', '.join(COLLISION_CHECKS)}, got {short(value)}")
     else:
         if not is_number(value):
             raise _fail(path, key, f"must be a number, got {short(value)}")
@@ -454,7 +458,7 @@ def _parse_grid(raw, params, path) -> list[Axis]:
         except InputError as exc:
             raise _fail(path, key, exc.detail) from None
         axes.append(Axis(name, tuple(values)))
-    # Categorical axes outermost: each (variant, restore, K) is one contiguous block.
+    # Categorical axes outermost: each (variant, restore, K, collision_check) is one contiguous block.
     return [a for a in axes if a.categorical] + [a for a in axes if not a.categorical]
 
 
