@@ -96,6 +96,8 @@ SPLIT_SEED = 0
 # The names compare writes into a folder: only these are ever replaced or removed there.
 OWN_NAME = re.compile(r"compare\.csv|difference(_[A-Za-z0-9._=-]*)?\.png")
 RESULTS, SWEEP, REFERENCE = "results.parquet", "sweep.toml", "reference.parquet"
+# A run folder's report shows the comparisons written here (relative to the folder).
+REPORTED_CSV = re.compile(r"compare/([^/]+(?:/[^/]+)*)/compare\.csv")
 MINUS = "\u2212"
 CMAP = "RdBu"  # diverging, white at 0; reversed where lower is better, so that blue is always A better
 
@@ -340,6 +342,7 @@ class Comparison:
     heatmap: tuple  # (x, y) preferred axes
     folder: Path | None  # where the files go by default (None: --out is needed)
     best: dict | None = None  # --best: {"metric", "seed", "chosen_on", "compared_on", "a", "b"} (the chosen settings)
+    sources: tuple = ()  # the folders compared (a comparison is written into one of them, or outside every run folder)
 
     @property
     def constants(self) -> dict:
@@ -598,7 +601,8 @@ def compare(dirs, *, axis: str | None = None, values=None, outcome: str | None =
         raise sides.no_match()
     rows, pooled = measure_rows(sides.run_a, sides.run_b, settings, columns, measures)
     return Comparison(sides.title, sides.label_a, sides.label_b, key, only_a, only_b, columns, settings, measures, rows, pooled,
-                      _named([sides.run_a, sides.run_b]), sides.run_a.heatmap, sides.folder)
+                      _named([sides.run_a, sides.run_b]), sides.run_a.heatmap, sides.folder, None,
+                      (sides.run_a.folder, sides.run_b.folder))
 
 
 @dataclasses.dataclass
@@ -631,6 +635,9 @@ def _axis_sides(folder: Path, axis: str, values) -> Sides:
         swept = ", ".join(run.grid) or "none"
         raise InputError(f"{axis} is not swept in this sweep (its axes: {swept})", source=sweep_file, field="--axis")
     axis_values = list(run.grid[axis])
+    if len(axis_values) < 2:
+        raise InputError(f"{axis} has one value in this sweep ({', '.join(_format(v) for v in axis_values)}): there is nothing "
+                         "to compare along it", source=sweep_file, field="--axis")
     if values is None:
         if len(axis_values) != 2:
             raise InputError(f"{axis} has {len(axis_values)} values ({', '.join(_format(v) for v in axis_values)}); say which "
@@ -681,6 +688,9 @@ def _folder_sides(folder_a: Path, folder_b: Path) -> Sides:
         if run_a.manifest.get(what) != run_b.manifest.get(what):
             extra_a.append(f"{what} {run_a.manifest.get(what)}")
             extra_b.append(f"{what} {run_b.manifest.get(what)}")
+    if not extra_a and run_a.points == run_b.points:
+        raise InputError(f"runs the same settings as {folder_a} (the same parameters, dtype and step limit): nothing tells A "
+                         "from B; to compare two settings of one sweep, give one folder and --axis", source=str(folder_b), field="DIR_B")
     name_a, name_b = folder_a.name, folder_b.name
     if name_a == name_b:
         name_a, name_b = str(folder_a), str(folder_b)
@@ -763,7 +773,8 @@ def _compare_best(sides: Sides, measures, best: str, seed: int) -> Comparison:
             "a": {c: v for c, v in pa.items() if v is not None}, "b": {c: v for c, v in pb.items() if v is not None},
             "score_a": score_a, "score_b": score_b, "swept": sorted({*run_a.grid, *run_b.grid})}
     return Comparison(sides.title, f"{sides.label_a}, best by {best}", f"{sides.label_b}, best by {best}", [], [], [], columns,
-                      [setting], measures, rows, pooled, _named([run_a, run_b]), run_a.heatmap, sides.folder, info)
+                      [setting], measures, rows, pooled, _named([run_a, run_b]), run_a.heatmap, sides.folder, info,
+                      (run_a.folder, run_b.folder))
 
 
 
@@ -1047,8 +1058,13 @@ def write(comp: Comparison, out=None) -> Written:
     if out is None and comp.folder is None:
         raise InputError("is needed to compare two folders (where compare.csv and the heatmaps go)", source="command line",
                          field="--out")
+    if out is not None and not str(out).strip():
+        raise InputError("is empty; name the folder for compare.csv and the heatmaps", source="command line", field="--out")
     out = Path(out) if out is not None else comp.folder
     owner = owning_run_folder(out)
+    if owner is not None and comp.sources and not any(_same_folder(owner[0], f) for f in comp.sources):
+        raise InputError(f"is inside the apfjax run folder {owner[0]}, which this comparison does not compare; a comparison goes "
+                         "into a folder it compares or outside every run folder", source=str(out), field="--out")
     _check_destination(out, owner)
     figures = plan_figures(comp)
     names = [CSV, *(f.name for f in figures)]
@@ -1058,10 +1074,16 @@ def write(comp: Comparison, out=None) -> Written:
         if foreign:
             raise InputError(f"holds {', '.join(foreign[:3])}, which apfjax compare did not write there (no {MARKER} lists "
                              "it); choose another --out", source=str(out), field="--out")
+        made = _missing_folders(out)
         make_folder(out, "--out")
-        _mark(out, sorted({*ours, *names}))  # listed before written
-        left = sorted(p.name for p in out.iterdir() if p.is_file() and OWN_NAME.fullmatch(p.name) and p.name not in names)
-        _write_files(comp, out, figures)
+        try:
+            _mark(out, sorted({*ours, *names}))  # listed before written
+            left = sorted(p.name for p in out.iterdir() if p.is_file() and OWN_NAME.fullmatch(p.name) and p.name not in names)
+            _write_files(comp, out, figures)
+        except BaseException:
+            if made:  # a folder this compare made: nothing of it is left behind
+                _remove_made(out, [*names, MARKER], made)
+            raise
         return Written(out, out / CSV, [out / f.name for f in figures], None, left)
     folder, rel = owner
     listed = [f"{rel}/{n}" if rel else n for n in names]
@@ -1076,8 +1098,16 @@ def write(comp: Comparison, out=None) -> Written:
         earlier = [n for n in manifest["files"] if n.rpartition("/")[0] == rel and OWN_NAME.fullmatch(n.rpartition("/")[2])]
         manifest["files"] = list(dict.fromkeys([*manifest["files"], *listed]))
         runfolder.write_manifest(folder, manifest)  # listed before written
+        made = _missing_folders(out)
         make_folder(out, "--out")
-        _write_files(comp, out, figures)
+        try:
+            _write_files(comp, out, figures)
+        except BaseException:
+            if made:  # unlisted again, and the folders this compare made removed: as before the command
+                _remove_made(out, names, made)
+                manifest["files"] = [n for n in manifest["files"] if n not in listed or n in earlier]
+                runfolder.write_manifest(folder, manifest)
+            raise
         from apfjax.files import sha256_file
 
         sums = {n: v for n, v in (manifest.get("compare_outputs") or {}).items() if n not in earlier}
@@ -1094,6 +1124,32 @@ def write(comp: Comparison, out=None) -> Written:
     finally:
         lock.release()
     return Written(out, out / CSV, [out / f.name for f in figures], folder, [])
+
+
+def _same_folder(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
+
+
+def _missing_folders(out: Path) -> list:
+    """``out`` and its parents that do not exist yet, deepest first (what make_folder will make)."""
+    return [p for p in (out, *out.parents) if not os.path.lexists(p)]
+
+
+def _remove_made(out: Path, names: list, made: list) -> None:
+    """Remove the files ``names`` this compare wrote into ``out``, a folder it made, then the
+    folders ``made`` once empty; never anything else."""
+    for name in names:
+        path = out / name
+        if path.is_file() and not path.is_symlink():
+            path.unlink(missing_ok=True)
+    for folder in made:
+        try:
+            folder.rmdir()  # only an empty folder
+        except OSError:
+            break
 
 
 def _marked(out: Path) -> set:
@@ -1221,6 +1277,15 @@ def _best_lines(comp: Comparison) -> list:
     return lines
 
 
+def _shown_in_report(written: Written) -> bool:
+    """Whether the run folder's report shows this comparison (it reads compare/NAME/compare.csv)."""
+    try:
+        rel = Path(os.path.abspath(written.csv)).relative_to(os.path.abspath(written.owner)).as_posix()
+    except ValueError:
+        return False
+    return REPORTED_CSV.fullmatch(rel) is not None
+
+
 def format_report(comp: Comparison, written: Written | None = None, top: int = TOP) -> str:
     """The printed summary: what A and B are and what was matched, the settings where
     they differ most (by Holm-adjusted p), the pooled rows, and where the files are."""
@@ -1257,7 +1322,7 @@ def format_report(comp: Comparison, written: Written | None = None, top: int = T
         figs = len(written.figures)
         lines.append(f"wrote {written.csv} and {figs} difference heatmap{'s' if figs != 1 else ''}"
                      + (f" in {written.folder}" if figs else ""))
-        if written.owner is not None:
+        if written.owner is not None and _shown_in_report(written):
             lines.append(f"apfjax report {written.owner} adds this comparison to {written.owner / 'report.html'}")
         if written.left:
             lines.append(f"note: {written.folder} also holds {len(written.left)} file(s) this compare did not write "

@@ -19,7 +19,7 @@ from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 FIGURES = {
     "paper_reset_lam0.1.png": "heatmaps/success_rate_variant=adaptive_restore=reset_kappa=0.5_lam=0.1.png",
     "paper_gradual_lam0.1.png": "heatmaps/success_rate_variant=adaptive_restore=gradual_kappa=0.5_lam=0.1.png",
-    "paper_reset_vs_gradual_lam0.1.png": "compare/restore/difference_lam=0.1_kappa=0.5.png",
+    "paper_reset_vs_gradual_lam0.1.png": "compare/restore/difference_reached_lam=0.1_kappa=0.5.png",
 }
 
 

@@ -502,6 +502,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
     (linked / "compare").symlink_to(tmp_path / "elsewhere")
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
+    same = copy_run(folder_b, tmp_path / "same")  # a copy: the same settings
     out = tmp_path / "out"
     cases = [
         ([str(tmp_path / "nope"), "--axis", "restore"], "does not exist"),
@@ -528,8 +529,11 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
         ([str(folder_b), "--axis", "restore", "--best", "fastest"], "--best: 'fastest' is neither an outcome"),
         ([str(folder_b), "--axis", "restore", "--best", "steps", "--split-seed", "x"], "--split-seed: must be an integer"),
         ([str(folder_b), "--axis", "restore", "--best", "steps", "--split-seed", "-1"], "--split-seed: must be an integer >= 0"),
+        ([str(folder_b), "--axis", "restore", "--out", ""], "--out: is empty"),
+        ([str(folder_a), "--axis", "restore", "--out", str(folder_b / "compare" / "x")], "which this comparison does not compare"),
+        ([str(folder_b), str(same), "--out", str(out)], "DIR_B: runs the same settings as"),
     ]
-    folders = [folder_a, folder_b, plain, unfinished, renamed, moved, apart, linked, tmp_path / "elsewhere"]
+    folders = [folder_a, folder_b, plain, unfinished, renamed, moved, apart, linked, tmp_path / "elsewhere", same]
     before = {str(f): tree(f) for f in folders}
     for args, words in cases:
         rc, captured = run_main(capsys, "compare", *args)
@@ -724,3 +728,43 @@ def test_split_is_stratified_by_source():
     choose = split_scenes(sources, present, 0)
     assert choose[:10].sum() == 4 and choose[10:17].sum() == 3 and choose[17:].sum() == 0 and not choose[3]
     assert np.array_equal(choose, split_scenes(sources, present, 0))
+
+
+@pytest.mark.slow
+def test_a_failed_write_leaves_nothing_and_the_report_line_only_where_it_shows(sweeps, tmp_path, monkeypatch):
+    from apfjax import compare
+    from apfjax.errors import OutputError
+
+    _, original = sweeps["b"]
+    folder = copy_run(original, tmp_path / "b")
+    manifest_before = (folder / "manifest.json").read_bytes()
+    comp = compare.compare([folder], axis="restore")
+
+    def full_disk(comp, out, figures):
+        (out / "compare.csv").write_text("partial")  # a file begun, then the disk is full
+        raise OutputError(out / "difference.png", OSError(28, "No space left on device"))
+
+    monkeypatch.setattr(compare, "_write_files", full_disk)
+    for out in (folder / "compare" / "restore", tmp_path / "outside" / "deep"):
+        with pytest.raises(OutputError):
+            compare.write(comp, out)
+        assert not out.exists()  # the folder it made is gone, and its parents it made
+    assert not (folder / "compare").exists() and not (tmp_path / "outside").exists()
+    assert (folder / "manifest.json").read_bytes() == manifest_before  # listed, then unlisted again
+    monkeypatch.undo()
+    written = compare.write(comp, folder / "elsewhere")  # inside the folder, where its report does not look
+    assert "apfjax report" not in compare.format_report(comp, written)
+    written = compare.write(comp)
+    assert f"apfjax report {folder} adds this comparison" in compare.format_report(comp, written)
+
+
+@pytest.mark.slow
+def test_an_axis_with_one_value_is_refused(tmp_path, jax_cache, sweeps):
+    path, _ = sweeps["b"]
+    one = tmp_path / "one.toml"
+    one.write_text(path.read_text().replace('restore = ["reset", "gradual"]', 'restore = ["reset"]'))
+    (tmp_path / "scenes.json").write_bytes((path.parent / "scenes.json").read_bytes())
+    assert run_cli(jax_cache, "sweep", str(one), "--out", str(tmp_path / "run"), "--trajectories", "none", "--quiet").returncode == 0
+    done = run_cli(jax_cache, "compare", str(tmp_path / "run"), "--axis", "restore")
+    assert done.returncode == 2 and "restore has one value in this sweep (reset): there is nothing to compare" in done.stderr
+    assert done.stderr.count("\n") == 1 and not (tmp_path / "run" / "compare").exists()

@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import datetime
 import html
-import re
 import time
 from pathlib import Path
 
+from apfjax.compare import REPORTED_CSV
 from apfjax.errors import InputError
 from apfjax.sweep import folder as runfolder
 
 REPORT = "report.html"
-COMPARE_CSV = re.compile(r"compare/([^/]+(?:/[^/]+)*)/compare\.csv")
+COMPARE_CSV = REPORTED_CSV  # the comparisons a report shows
 FILE_NOTES = {
     "results.parquet": "one row per run: parameters, outcome and metrics, the shortest-path reference",
     "summary.csv": "one row per grid point (and scenario source): rates, Wilson intervals, medians",
