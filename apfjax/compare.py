@@ -201,7 +201,8 @@ def _read_results(path: Path) -> tuple:
         raise InputError("is missing from the results table", source=str(path), field=missing[0])
     params = [c for c in ALL_PARAMS if c in names_in]  # a parameter newer than the folder: null throughout
     extra = ["source"] if "source" in names_in else []
-    columns = [*ID_COLUMNS, *extra, *params]
+    counts = [c for c, kind in METRIC_KINDS.items() if kind == "count" and c in names_in]  # checked: integers >= 0
+    columns = [*ID_COLUMNS, *extra, *params, *counts]
     statuses = pa.array(list(OUTCOMES), pa.string())
     points, names = {}, {}
     gs, ss, codes = [], [], []
@@ -213,6 +214,10 @@ def _read_results(path: Path) -> tuple:
             if code.null_count:
                 bad = batch.column("status").filter(pc.is_null(code)).to_pylist()[0]
                 raise InputError(f"a status is {short(bad)}, not one of {', '.join(OUTCOMES)}", source=str(path), field="status")
+            for c in counts:
+                column = batch.column(c)
+                if column.null_count or (len(column) and pc.min(column).as_py() < 0):
+                    raise InputError("holds a count that is negative or missing", source=str(path), field=c)
             gs.append(g)
             ss.append(s)
             codes.append(np.asarray(code, dtype=np.int8))
@@ -223,6 +228,8 @@ def _read_results(path: Path) -> tuple:
                     rows = batch.select(cols).take(pa.array([i for _, i in new])).to_pylist()
                     for (u, _), row in zip(new, rows):
                         store[u] = row
+    except InputError:
+        raise
     except (OSError, pa.ArrowException, TypeError, ValueError) as exc:
         raise InputError(f"cannot be read ({short(str(exc))})", source=str(path)) from None
     if not points:
@@ -236,11 +243,23 @@ def _read_results(path: Path) -> tuple:
     status[np.searchsorted(grid_index, g), s] = code
     if int((status >= 0).sum()) != len(g):
         raise InputError("holds a (grid_index, scenario_index) pair twice", source=str(path))
+    if not (status >= 0).all():  # a sweep runs every scenario at every grid point
+        gi, si = (int(v[0]) for v in np.nonzero(status < 0))
+        raise InputError(f"is missing the run of scenario #{si} at grid point {int(grid_index[gi])} (a finished sweep has "
+                         "every one)", source=str(path), field="scenario_index")
     normalised = []
     for gi in grid_index:
         p = {c: None for c in ALL_PARAMS} | points[int(gi)]
-        for f in UNUSED_BY_VARIANT.get(p["variant"], ()):
+        if p["variant"] not in UNUSED_BY_VARIANT:
+            raise InputError(f"grid point {int(gi)} has variant {short(p['variant'])}, not one of {', '.join(UNUSED_BY_VARIANT)}",
+                             source=str(path), field="variant")
+        for f in UNUSED_BY_VARIANT[p["variant"]]:
             p[f] = None  # not read by the point's variant (null in results written since that rule)
+        unread = set(UNUSED_BY_VARIANT[p["variant"]])
+        empty = [c for c in params if c not in unread and p[c] is None]
+        if empty:
+            raise InputError(f"grid point {int(gi)} ({p['variant']}) has no value of {empty[0]}, which its variant reads",
+                             source=str(path), field=empty[0])
         normalised.append(p)
     scen = [names.get(i, {}) for i in range(S)]
     metric_columns = tuple(c for c in METRICS if c in names_in)

@@ -503,6 +503,12 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
     same = copy_run(folder_b, tmp_path / "same")  # a copy: the same settings
+    # damaged tables whose checksum was made to match: the values are checked too
+    forged = {}
+    for name, change in (("status", lambda t: _set(t, "status", 3, "<script>x</script>")), ("steps", lambda t: _set(t, "steps", 0, -5)),
+                         ("sigma", lambda t: _set(t, "sigma", 0, None)), ("missing", lambda t: t.slice(1))):
+        forged[name] = copy_run(folder_b, tmp_path / f"forged-{name}")
+        rewrite(forged[name], "results.parquet", change)
     out = tmp_path / "out"
     cases = [
         ([str(tmp_path / "nope"), "--axis", "restore"], "does not exist"),
@@ -532,8 +538,12 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
         ([str(folder_b), "--axis", "restore", "--out", ""], "--out: is empty"),
         ([str(folder_a), "--axis", "restore", "--out", str(folder_b / "compare" / "x")], "which this comparison does not compare"),
         ([str(folder_b), str(same), "--out", str(out)], "DIR_B: runs the same settings as"),
+        ([str(forged["status"]), "--axis", "restore"], "status: a status is '<script>x</script>', not one of"),
+        ([str(forged["steps"]), "--axis", "restore"], "steps: holds a count that is negative or missing"),
+        ([str(forged["sigma"]), "--axis", "restore"], "sigma: grid point 0 (adaptive) has no value of sigma"),
+        ([str(forged["missing"]), "--axis", "restore"], "is missing the run of scenario #0 at grid point 0"),
     ]
-    folders = [folder_a, folder_b, plain, unfinished, renamed, moved, apart, linked, tmp_path / "elsewhere", same]
+    folders = [folder_a, folder_b, plain, unfinished, renamed, moved, apart, linked, tmp_path / "elsewhere", same, *forged.values()]
     before = {str(f): tree(f) for f in folders}
     for args, words in cases:
         rc, captured = run_main(capsys, "compare", *args)
@@ -551,6 +561,16 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
     # one of them as a user meets it: a subprocess, one line on standard error
     done = run_cli(jax_cache, "compare", str(tmp_path / "nope"), "--axis", "restore")
     assert done.returncode == 2 and done.stderr.strip() == f"apfjax: error: {tmp_path / 'nope'}: DIR: does not exist"
+
+
+def _set(table, name, row, value):
+    """``table`` with column ``name`` set to ``value`` at ``row`` (its type kept)."""
+    import pyarrow as pa
+
+    values = table.column(name).to_pylist()
+    values[row] = value
+    i = table.schema.get_field_index(name)
+    return table.set_column(i, table.schema.field(i), pa.array(values, table.schema.field(i).type))
 
 
 def _replace(column, old, new):
@@ -768,3 +788,13 @@ def test_an_axis_with_one_value_is_refused(tmp_path, jax_cache, sweeps):
     done = run_cli(jax_cache, "compare", str(tmp_path / "run"), "--axis", "restore")
     assert done.returncode == 2 and "restore has one value in this sweep (reset): there is nothing to compare" in done.stderr
     assert done.stderr.count("\n") == 1 and not (tmp_path / "run" / "compare").exists()
+
+
+def test_a_compare_csv_that_is_not_utf8_is_one_line(tmp_path):
+    from apfjax.errors import InputError
+    from apfjax.report.content import read_compare_csv
+
+    path = tmp_path / "compare.csv"
+    path.write_bytes(b"group,a,b\n0,\xff\xfe,x\n")
+    with pytest.raises(InputError, match="cannot be read as a CSV file in UTF-8"):
+        read_compare_csv(path)

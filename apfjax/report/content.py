@@ -333,16 +333,19 @@ def _cell(text: str):
 
 def read_compare_csv(path: Path) -> tuple[list, list[dict]]:
     """(columns, rows) of a compare.csv (values as numbers where they are; empty: None)."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if not header or header[:3] != ["group", "a", "b"]:
-            raise InputError("is not a compare.csv (its header does not start with group,a,b)", source=str(path))
-        rows = []
-        for n, line in enumerate(reader, start=2):
-            if len(line) != len(header):
-                raise InputError(f"line {n}: {len(line)} values for {len(header)} columns", source=str(path))
-            rows.append({h: (_cell(v) if h not in ("group", "a", "b") else v) for h, v in zip(header, line)})
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            if not header or header[:3] != ["group", "a", "b"]:
+                raise InputError("is not a compare.csv (its header does not start with group,a,b)", source=str(path))
+            rows = []
+            for n, line in enumerate(reader, start=2):
+                if len(line) != len(header):
+                    raise InputError(f"line {n}: {len(line)} values for {len(header)} columns", source=str(path))
+                rows.append({h: (_cell(v) if h not in ("group", "a", "b") else v) for h, v in zip(header, line)})
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"cannot be read as a CSV file in UTF-8 ({exc.__class__.__name__})", source=str(path)) from None
     return header, rows
 
 
