@@ -18,8 +18,7 @@ from __future__ import annotations
 import functools
 import math
 
-from apfjax.sweep.outputs import Z95, wilson_interval
-
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
 EXACT_LIMIT = 2000  # discordant pairs up to which the binomial tail is summed in exact integers
 
 
@@ -85,6 +84,18 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     return min(1.0, 2.0 * binomial_half_cdf(min(b, c), m))
 
 
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% Wilson score interval for a binomial proportion of ``successes`` in ``n``
+    (``(nan, nan)`` when n = 0)."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
 def newcombe_paired_interval(a: int, b: int, c: int, d: int, z: float = Z95) -> tuple[float, float]:
     """95% interval (``z`` = 1.96) for the paired difference ``theta = (b - c) / n`` of
     success rates: Newcombe (1998), "Improved confidence intervals for the difference
@@ -92,7 +103,7 @@ def newcombe_paired_interval(a: int, b: int, c: int, d: int, z: float = Z95) -> 
     2635-2650, method 10 (score interval, no continuity correction on the marginals).
 
     With ``p_A = (a + b) / n``, ``p_B = (a + c) / n`` and ``[l_A, u_A]``, ``[l_B, u_B]``
-    their Wilson score intervals (:func:`apfjax.sweep.outputs.wilson_interval`)::
+    their Wilson score intervals (:func:`wilson_interval`)::
 
         phi   = C / sqrt((a + b)(c + d)(a + c)(b + d))     (0 when a margin is 0)
         C     = ad - bc - n/2   if ad - bc > n/2

@@ -10,10 +10,10 @@ import pytest
 
 import apfjax
 from apfjax import generators
+from apfjax.stats import wilson_interval
 from apfjax.sweep import load_sweep, run_sweep
 from apfjax.sweep import reference as stored
 from apfjax.sweep.executors import LocalExecutor
-from apfjax.sweep.outputs import wilson_interval
 from tests.helpers import TINY, cli, tables_equal
 
 # A source that makes infeasible scenes on purpose: big discs packed round start and goal.

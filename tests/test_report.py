@@ -13,8 +13,9 @@ import pytest
 from apfjax import plots
 from apfjax.recording import select_runs
 from apfjax.report import gallery
+from apfjax.stats import wilson_interval
 from apfjax.sweep import load_sweep
-from apfjax.sweep.outputs import summarise, wilson_interval
+from apfjax.sweep.outputs import summarise
 from tests.helpers import cli
 
 # Two sources, both variants; the adaptive maps have two other axes (restore, lam), the

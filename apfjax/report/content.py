@@ -20,7 +20,8 @@ import numpy as np
 from apfjax import plots
 from apfjax.errors import InputError
 from apfjax.metrics import STATUS_NAMES
-from apfjax.sweep.outputs import by_source, pooled, wilson_interval
+from apfjax.stats import wilson_interval
+from apfjax.sweep.outputs import by_source, pooled
 from apfjax.sweep.spec import ALL_PARAMS, POOLED
 from apfjax.tables import format_value
 

@@ -17,9 +17,8 @@ import pyarrow.parquet as pq
 from apfjax.files import atomic_write
 from apfjax.params import NUMERIC_FIELDS, UNUSED_BY_VARIANT
 from apfjax.scenarios import Scenarios
+from apfjax.stats import wilson_interval
 from apfjax.sweep.spec import ALL_PARAMS, POOLED, SUMMARY_COLUMNS, SweepSpec
-
-Z95 = 1.959963984540054  # two-sided 95% normal quantile
 
 # A reached run whose path plus its final distance to the goal is shorter than the
 # shortest free path (by more than this relative margin, the dtype's rounding of a path
@@ -106,17 +105,6 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
             if writer is not None:
                 writer.close()
     return rows
-
-
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """95% Wilson score interval for a binomial proportion."""
-    if n == 0:
-        return (math.nan, math.nan)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def _summary_row(c: dict, dtype: str) -> dict:
