@@ -1,5 +1,3 @@
-import sys
+from apfjax.cli import main_entry
 
-from apfjax.cli import main
-
-sys.exit(main(handle_signals=True))
+main_entry()

@@ -576,6 +576,8 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> 
     except (OutputError, SweepError) as exc:
         print(f"apfjax: error: {exc}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        raise  # standard output's reader went away: main_entry ends quietly
     except OSError as exc:  # a path the system refuses before apfjax could name it (too long, a loop)
         from apfjax.errors import one_line, short
 
@@ -590,4 +592,10 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool = False) -> 
 
 def main_entry() -> None:
     """Console-script entry point (``apfjax``)."""
-    sys.exit(main(handle_signals=True))
+    try:
+        code = main(handle_signals=True)
+        sys.stdout.flush()
+    except BrokenPipeError:  # the reader went away (``apfjax compare ... | head``): nothing more to say, as other tools
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so that the exit's own flush stays quiet
+        code = 0
+    sys.exit(code)

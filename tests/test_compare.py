@@ -798,3 +798,13 @@ def test_a_compare_csv_that_is_not_utf8_is_one_line(tmp_path):
     path.write_bytes(b"group,a,b\n0,\xff\xfe,x\n")
     with pytest.raises(InputError, match="cannot be read as a CSV file in UTF-8"):
         read_compare_csv(path)
+
+
+@pytest.mark.slow
+def test_a_reader_that_stops_early_is_no_error(sweeps, jax_cache):
+    """``apfjax compare ... | head``: the reader goes away (here before anything is written), the command ends quietly."""
+    _, folder = sweeps["a"]
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax_cache)}
+    script = f'"{sys.executable}" -m apfjax compare "{folder}" --axis variant | true; exit "${{PIPESTATUS[0]}}"'
+    done = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=600, env=env)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
