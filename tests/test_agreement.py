@@ -55,7 +55,8 @@ def test_float64_matches_numpy_reference(random_scenarios, reference_runs, which
         assert result.stall_events[i] == ref["stall_events"]
         np.testing.assert_allclose(result.positions[i, : n + 1], ref["positions"], rtol=0, atol=1e-9)
         np.testing.assert_allclose(result.w2cur[i, :n], ref["w2cur"], rtol=1e-12)
-        for metric in ("path_length", "path_ratio", "min_clearance", "final_distance", "turning"):
+        assert result.cut_steps[i] == ref["cut_steps"], f"scenario {i}"
+        for metric in ("path_length", "path_ratio", "min_clearance", "final_distance", "turning", "max_cut"):
             got, want = getattr(result, metric)[i], ref[metric]
             if np.isinf(want):
                 assert got == want

@@ -73,7 +73,8 @@ def test_traced_restore_equals_the_static_rule(random_scenarios):
 def test_replay_uses_one_program_for_both_rules(random_scenarios):
     sc = random_scenarios.subset(range(12))
     points = [{**dict(zip(apfjax.NUMERIC_FIELDS, [getattr(apfjax.Params(), f) for f in apfjax.NUMERIC_FIELDS])), "K": 120,
-               "restore": r, "variant": "adaptive", "w2": w} for r in ("reset", "gradual") for w in (100.0, 600.0)]
+               "restore": r, "variant": "adaptive", "collision_check": "positions", "w2": w}
+              for r in ("reset", "gradual") for w in (100.0, 600.0)]
     g = np.repeat(np.arange(4), 12)
     s = np.tile(np.arange(12), 4)
     sweep_kernel.run_lanes_jit.clear_cache()

@@ -280,6 +280,9 @@ BAD_SWEEPS = [
     ("[grid]\nsmell = [1, 2]\n", "grid.smell", "unknown parameter"),
     ("[params]\nkappa = 2.0\n", "params.kappa", "(0, 1]"),
     ("[params]\nrestore = 'never'\n", "params.restore", "reset"),
+    ("[params]\ncollision_check = 'swep'\n", "params.collision_check", "positions, swept"),
+    ("[grid]\ncollision_check = ['positions', 'swep']\n", "grid.collision_check[1]", "positions, swept"),
+    ("[grid]\ncollision_check = {start = 1, stop = 2, num = 2}\n", "grid.collision_check", "categorical axis"),
     ("[params]\nw2 = 'lots'\n", "params.w2", "number"),
     ("[heatmap]\nx = 'eta'\n", "heatmap.x", "not a grid axis"),
 ]
