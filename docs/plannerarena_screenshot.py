@@ -50,7 +50,7 @@ def main() -> None:
                 page.goto(url, wait_until="networkidle")
                 page.wait_for_selector("#performance-attribute", state="attached", timeout=60_000)
                 page.select_option("#performance-attribute", "status")
-                page.wait_for_timeout(4000)
+                page.wait_for_timeout(15000)  # Shiny redraws the plot some seconds after the choice (longer on a loaded machine)
                 page.wait_for_load_state("networkidle")
                 out = HERE / "plannerarena.png"
                 page.screenshot(path=str(out))
