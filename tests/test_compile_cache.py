@@ -1,25 +1,40 @@
 """The persistent compile cache: a second process loads what the first compiled, the
-switches that turn it off, a folder others may write to refused; and the command line's
-help and input errors reached without importing JAX."""
+switches that turn it off, a folder others may write to (or one the system cannot use)
+refused, entries swapped or damaged compiled again and replaced once; and the command
+line's help and input errors reached without importing JAX. The subprocess tests are
+marked slow (left out of the quick loop, -m "not slow")."""
 
 import json
+import logging
 import os
 import stat
 import subprocess
 import sys
 import textwrap
+import threading
+from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
 
+from apfjax import compile_cache
 from tests.helpers import TINY, cli, tables_equal
 
-pytestmark = pytest.mark.slow  # subprocesses: left out of the quick loop (-m "not slow")
+# Two kernel programs (one per variant): two kept executables, and two JAX entries of kernels, to swap.
+TWO_KERNELS = """
+name = "two"
+max_steps = 60
+[[scenarios]]
+generator = "paper"
+[grid]
+variant = ["adaptive", "traditional"]
+lam = [0.2, 0.3]
+"""
 
 
-def _sweep(tmp_path, out, cache, *extra, env=None):
+def _sweep(tmp_path, out, cache, *extra, env=None, sweep=TINY):
     path = tmp_path / "tiny.toml"
-    path.write_text(TINY)
+    path.write_text(sweep)
     env = {**os.environ, "APFJAX_COMPILE_CACHE": str(cache), **(env or {})}
     done = subprocess.run([sys.executable, "-m", "apfjax", "sweep", str(path), "--out", str(out), "--quiet", "--chunk-size", "8",
                            *extra], capture_output=True, text=True, timeout=600, env=env)
@@ -27,6 +42,7 @@ def _sweep(tmp_path, out, cache, *extra, env=None):
     return json.loads((out / "manifest.json").read_text()), done
 
 
+@pytest.mark.slow
 def test_a_second_process_compiles_nothing_new(tmp_path):
     cache = tmp_path / "cache"
     first, _ = _sweep(tmp_path, tmp_path / "a", cache)
@@ -43,6 +59,7 @@ def test_a_second_process_compiles_nothing_new(tmp_path):
     assert tables_equal(pq.read_table(tmp_path / "a" / "results.parquet"), pq.read_table(tmp_path / "c" / "results.parquet"))
 
 
+@pytest.mark.slow
 def test_kept_executables_gone_while_jaxs_entries_stay(tmp_path):
     """What an apfjax upgrade does (the kept executables' key names apfjax's sources; JAX's
     entries stay): the kernels come from JAX's cache, and are not kept from there (such an
@@ -58,6 +75,7 @@ def test_kept_executables_gone_while_jaxs_entries_stay(tmp_path):
         assert tables_equal(pq.read_table(tmp_path / "a" / "results.parquet"), pq.read_table(tmp_path / name / "results.parquet"))
 
 
+@pytest.mark.slow
 def test_a_kept_executable_that_fails_to_run_is_compiled_again(tiny, monkeypatch):
     """A kept executable that loads but fails when run (JaxRuntimeError) is forgotten and
     its program compiled in this process; the chunk's results are the same."""
@@ -88,23 +106,30 @@ def test_a_kept_executable_that_fails_to_run_is_compiled_again(tiny, monkeypatch
         assert (values == again[name]).all(), name
 
 
+@pytest.mark.slow
 def test_the_environment_switches_it_off(tmp_path):
     manifest, _ = _sweep(tmp_path, tmp_path / "a", "off")
     assert manifest["compile_cache"]["folder"] is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("setting", [{"APFJAX_COMPILE_CACHE_MB": "nan"}, {"APFJAX_COMPILE_CACHE_MB": "0"},
-                                     {"APFJAX_COMPILE_CACHE": "~nosuchuser_apfjax/x"}, {"APFJAX_COMPILE_CACHE": "FILE"}])
+                                     {"APFJAX_COMPILE_CACHE": "~nosuchuser_apfjax/x"}, {"APFJAX_COMPILE_CACHE": "FILE"},
+                                     {"APFJAX_COMPILE_CACHE": "LONG"}, {"APFJAX_COMPILE_CACHE": "LOOP"}])
 def test_a_bad_setting_is_one_warning_and_the_sweep_runs(tmp_path, setting):
     (tmp_path / "FILE").write_text("not a folder")
-    setting = {k: (str(tmp_path / "FILE") if v == "FILE" else v) for k, v in setting.items()}
+    (tmp_path / "LOOP").symlink_to(tmp_path / "LOOP")
+    named = {"FILE": str(tmp_path / "FILE"), "LOOP": str(tmp_path / "LOOP"), "LONG": str(tmp_path / ("x" * 5000))}
+    setting = {k: named.get(v, v) for k, v in setting.items()}
     cache = setting.pop("APFJAX_COMPILE_CACHE", tmp_path / "cache")
     manifest, done = _sweep(tmp_path, tmp_path / "a", cache, env=setting)
     assert manifest["compile_cache"]["folder"] is None
     lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("apfjax: the compile cache is off:"), done.stderr
+    assert len(lines[0]) < 400  # a 5,000-character path is shown cut
 
 
+@pytest.mark.slow
 def test_a_folder_others_may_write_to_is_not_used(tmp_path):
     cache = tmp_path / "shared"
     cache.mkdir()
@@ -115,6 +140,7 @@ def test_a_folder_others_may_write_to_is_not_used(tmp_path):
     assert not any(cache.iterdir())  # nothing made in it
 
 
+@pytest.mark.slow
 def test_the_python_api_enables_it(tmp_path):
     script = textwrap.dedent(f"""
         import apfjax
@@ -131,6 +157,7 @@ def test_the_python_api_enables_it(tmp_path):
     assert writes1 >= 1 and hits1 == 0 and writes2 == 0 and hits2 == writes1
 
 
+@pytest.mark.slow
 def test_help_and_input_errors_import_no_jax(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "bad"\n[[scenarios]]\ngenerator = "paper"\n[grid]\nw2 = [100, "a lot"]\n')
@@ -154,6 +181,7 @@ def test_help_and_input_errors_import_no_jax(tmp_path):
     assert "grid.w2" in done.stderr
 
 
+@pytest.mark.slow
 def test_use_all_cores_before_jax_sets_the_environment():
     script = "import os, apfjax; apfjax.use_all_cores(); import jax; print(os.environ.get('JAX_NUM_CPU_DEVICES'), len(jax.devices()))"
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
@@ -163,6 +191,7 @@ def test_use_all_cores_before_jax_sets_the_environment():
     assert done.stdout.split() == ([str(cores), str(cores)] if cores > 1 else ["None", "1"])
 
 
+@pytest.mark.slow
 def test_dry_run_writes_nothing_and_says_what_it_would_run(tmp_path):
     path = tmp_path / "tiny.toml"
     path.write_text(TINY)
@@ -191,6 +220,7 @@ def test_dry_run_writes_nothing_and_says_what_it_would_run(tmp_path):
     assert bad.returncode == 2 and not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_dry_run_refuses_a_folder_another_process_holds(tmp_path):
     from apfjax.sweep.folder import FolderLock
 
@@ -205,3 +235,176 @@ def test_dry_run_refuses_a_folder_another_process_holds(tmp_path):
         lock.release()
     assert held.returncode == 2 and f"in use by another apfjax process (PID {os.getpid()})" in held.stderr
     assert cli("sweep", str(path), "--out", str(out), "--dry-run", "--resume").returncode == 0
+
+
+def _swap(a: Path, b: Path) -> None:
+    """Exchange two files' names (what a careless copy, a sync tool or an attack does)."""
+    held = a.with_name(a.name + ".swapping")
+    a.rename(held)
+    b.rename(a)
+    held.rename(b)
+
+
+def _flip_a_byte(path: Path) -> None:
+    """Damage a file in place, keeping its modification time (as a failing disk would)."""
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    before = path.stat()
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+
+
+@pytest.fixture
+def fresh_counts(monkeypatch):
+    """This process's counts and its once-only warning, as a new process has them."""
+    monkeypatch.setattr(compile_cache, "_counts", {"hits": 0, "writes": 0, "replaced": 0})
+    monkeypatch.setattr(compile_cache, "_warned", threading.Event())
+
+
+def _warnings(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.name == "apfjax.compile_cache" and r.levelno >= logging.WARNING]
+
+
+def test_a_jax_entry_read_by_a_name_not_its_own_is_replaced(tmp_path, caplog, fresh_counts):
+    """The checked reader: entries swapped (the check moved with its entry or not) or
+    damaged are misses, removed, with one warning in the process; written again, they
+    are read back; one without a check (JAX's own reader wrote it) is replaced quietly."""
+    from jax._src.lru_cache import LRUCache
+
+    cache = compile_cache._CheckedCache(LRUCache(str(tmp_path), max_size=2**20), tmp_path)
+    for key in "abcd":
+        cache.put(key, f"program {key}".encode() * 100)
+    assert cache.get("a") == b"program a" * 100
+    _swap(tmp_path / "a-cache", tmp_path / "b-cache")
+    _swap(tmp_path / "c-cache", tmp_path / "d-cache")
+    _swap(tmp_path / "c-check", tmp_path / "d-check")  # the checks moved with them: keyed by the name, still refused
+    caplog.set_level(logging.WARNING)
+    assert [cache.get(k) for k in "abcd"] == [None] * 4
+    assert len(_warnings(caplog)) == 1 and compile_cache.counts()["replaced"] == 4
+    assert not any(tmp_path.glob("[abcd]-*"))  # the entry, its access time and its check
+    cache.put("a", b"program a")
+    assert cache.get("a") == b"program a"
+    _flip_a_byte(tmp_path / "a-cache")
+    assert cache.get("a") is None
+    LRUCache(str(tmp_path), max_size=2**20).put("e", b"program e")  # unchecked
+    assert cache.get("e") is None and len(_warnings(caplog)) == 1 and compile_cache.counts()["replaced"] == 5
+
+
+def test_the_scan_removes_swapped_entries_for_jaxs_own_reader(tmp_path, caplog, fresh_counts):
+    """What a process reading through JAX's own reader relies on: the scan when the cache
+    is enabled removes the entries whose files changed and no longer match, keeps those
+    that changed and still match (renewing their checks), and drops checks of evicted ones."""
+    from jax._src.lru_cache import LRUCache
+
+    cache = compile_cache._CheckedCache(LRUCache(str(tmp_path), max_size=2**20), tmp_path)
+    for key in "abcde":
+        cache.put(key, f"program {key}".encode())
+    _swap(tmp_path / "a-cache", tmp_path / "b-cache")
+    _flip_a_byte(tmp_path / "c-cache")
+    (tmp_path / "d-cache").chmod(0o400)  # a new change time, the same bytes
+    (tmp_path / "e-cache").unlink()  # as JAX evicts: its check stays behind
+    caplog.set_level(logging.WARNING)
+    compile_cache._scan(tmp_path)
+    assert sorted(p.name for p in tmp_path.glob("*-c*")) == ["d-cache", "d-check"]
+    assert len(_warnings(caplog)) == 1 and compile_cache.counts()["replaced"] == 3
+    assert cache.get("d") == b"program d"
+    compile_cache._scan(tmp_path)
+    assert len(_warnings(caplog)) == 1 and (tmp_path / "d-cache").exists()
+
+
+def test_kept_executables_swapped_or_damaged_are_compiled_again(tmp_path, monkeypatch, caplog, fresh_counts):
+    """A kept executable carries the digest of its name and bytes: one moved to another
+    program's name, or damaged, is removed unread (never unpickled), with one warning."""
+    import jax
+    import jax.numpy as jnp
+
+    monkeypatch.setattr(compile_cache, "_enabled_dir", tmp_path)
+    x = jnp.arange(4.0)
+    programs = {"add": jax.jit(lambda v: v + 1), "mul": jax.jit(lambda v: v * 3)}
+    for key, f in programs.items():
+        compile_cache.store_executable(key, (x,), f.lower(x).compile())
+    assert [float(compile_cache.load_executable(key, (x,))(x)[1]) for key in programs] == [2.0, 3.0]
+    add, mul = (compile_cache._executable_path((key, compile_cache._signature((x,)))) for key in programs)
+    _swap(add, mul)
+    caplog.set_level(logging.WARNING)
+    assert compile_cache.load_executable("add", (x,)) is None and compile_cache.load_executable("mul", (x,)) is None
+    assert not add.exists() and not mul.exists() and len(_warnings(caplog)) == 1
+    compile_cache.store_executable("add", (x,), programs["add"].lower(x).compile())
+    _flip_a_byte(add)
+    assert compile_cache.load_executable("add", (x,)) is None and not add.exists() and len(_warnings(caplog)) == 1
+
+
+def test_a_path_the_system_cannot_use_is_refused_not_raised(tmp_path):
+    (tmp_path / "file").write_text("not a folder")
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    for root in (tmp_path / ("x" * 5000), tmp_path / "file" / "inside", tmp_path / "loop", tmp_path / ("y" * 300)):
+        why = compile_cache.make_private_folder(root, root / "jaxlib-x")
+        assert why and "\n" not in why and len(why) < 400, why
+
+
+@pytest.mark.slow
+def test_swapped_and_damaged_entries_are_replaced_once(tmp_path):
+    """Two kept executables swapped, and two JAX entries of kernels (their checks too), and
+    two of small programs; one of each kind damaged: the next sweep says so in one line,
+    compiles those programs again and replaces them; the one after is silent and compiles
+    nothing; every table is the table of a sweep without the cache."""
+    cache = tmp_path / "cache"
+    first, _ = _sweep(tmp_path, tmp_path / "a", cache, sweep=TWO_KERNELS)
+    folder = Path(first["compile_cache"]["folder"])
+    kept = sorted(folder.glob("apfjax-executable-*.bin"))
+    kernels = sorted(folder.glob("jit_simulate_block_grid-*-cache"))
+    small = sorted(folder.glob("jit_stage-*-cache"))
+    assert len(kept) == 2 and len(kernels) == 2 and len(small) >= 3
+    assert first["compile_cache"]["programs_written"] == len(kernels) + len(small)
+    _swap(*kept)
+    _swap(*kernels)
+    checks = [k.with_name(k.name.replace("-cache", "-check")) for k in kernels]
+    if all(c.exists() for c in checks):
+        _swap(*checks)  # a check moved with its entry does not vouch for it: it is keyed by the name
+    _swap(small[0], small[1])
+    _flip_a_byte(kept[0])
+    _flip_a_byte(small[2])
+    off, _ = _sweep(tmp_path, tmp_path / "off", cache, "--no-compile-cache", sweep=TWO_KERNELS)
+    repaired, done = _sweep(tmp_path, tmp_path / "b", cache, sweep=TWO_KERNELS)
+    lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("apfjax: the compile cache in ") and "compiled again and replaced" in lines[0], done.stderr
+    assert repaired["compile_cache"]["programs_written"] == 5  # two kernels, three small programs
+    assert repaired["compile_cache"]["programs_loaded"] == len(small) - 3
+    again, done = _sweep(tmp_path, tmp_path / "c", cache, sweep=TWO_KERNELS)
+    assert done.stderr.strip() == ""
+    assert again["compile_cache"]["programs_written"] == 0
+    assert again["compile_cache"]["programs_loaded"] == len(kept) + len(small)  # the kernels as kept executables
+    for name in ("a", "b", "c"):
+        assert tables_equal(pq.read_table(tmp_path / "off" / "results.parquet"), pq.read_table(tmp_path / name / "results.parquet")), name
+
+
+@pytest.mark.slow
+def test_swapped_entries_are_replaced_once_for_jaxs_own_reader(tmp_path):
+    """From Python without :func:`compile_cache.listen`, JAX reads its entries itself: the
+    checks of those it wrote come at exit, and the scan when the cache is enabled removes
+    the swapped ones; one line once, and the same numbers as without the cache."""
+    script = textwrap.dedent(f"""
+        import sys
+        import apfjax
+        if sys.argv[1] == "on":
+            apfjax.enable_compilation_cache({str(tmp_path / 'c')!r})
+        r = apfjax.rollout(apfjax.paper_cases(), apfjax.Params(), max_steps=50)
+        print(r.status.tolist(), r.path_length.tolist())
+    """)
+
+    def run(setting):
+        done = subprocess.run([sys.executable, "-c", script, setting], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        return done
+
+    off = run("off").stdout
+    assert run("on").stdout == off
+    entries = sorted((tmp_path / "c").glob("jaxlib-*/*-cache"), key=lambda p: p.stat().st_size)
+    assert len(entries) >= 3
+    _swap(entries[-1], entries[-2])  # the rollout's program and a small one
+    _flip_a_byte(entries[0])
+    repaired = run("on")
+    lines = [ln for ln in repaired.stderr.splitlines() if ln.strip()]
+    assert repaired.stdout == off and len(lines) == 1 and "compiled again and replaced" in lines[0], repaired.stderr
+    again = run("on")
+    assert again.stdout == off and again.stderr.strip() == ""
