@@ -403,9 +403,11 @@ def _run_plan(args: argparse.Namespace) -> int:
         from apfjax.files import make_folder
 
         make_folder(out)  # before the work: a folder that cannot be made fails now
+    from apfjax.limits import DEFAULT, Limits
     from apfjax.rollouts import rollout  # JAX from here on, once the input is known good
 
-    result = rollout(scenarios, params, max_steps=max_steps, dtype=dtype, trajectories=record)
+    result = rollout(scenarios, params, max_steps=max_steps, dtype=dtype, trajectories=record,
+                     limits=Limits.lifted() if args.allow_large else DEFAULT)  # it sizes the work again, with these limits
 
     import numpy as np
 

@@ -51,6 +51,7 @@ class Limits:
     headings: int | None = 1440  # K (compile time grows with K: 31 s at 1440)
     chunks: int | None = 4096  # chunks of a sweep (each is a manifest record)
     trajectory_mb: float | None = 2048.0  # trajectories kept in memory (plan, recording)
+    working_mb: float | None = 4096.0  # working memory of a call that runs everything at once (rollout; a sweep chunks)
 
     @classmethod
     def lifted(cls) -> "Limits":
@@ -89,10 +90,10 @@ def check_headings(K_values, limits: Limits, source: str, field: str = "K") -> N
                          f"with K; {LIFT})", source=source, field=field)
 
 
-def check_grid(grid_points: int, limits: Limits, source: str) -> None:
+def check_grid(grid_points: int, limits: Limits, source: str, field: str = "grid") -> None:
     if _over(grid_points, limits.grid_points):
         raise InputError(f"the grid has {grid_points:,} points, above the limit {limits.grid_points:,} ({LIFT})",
-                         source=source, field="grid")
+                         source=source, field=field)
 
 
 def check_scenario_count(count: int, limits: Limits, source: str, field: str = "scenarios") -> None:
@@ -120,12 +121,35 @@ def check_work(runs: int, max_steps: int, limits: Limits, source: str, what: str
                          f"here; {LIFT})", source=source, field="max_steps")
 
 
-def check_trajectories(runs: int, max_steps: int, limits: Limits, source: str, field: str, fix: str) -> None:
+def check_trajectories(runs: int, max_steps: int, limits: Limits, source: str, field: str, fix: str,
+                       bytes_per_step: int = BYTES_PER_RECORDED_STEP) -> None:
     """Memory of ``runs`` trajectories of ``max_steps`` steps held at once."""
-    mb = runs * (max_steps + 1) * BYTES_PER_RECORDED_STEP / 2**20
+    mb = runs * (max_steps + 1) * bytes_per_step / 2**20
     if _over(mb, limits.trajectory_mb):
         raise InputError(f"keeping {runs:,} trajectories of {max_steps:,} steps needs {mb:,.0f} MB, above the limit "
                          f"{limits.trajectory_mb:,.0f} MB; {fix} ({LIFT})", source=source, field=field)
+
+
+def rollout_bytes_per_run(K: int, capacity: int, dtype: str) -> int:
+    """Working memory of one run of :func:`apfjax.rollout`, which runs every run at once
+    (a sweep works in chunks of ``memory_mb``, :mod:`apfjax.sweep.chunks`).
+
+    Measured peak resident memory per run, float32, 100 steps, metrics only (2 cores):
+    948 B at K = 120 and 2 obstacle slots, 1,911 at K = 360, 3,149 at 40 slots (culled),
+    13,532 at 200 slots; float64 1,416 and 14,008. This is about 4 B per heading and 60 B
+    per slot: the estimate doubles the first and takes 72 B per slot, plus 1 KB (the
+    carry, the scan's buffers), and scales with the dtype's width.
+    """
+    return (2 * K + 18 * capacity + 256) * np.dtype(dtype).itemsize
+
+
+def check_working_memory(runs: int, bytes_per_run: int, limits: Limits, source: str, field: str, what: str,
+                         fix: str) -> None:
+    """Memory of ``runs`` runs of ``bytes_per_run`` each, computed at once."""
+    mb = runs * bytes_per_run / 2**20
+    if _over(mb, limits.working_mb):
+        raise InputError(f"{what} needs about {mb:,.0f} MB of working memory, above the limit {limits.working_mb:,.0f} MB; "
+                         f"{fix} ({LIFT})", source=source, field=field)
 
 
 def check_max_steps(max_steps: int, source: str, field: str = "max_steps", why: str = "") -> None:
@@ -190,9 +214,11 @@ def check_numerics(scenarios, params_values: Mapping[str, np.ndarray], dtype: st
 def largest_budget(scenarios, params) -> int:
     """The largest step budget over scenarios and grid points (float64, host); at most
     2**62 (a budget that overflows is larger than any scan length allowed)."""
-    dist = np.hypot(*(scenarios.goal - scenarios.start).T)
+    # ceil(ratio * dist / lam) never decreases with dist (ratio, lam > 0 and rounding is
+    # monotone), so the farthest pair decides: O(G + S), not a (G, S) table (10^5 x 10^4 is 8 GB).
+    dist = float(np.max(np.hypot(*(scenarios.goal - scenarios.start).T)))
     lam = np.atleast_1d(np.asarray(params.lam, np.float64))
     ratio = np.atleast_1d(np.asarray(params.budget_ratio, np.float64))
     with np.errstate(over="ignore"):
-        worst = float(np.max(np.ceil(ratio[:, None] * dist[None, :] / lam[:, None])))
+        worst = float(np.max(np.ceil(ratio * dist / lam)))
     return int(worst) if worst < 2**62 else 2**62

@@ -1,25 +1,33 @@
 """The host-side rollout: validated NumPy in, NumPy out, over scenarios and a parameter grid.
 
-:func:`rollout` is the library's entry point (``apfjax.rollout``): it checks the
-parameters and what the dtype can compute (:mod:`apfjax.limits`), picks the scan length,
-runs the compiled :func:`apfjax.planner.simulate_batch` in the requested dtype and
-returns a :class:`RolloutResult` of NumPy arrays.
+:func:`rollout` is the library's entry point (``apfjax.rollout``): it checks every
+argument (the scenarios as a scenario file is checked, the parameters, the scan length),
+sizes the work as the command line does (:mod:`apfjax.limits`: runs, steps, trajectory
+and working memory, what the dtype can compute), all on the host before anything is
+compiled or allocated, then runs the compiled :func:`apfjax.planner.simulate_batch` in
+the requested dtype and returns a :class:`RolloutResult` of NumPy arrays. Bad or too
+large input is one :class:`~apfjax.errors.InputError`, ``rollout: ARGUMENT: what``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import numbers
 
 import jax
 import numpy as np
 
-from apfjax import culling, limits
-from apfjax.limits import largest_budget  # noqa: F401  (its old home)
+from apfjax import limits as sizing
+from apfjax.errors import InputError, short
+from apfjax.limits import Limits, largest_budget  # noqa: F401  (largest_budget: its old home)
 from apfjax.metrics import METRIC_NAMES, STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS, Params
 from apfjax.planner import simulate_batch_jit
-from apfjax.scenarios import Scenarios
+from apfjax.scenarios import Scenarios, validate_scenarios
+
+SOURCE = "rollout"  # the errors' source: rollout: ARGUMENT[: FIELD]: what is wrong
+DTYPES = ("float32", "float64")
 
 
 def _with_metric_fields(cls):
@@ -69,17 +77,31 @@ def rollout(
     dtype: str = "float32",
     trajectories: bool = True,
     cull: str | int = "auto",
+    limits: Limits = sizing.DEFAULT,
 ) -> RolloutResult:
     """Roll out every scenario at every parameter point.
 
-    scenarios: ``S`` scenarios; params: scalars, or ``(G,)`` grid axes.
-    max_steps: the static scan length (default: the largest step budget, so that the
-    budget decides). dtype: "float32" or "float64" (float64 is enabled for this call
-    only). trajectories: keep positions / w2cur / headings (set ``False`` for metrics
-    only, which needs far less memory). cull: exact obstacle culling (docs/method.md,
-    "Culling"): ``"auto"`` (above 32 obstacle slots), ``0`` (never) or a near-slot capacity;
-    float64 results are the same bits either way (float32: the same but for a rare near-tie
-    that the differently compiled arithmetic rounds the other way); only the speed differs.
+    Args:
+        scenarios: ``S`` scenarios (:class:`~apfjax.scenarios.Scenarios`: from
+            ``Scenarios.from_records``, ``load_scenarios`` or a generator).
+        params: scalars, or ``(G,)`` grid axes (default ``Params()``).
+        max_steps: the static scan length, an integer >= 1 (default: the largest step
+            budget, so that the budget decides).
+        dtype: "float32" or "float64" (float64 is enabled for this call only).
+        trajectories: keep positions / w2cur / headings (``False``: metrics only, which
+            needs far less memory).
+        cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 32
+            obstacle slots), ``0`` (never) or a near-slot capacity; float64 results are
+            the same bits either way (float32: the same but for a rare near-tie that the
+            differently compiled arithmetic rounds the other way); only the speed differs.
+        limits: what the call may cost (:class:`apfjax.limits.Limits`, as ``apfjax
+            sweep`` and ``apfjax plan``; ``Limits.lifted()`` is their ``--allow-large``).
+
+    Raises :class:`~apfjax.errors.InputError` (``rollout: ARGUMENT: what``) before anything
+    is compiled or allocated for an argument a scenario file or the command line would
+    refuse (a non-finite coordinate, a negative radius, a start touching an obstacle,
+    ``max_steps=2.7``) and for work above ``limits``: grid points, runs, scenario-steps,
+    the trajectories' memory, the working memory of running everything at once.
 
     With several JAX devices (one per CPU core: :func:`apfjax.use_all_cores` before JAX
     starts) the scenarios are split over all of them, each device running the same
@@ -87,17 +109,7 @@ def rollout(
     one device in float64 (tested); a distance may differ in its last unit, and in float32
     a near-tie between two headings can in principle go the other way.
     """
-    params = (params or Params()).validate()
-    if isinstance(cull, numbers.Integral) and not isinstance(cull, bool):
-        cull = int(cull)
-    culling.plan(1 << 20, 1, cull)  # ValueError for anything but "auto", 0 / None / False or a positive capacity
-    if dtype not in ("float32", "float64"):
-        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
-    limits.check_numerics(scenarios, {f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, source="rollout")
-    if max_steps is None:
-        max_steps = largest_budget(scenarios, params)
-    max_steps = int(max_steps)
-    limits.check_max_steps(max_steps, "rollout")
+    scenarios, params, max_steps, dtype, cull = _checked(scenarios, params, max_steps, dtype, trajectories, cull, limits)
     grid = params.grid_size is not None
     devices = tuple(jax.devices())
     S = len(scenarios)
@@ -109,7 +121,7 @@ def rollout(
             batch = jax.tree.map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]), batch)
         metrics, recs = simulate_batch_jit(
             batch, params.as_arrays(dtype),
-            max_steps=max_steps, trajectories=trajectories, grid=grid, devices=devices if split else None, cull=cull,
+            max_steps=max_steps, trajectories=bool(trajectories), grid=grid, devices=devices if split else None, cull=cull,
         )
         keep = (lambda a: np.asarray(a)[:, :S]) if grid else (lambda a: np.asarray(a)[:S])
         metrics = jax.tree.map(keep, metrics)
@@ -123,3 +135,83 @@ def rollout(
         heading=recs.heading if recs is not None else None,
         **metrics._asdict(),
     )
+
+
+@contextlib.contextmanager
+def _as_argument(field):
+    """Re-raise an InputError as ``rollout: FIELD``; ``field``: the new field, or a function
+    of the old one."""
+    try:
+        yield
+    except InputError as exc:
+        new = field(exc.field) if callable(field) else field
+        raise InputError(exc.detail, source=SOURCE, field=new) from None
+
+
+def _integer(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+def _checked(scenarios, params, max_steps, dtype, trajectories, cull, limits: Limits):
+    """Every argument of :func:`rollout` checked and the work sized (host, NumPy, no
+    allocation that grows with the work): (scenarios, params, max_steps, dtype, cull)."""
+    scenarios = validate_scenarios(scenarios, SOURCE, "scenarios")
+    if params is None:
+        params = Params()
+    elif not isinstance(params, Params):
+        hint = "; pass apfjax.Params(**values)" if isinstance(params, dict) else ""
+        raise InputError(f"must be apfjax.Params, got {type(params).__name__}{hint}", source=SOURCE, field="params")
+    with _as_argument(lambda f: f"params.{f}" if f else "params"):
+        params = params.validate()
+    if isinstance(dtype, str) or dtype is None or isinstance(dtype, bool):
+        name = dtype
+    else:  # np.float32, np.dtype("float64"), jnp.float32
+        try:
+            name = np.dtype(dtype).name
+        except TypeError:
+            name = None
+    if name not in DTYPES:
+        raise InputError(f"must be 'float32' or 'float64', got {short(dtype)}", source=SOURCE, field="dtype")
+    dtype = name
+    if not isinstance(trajectories, (bool, np.bool_)):
+        raise InputError(f"must be True or False, got {short(trajectories)}", source=SOURCE, field="trajectories")
+    if _integer(cull) and cull >= 0:
+        cull = int(cull)
+    elif not (cull is None or cull is False or (isinstance(cull, str) and cull == "auto")):
+        raise InputError(f"must be 'auto', 0 (never) or a positive near-slot capacity, got {short(cull)}", source=SOURCE,
+                         field="cull")
+    if max_steps is not None:
+        if not _integer(max_steps) or max_steps < 1:
+            raise InputError(f"must be an integer >= 1 (or None: the largest step budget), got {short(max_steps)}",
+                             source=SOURCE, field="max_steps")
+        max_steps = int(max_steps)
+        sizing.check_max_steps(max_steps, SOURCE)
+    if not isinstance(limits, Limits):
+        raise InputError(f"must be apfjax.limits.Limits, got {type(limits).__name__}", source=SOURCE, field="limits")
+
+    G, S, M = params.grid_size, len(scenarios), scenarios.capacity
+    runs = (G or 1) * S
+    blame = "params" if G is not None and G >= S else "scenarios"  # the larger factor of the runs
+    if G is not None:
+        sizing.check_grid(G, limits, SOURCE, field="params")
+    sizing.check_headings([params.K], limits, SOURCE, "params.K")
+    with _as_argument("scenarios"):
+        sizing.check_scenarios(S, M, limits, SOURCE)
+    with _as_argument(lambda f: f"params.{f}" if f in NUMERIC_FIELDS else f"scenarios: {f}"):
+        sizing.check_numerics(scenarios, {f: getattr(params, f) for f in NUMERIC_FIELDS}, dtype, SOURCE)
+    if max_steps is None:
+        max_steps = largest_budget(scenarios, params)
+        sizing.check_max_steps(max_steps, SOURCE, "max_steps", " (the default: the largest step budget, "
+                               "ceil(budget_ratio * |goal - start| / lam); give max_steps or raise lam)")
+    with _as_argument(lambda f: blame if f == "runs" else f):
+        sizing.check_work(runs, max_steps, limits, SOURCE, what="the rollout")
+    what = f"{G:,} grid points x {S:,} scenarios" if G is not None else f"{S:,} scenarios"
+    itemsize = np.dtype(dtype).itemsize
+    if trajectories:
+        sizing.check_trajectories(runs, max_steps, limits, SOURCE, "trajectories",
+                                  f"pass trajectories=False (metrics only) or fewer runs per call ({what})",
+                                  bytes_per_step=3 * itemsize + 4)  # position (2), w2cur, heading (int32)
+    sizing.check_working_memory(runs, sizing.rollout_bytes_per_run(params.K, M, dtype) + 8 * len(METRIC_NAMES), limits,
+                                SOURCE, blame, f"rolling out {what} at once",
+                                "split them over several calls, or run them as a sweep (apfjax.sweep works in chunks)")
+    return scenarios, params, max_steps, dtype, cull

@@ -110,7 +110,7 @@ class Scenarios:
                 obstacle_radius[i, :n] = arr[:, 2]
                 obstacle_influence[i, :n] = arr[:, 3]
                 obstacle_mask[i, :n] = True
-        return cls(
+        out = cls(
             names=tuple(p[0] for p in parsed),
             start=np.array([p[1] for p in parsed], dtype=np.float64),
             goal=np.array([p[2] for p in parsed], dtype=np.float64),
@@ -120,6 +120,8 @@ class Scenarios:
             obstacle_influence=obstacle_influence,
             obstacle_mask=obstacle_mask,
         )
+        check_values(out, source)
+        return out
 
     def to_records(self) -> list[dict]:
         """The scenario-file form (``from_records(s.to_records())`` gives ``s`` back)."""
@@ -201,6 +203,152 @@ class Scenarios:
             obstacle_influence=f(self.obstacle_influence),
             obstacle_mask=jnp.asarray(self.obstacle_mask, dtype=bool),
         )
+
+
+# ----------------------------------------------------------------------------- checks of a whole set
+
+ARRAY_FIELDS = ("start", "goal", "robot_radius", "obstacle_xy", "obstacle_radius", "obstacle_influence", "obstacle_mask")
+CHECK_BLOCK = 1 << 20  # obstacle slots checked at once: bounds the checks' temporaries (about 40 MB)
+# What check_values tests, in the order a scenario file's reader meets it: per scenario,
+# then per obstacle slot. The first failing test of the first failing scenario is reported.
+_SCENE_TESTS = ("start[0] finite", "start[1] finite", "goal[0] finite", "goal[1] finite", "robot_radius finite",
+                "robot_radius >= 0", "start != goal")
+_OBSTACLE_TESTS = ("x finite", "y finite", "radius finite", "radius >= 0", "influence finite", "influence > 0",
+                   "start clear", "goal clear")
+
+
+def validate_scenarios(value: Any, source: str, field: str = "scenarios") -> "Scenarios":
+    """``value`` checked as an argument ``field`` of the call ``source`` (``rollout``,
+    ``shortest_paths``): a :class:`Scenarios` of consistent shapes and of values a
+    scenario file may hold (:func:`check_values`). Returns it with float64 arrays, a bool
+    mask and a tuple of names (``value`` itself when it has them already, as every set
+    built by :meth:`Scenarios.from_records`, :func:`load_scenarios` or a generator has).
+    Raises :class:`InputError` ``SOURCE: FIELD: ...``; vectorised, no JAX.
+    """
+    if not isinstance(value, Scenarios):
+        hint = ("a list of scenario dicts: pass apfjax.Scenarios.from_records(...) of it"
+                if isinstance(value, (list, tuple)) and value and all(isinstance(v, dict) for v in value) else
+                "a scenario dict: pass apfjax.Scenarios.from_records([...]) of it" if isinstance(value, dict) else
+                "a file name: pass apfjax.load_scenarios(path)" if isinstance(value, (str, Path)) else
+                type(value).__name__ + "; build one with Scenarios.from_records(records), load_scenarios(path) or a "
+                "generator such as paper_cases()")
+        raise InputError(f"must be apfjax.Scenarios, got {hint}", source=source, field=field)
+    names = value.names
+    if not isinstance(names, (tuple, list)) or not all(isinstance(n, str) for n in names):
+        raise InputError(f"names must be a tuple of strings, got {short(names)}", source=source, field=field)
+    S = len(names)
+    if S == 0:
+        raise InputError("holds no scenarios", source=source, field=field)
+    arrays = {}
+    for name in ARRAY_FIELDS:
+        raw = getattr(value, name)
+        try:
+            arr = np.asarray(raw)
+        except (TypeError, ValueError):  # ragged nested lists
+            arr = None
+        kinds = "b" if name == "obstacle_mask" else "iuf"
+        if arr is None or arr.dtype.kind not in kinds:
+            what = "a bool array" if name == "obstacle_mask" else "an array of real numbers"
+            got = f"dtype {arr.dtype}" if arr is not None else short(raw)
+            raise InputError(f"{name} must be {what}, got {got}", source=source, field=field)
+        arrays[name] = arr if name == "obstacle_mask" else arr.astype(np.float64, copy=False)
+    mask = arrays["obstacle_mask"]
+    if mask.ndim != 2 or mask.shape[0] != S:
+        raise InputError(f"obstacle_mask must have shape (S, M) with S = {S} (one row per name), got {mask.shape}",
+                         source=source, field=field)
+    M = mask.shape[1]
+    shapes = {"start": (S, 2), "goal": (S, 2), "robot_radius": (S,), "obstacle_xy": (S, M, 2), "obstacle_radius": (S, M),
+              "obstacle_influence": (S, M)}
+    for name, want in shapes.items():
+        if arrays[name].shape != want:
+            raise InputError(f"{name} must have shape {want} (S = {S} names, M = {M} obstacle slots as in obstacle_mask), "
+                             f"got {arrays[name].shape}", source=source, field=field)
+    same = all(arrays[n] is getattr(value, n) for n in ARRAY_FIELDS) and isinstance(names, tuple)
+    out = value if same else Scenarios(names=tuple(names), **arrays)
+    check_values(out, source, field)
+    return out
+
+
+def check_values(scenarios: "Scenarios", source: str, field: str | None = None) -> None:
+    """Refuse (:class:`InputError`) the first scenario holding a value a scenario file may
+    not: a non-finite number (in any slot, padding included), a negative radius, an
+    influence <= 0, start equal to goal, a start or goal touching a present obstacle
+    (clearance ``|p - o_i| - r_i - R <= 0``). The message names ``source``, ``field``,
+    the scenario and the value's place as in the file (``obstacles[3][2]``).
+
+    The one copy of these checks: :meth:`Scenarios.from_records` (files, generators) and
+    :func:`validate_scenarios` (the Python API) both call it. Vectorised over blocks of
+    CHECK_BLOCK slots, so a million scenes take a fraction of a second.
+    """
+    S, M = scenarios.obstacle_mask.shape
+    step = max(1, CHECK_BLOCK // max(M, 1))
+    for a in range(0, S, step):
+        b = min(S, a + step)
+        scene, obstacle = _failed_tests(scenarios, slice(a, b))
+        bad = scene.any(axis=1) | obstacle.reshape(b - a, -1).any(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            where, detail = _describe(scenarios, a + i, scene[i], obstacle[i])
+            label = f"scenario {short(scenarios.names[a + i], 2 * MAX_NAME + 2)} (#{a + i})"
+            raise InputError(detail, source=source, field=": ".join(f for f in (field, label, where) if f))
+
+
+def _failed_tests(sc: "Scenarios", rows: slice) -> tuple[np.ndarray, np.ndarray]:
+    """(B, len(_SCENE_TESTS)) and (B, M, len(_OBSTACLE_TESTS)) bool: the failed tests of scenarios ``rows``."""
+    start, goal, R = sc.start[rows], sc.goal[rows], sc.robot_radius[rows]
+    xy, r, s, present = sc.obstacle_xy[rows], sc.obstacle_radius[rows], sc.obstacle_influence[rows], sc.obstacle_mask[rows]
+    with np.errstate(invalid="ignore", over="ignore"):
+        scene = np.stack([~np.isfinite(start[:, 0]), ~np.isfinite(start[:, 1]), ~np.isfinite(goal[:, 0]),
+                          ~np.isfinite(goal[:, 1]), ~np.isfinite(R), R < 0, np.all(start == goal, axis=1)], axis=1)
+        obstacle = np.stack([~np.isfinite(xy[..., 0]), ~np.isfinite(xy[..., 1]), ~np.isfinite(r), present & (r < 0),
+                             ~np.isfinite(s), present & (s <= 0), _touches(start, xy, r, R, present),
+                             _touches(goal, xy, r, R, present)], axis=-1)
+    return scene, obstacle
+
+
+def _touches(p: np.ndarray, xy: np.ndarray, r: np.ndarray, R: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """(B, M) bool: ``p`` (B, 2) has clearance <= 0 to a present obstacle.
+
+    ``np.hypot`` and ``math.hypot`` (CPython's own, correctly rounded more often) differ
+    in the last bit for about 0.6% of pairs (measured on 10^6 random ones), so a point
+    within a few units of the last place of the boundary is decided again with
+    ``math.hypot``: files read before this check was vectorised are accepted exactly as
+    then, and the API refuses exactly what a file would."""
+    dx, dy = p[:, None, 0] - xy[..., 0], p[:, None, 1] - xy[..., 1]
+    dist = np.hypot(dx, dy)
+    gap = dist - r - R[:, None]
+    touch = present & (gap <= 0)
+    near = np.argwhere(present & (np.abs(gap) <= 64 * np.finfo(np.float64).eps * (dist + np.abs(r) + np.abs(R)[:, None])))
+    for i, j in near:
+        touch[i, j] = math.hypot(dx[i, j], dy[i, j]) - r[i, j] - R[i] <= 0
+    return touch
+
+
+def _describe(sc: "Scenarios", i: int, scene: np.ndarray, obstacle: np.ndarray) -> tuple[str, str]:
+    """(field, what is wrong) of scenario ``i``'s first failed test, worded as the file reader words it."""
+    start, goal, R = [float(v) for v in sc.start[i]], [float(v) for v in sc.goal[i]], float(sc.robot_radius[i])
+    failed = np.flatnonzero(np.concatenate([scene, obstacle.ravel()]))[0]
+    if failed < len(_SCENE_TESTS):
+        if failed < 4:
+            point, j = ("start", start) if failed < 2 else ("goal", goal), failed % 2
+            return f"{point[0]}[{j}]", f"coordinate must be finite, got {short(point[1][j])}"
+        return {4: ("robot_radius", f"radius must be finite, got {short(R)}"),
+                5: ("robot_radius", f"must be >= 0, got {R:g}"),
+                6: ("goal", "start and goal coincide")}[int(failed)]
+    j, test = divmod(int(failed) - len(_SCENE_TESTS), len(_OBSTACLE_TESTS))
+    (x, y), r, s = (float(v) for v in sc.obstacle_xy[i, j]), float(sc.obstacle_radius[i, j]), float(sc.obstacle_influence[i, j])
+    where = f"obstacles[{j}]"
+    padding = "" if sc.obstacle_mask[i, j] else " (a padded slot, obstacle_mask False: it must hold finite numbers too)"
+    if test in (6, 7):
+        what, p = ("start", start) if test == 6 else ("goal", goal)
+        gap = math.hypot(p[0] - x, p[1] - y) - r - R
+        return where, f"{what} {p} touches this obstacle (clearance {gap:.3g})"
+    return {0: (f"{where}[0]", f"x must be finite, got {short(x)}{padding}"),
+            1: (f"{where}[1]", f"y must be finite, got {short(y)}{padding}"),
+            2: (f"{where}[2]", f"radius must be finite, got {short(r)}{padding}"),
+            3: (f"{where}[2]", f"radius must be >= 0, got {r:g}"),
+            4: (f"{where}[3]", f"influence must be finite, got {short(s)}{padding}"),
+            5: (f"{where}[3]", f"influence must be > 0, got {s:g}")}[test]
 
 
 def read_text_file(path: Path, what: str) -> str:
@@ -317,10 +465,6 @@ def _parse_record(rec: Any, index: int, source: str):
         start = _point(rec["start"], "start")
         goal = _point(rec["goal"], "goal")
         radius = _number(rec["robot_radius"], "robot_radius", "radius")
-        if radius < 0:
-            raise InputError(f"must be >= 0, got {radius:g}", field="robot_radius")
-        if start == goal:
-            raise InputError("start and goal coincide", field="goal")
         raw = rec["obstacles"]
         if not isinstance(raw, (list, tuple)):
             raise InputError(f"must be a list of [x, y, r] or [x, y, r, influence], got {short(raw)}", field="obstacles")
@@ -332,17 +476,9 @@ def _parse_record(rec: Any, index: int, source: str):
             x = _number(ob[0], f"{where}[0]", "x")
             y = _number(ob[1], f"{where}[1]", "y")
             r = _number(ob[2], f"{where}[2]", "radius")
-            if r < 0:
-                raise InputError(f"radius must be >= 0, got {r:g}", field=f"{where}[2]")
             s = _number(ob[3], f"{where}[3]", "influence") if len(ob) == 4 else 1.0
-            if s <= 0:
-                raise InputError(f"influence must be > 0, got {s:g}", field=f"{where}[3]")
-            for what, p in (("start", start), ("goal", goal)):
-                gap = math.hypot(p[0] - x, p[1] - y) - r - radius
-                if gap <= 0:
-                    raise InputError(f"{what} {p} touches this obstacle (clearance {gap:.3g})", field=where)
             obstacles.append([x, y, r, s])
     except InputError as exc:
         field = exc.field
         raise InputError(exc.detail, source=source, field=f"{label}: {field}" if field else label) from None
-    return name, start, goal, radius, obstacles
+    return name, start, goal, radius, obstacles  # its values' ranges and clearances: check_values, on the whole batch

@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from apfjax.scenarios import Scenarios
+from apfjax.scenarios import Scenarios, validate_scenarios
 
 TOLERANCE = 1e-12  # relative to max(1, the scene's largest coordinate or radius)
 ARC_STEP = math.radians(2.0)  # the drawn polyline samples arcs at least this finely
@@ -82,10 +82,13 @@ def shortest_paths(scenarios: Scenarios) -> ShortestPaths:
     scenarios: :class:`~apfjax.scenarios.Scenarios`, ``S`` of them. Returns
     :class:`ShortestPaths`. Scenarios are grouped by obstacle count so that a block's
     padding stays small; results do not depend on the grouping.
+
+    Raises :class:`~apfjax.errors.InputError` (``shortest_paths: scenarios: ...``) for what
+    a scenario file may not hold (a non-finite coordinate, a negative radius, a start or
+    goal touching an obstacle: :func:`apfjax.scenarios.validate_scenarios`), so that a
+    scene the planner would refuse is never called feasible.
     """
-    if not isinstance(scenarios, Scenarios):
-        raise TypeError(f"shortest_paths takes apfjax.Scenarios (Scenarios.from_records, load_scenarios or a generator), "
-                        f"got {type(scenarios).__name__}")
+    scenarios = validate_scenarios(scenarios, "shortest_paths")
     S = len(scenarios)
     counts = scenarios.obstacle_counts
     feasible = np.zeros(S, dtype=bool)

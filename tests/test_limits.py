@@ -1,7 +1,11 @@
 """Inputs that would hang, exhaust memory or be computed wrong are refused at once, in
 one line, with exit status 2, and nothing is written."""
 
+import contextlib
 import json
+import os
+import shutil
+import subprocess
 import time
 
 import numpy as np
@@ -9,7 +13,7 @@ import pytest
 
 import apfjax
 from apfjax import limits
-from apfjax.errors import InputError
+from apfjax.errors import InputError, OutputError
 from apfjax.sweep import load_sweep, run_sweep
 from tests.helpers import cli
 
@@ -144,7 +148,7 @@ def test_rollout_refuses_the_same_from_python():
     with pytest.raises(InputError, match="rollout.*too coarse"):
         apfjax.rollout(far)
     apfjax.rollout(far, dtype="float64", max_steps=5)  # float64 resolves it
-    with pytest.raises(InputError, match="rollout: w2"):
+    with pytest.raises(InputError, match="rollout: params.w2"):
         apfjax.rollout(apfjax.paper_cases(), apfjax.Params(w2=np.array([300.0, 1e300])))
 
 
@@ -258,3 +262,102 @@ def test_a_repeated_key_is_refused(tmp_path):
     path.write_text('{"scenarios": [{"start": [0, 0], "goal": [5, 0], "robot_radius": 0.5, "obstacles": [], "start": [1, 1]}]}')
     with pytest.raises(InputError, match="'start' appears twice"):
         apfjax.load_scenarios(path)
+
+
+# ----------------------------------------------------------------------------- the dry run meets the folder as the run does
+
+
+@contextlib.contextmanager
+def read_only(folder):
+    """``folder`` (and all in it) read-only to this process, as a user meets one: its
+    permissions taken away (chmod a-w), or, for root, whom permissions do not stop (its
+    writes succeed whatever the mode, and os.access says so), a read-only bind mount of
+    it. Skips where neither stops a write here."""
+    if os.geteuid() != 0:
+        modes = {p: p.stat().st_mode for p in [folder, *folder.rglob("*")]}
+        for p, mode in modes.items():
+            p.chmod(mode & ~0o222)
+        try:
+            _probe(folder)
+            yield folder
+        finally:
+            for p, mode in modes.items():
+                p.chmod(mode)
+        return
+    bound = subprocess.run(["mount", "--bind", str(folder), str(folder)], capture_output=True, text=True)
+    if bound.returncode != 0:
+        pytest.skip(f"running as root, whom chmod does not stop, and no read-only bind mount here: {bound.stderr.strip()}")
+    try:
+        done = subprocess.run(["mount", "-o", "remount,bind,ro", str(folder)], capture_output=True, text=True)
+        if done.returncode != 0:
+            pytest.skip(f"running as root, whom chmod does not stop, and no read-only bind mount here: {done.stderr.strip()}")
+        _probe(folder)
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], capture_output=True)
+
+
+def _probe(folder):
+    try:
+        (folder / ".probe").write_text("")
+    except OSError:
+        return
+    (folder / ".probe").unlink()
+    pytest.skip(f"{folder} is still writable to this process")
+
+
+def _files(folder):
+    return {p: (p.stat().st_mtime_ns, p.stat().st_size) for p in folder.rglob("*")}
+
+
+def test_dry_run_on_a_read_only_folder_fails_as_the_run_does(tiny, tmp_path):
+    """--dry-run --force (or --resume) on a read-only run folder: the run cannot take the
+    lock, so it stops with an OutputError (exit status 1); the dry run says the same in
+    one line instead of "nothing was written" with status 0."""
+    from apfjax.sweep.dry_run import dry_run
+
+    path, ref, _ = tiny
+    out = shutil.copytree(ref, tmp_path / "out")
+    spec = load_sweep(path)
+    with read_only(out):
+        before = _files(out)
+        for how in (dict(force=True), dict(resume=True)):
+            with pytest.raises(OutputError) as dry:
+                dry_run(spec, out, chunk_runs=8, calibrate=False, **how)
+            message = str(dry.value)
+            assert "\n" not in message and message.startswith(f"{out / '.apfjax.lock'}: cannot create the lock file ("), message
+            assert "the run would stop here, and this dry run wrote nothing" in message
+            with pytest.raises(OutputError, match="cannot create the lock file"):
+                run_sweep(spec, out, chunk_runs=8, progress=False, **how)  # the run: the same error, the same exit status
+        with pytest.raises(OutputError, match="new: cannot create folder"):
+            dry_run(spec, out / "new", calibrate=False)
+        assert _files(out) == before
+
+
+def test_dry_run_on_a_writable_folder_is_not_refused(tiny, tmp_path):
+    from apfjax.sweep.dry_run import check_writable
+    from apfjax.sweep.folder import read_manifest
+
+    _, ref, _ = tiny
+    out = shutil.copytree(ref, tmp_path / "out")
+    previous = read_manifest(out)
+    for force, writes in ((True, True), (False, True), (False, False)):
+        check_writable(out, previous, force=force, writes=writes)
+    check_writable(tmp_path / "a" / "b", None, force=False, writes=True)  # made with its parents
+    (tmp_path / "file").write_text("")
+    with pytest.raises(OutputError, match="cannot create folder .Not a directory"):
+        check_writable(tmp_path / "file" / "b", None, force=False, writes=True)
+
+
+@pytest.mark.slow
+def test_dry_run_on_a_read_only_folder_from_the_command_line(small_run, tmp_path):
+    path, ref, _ = small_run
+    out = shutil.copytree(ref, tmp_path / "out")
+    with read_only(out):
+        for flag in ("--force", "--resume"):
+            dry = cli("sweep", str(path), "--out", str(out), "--chunk-size", "16", "--dry-run", flag)
+            run = cli("sweep", str(path), "--out", str(out), "--chunk-size", "16", "--quiet", flag)
+            assert dry.returncode == run.returncode == 1, (dry.stderr, run.stderr)
+            line = dry.stderr.strip()
+            assert len(line.splitlines()) == 1 and line.startswith("apfjax: error: ") and str(out) in line, line
+            assert "the run would stop here" in line and dry.stdout == "", dry.stdout

@@ -2,23 +2,31 @@
 without writing anything into its folder.
 
 :func:`dry_run` checks the sweep as :func:`apfjax.sweep.run_sweep` does (the same errors,
-before the same work), then compiles each program the sweep needs (or loads it from the
-persistent compile cache, telling which) and times a short calibration call of each on
-the first runs of its first chunk, from which it estimates the kernel time.
+before the same work), and the folder as the run would meet it: a folder the run could
+not create, lock, clear (``--force``) or write into is the run's own
+:class:`~apfjax.errors.OutputError` (exit status 1), found with ``os.access`` without
+writing anything (so, as the run, root writes where permissions alone say no, and nobody
+writes on a read-only file system). Then it compiles each program the sweep needs (or
+loads it from the persistent compile cache, telling which) and times a short calibration
+call of each on the first runs of its first chunk, from which it estimates the kernel time.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 from apfjax import limits as sizing
+from apfjax.errors import OutputError
 from apfjax.limits import Limits
 from apfjax.params import Params
 from apfjax.sweep import chunks as chunking
+from apfjax.sweep import folder as runfolder
 from apfjax.sweep import runner
 from apfjax.sweep.folder import check_unlocked
 from apfjax.sweep.spec import SweepSpec
@@ -79,16 +87,19 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
         check_unlocked(out)  # refused, as the run would be, while another process works there
     spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan
     done = runner.verified_done(out, ready.previous, plan, lambda _: None) if resume else {}
-    nothing_to_do = False
+    nothing_to_do = report_only = False
     if ready.previous is None:
         folder = "a new sweep folder" if not out.exists() else "an empty folder"
     elif force:
         folder = "replaces the sweep there (--force removes only its files)"
     elif ready.previous["complete"] and len(done) == len(plan) and not runner.stale_outputs(out, ready.previous):
-        folder = "the sweep there is complete and every file checks out: the run would do nothing"
         nothing_to_do = True
+        report_only = report and not runner._report_intact(out, ready.previous)  # missing or changed: written again
+        folder = ("the sweep there is complete and every file checks out: the run would only write report.html again"
+                  if report_only else "the sweep there is complete and every file checks out: the run would do nothing")
     else:
         folder = f"resumes the sweep there: {len(done)} of {len(plan)} chunks already done"
+    check_writable(out, ready.previous, force=force, writes=not nothing_to_do or report_only, folders=not nothing_to_do)
     pending = [c for c in plan.chunks if c.index not in done]
     if nothing_to_do:
         return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
@@ -151,6 +162,64 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
         estimate["report"] = REPORT_S + REPORT_RUN_S * spec.grid_size * len(scenarios)
     return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
                   plan.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
+
+
+def check_writable(out: Path, previous: dict | None, *, force: bool, writes: bool, folders: bool = True) -> None:
+    """The :class:`OutputError` :func:`apfjax.sweep.run_sweep` would stop with in ``out``,
+    found without writing: it makes the folder (or its parents), opens the lock file for
+    writing, with ``force`` removes the previous sweep's files, then (``writes``) writes
+    into the folder (its manifest, the report) and (``folders``) into its chunks and
+    heatmaps folders. A run with nothing to do (``writes`` False) only takes the lock.
+    ``previous``: the manifest there (None for a new or empty folder)."""
+    if not out.exists():
+        parent = out.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        reason = os.strerror(errno.ENOTDIR) if not parent.is_dir() else _denied(parent, os.W_OK | os.X_OK)
+        if reason:
+            raise _stopped(out, reason, "cannot create folder")
+        return
+    lock = out / runfolder.LOCK
+    reason = _denied(lock, os.R_OK | os.W_OK) if lock.exists() else _denied(out, os.W_OK | os.X_OK)
+    if reason:
+        raise _stopped(lock, reason, "cannot create the lock file")
+    if not writes:
+        return
+    if force and previous is not None:
+        for name in runfolder.owned_files(previous):
+            path = out / name
+            if name in (runfolder.MANIFEST, runfolder.LOCK) or not runfolder._through_folders(out, name):
+                continue
+            if path.is_file() and not path.is_symlink():
+                reason = _denied(path.parent, os.W_OK | os.X_OK)
+                if reason:
+                    raise _stopped(path, reason, "cannot remove")
+    reason = _denied(out, os.W_OK | os.X_OK)
+    if reason:
+        raise _stopped(out / runfolder.MANIFEST, reason, "cannot write")
+    for name in runfolder.FOLDERS if folders else ():
+        sub = out / name
+        if sub.is_dir():
+            reason = _denied(sub, os.W_OK | os.X_OK)
+            if reason:
+                raise _stopped(sub, reason, "cannot write into this folder")
+
+
+def _denied(path: Path, mode: int) -> str | None:
+    """The system's reason this process may not use ``path`` in ``mode`` (os.access, with
+    the effective ids the run would use), or None when it may."""
+    kw = {"effective_ids": True} if os.access in os.supports_effective_ids else {}
+    if os.access(path, mode, **kw):
+        return None
+    try:
+        read_only = bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+    except OSError:
+        read_only = False
+    return os.strerror(errno.EROFS if read_only else errno.EACCES)
+
+
+def _stopped(path: Path, reason: str, action: str) -> OutputError:
+    return OutputError(path, f"{reason}; the run would stop here, and this dry run wrote nothing", action=action)
 
 
 def _sources(labels) -> dict:
