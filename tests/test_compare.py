@@ -344,7 +344,7 @@ def csv_pairs(rows, skip=(), measure="reached"):
         params = {}
         for c in ALL_PARAMS:
             if c in r and r[c] != "" and c not in skip:
-                params[c] = r[c] if c in ("restore", "variant") else (int(r[c]) if c == "K" else float(r[c]))
+                params[c] = r[c] if c in ("restore", "variant", "collision_check") else (int(r[c]) if c == "K" else float(r[c]))
         out[frozenset(params.items())] = (int(r["n"]), int(r["only_a"]), int(r["only_b"]), round(float(r["value_a"]), 9),
                                           round(float(r["value_b"]), 9))
     return out
