@@ -53,7 +53,7 @@ class PlanState(NamedTuple):
     turning: jax.Array  # () radians
     last_heading: jax.Array  # () int32, -1 before the first step
     min_clearance: jax.Array  # () over visited positions; +inf without obstacles
-    p_cut: jax.Array  # () max over present obstacles of (R + r_i - |p - o_i|)+, the cut at p
+    p_cut: jax.Array  # () the cut at p, max over present obstacles of (R + r_i - |p - o_i|)+, while running (0 after the first step)
     max_cut: jax.Array  # () max over the steps taken of their segments' cuts
     cut_steps: jax.Array  # () int32 steps whose segment has a positive cut
 
@@ -69,7 +69,7 @@ class StepRecord(NamedTuple):
 def step_budget(scenario: ScenarioBatch, params: Params, max_steps: int):
     """() int32 ``min(max_steps, ceil(budget_ratio * |goal - start| / lam))``."""
     dist = _norm(scenario.goal - scenario.start)
-    raw = jnp.ceil(params.budget_ratio * dist / params.lam)
+    raw = jnp.ceil(_quotient(params.budget_ratio * dist, params.lam))
     return jnp.minimum(raw, max_steps).astype(jnp.int32)
 
 
@@ -156,11 +156,7 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
 
     dist = potentials.obstacle_distances(p_next, scenario)
     gap = scenario.robot_radius + scenario.obstacle_radius  # (M,)
-    # The segment's cut: its closest point to an obstacle is p, p_next or a point between
-    # (where the projection falls inside), so its deepest cut is the largest of the three;
-    # p's was kept from the step that arrived there (or the start's).
-    end_cut = _deepest_cut(gap - dist, scenario)
-    step_cut = jnp.maximum(jnp.maximum(state.p_cut, end_cut), _interior_cut(state.p, p_next, gap, scenario))
+    step_cut = jnp.maximum(state.p_cut, _segment_cut(state.p, p_next, dist, gap, scenario))
     if params.collision_check == "swept":
         collided = step_cut > 0
     else:
@@ -171,7 +167,7 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
     stall = (state.steps > 0) & (_norm(p_next - state.p_prev) < params.stall_ratio * params.lam)
     lowered = jnp.maximum(params.kappa * state.w2cur, params.w2_floor_ratio * params.w2)
     reset = jnp.asarray(params.w2, state.w2cur.dtype)
-    gradual_restore = jnp.minimum(state.w2cur / params.kappa, params.w2)
+    gradual_restore = jnp.minimum(_quotient(state.w2cur, params.kappa), params.w2)
     if params.variant == "adaptive":
         restored = (reset if params.restore == "reset" else gradual_restore) if gradual is None else jnp.where(gradual, gradual_restore, reset)
         w2_next = jnp.where(stall, lowered, restored)
@@ -195,7 +191,7 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
         turning=state.turning + turn.astype(state.turning.dtype),
         last_heading=k,
         min_clearance=jnp.minimum(state.min_clearance, clear),
-        p_cut=end_cut,
+        p_cut=jnp.zeros_like(state.p_cut),  # a step that does not end the run ends clear of every obstacle
         max_cut=jnp.maximum(state.max_cut, step_cut),
         cut_steps=state.cut_steps + (step_cut > 0).astype(jnp.int32),
     )
@@ -247,6 +243,27 @@ def run_metrics(state: PlanState, scenario: ScenarioBatch) -> Metrics:
     )
 
 
+@jax.custom_batching.custom_vmap
+def _quotient(a, b):
+    """``a / b``, correctly rounded however the program is batched and compiled.
+
+    XLA's algebraic simplifier compiles a division by a broadcast as a multiplication by the
+    reciprocal (computed once), which is one ulp off in about a third of the quotients: the
+    unculled batch, whose lanes share a point's kappa and lam (``vmap`` with the parameters
+    unbatched), had its gradual restores ``w2cur / kappa`` one ulp away from the culled
+    rollout's and the sweep kernels' (whose lanes each hold their own), and a step budget
+    ``ceil(10 * 3 / 0.12)`` one step longer. So the divisor goes in lane-shaped (the rule
+    below broadcasts what ``vmap`` left shared) behind an optimization barrier, which the
+    simplifier does not look through: every program divides."""
+    return a / jax.lax.optimization_barrier(b)
+
+
+@_quotient.def_vmap
+def _quotient_vmap(axis_size, in_batched, a, b):
+    a, b = (x if batched else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)) for x, batched in zip((a, b), in_batched))
+    return _quotient(a, b), True
+
+
 def _norm(v):
     return jnp.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
 
@@ -263,20 +280,25 @@ def _deepest_cut(cut, scenario: ScenarioBatch):
     return jnp.maximum(deepest, 0.0).astype(cut.dtype)
 
 
-def _interior_cut(p, p_next, gap, scenario: ScenarioBatch):
-    """() the deepest cut ``max(0, gap_i - dist(o_i, line))`` over present obstacles whose
-    projection onto the step from p to p_next (2,) falls strictly inside it; gap: (M,).
+def _segment_cut(p, p_next, dist, gap, scenario: ScenarioBatch):
+    """() the deepest cut ``max(0, gap_i - dist(o_i, segment))`` of the step from p to
+    p_next (2,) over present obstacles, but for the cut at p (the caller's); dist: (M,)
+    ``|p_next - o_i|``, gap: (M,) ``R + r_i``.
 
-    ``dist(o, line) = |(o - p) x d| / |d|`` with ``d = p_next - p``: no square root per
-    obstacle (the endpoints' distances are the step's others), and no cancellation. Where
-    the projection falls outside the step the closest point is an endpoint."""
+    The segment's closest point to ``o_i`` is p, p_next, or, where the projection of ``o_i``
+    falls strictly inside the step, its foot on the line, at ``|(p - o_i) x d| / |d|`` with
+    ``d = p_next - p``: no square root per obstacle, and no cancellation. The cut at p is
+    left out: it is 0 after the first step (a step that does not end the run ends clear of
+    every present obstacle, under either collision check), and the start's is kept in the
+    state. One reduction over the obstacles, per step.
+    """
     d = p_next - p
     dd = d[0] * d[0] + d[1] * d[1]
-    a = scenario.obstacle_xy - p  # (M, 2)
-    along = a[:, 0] * d[0] + a[:, 1] * d[1]
+    a = p - scenario.obstacle_xy  # (M, 2), as potentials' p - o
+    along = a[:, 0] * d[0] + a[:, 1] * d[1]  # -(o - p).d
     across = jnp.abs(a[:, 0] * d[1] - a[:, 1] * d[0]) * (1.0 / jnp.sqrt(dd))
-    inside = (along > 0) & (along < dd)
-    return _deepest_cut(jnp.where(inside, gap - across, -jnp.inf), scenario)
+    inside = (along < 0) & (along > -dd)
+    return _deepest_cut(jnp.maximum(gap - dist, jnp.where(inside, gap - across, -jnp.inf)), scenario)
 
 
 def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True, grid: bool = False,

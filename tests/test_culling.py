@@ -35,6 +35,35 @@ def _ring(count, n, seed):
     return apfjax.Scenarios.from_records(records, source="ring")
 
 
+def _cages(count, n, seed):
+    """Scenes whose goal sits inside a closed ring of ``n`` small discs, 3 from the start along
+    an axis (an exact distance): at a large w2 the robot never gets in and runs to its step
+    budget, ``ceil(10 * 3 / lam)``: 250 steps at lam 0.12 (the product with lam's reciprocal,
+    ``30 * (1 / 0.12)``, is 250 + 1 ulp: 251)."""
+    rng = np.random.default_rng(seed)
+    records = []
+    for i in range(count):
+        goal = np.round(rng.uniform(15, 25, 2))
+        ring = [[float(goal[0] + 1.2 * np.cos(a)), float(goal[1] + 1.2 * np.sin(a)), 0.12] for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]
+        away = [[-3.0, 0.0], [0.0, 3.0], [3.0, 0.0], [0.0, -3.0]][i % 4]
+        records.append({"name": f"cage{i}", "start": (goal + away).tolist(), "goal": goal.tolist(), "robot_radius": 0.3,
+                        "obstacles": ring})
+    return apfjax.Scenarios.from_records(records, source="cage")
+
+
+def _bits(a):
+    """A float array's bits (so that -0.0 and 0.0 differ, and one ulp shows), else the array."""
+    a = np.asarray(a)
+    return a.view({8: np.uint64, 4: np.uint32}[a.itemsize]) if a.dtype.kind == "f" else a
+
+
+# w2 up to 1e6 with kappas that are not powers of two (w2cur / 0.5 is exact however it is
+# compiled; w2cur / 0.9 is not), and lam 0.12 (whose reciprocal's product misses the step
+# budget of the cages by one step).
+LARGE_W2 = dict(sigma=1.2, w2=np.array([300.0, 1e4, 1e5, 1e6]), kappa=np.array([0.5, 0.9, 0.7, 0.9]),
+                lam=np.array([0.2, 0.2, 0.12, 0.12]))
+
+
 def _equal(a, b):
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
     assert len(la) == len(lb)
@@ -222,6 +251,100 @@ def test_culled_rollout_is_bit_identical(point):
             np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=f"{field} {dtype}")
 
 
+def _check_w2_rule_and_budget(result, scenarios, params, dtype):
+    """Every change of w2cur is the method's (the correctly rounded ``w2cur / kappa``, as the
+    NumPy reference computes it), and the cages that time out at lam 0.12 do so at their step
+    budget, 250 steps. Returns how many uncapped gradual restores by a kappa that is not a
+    power of two it checked."""
+    t = np.dtype(dtype).type
+    G = params.grid_size
+    grid = (slice(None), None, None) if G else ()
+    value = lambda f: np.broadcast_to(np.asarray(getattr(params, f), dtype), (G,) if G else ())[grid]  # noqa: E731
+    kappa, w2, floor = value("kappa"), value("w2"), value("w2_floor_ratio")
+    prev, cur = result.w2cur[..., :-1], result.w2cur[..., 1:]
+    up = np.broadcast_to(w2, prev.shape) if params.restore == "reset" else np.minimum(prev / kappa, w2)
+    want = np.where(cur > prev, up, np.maximum(kappa * prev, floor * w2))
+    changed = cur != prev
+    assert np.array_equal(_bits(cur[changed]), _bits(want[changed]))
+    cages = np.array([n.startswith("cage") for n in scenarios.names])
+    lam = np.broadcast_to(value("lam")[..., 0] if G else value("lam"), result.steps.shape)
+    assert np.ceil(t(10) * t(3) / t(0.12)) == 250  # (the reciprocal's product: 251)
+    timed_out = cages & (lam == t(0.12)) & (result.status_names == "timeout")
+    assert timed_out.any() and (result.steps[timed_out] == 250).all()
+    return int((changed & (cur > prev) & (cur < w2) & (np.log2(kappa) % 1 != 0)).sum())
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_the_step_divides_exactly_with_shared_or_own_parameters(dtype):
+    """The step's two quotients, the gradual restore's ``w2cur / kappa`` and the step budget's
+    ``budget_ratio |g - s| / lam``, are the correctly rounded ones whether the lanes share
+    kappa and lam (the unculled batch: ``vmap`` over scenarios with the point's parameters
+    unbatched) or each lane holds its own (the culled rollout, the sweep's kernels). XLA
+    compiles a division by a broadcast as a multiplication by the reciprocal, one ulp off:
+    culled and unculled w2cur differed, and a budget by one step."""
+    sc = apfjax.Scenarios.concatenate([_clutter(6, [40, 64], seed=1, arena=40.0), _cages(2, 44, seed=3)])
+    S = len(sc)
+    t = np.dtype(dtype).type
+    point = apfjax.Params(restore="gradual", kappa=0.9, w2=1e6, lam=0.12)
+    w2cur = np.random.default_rng(0).uniform(1.0, 0.9e6, S).astype(dtype)
+    dist = np.sqrt(((sc.goal - sc.start).astype(dtype) ** 2).sum(axis=1))
+    want_w2 = np.minimum(w2cur / t(0.9), t(1e6))
+    want_budget = np.minimum(np.ceil(t(10) * dist / t(0.12)), 1000).astype(np.int32)
+    assert (want_budget[-2:] == 250).all()
+    with jax.enable_x64(dtype == "float64"):
+        batch = sc.batch(dtype)
+        shared = point.as_arrays(dtype)
+        own = jax.tree.map(lambda a: jnp.asarray(np.broadcast_to(np.asarray(a), (S,))), shared)
+        headings = planner.heading_constant(point.K, dtype)
+
+        def first_step(sc, pa, w2cur):  # a first step never stalls: w2cur <- min(w2cur / kappa, w2)
+            budget = planner.step_budget(sc, pa, 1000)
+            state = planner.init_state(sc, pa)._replace(w2cur=w2cur)
+            state, _ = planner.plan_step(state, jnp.int32(0), sc, pa, headings, budget)
+            return state.w2cur, state.status, budget
+
+        for name, in_axes, params in (("shared", (0, None, 0), shared), ("own", (0, 0, 0), own)):
+            got_w2, status, budget = jax.jit(jax.vmap(first_step, in_axes=in_axes))(batch, params, jnp.asarray(w2cur))
+            assert (np.asarray(status) == planner.RUNNING).all()
+            assert np.array_equal(_bits(got_w2), _bits(want_w2)), name
+            assert np.array_equal(np.asarray(budget), want_budget), name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("restore", ["gradual", "reset"])
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_culled_rollout_is_bit_identical_at_large_w2(dtype, restore):
+    """Culled and not, 40-64 obstacle slots, a grid with w2 up to 1e6: every metric and every
+    trajectory field the same bits, w2cur included (an attack found w2cur one ulp apart in
+    hundreds of steps: the unculled batch's lanes share kappa, whose division XLA compiled as
+    a multiplication by its reciprocal), and w2cur and the step budgets are the method's."""
+    scenarios = apfjax.Scenarios.concatenate([_clutter(5, [40, 64], seed=1, arena=40.0), _cages(2, 44, seed=3)])
+    params = apfjax.Params(restore=restore, **LARGE_W2)
+    assert culling.plan(scenarios.capacity, len(scenarios) * params.grid_size) is not None
+    want = apfjax.rollout(scenarios, params, max_steps=260, dtype=dtype, cull=0)
+    got = apfjax.rollout(scenarios, params, max_steps=260, dtype=dtype)
+    differ = [name for name in ("positions", "w2cur", "heading", *apfjax.METRIC_NAMES)
+              if not np.array_equal(_bits(getattr(got, name)), _bits(getattr(want, name)))]
+    assert not differ, differ
+    restores = [_check_w2_rule_and_budget(r, scenarios, params, dtype) for r in (want, got)]
+    assert restore == "reset" or min(restores) > 100, restores  # it has teeth
+    assert len(set(want.status_names.ravel())) >= 2
+
+
+@pytest.mark.slow
+def test_culled_rollout_at_one_point_is_bit_identical():
+    """As above at one parameter point (float64, gradual), where the culled rollout's lanes
+    hold one broadcast value of each parameter."""
+    scenarios = apfjax.Scenarios.concatenate([_clutter(5, [40, 64], seed=1, arena=40.0), _cages(2, 44, seed=3)])
+    params = apfjax.Params(restore="gradual", **LARGE_W2).point(3)
+    want = apfjax.rollout(scenarios, params, max_steps=260, dtype="float64", cull=0)
+    got = apfjax.rollout(scenarios, params, max_steps=260, dtype="float64")
+    differ = [name for name in ("positions", "w2cur", "heading", *apfjax.METRIC_NAMES)
+              if not np.array_equal(_bits(getattr(got, name)), _bits(getattr(want, name)))]
+    assert not differ, differ
+    assert min(_check_w2_rule_and_budget(r, scenarios, params, "float64") for r in (want, got)) > 20
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
 def test_fallback_when_every_obstacle_is_near(point):
@@ -242,23 +365,35 @@ def test_fallback_when_every_obstacle_is_near(point):
 
 
 @pytest.mark.slow
-def test_sweep_kernels_culled_are_bit_identical():
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_sweep_kernels_culled_are_bit_identical(dtype):
     """The work queue and the block kernel with its trajectories, culled (a capacity of 2:
-    lanes spill and blocks fall back) and not, in float32."""
-    dtype = "float32"
-    scenarios = _clutter(40, [40, 120], seed=9, arena=40.0)
+    lanes spill and blocks fall back) and not, w2 up to 1e6 with kappas that are not powers
+    of two; in float64 their w2cur, statuses and steps are also the unculled rollout's (whose
+    lanes share the parameters) and the method's."""
+    scenarios = apfjax.Scenarios.concatenate([_clutter(28, [40, 120], seed=9, arena=40.0), _cages(4, 44, seed=5)])
+    point = apfjax.Params(restore="gradual", sigma=np.array([0.5, 1.0, 1.5]), w2=np.array([1e6, 1e4, 300.0]),
+                          kappa=np.array([0.9, 0.7, 0.5]), lam=np.array([0.12, 0.2, 0.12]))
+    N = 3 * len(scenarios)
     with jax.enable_x64(dtype == "float64"):
         batch = scenarios.batch(dtype)
-        params, gradual = sweep_kernel.without_restore(apfjax.Params(restore="gradual", sigma=np.array([0.5, 1.0, 1.5])))
+        params, gradual = sweep_kernel.without_restore(point)
         params = params.as_arrays(dtype)
         runs = {}
         for cull in (0, 2):
-            queue = sweep_kernel.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=150, lanes=48, cull=cull)
-            block = sweep_kernel.simulate_block_grid_jit(batch, params, 120, gradual, max_steps=150, record=True, cull=cull)
+            queue = sweep_kernel.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=260, lanes=48, cull=cull)
+            block = sweep_kernel.simulate_block_grid_jit(batch, params, N, gradual, max_steps=260, record=True, cull=cull)
             runs[cull] = (queue, block)
-        assert _equal(runs[2], runs[0])
+    assert jax.tree.all(jax.tree.map(lambda a, b: np.array_equal(_bits(a), _bits(b)), runs[2], runs[0]))
     statuses = np.bincount(np.asarray(runs[0][0].status).ravel(), minlength=3)
     assert (statuses > 0).sum() >= 2, statuses
+    if dtype == "float64":
+        metrics, trajectories = runs[0][1]
+        result = apfjax.rollout(scenarios, point, max_steps=260, dtype=dtype, cull=0)
+        assert np.array_equal(_bits(result.w2cur), _bits(trajectories.w2cur))
+        for name in ("status", "steps", "stall_events"):
+            assert np.array_equal(getattr(result, name), np.asarray(getattr(metrics, name))), name
+        assert _check_w2_rule_and_budget(result, scenarios, point, dtype) > 100
 
 
 @pytest.mark.slow
@@ -281,6 +416,8 @@ seed = 4
 obstacles = [40, 90]
 arena = [0, 0, 30, 30]
 min_distance = 10.0
+[params]
+kappa = 0.9  # w2cur / 0.9 is not exact (w2cur / 0.5 is, however it is compiled)
 [grid]
 variant = ["adaptive", "traditional"]
 sigma = [0.6, 1.2]
