@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import errno
 import json
 import math
@@ -276,7 +277,9 @@ def _resume_hint(args: argparse.Namespace, out: Path) -> str:
 def _run_sweep(args: argparse.Namespace) -> int:
     from apfjax import interrupts
     from apfjax.limits import DEFAULT, Limits
-    from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
+    from apfjax.sweep import bundled_sweep, load_sweep
+    from apfjax.sweep.options import SweepOptions
+    from apfjax.sweep.runner import run_sweep
 
     trajectories = _parse_trajectories(args.trajectories)
     if args.memory_mb is not None and not args.memory_mb >= MIN_MEMORY_MB:
@@ -297,27 +300,24 @@ def _run_sweep(args: argparse.Namespace) -> int:
         from apfjax import recording
 
         record = recording.sweep_recorder(trajectories, log=_warn)
-    kwargs = {} if args.memory_mb is None else {"memory_mb": args.memory_mb}
+    options = SweepOptions(resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
+                           chunk_runs=args.chunk_size, progress=not args.quiet, log=_warn, recorder=record,
+                           limits=Limits.lifted() if args.allow_large else DEFAULT, figure_format=args.figure_format,
+                           dpi=args.dpi, report=not args.no_report)
+    if args.memory_mb is not None:
+        options = dataclasses.replace(options, memory_mb=args.memory_mb)
     if args.dry_run:
         from apfjax.sweep.dry_run import dry_run, format_dry_run
 
         interrupts.set_message("apfjax: interrupted (a dry run: nothing was written)")
-        report = dry_run(spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
-                         chunk_runs=args.chunk_size, record=record, limits=Limits.lifted() if args.allow_large else DEFAULT,
-                         figure_format=args.figure_format, dpi=args.dpi, report=not args.no_report, **kwargs)
-        print(_in_flags(format_dry_run(report)))
+        print(_in_flags(format_dry_run(dry_run(spec, out, options))))
         return 0
     try:
         if args.executor == "ray":
             from apfjax.sweep.executors import RayExecutor
 
-            kwargs["executor"] = RayExecutor(args.address)
-        outcome = run_sweep(
-            spec, out, resume=args.resume, force=args.force, dtype="float64" if args.x64 else None,
-            chunk_runs=args.chunk_size, progress=not args.quiet, record=record, log=_warn,
-            limits=Limits.lifted() if args.allow_large else DEFAULT, figure_format=args.figure_format, dpi=args.dpi,
-            report=not args.no_report, **kwargs,
-        )
+            options = dataclasses.replace(options, executor=RayExecutor(args.address))
+        outcome = run_sweep(spec, out, options)
     except KeyboardInterrupt:
         print(hint, file=sys.stderr)
         return 130
@@ -344,15 +344,15 @@ def _print_sweep_summary(outcome, spec) -> None:
         row["runs"] = r["runs"]
         shown.append(row)
     m = outcome.manifest
-    t = m["timings"]
-    size = f"{m['runs']} runs ({m['scenarios']} scenarios x {m['grid_points']} grid points)"
+    t = m.timings
+    size = f"{m.runs} runs ({m.scenarios} scenarios x {m.grid_points} grid points)"
     if not outcome.computed:
         print(f"{spec.name}: {size}, complete; nothing computed in this session")
     else:
-        session = m["sessions"][-1]
+        session = m.sessions[-1]
         timing = f"{t['total_s']:.1f} s (compile {t['compile_s']:.1f} s, kernel {t['kernel_s']:.1f} s)"
-        if session["resumed"]:
-            print(f"{spec.name}: {size}; this session computed {session['chunks_computed']} of {m['chunks']['total']} chunks "
+        if session.resumed:
+            print(f"{spec.name}: {size}; this session computed {session.chunks_computed} of {m.chunks.total} chunks "
                   f"({t['runs_computed']} runs) and wrote the outputs in {timing}")
         else:
             print(f"{spec.name}: {size} in {timing}")
@@ -368,7 +368,7 @@ def _print_sweep_summary(outcome, spec) -> None:
         print(f"recording: {outcome.recording}")
     if outcome.report is not None:
         print(f"report:    {outcome.report} (open it in a browser)")
-    nodes = m.get("execution", {}).get("nodes")
+    nodes = (m.execution or {}).get("nodes")
     if nodes:
         for node, info in nodes.items():
             print(f"ray node {node}: {info['runs']} runs, {info['runs_per_s']} runs/s")

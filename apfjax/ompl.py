@@ -31,8 +31,10 @@ from pathlib import Path
 import numpy as np
 
 from apfjax.errors import InputError, OutputError
-from apfjax.metrics import STATUS_NAMES
+from apfjax.manifest import Manifest
+from apfjax.metrics import METRIC_KINDS, STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS
+from apfjax.run_folder import RunFolder
 
 # The twelve experiment columns of ompl_benchmark_statistics.py, in its order.
 EXPERIMENT_COLUMNS = (
@@ -109,7 +111,7 @@ def planner_settings(point: dict) -> str:
     return "".join(f"{k} = {_short(v)}\n;" for k, v in point.items())
 
 
-def experiment_rows(spec, manifest: dict, counts: dict, times: dict) -> tuple[list[tuple[str, str]], list[dict]]:
+def experiment_rows(spec, manifest, counts: dict, times: dict) -> tuple[list[tuple[str, str]], list[dict]]:
     """(property columns [(name, SQL type)], one row per source): the experiments table.
 
     counts: {label: scenarios}, times: {label: kernel seconds of its runs}."""
@@ -127,7 +129,7 @@ def experiment_rows(spec, manifest: dict, counts: dict, times: dict) -> tuple[li
         rows.append({
             "name": src.label, "totaltime": times[src.label], "timelimit": None, "memorylimit": None,
             "runcount": counts[src.label], "version": f"apfjax {__version__}", "hostname": "",
-            "cpuinfo": ", ".join(manifest.get("devices") or []), "date": manifest.get("started"),
+            "cpuinfo": ", ".join(manifest.devices), "date": manifest.started,
             "seed": None if seed is None else str(seed), "setup": _setup_text(spec, src),
         })
     names = list(dict.fromkeys(k for p in props for k in p))
@@ -142,35 +144,23 @@ def _setup_text(spec, src) -> str:
     return f"apfjax sweep {spec.name!r}, source {src.label!r}: {what}; max_steps {spec.max_steps}"
 
 
-def build(folder: Path, manifest: dict):
+def build(run_folder: RunFolder, manifest: Manifest):
     """Every row of the database from a finished, verified run folder:
     (experiment columns, experiments, planner configs, run columns, runs)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from apfjax.sweep import folder as runfolder
     from apfjax.sweep.spec import load_sweep
 
-    manifest_path = folder / runfolder.MANIFEST
+    manifest_path = run_folder.manifest_path
     for name in ("sweep.toml", "results.parquet"):
-        recorded = (manifest.get("outputs") or {}).get(name) if isinstance(manifest.get("outputs"), dict) else None
-        if not isinstance(recorded, str) or not re.fullmatch(r"[0-9a-f]{64}", recorded):
+        if name not in manifest.outputs:
             raise InputError(f"is damaged (outputs: no SHA-256 recorded for {name}, so it cannot be verified)", source=str(manifest_path))
-    runs_expected = manifest.get("runs")
-    if isinstance(runs_expected, bool) or not isinstance(runs_expected, int) or runs_expected < 1:
-        raise InputError(f"is damaged (runs: must be a positive integer, got {runs_expected!r})", source=str(manifest_path))
-    timings = manifest.get("timings")
-    kernel_s = timings.get("kernel_s") if isinstance(timings, dict) else None
-    if isinstance(kernel_s, bool) or not isinstance(kernel_s, (int, float)) or not math.isfinite(kernel_s) or kernel_s < 0:
-        raise InputError(f"is damaged (timings.kernel_s: must be a finite number of seconds, got {kernel_s!r})",
-                         source=str(manifest_path))
-    devices = manifest.get("devices")
-    if not isinstance(devices, list) or not all(isinstance(d, str) for d in devices):
-        raise InputError(f"is damaged (devices: must be a list of names, got {devices!r})", source=str(manifest_path))
-    if not isinstance(manifest.get("started"), (str, type(None))):
-        raise InputError(f"is damaged (started: must be a date, got {manifest.get('started')!r})", source=str(manifest_path))
-    sweep_file = runfolder.verified_output(folder, "sweep.toml", manifest)
-    results = runfolder.verified_output(folder, "results.parquet", manifest)
+    kernel_s = manifest.timings.get("kernel_s")
+    if kernel_s is None:
+        raise InputError("is damaged (timings.kernel_s: must be a finite number of seconds, got None)", source=str(manifest_path))
+    sweep_file = run_folder.verified(manifest, "sweep.toml")
+    results = run_folder.verified(manifest, "results.parquet")
     spec = load_sweep(sweep_file, files_must_exist=False)
     try:
         table = pq.read_table(results)
@@ -182,8 +172,8 @@ def build(folder: Path, manifest: dict):
             raise InputError(f"has no column {missing[0]!r}", source=str(results))
     except (pa.ArrowException, OSError) as exc:
         raise InputError(f"cannot be read as the sweep's results table ({str(exc).splitlines()[0][:160]})", source=str(results)) from None
-    if len(cols["steps"]) != int(manifest["runs"]):
-        raise InputError(f"holds {len(cols['steps'])} runs, not the {manifest['runs']} manifest.json says", source=str(results))
+    if len(cols["steps"]) != manifest.runs:
+        raise InputError(f"holds {len(cols['steps'])} runs, not the {manifest.runs} manifest.json says", source=str(results))
     points = spec.grid_points()
     swept = [a.name for a in spec.grid]
     planners = [{"name": planner_name(p, swept), "settings": planner_settings(p)} for p in points]
@@ -192,8 +182,8 @@ def build(folder: Path, manifest: dict):
         if planner["name"] in seen:
             planner["name"] += f" #{i}"
         seen[planner["name"]] = i
-    if spec.grid_size != manifest.get("grid_points"):
-        raise InputError(f"is damaged (grid_points: {manifest.get('grid_points')!r}, but sweep.toml has {spec.grid_size})",
+    if spec.grid_size != manifest.grid_points:
+        raise InputError(f"is damaged (grid_points: {manifest.grid_points!r}, but sweep.toml has {spec.grid_size})",
                          source=str(manifest_path))
     bad = next((v for v in np.unique(cols["status"].astype(str)) if v not in STATUS_NAMES), None)
     unknown = next((v for v in np.unique(cols["source"].astype(str)) if v not in spec.source_labels), None)
@@ -202,6 +192,7 @@ def build(folder: Path, manifest: dict):
         what = (f"status {bad!r}" if bad is not None else f"source {unknown!r}" if unknown is not None
                 else f"grid_index outside 0..{len(points) - 1}")
         raise InputError(f"holds a value the sweep does not have ({what})", source=str(results))
+    _check_runs(cols, table, len(points), manifest.scenarios, results)
     steps = cols["steps"].astype(np.float64)
     kernel_s = float(kernel_s)
     share = kernel_s * steps / steps.sum() if steps.sum() > 0 else np.zeros_like(steps)  # each run's share of kernel time
@@ -209,8 +200,8 @@ def build(folder: Path, manifest: dict):
     source = cols["source"].astype(str)
     counts = {lab: int(len(np.unique(cols["scenario_index"][source == lab]))) for lab in labels}
     times = {lab: float(share[source == lab].sum()) for lab in labels}
-    if sum(counts.values()) != manifest["scenarios"]:
-        raise InputError(f"is damaged (scenarios: {manifest['scenarios']!r}, but results.parquet holds {sum(counts.values())})",
+    if sum(counts.values()) != manifest.scenarios:
+        raise InputError(f"is damaged (scenarios: {manifest.scenarios!r}, but results.parquet holds {sum(counts.values())})",
                          source=str(manifest_path))
     exp_columns, experiments = experiment_rows(spec, manifest, counts, times)
     status_code = {name: i for i, name in enumerate(STATUS_NAMES)}
@@ -277,6 +268,26 @@ def write_database(path: Path, exp_columns, experiments, planners, run_columns, 
         conn.close()
 
 
+def _check_runs(cols: dict, table, G: int, S: int, results: Path) -> None:
+    """InputError naming the column when the results do not hold every (grid point,
+    scenario) run once, or hold a count that is negative or missing, or a scenario index
+    outside the sweep's."""
+    import pyarrow.compute as pc
+
+    for name, kind in METRIC_KINDS.items():
+        if kind == "count" and name in cols:
+            column = table.column(name)
+            if column.null_count or (len(column) and pc.min(column).as_py() < 0):
+                raise InputError("holds a count that is negative or missing", source=str(results), field=name)
+    s = np.asarray(cols["scenario_index"], dtype=np.int64)
+    if len(s) and (s.min() < 0 or s.max() >= S):
+        raise InputError(f"holds a value the sweep does not have (scenario_index outside 0..{S - 1})", source=str(results))
+    runs = np.asarray(cols["grid_index"], dtype=np.int64) * S + s
+    if len(np.unique(runs)) != G * S:
+        raise InputError("does not hold every run of the sweep once (a (grid_index, scenario_index) pair is missing or twice)",
+                         source=str(results), field="scenario_index")
+
+
 def export_ompl(folder, db, *, force: bool = False) -> dict:
     """Write finished run folder ``folder`` as an OMPL benchmark database at ``db``.
 
@@ -284,7 +295,6 @@ def export_ompl(folder, db, *, force: bool = False) -> dict:
     changed file, an existing ``db`` without ``force``, a ``db`` inside the run folder or in
     a missing folder. Returns {"experiments", "planners", "runs", "bytes"}."""
     from apfjax import files
-    from apfjax.report.build import finished_manifest
 
     folder, db = Path(folder), Path(db)
     if db.exists() and db.is_dir():
@@ -299,11 +309,12 @@ def export_ompl(folder, db, *, force: bool = False) -> dict:
     if files.temporary_target(db.name) is not None:
         raise InputError("is named like the temporary file apfjax writes a file under first; choose another name",
                          source=str(db), field="--ompl")
-    manifest = finished_manifest(folder)
+    run_folder = RunFolder(folder)
+    manifest = run_folder.finished()
     if folder.resolve() in db.resolve().parents:
         raise InputError("is inside the run folder, which holds only the files apfjax lists in its manifest; write it "
                          "elsewhere", source=str(db), field="--ompl")
-    tables = build(folder, manifest)
+    tables = build(run_folder, manifest)
     remove_stale_temporaries(db)
     if os.path.lexists(files.temporary(db)):  # not apfjax's (or it would have been removed): never written over
         raise InputError(f"cannot be written: {files.temporary(db).name} beside it, the name of this process's temporary, "

@@ -90,11 +90,11 @@ def main() -> None:
         tmp = Path(tmp)
         for name in args.sweeps:
             record = recording.sweep_recorder(20, log=lambda _: None)  # as the command line records: 20 runs a grid point
-            outcome = run_sweep(load_sweep(bundled_sweep(name)), tmp / name, progress=False, log=lambda _: None, record=record)
-            info = outcome.manifest["report"]
+            outcome = run_sweep(load_sweep(bundled_sweep(name)), tmp / name, progress=False, log=lambda _: None, recorder=record)
+            info = outcome.manifest.report
             times = _load_times(browser, outcome.report)
-            rows.append({"sweep": name, "runs": outcome.manifest["runs"], "MB": round(info["bytes"] / 1e6, 2),
-                         "write_s": info["seconds"], "load_median_s": round(statistics.median(times), 3),
+            rows.append({"sweep": name, "runs": outcome.manifest.runs, "MB": round(info.bytes / 1e6, 2),
+                         "write_s": info.seconds, "load_median_s": round(statistics.median(times), 3),
                          "load_max_s": round(max(times), 3)})
             if name == "paper":
                 for lib, page in _one_heatmap_pages(outcome.out, tmp).items():

@@ -27,7 +27,7 @@ def main() -> None:
     docs = Path(__file__).resolve().parent
     with tempfile.TemporaryDirectory() as tmp:
         record = recording.sweep_recorder(20)  # as `apfjax sweep` records, for the report's gallery
-        outcome = run_sweep(load_sweep(bundled_sweep("paper")), Path(tmp) / "paper", progress=False, record=record)
+        outcome = run_sweep(load_sweep(bundled_sweep("paper")), Path(tmp) / "paper", progress=False, recorder=record)
         comparison = compare.compare([outcome.out], axis="restore")
         written = compare.write(comparison)
         for target, source in FIGURES.items():

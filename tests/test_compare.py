@@ -551,9 +551,9 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
         assert captured.err.startswith("apfjax: error: ") and words in captured.err, (args, captured.err)
         assert len(captured.err.strip().splitlines()) == 1 and not captured.out
         assert {str(f): tree(f) for f in folders} == before and not out.exists(), args
-    from apfjax.sweep.folder import FolderLock
+    from apfjax.run_folder import RunFolder
 
-    with FolderLock(folder_b):  # another apfjax process holds the folder (its lock file now holds our PID)
+    with RunFolder(folder_b):  # another apfjax process holds the folder (its lock file now holds our PID)
         held = tree(folder_b)
         rc, captured = run_main(capsys, "compare", str(folder_b), "--axis", "restore")
         assert rc == 2 and "is in use by another apfjax process" in captured.err and len(captured.err.strip().splitlines()) == 1

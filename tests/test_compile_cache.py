@@ -222,13 +222,13 @@ def test_dry_run_writes_nothing_and_says_what_it_would_run(tmp_path):
 
 @pytest.mark.slow
 def test_dry_run_refuses_a_folder_another_process_holds(tmp_path):
-    from apfjax.sweep.folder import FolderLock
+    from apfjax.run_folder import RunFolder
 
     path = tmp_path / "tiny.toml"
     path.write_text(TINY)
     out = tmp_path / "out"
     assert cli("sweep", str(path), "--out", str(out), "--chunk-size", "8", "--quiet").returncode == 0
-    lock = FolderLock(out)  # this process plays the other sweep
+    lock = RunFolder(out).lock()  # this process plays the other sweep
     try:
         held = cli("sweep", str(path), "--out", str(out), "--dry-run", "--resume")
     finally:

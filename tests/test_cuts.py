@@ -263,7 +263,7 @@ def test_sweep_with_collision_check_axis(tmp_path):
     spec = load_sweep(path)
     assert [a.name for a in spec.grid] == ["collision_check", "sigma"]
     out = tmp_path / "out"
-    run_sweep(spec, out, chunk_runs=16, progress=False, record=0)
+    run_sweep(spec, out, chunk_runs=16, progress=False)
     table = pq.read_table(out / "results.parquet")
     assert table.schema.field("collision_check").type == pa.string()
     assert table.schema.field("max_cut").type == pa.float64() and table.schema.field("cut_steps").type == pa.int32()

@@ -10,8 +10,8 @@ import time
 import pyarrow.parquet as pq
 import pytest
 
+from apfjax import run_folder
 from apfjax.errors import InputError
-from apfjax.sweep import folder as runfolder
 from apfjax.sweep import load_sweep, run_sweep
 from tests.helpers import SMALL, cli, tables_equal
 
@@ -111,7 +111,7 @@ def test_malformed_manifests_are_one_line_errors(tiny, tmp_path, manifest, words
 
 
 def _chunk(out, i):
-    return out / runfolder.chunk_file(i)
+    return out / run_folder.chunk_file(i)
 
 
 def test_tampered_chunks_are_recomputed_never_used(tiny, tmp_path):

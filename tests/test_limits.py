@@ -89,7 +89,7 @@ def test_recording_memory_is_sized_before_the_sweep(tmp_path):
     from apfjax.recording import sweep_recorder
 
     with pytest.raises(InputError, match="trajectories"):
-        run_sweep(load_sweep(path), tmp_path / "out", record=sweep_recorder("all"), progress=False)
+        run_sweep(load_sweep(path), tmp_path / "out", recorder=sweep_recorder("all"), progress=False)
     assert not (tmp_path / "out").exists()
 
 
@@ -335,18 +335,18 @@ def test_dry_run_on_a_read_only_folder_fails_as_the_run_does(tiny, tmp_path):
 
 
 def test_dry_run_on_a_writable_folder_is_not_refused(tiny, tmp_path):
+    from apfjax.run_folder import RunFolder
     from apfjax.sweep.dry_run import check_writable
-    from apfjax.sweep.folder import read_manifest
 
     _, ref, _ = tiny
-    out = shutil.copytree(ref, tmp_path / "out")
-    previous = read_manifest(out)
+    out = RunFolder(shutil.copytree(ref, tmp_path / "out"))
+    previous = out.read()
     for force, writes in ((True, True), (False, True), (False, False)):
         check_writable(out, previous, force=force, writes=writes)
-    check_writable(tmp_path / "a" / "b", None, force=False, writes=True)  # made with its parents
+    check_writable(RunFolder(tmp_path / "a" / "b"), None, force=False, writes=True)  # made with its parents
     (tmp_path / "file").write_text("")
     with pytest.raises(OutputError, match="cannot create folder .Not a directory"):
-        check_writable(tmp_path / "file" / "b", None, force=False, writes=True)
+        check_writable(RunFolder(tmp_path / "file" / "b"), None, force=False, writes=True)
 
 
 @pytest.mark.slow

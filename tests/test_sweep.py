@@ -361,7 +361,7 @@ def test_max_steps_defaults_to_the_largest_step_budget(tmp_path):
     spec = load_sweep(path)
     assert spec.max_steps is None
     outcome = run_sweep(spec, tmp_path / "o", progress=False)
-    assert outcome.manifest["max_steps"] == 600  # ceil(10 * 12 / 0.2): cases 1 and 2 are 12 apart
+    assert outcome.manifest.max_steps == 600  # ceil(10 * 12 / 0.2): cases 1 and 2 are 12 apart
     assert load_sweep(tmp_path / "o" / "sweep.toml").max_steps == 600  # the resolved sweep reruns as it ran
     steps = pq.read_table(outcome.results).to_pydict()
     budgets = {0.2: [600, 600, 440], 0.4: [300, 300, 220]}

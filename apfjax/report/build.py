@@ -9,6 +9,7 @@ verified first against the checksum the manifest holds for it.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import html
 import time
@@ -16,7 +17,8 @@ from pathlib import Path
 
 from apfjax.compare import REPORTED_CSV
 from apfjax.errors import InputError
-from apfjax.sweep import folder as runfolder
+from apfjax.manifest import Manifest
+from apfjax.run_folder import LOCK, RunFolder
 
 REPORT = "report.html"
 COMPARE_CSV = REPORTED_CSV  # the comparisons a report shows
@@ -61,7 +63,7 @@ def _first_names(path: Path, S: int) -> list:
     return names[:S]
 
 
-def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int) -> tuple:
+def _gallery(folder: Path, manifest: Manifest, spec, rows: list, names: list, S: int) -> tuple:
     """(gallery for the page, the runs to look up in results.parquet, a check to run with
     what the lookup found)."""
     from apfjax.report import gallery
@@ -69,11 +71,11 @@ def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int
     from apfjax.sweep.outputs import pooled, used_params
 
     rec = folder / "trajectories.rrd"
-    if "trajectories.rrd" not in (manifest.get("outputs") or {}):
+    if "trajectories.rrd" not in manifest.outputs:
         why = ("no recording: the sweep ran with --trajectories none (or RERUN=off), so no run was logged" if not rec.exists()
                else "trajectories.rrd is not one of this sweep's outputs")
         return {"settings": [], "note": f"No drawings: {why}."}, set(), lambda found: None
-    runfolder.verified_output(folder, "trajectories.rrd", manifest)
+    RunFolder(folder).verified(manifest, "trajectories.rrd")
     recording = gallery.Recording(rec, names)
     failures = sorted(((r["grid_index"], r["runs"] - int(round(r["success_rate"] * r["runs"]))) for r in pooled(rows)),
                       key=lambda t: (-t[1], t[0]))
@@ -116,13 +118,13 @@ def _gallery(folder: Path, manifest: dict, spec, rows: list, names: list, S: int
     return {"settings": settings, "note": note}, set(logged), check
 
 
-def _comparisons(folder: Path, manifest: dict, spec) -> list:
+def _comparisons(folder: Path, manifest: Manifest, spec) -> list:
     from apfjax.files import sha256_file
     from apfjax.report import content
 
     out = []
-    recorded = manifest.get("compare_outputs") or {}
-    for name in manifest["files"]:
+    recorded = manifest.compare_outputs
+    for name in manifest.files:
         m = COMPARE_CSV.fullmatch(name)
         path = folder / name
         if not m:
@@ -155,8 +157,8 @@ def _further(folder: Path, has_recording: bool) -> str:
             f"<p>Files in <code>{html.escape(_name(folder))}/</code>:</p>")
 
 
-def _files(folder: Path, manifest: dict) -> list:
-    names = [n for n in manifest["files"] if n not in (runfolder.LOCK,)]
+def _files(folder: Path, manifest: Manifest) -> list:
+    names = [n for n in manifest.files if n != LOCK]
     out = []
     heatmaps = [n for n in names if n.startswith("heatmaps/")]
     for n in names:
@@ -170,13 +172,13 @@ def _files(folder: Path, manifest: dict) -> list:
         total = sum((folder / n).stat().st_size for n in there)
         out.append(("heatmaps/", f"{total / 1e6:.1f} MB", f"{len(there)} heatmap images" + (f" (of the {len(heatmaps)} the sweep wrote)"
                     if len(there) < len(heatmaps) else "") + ", one per map of the Heatmaps section"))
-    kept = [r for r in manifest["chunks"]["done"] if (folder / runfolder.chunk_file(r["index"])).is_file()]
+    kept = [r for r in manifest.chunks.done if (folder / r.file).is_file()]
     if kept:
         out.append(("chunks/", f"{len(kept)} files", "the finished chunks, kept for --resume"))
     return out
 
 
-def gather(folder, *, manifest: dict | None = None) -> dict:
+def gather(folder, *, manifest: Manifest | None = None) -> dict:
     """Everything the page shows, from finished run folder ``folder`` (read and verified).
     InputError (naming the file and field) for a folder that is not a finished apfjax sweep."""
     import pyarrow as pa
@@ -186,13 +188,14 @@ def gather(folder, *, manifest: dict | None = None) -> dict:
     from apfjax.sweep.outputs import summarise
     from apfjax.sweep.spec import load_sweep
 
-    folder = Path(folder)
+    run_folder = folder if isinstance(folder, RunFolder) else RunFolder(folder)
+    folder = run_folder.path
     if manifest is None:
-        manifest = finished_manifest(folder)
-    sweep_file = runfolder.verified_output(folder, "sweep.toml", manifest)
-    results = runfolder.verified_output(folder, "results.parquet", manifest)
+        manifest = run_folder.finished()
+    sweep_file = run_folder.verified(manifest, "sweep.toml")
+    results = run_folder.verified(manifest, "results.parquet")
     spec = load_sweep(sweep_file, files_must_exist=False)
-    S = int(manifest["scenarios"])
+    S = manifest.scenarios
     try:
         rows = summarise(results, spec)
         names = _first_names(results, S)
@@ -208,7 +211,7 @@ def gather(folder, *, manifest: dict | None = None) -> dict:
         raise InputError(f"cannot be read as the sweep's results table ({str(exc).splitlines()[0][:160]})", source=str(results)) from None
     v = assets.versions()
     generated = (f"Written by apfjax {__version__} on {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC from the run folder "
-                 f"{_name(folder)}/ (sweep finished {manifest.get('finished') or '?'}); charts by Vega-Lite {v['vega-lite']} "
+                 f"{_name(folder)}/ (sweep finished {manifest.finished or '?'}); charts by Vega-Lite {v['vega-lite']} "
                  f"(Vega {v['vega']}, inlined: the page needs no network).")
     return {
         "overview": content.overview(spec, manifest, rows, folder),
@@ -217,80 +220,45 @@ def gather(folder, *, manifest: dict | None = None) -> dict:
         "distributions": dist,
         "gallery": gallery,
         "comparisons": _comparisons(folder, manifest, spec),
-        "further": _further(folder, "trajectories.rrd" in (manifest.get("outputs") or {})),
+        "further": _further(folder, "trajectories.rrd" in manifest.outputs),
         "files": _files(folder, manifest),
         "generated": generated,
         "bundle": assets.vega_bundle(),
     }
 
 
-def _for_report(exc: InputError) -> InputError:
-    """A refusal worded for ``apfjax sweep`` (advice about its out folder) as one for
-    ``apfjax report``, which has none."""
-    head, _, tail = exc.detail.rpartition("; ")
-    detail = head if head and "out folder" in tail else exc.detail
-    return InputError(detail, source=exc.source)
-
-
-def finished_manifest(folder: Path, *, unlocked: bool = True) -> dict:
-    """The validated manifest of a finished sweep in ``folder``; InputError otherwise
-    (with ``unlocked``: another process working there included)."""
-    if not folder.exists():
-        raise InputError("no such folder", source=str(folder))
-    if not folder.is_dir():
-        raise InputError("is not a folder", source=str(folder))
-    try:
-        manifest = runfolder.read_manifest(folder)
-    except InputError as exc:
-        raise _for_report(exc) from None
-    if manifest is None:
-        raise InputError(f"holds no {runfolder.MANIFEST}, so it is not an apfjax sweep folder", source=str(folder))
-    try:
-        if unlocked:
-            runfolder.check_unlocked(folder)
-    except InputError as exc:
-        raise _for_report(exc) from None
-    if not manifest["complete"]:
-        raise InputError("holds an unfinished sweep; finish it first (apfjax sweep SWEEP.toml --out DIR --resume)", source=str(folder))
-    for key in ("scenarios", "grid_points"):
-        value = manifest.get(key)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise InputError(f"is damaged ({key}: must be a positive integer, got {value!r})", source=str(folder / runfolder.MANIFEST))
-    return manifest
-
-
-def write_report(folder, *, lock: bool = True) -> tuple[Path, dict]:
-    """Write ``folder/report.html`` (see the module's docstring). ``lock``: take the folder's
-    lock (False: the caller holds it, as the sweep does). Returns (path, {"bytes",
-    "seconds"})."""
+def write_report(folder) -> tuple[Path, dict]:
+    """Write ``report.html`` into finished run folder ``folder`` (a path, or a
+    :class:`~apfjax.run_folder.RunFolder`; one this process holds, as the sweep's, is
+    written under the lock it holds, any other is locked for the write). Returns (path,
+    {"bytes", "seconds"})."""
     from apfjax.files import sha256_bytes, write_bytes
+    from apfjax.manifest import ReportEntry
     from apfjax.report.page import render
 
     t = time.perf_counter()
-    folder = Path(folder)
-    finished_manifest(folder, unlocked=lock)  # refused before the lock is taken (a missing folder gets no lock file)
+    run_folder = folder if isinstance(folder, RunFolder) else RunFolder(folder)
+    folder = run_folder.path
+    held = run_folder.held
+    run_folder.finished(unlocked=not held)  # refused before the lock is taken (a missing folder gets no lock file)
     try:
-        held = runfolder.FolderLock(folder) if lock else None
+        run_folder.lock()
     except InputError as exc:
-        raise _for_report(exc) from None
+        raise InputError(exc.detail, source=exc.source) from None
     try:
-        manifest = runfolder.read_manifest(folder)  # again, under the lock
-        if manifest is None or not manifest["complete"]:
+        manifest = run_folder.read()  # again, under the lock
+        if manifest is None or not manifest.complete:
             raise InputError("changed while apfjax report waited for it; run apfjax report again", source=str(folder))
-        from apfjax.sweep.runner import check_report_is_ours
-
-        check_report_is_ours(folder, manifest)
-        report = gather(folder, manifest=manifest)
-        if REPORT not in manifest["files"]:
-            manifest["files"] = [*manifest["files"], REPORT]
-            runfolder.write_manifest(folder, manifest)  # listed before written
+        run_folder.check_listed(manifest, REPORT, "move it away, or run without a report (report=False)")
+        report = gather(run_folder, manifest=manifest)
+        if REPORT not in manifest.files:
+            manifest = run_folder.save(manifest.with_files([REPORT]))  # listed before written
             report["files"] = _files(folder, manifest)
         data = render(report).encode("utf-8")
         write_bytes(folder / REPORT, data)
         seconds = round(time.perf_counter() - t, 4)
-        manifest["report"] = {"sha256": sha256_bytes(data), "bytes": len(data), "seconds": seconds}
-        runfolder.write_manifest(folder, manifest)
+        run_folder.save(dataclasses.replace(manifest, report=ReportEntry(sha256_bytes(data), len(data), seconds)))
     finally:
-        if held is not None:
-            held.release()
+        if not held:
+            run_folder.release()
     return folder / REPORT, {"bytes": len(data), "seconds": seconds}

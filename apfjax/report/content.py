@@ -255,7 +255,7 @@ def _codes(column, vocabulary: list) -> np.ndarray:
 # ----------------------------------------------------------------------------- overview
 
 
-def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
+def overview(spec, manifest, rows: list[dict], folder: Path) -> dict:
     """The sweep at a glance: what ran, what came out, how long it took, on what."""
     totals = by_source(rows)
     grid = [{"name": a.name, "values": plots.tick_labels(a.values)} for a in spec.grid]
@@ -266,10 +266,10 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
         else:
             what, args = f"generator {src.generator}", {k: v for k, v in src.args.items()}
         sources.append({"label": src.label, "what": what, "args": {k: describe(v) for k, v in args.items()}})
-    timings = manifest.get("timings") or {}
+    timings = manifest.timings
     phases = [(k, float(v)) for k, v in timings.items() if k.endswith("_s") and k != "total_s" and isinstance(v, (int, float))]
-    chunk_size = manifest["chunks"]["chunk_size"]
-    devices = manifest.get("devices") or []
+    chunk_size = manifest.chunks.chunk_size
+    devices = list(manifest.devices)
     pooled_rows = pooled(rows)
     resolved = folder.resolve()  # named, from its parent folder: the page says nothing of where it lies on this machine
     name = resolved.name if resolved.name else str(resolved)
@@ -280,13 +280,13 @@ def overview(spec, manifest: dict, rows: list[dict], folder: Path) -> dict:
         "params": {k: describe(v) for k, v in spec.params.items()},
         "in_use": _parameters_in_use(spec),
         "variants": list(dict.fromkeys(b.variant for b in spec.blocks)),
-        "sources": sources, "grid_points": spec.grid_size, "scenarios": manifest.get("scenarios"),
+        "sources": sources, "grid_points": spec.grid_size, "scenarios": manifest.scenarios,
         "runs": sum(r["runs"] for r in pooled_rows), "totals": totals,
         "counts": {name: sum(int(round(r[f"{key}_rate"] * r["runs"])) for r in pooled_rows)
                    for key, name in (("success", "reached"), ("collision", "collided"), ("timeout", "timeout"))},
-        "timings": phases, "total_s": timings.get("total_s"), "sessions": len(manifest.get("sessions") or []),
-        "started": manifest.get("started"), "finished": manifest.get("finished"),
-        "versions": manifest.get("versions") or {}, "devices": devices, "execution": manifest.get("execution") or {},
+        "timings": phases, "total_s": timings.get("total_s"), "sessions": len(manifest.sessions),
+        "started": manifest.started, "finished": manifest.finished,
+        "versions": dict(manifest.versions), "devices": devices, "execution": dict(manifest.execution or {}),
         "chunk_size": chunk_size,
         "command": f"apfjax sweep {shlex.quote(name + '/sweep.toml')} --out {shlex.quote(name + '-again')} --chunk-size {chunk_size}",
         "moved": [Path(src.file).name for src in spec.sources if src.file is not None and not Path(src.file).is_file()],

@@ -2,7 +2,6 @@
 
 from pathlib import Path
 
-from apfjax.sweep.runner import SweepError, SweepOutcome, run_sweep
 from apfjax.sweep.spec import SweepSpec, load_sweep
 
 BUNDLED = ("paper", "random", "traps")
@@ -16,6 +15,14 @@ def bundled_sweep(name: str = "paper") -> Path:
         if path.is_file():
             return path
     raise FileNotFoundError(f"no bundled sweep {name!r}")
+
+
+def __getattr__(name: str):
+    if name in ("SweepError", "SweepOutcome", "run_sweep"):
+        from apfjax.sweep import runner
+
+        return getattr(runner, name)
+    raise AttributeError(name)
 
 
 __all__ = ["BUNDLED", "SweepError", "SweepOutcome", "SweepSpec", "bundled_sweep", "load_sweep", "run_sweep"]

@@ -21,14 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from apfjax import limits as sizing
 from apfjax.errors import OutputError
-from apfjax.limits import Limits
+from apfjax.manifest import Manifest
 from apfjax.params import Params
+from apfjax.report.build import REPORT
+from apfjax.run_folder import FOLDERS, LOCK, MANIFEST, RunFolder
 from apfjax.sweep import chunks as chunking
-from apfjax.sweep import folder as runfolder
 from apfjax.sweep import runner
-from apfjax.sweep.folder import check_unlocked
+from apfjax.sweep.options import SweepOptions
 from apfjax.sweep.spec import SweepSpec
 
 CALIBRATION_RUNS = 64  # runs of each program's first chunk timed to estimate its speed
@@ -73,36 +73,36 @@ class DryRun:
     estimate: dict  # phase -> seconds
 
 
-def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bool = False, dtype: str | None = None,
-            chunk_runs: int | None = None, memory_mb: float = chunking.DEFAULT_MEMORY_MB, record=None,
-            limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200, calibrate: bool = True,
-            report: bool = True) -> DryRun:
-    """The sweep :func:`apfjax.sweep.run_sweep` would run with these arguments, checked the
-    same way (InputError for what it would refuse); nothing is written to ``out``."""
-    out = Path(out)
-    ready = runner.prepare_sweep(spec, out, resume=resume, force=force, dtype=dtype, chunk_runs=chunk_runs,
-                                 memory_mb=memory_mb, record=record, limits=limits, figure_format=figure_format, dpi=dpi,
-                                 report=report)
+def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = None, *, calibrate: bool = True,
+            **changes) -> DryRun:
+    """The sweep :func:`apfjax.sweep.runner.run_sweep` would run with these options,
+    checked the same way (InputError for what it would refuse); nothing is written to
+    ``out``. ``calibrate``: time a short call of each program (False: compile only)."""
+    ready = runner.prepare_sweep(spec, out, options, **changes)
+    o = runner._options(options, changes)
+    resume, force, report = o.resume, o.force, o.report
+    folder = ready.folder
+    out = folder.path
     if ready.previous is not None:
-        check_unlocked(out)  # refused, as the run would be, while another process works there
+        folder.check_unlocked()  # refused, as the run would be, while another process works there
     spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan
-    done = runner.verified_done(out, ready.previous, plan, lambda _: None) if resume else {}
+    done = runner.verified_done(folder, ready.previous, plan, lambda _: None) if resume else {}
     nothing_to_do = report_only = False
     if ready.previous is None:
-        folder = "a new sweep folder" if not out.exists() else "an empty folder"
+        what = "a new sweep folder" if not out.exists() else "an empty folder"
     elif force:
-        folder = "replaces the sweep there (--force removes only its files)"
-    elif ready.previous["complete"] and len(done) == len(plan) and not runner.stale_outputs(out, ready.previous):
+        what = "replaces the sweep there (--force removes only its files)"
+    elif ready.previous.complete and len(done) == len(plan) and not runner.stale_outputs(folder, ready.previous):
         nothing_to_do = True
-        report_only = report and not runner._report_intact(out, ready.previous)  # missing or changed: written again
-        folder = ("the sweep there is complete and every file checks out: the run would only write report.html again"
+        report_only = report and not folder.intact(ready.previous, REPORT)  # missing or changed: written again
+        what = ("the sweep there is complete and every file checks out: the run would only write report.html again"
                   if report_only else "the sweep there is complete and every file checks out: the run would do nothing")
     else:
-        folder = f"resumes the sweep there: {len(done)} of {len(plan)} chunks already done"
-    check_writable(out, ready.previous, force=force, writes=not nothing_to_do or report_only, folders=not nothing_to_do)
+        what = f"resumes the sweep there: {len(done)} of {len(plan)} chunks already done"
+    check_writable(folder, ready.previous, force=force, writes=not nothing_to_do or report_only, folders=not nothing_to_do)
     pending = [c for c in plan.chunks if c.index not in done]
     if nothing_to_do:
-        return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
+        return DryRun(spec, out, what, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
                       plan.chunks[0].shape, 0, [], 0.0, 0.0, 0, 0, {})
 
     import jax  # only now: the checks above answer without it
@@ -155,22 +155,23 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
     estimate = {
         "compile": sum(p.compile_s for p in programs),
         "kernel": sum(p.estimate_s for p in programs),
-        "reference": 0.0 if resume and ready.previous and ready.previous.get("reference") else 5e-4 * len(scenarios),
+        "reference": 0.0 if resume and ready.previous and ready.previous.reference else 5e-4 * len(scenarios),
         "heatmaps and recording": max(heatmaps * HEATMAP_S / 2, ready.logged_runs * RECORDED_RUN_S),
     }
     if report:  # its tables stream the results; the gallery reads a few dozen logged runs back
         estimate["report"] = REPORT_S + REPORT_RUN_S * spec.grid_size * len(scenarios)
-    return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
+    return DryRun(spec, out, what, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
                   plan.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
 
 
-def check_writable(out: Path, previous: dict | None, *, force: bool, writes: bool, folders: bool = True) -> None:
+def check_writable(folder: RunFolder, previous: Manifest | None, *, force: bool, writes: bool, folders: bool = True) -> None:
     """The :class:`OutputError` :func:`apfjax.sweep.run_sweep` would stop with in ``out``,
     found without writing: it makes the folder (or its parents), opens the lock file for
     writing, with ``force`` removes the previous sweep's files, then (``writes``) writes
     into the folder (its manifest, the report) and (``folders``) into its chunks and
     heatmaps folders. A run with nothing to do (``writes`` False) only takes the lock.
     ``previous``: the manifest there (None for a new or empty folder)."""
+    out = folder.path
     if not out.exists():
         parent = out.parent
         while not parent.exists() and parent != parent.parent:
@@ -179,16 +180,16 @@ def check_writable(out: Path, previous: dict | None, *, force: bool, writes: boo
         if reason:
             raise _stopped(out, reason, "cannot create folder")
         return
-    lock = out / runfolder.LOCK
+    lock = out / LOCK
     reason = _denied(lock, os.R_OK | os.W_OK) if lock.exists() else _denied(out, os.W_OK | os.X_OK)
     if reason:
         raise _stopped(lock, reason, "cannot create the lock file")
     if not writes:
         return
     if force and previous is not None:
-        for name in runfolder.owned_files(previous):
+        for name in previous.owned_files():
             path = out / name
-            if name in (runfolder.MANIFEST, runfolder.LOCK) or not runfolder._through_folders(out, name):
+            if name in (MANIFEST, LOCK) or not folder.through_folders(name):
                 continue
             if path.is_file() and not path.is_symlink():
                 reason = _denied(path.parent, os.W_OK | os.X_OK)
@@ -196,8 +197,8 @@ def check_writable(out: Path, previous: dict | None, *, force: bool, writes: boo
                     raise _stopped(path, reason, "cannot remove")
     reason = _denied(out, os.W_OK | os.X_OK)
     if reason:
-        raise _stopped(out / runfolder.MANIFEST, reason, "cannot write")
-    for name in runfolder.FOLDERS if folders else ():
+        raise _stopped(out / MANIFEST, reason, "cannot write")
+    for name in FOLDERS if folders else ():
         sub = out / name
         if sub.is_dir():
             reason = _denied(sub, os.W_OK | os.X_OK)
