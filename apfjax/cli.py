@@ -533,7 +533,8 @@ def _integer(text: str, flag: str) -> int:
 
 
 def _run_compare(args: argparse.Namespace) -> int:
-    from apfjax.compare import format_report, run_compare
+    from apfjax.compare.command import run_compare
+    from apfjax.compare.text import format_report
 
     comparison, written = run_compare(args.dirs, axis=args.axis, values=args.values, out=args.out, outcome=args.outcome,
                                       metric=args.metric, best=args.best, split_seed=_integer(args.split_seed, "--split-seed"))

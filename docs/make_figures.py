@@ -13,7 +13,10 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from apfjax import compare, recording
+from apfjax import recording
+from apfjax.compare.statistics import compare
+from apfjax.compare.text import format_report
+from apfjax.compare.writing import write
 from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 
 FIGURES = {
@@ -28,12 +31,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         record = recording.sweep_recorder(20)  # as `apfjax sweep` records, for the report's gallery
         outcome = run_sweep(load_sweep(bundled_sweep("paper")), Path(tmp) / "paper", progress=False, record=record)
-        comparison = compare.compare([outcome.out], axis="restore")
-        written = compare.write(comparison)
+        comparison = compare([outcome.out], axis="restore")
+        written = write(comparison)
         for target, source in FIGURES.items():
             shutil.copyfile(outcome.out / source, docs / target)
             print(f"docs/{target} <- {source}")
-        print(compare.format_report(comparison, written).splitlines()[-3])
+        print(format_report(comparison, written).splitlines()[-3])
         screenshot(outcome.out, docs / "report.png")
 
 

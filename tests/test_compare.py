@@ -385,20 +385,20 @@ def holm_by_hand(p):
 
 
 def check_figures(folder, comparison):
-    """Every planned heatmap exists and reads back as a PNG of the planned size."""
+    """Every heatmap that heatmaps_of lays out exists and reads back as a PNG of its size."""
     import matplotlib.image as mpimg
 
-    from apfjax import compare
+    from apfjax.compare.figures import DPI, _cells, figure_inches, figure_title, heatmaps_of
 
-    figures = compare.plan_figures(comparison)
+    figures = heatmaps_of(comparison)
     assert figures and sorted(p.name for p in folder.glob("*.png")) == sorted(f.name for f in figures)
     for fig in figures:
         image = mpimg.imread(folder / fig.name)
-        _, n = compare._cells(comparison, fig)
-        w, _ = compare.figure_inches(len(fig.xs), len(fig.ys), 1)
-        lines = compare.figure_title(comparison, fig, n, int((w - 0.3) * 72 / (0.56 * 8))).count("\n") + 1
-        w, h = compare.figure_inches(len(fig.xs), len(fig.ys), lines)
-        assert image.ndim == 3 and abs(image.shape[1] - w * compare.DPI) <= 1 and abs(image.shape[0] - h * compare.DPI) <= 1
+        _, n = _cells(comparison, fig)
+        w, _ = figure_inches(len(fig.xs), len(fig.ys), 1)
+        lines = figure_title(comparison, fig, n, int((w - 0.3) * 72 / (0.56 * 8))).count("\n") + 1
+        w, h = figure_inches(len(fig.xs), len(fig.ys), lines)
+        assert image.ndim == 3 and abs(image.shape[1] - w * DPI) <= 1 and abs(image.shape[0] - h * DPI) <= 1
         assert image[..., :3].std() > 0.05  # drawn, not blank
     return figures
 
@@ -407,7 +407,7 @@ def check_figures(folder, comparison):
 @pytest.mark.parametrize("axis,values,a_only", [("restore", ("reset", "gradual"), set()),
                                                 ("variant", ("adaptive", "traditional"), {"w2", "sigma", "restore"})])
 def test_axis_compare_writes_what_the_results_say(sweeps, jax_cache, axis, values, a_only):
-    from apfjax import compare
+    from apfjax.compare.statistics import compare
 
     _, folder = sweeps["a"]
     done = run_cli(jax_cache, "compare", str(folder), "--axis", axis)
@@ -422,7 +422,7 @@ def test_axis_compare_writes_what_the_results_say(sweeps, jax_cache, axis, value
     pooled = {r["measure"]: r for r in rows if r["group"] == "pooled"}
     assert set(pooled) == {"reached", "collided", "timeout"}
     check_pooled(pooled, folder / "results.parquet", axis, *values)
-    comparison = compare.compare([folder], axis=axis)
+    comparison = compare([folder], axis=axis)
     assert a_only <= set(comparison.only_a) and (axis != "variant" or set(comparison.only_b) == {"eta", "rho0"})
     figures = check_figures(out, comparison)
     assert all((f.x, f.y) == ("sigma", "w2") for f in figures)  # the sweep's heatmap axes
@@ -450,19 +450,19 @@ def test_two_folders(sweeps, jax_cache, tmp_path):
 
 @pytest.mark.slow
 def test_force_after_compare_removes_exactly_its_files(sweeps, jax_cache, tmp_path):
-    from apfjax import compare
+    from apfjax.compare.command import run_compare
 
     path, original = sweeps["b"]
     folder = copy_run(original, tmp_path / "b")
     before = set(tree(folder))
     assert run_cli(jax_cache, "compare", str(folder), "--axis", "restore").returncode == 0
-    assert compare.run_compare([folder], axis="w2", out=folder / "compare" / "w2")[1].owner == folder  # --out inside: listed too
+    assert run_compare([folder], axis="w2", out=folder / "compare" / "w2")[1].owner == folder  # --out inside: listed too
     # an earlier compare's file that this one does not write again is removed (and unlisted)
     manifest = json.loads((folder / "manifest.json").read_text())
     (folder / "compare/restore/difference_old.png").write_bytes(b"old")
     manifest["files"].append("compare/restore/difference_old.png")
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    compare.run_compare([folder], axis="restore")
+    run_compare([folder], axis="restore")
     manifest = json.loads((folder / "manifest.json").read_text())
     assert not (folder / "compare/restore/difference_old.png").exists() and "compare/restore/difference_old.png" not in manifest["files"]
     written = {str(p.relative_to(folder)) for p in (folder / "compare").rglob("*") if p.is_file()}
@@ -708,13 +708,15 @@ def test_metric_steps_is_wilcoxon_on_the_pairs(sweeps, jax_cache):
 def test_best_chooses_on_one_half_and_compares_on_the_other(traps, jax_cache):
     import pyarrow.parquet as pq
 
-    from apfjax import compare
+    from apfjax.compare.matching import split_scenes
+    from apfjax.compare.reading import load_run
+    from apfjax.compare.statistics import compare
 
-    comp = compare.compare([traps], axis="variant", best="collided", split_seed=5)
+    comp = compare([traps], axis="variant", best="collided", split_seed=5)
     info = comp.best
     table = pq.read_table(traps / "results.parquet").to_pylist()
-    run = compare.load_run(traps)
-    choose = compare.split_scenes(run.sources, run.present.any(axis=0), 5)
+    run = load_run(traps)
+    choose = split_scenes(run.sources, run.present.any(axis=0), 5)
     assert info["chosen_on"] == int(choose.sum()) == 12 and info["compared_on"] == 12  # half each, no scene in both
     # each side's choice is its lowest collision rate on the choosing half (the first setting by grid index on ties)
     for variant, side in (("adaptive", "a"), ("traditional", "b")):
@@ -731,7 +733,7 @@ def test_best_chooses_on_one_half_and_compares_on_the_other(traps, jax_cache):
     assert not choose[used].any() and len(used) == 12  # compared only on the other half
     assert {r["measure"] for r in comp.rows} == {"reached", "collided", "timeout"} and all(r["n"] == 12 for r in comp.rows)
     # another seed, another split; the command line names the choice and the split
-    assert not np.array_equal(compare.split_scenes(run.sources, run.present.any(axis=0), 6), choose)
+    assert not np.array_equal(split_scenes(run.sources, run.present.any(axis=0), 6), choose)
     done = run_cli(jax_cache, "compare", str(traps), "--axis", "variant", "--best", "collided", "--split-seed", "5")
     assert done.returncode == 0, done.stderr
     assert "chosen on 12 scenes, compared on 12 others (split seed 5, by source)" in done.stdout and "A chose " in done.stdout
@@ -740,7 +742,7 @@ def test_best_chooses_on_one_half_and_compares_on_the_other(traps, jax_cache):
 
 
 def test_split_is_stratified_by_source():
-    from apfjax.compare import split_scenes
+    from apfjax.compare.matching import split_scenes
 
     sources = ["t"] * 10 + ["c"] * 7 + ["g"] * 1
     present = np.ones(18, bool)
@@ -752,30 +754,32 @@ def test_split_is_stratified_by_source():
 
 @pytest.mark.slow
 def test_a_failed_write_leaves_nothing_and_the_report_line_only_where_it_shows(sweeps, tmp_path, monkeypatch):
-    from apfjax import compare
+    from apfjax.compare import writing
+    from apfjax.compare.statistics import compare
+    from apfjax.compare.text import format_report
     from apfjax.errors import OutputError
 
     _, original = sweeps["b"]
     folder = copy_run(original, tmp_path / "b")
     manifest_before = (folder / "manifest.json").read_bytes()
-    comp = compare.compare([folder], axis="restore")
+    comp = compare([folder], axis="restore")
 
     def full_disk(comp, out, figures):
         (out / "compare.csv").write_text("partial")  # a file begun, then the disk is full
         raise OutputError(out / "difference.png", OSError(28, "No space left on device"))
 
-    monkeypatch.setattr(compare, "_write_files", full_disk)
+    monkeypatch.setattr(writing, "_write_files", full_disk)
     for out in (folder / "compare" / "restore", tmp_path / "outside" / "deep"):
         with pytest.raises(OutputError):
-            compare.write(comp, out)
+            writing.write(comp, out)
         assert not out.exists()  # the folder it made is gone, and its parents it made
     assert not (folder / "compare").exists() and not (tmp_path / "outside").exists()
     assert (folder / "manifest.json").read_bytes() == manifest_before  # listed, then unlisted again
     monkeypatch.undo()
-    written = compare.write(comp, folder / "elsewhere")  # inside the folder, where its report does not look
-    assert "apfjax report" not in compare.format_report(comp, written)
-    written = compare.write(comp)
-    assert f"apfjax report {folder} adds this comparison" in compare.format_report(comp, written)
+    written = writing.write(comp, folder / "elsewhere")  # inside the folder, where its report does not look
+    assert "apfjax report" not in format_report(comp, written)
+    written = writing.write(comp)
+    assert f"apfjax report {folder} adds this comparison" in format_report(comp, written)
 
 
 @pytest.mark.slow

@@ -386,6 +386,6 @@ def test_drawing_rounds_and_keeps_the_path():
 
 
 def test_a_p_value_that_underflowed_is_not_printed_as_zero():
-    from apfjax.compare import p_value
+    from apfjax.compare.text import p_value
 
     assert p_value(0.0) == "< 1e-300" and p_value(6.717643646e-31) == "6.72e-31" and p_value(1.0) == "1"

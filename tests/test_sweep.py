@@ -247,14 +247,15 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
             escaped[key] = escaped.get(key, 0) + (table["status"][i] == "reached")
     assert escaped == {("reset", 0.2): 10, ("reset", 0.1): 0, ("gradual", 0.2): 32, ("gradual", 0.1): 28}
     # The README's comparison of the restore rules (apfjax compare DIR --axis restore), as it quotes it.
-    from apfjax import compare
+    from apfjax.compare.statistics import compare
+    from apfjax.compare.text import _pooled_lines
 
-    comparison = compare.compare([outcome.out], axis="restore")
+    comparison = compare([outcome.out], axis="restore")
     reached = comparison.rows_of("reached")
     assert len(reached) == 144 and (sum(r["only_a"] for r in reached), sum(r["only_b"] for r in reached)) == (1, 107)
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert "**107** (setting, case)" in readme and "reset in **1**" in readme
-    table_lines = compare._pooled_lines(comparison)[1].splitlines()  # the pooled table as the tool prints it
+    table_lines = _pooled_lines(comparison)[1].splitlines()  # the pooled table as the tool prints it
     assert table_lines[0] in readme and next(line for line in table_lines if line.startswith("reached")) in readme
 
 
@@ -391,13 +392,14 @@ def test_paper_sweep_counts_in_float64(tmp_path):
 
 def test_readme_best_against_best_on_the_bundled_traps(tmp_path):
     """The README's --best example, as the tool prints it (float32, the sweep's dtype)."""
-    from apfjax import compare
+    from apfjax.compare.statistics import compare
+    from apfjax.compare.text import format_report
 
     spec = load_sweep(bundled_sweep("traps"))
     assert spec.dtype == "float32"
     outcome = run_sweep(spec, tmp_path / "traps", progress=False, report=False)
-    comparison = compare.compare([outcome.out], axis="variant", best="reached")
-    printed = compare.format_report(comparison).splitlines()
+    comparison = compare([outcome.out], axis="variant", best="reached")
+    printed = format_report(comparison).splitlines()
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     quoted = [line for line in printed if line.startswith(("best by", "  A chose", "  B chose", "n  ", "300 "))]
     assert len(quoted) == 5 and all(line in readme for line in quoted), quoted

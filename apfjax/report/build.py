@@ -14,7 +14,7 @@ import html
 import time
 from pathlib import Path
 
-from apfjax.compare import REPORTED_CSV
+from apfjax.compare.writing import REPORTED_CSV
 from apfjax.errors import InputError
 from apfjax.sweep import folder as runfolder
 

@@ -353,27 +353,30 @@ def read_compare_csv(path: Path) -> tuple[list, list[dict]]:
 def comparison_panels(spec, folder: Path, name: str, columns: list, rows: list[dict]) -> dict:
     """One compare.csv as the report shows it: A and B, the pooled rows (one per measure),
     its difference heatmaps as interactive panels (the figures ``apfjax compare`` drew, by
-    :func:`apfjax.compare.plan_figures`, one panel per measure and layout) and the rows for
+    :func:`apfjax.compare.figures.heatmaps_of`, one panel per measure and layout) and the rows for
     the table."""
     import types
 
-    from apfjax import compare
+    from apfjax.compare.figures import cell_text, colour_limit, heatmaps_of
+    from apfjax.compare.measures import METRICS, OUTCOMES, higher_is_better, is_outcome, measure_label
+    from apfjax.compare.statistics import POOLED as POOLED_ROW
+    from apfjax.compare.writing import ROW_LABELS, STAT_COLUMNS
 
-    if tuple(columns[: len(compare.ROW_LABELS)]) != compare.ROW_LABELS or not set(compare.STAT_COLUMNS) <= set(columns):
+    if tuple(columns[: len(ROW_LABELS)]) != ROW_LABELS or not set(STAT_COLUMNS) <= set(columns):
         raise InputError("was written by another version of apfjax compare (its columns are not "
-                         f"{', '.join(compare.ROW_LABELS)}, ...); run apfjax compare again", source=str(folder / name))
-    stat = list(compare.STAT_COLUMNS)
-    params = [c for c in columns if c not in (*compare.ROW_LABELS, *stat)]
-    settings = [r for r in rows if r["group"] != compare.POOLED]
-    pooled_rows = [r for r in rows if r["group"] == compare.POOLED]
+                         f"{', '.join(ROW_LABELS)}, ...); run apfjax compare again", source=str(folder / name))
+    stat = list(STAT_COLUMNS)
+    params = [c for c in columns if c not in (*ROW_LABELS, *stat)]
+    settings = [r for r in rows if r["group"] != POOLED_ROW]
+    pooled_rows = [r for r in rows if r["group"] == POOLED_ROW]
     if not settings:
         raise InputError("holds no matched setting", source=str(folder / name))
     for r in settings:
         r["_only_a"], r["_only_b"] = (), ()
-        if r["measure"] not in (*compare.OUTCOMES, *compare.METRICS):
+        if r["measure"] not in (*OUTCOMES, *METRICS):
             raise InputError(f"a row's measure is {r['measure']!r}, which apfjax compare does not write", source=str(folder / name))
     comp = types.SimpleNamespace(rows=settings, columns=params, heatmap=(spec.heatmap_x, spec.heatmap_y), named=set())
-    figures = compare.plan_figures(comp)
+    figures = heatmaps_of(comp)
     panels = []
     by_layout: dict = {}
     for fig in figures:
@@ -393,15 +396,15 @@ def comparison_panels(spec, folder: Path, name: str, columns: list, rows: list[d
                 d = r["difference"]
                 diffs.append(d if isinstance(d, (int, float)) else math.nan)
                 cells.append([*sel, j, i, _json_number(d), _json_number(r["diff_ci_low"]), _json_number(r["diff_ci_high"]),
-                              r["n"], compare.cell_text(measure, d) if isinstance(d, (int, float)) else "no pair",
+                              r["n"], cell_text(measure, d) if isinstance(d, (int, float)) else "no pair",
                               _json_number(r["value_a"]), _json_number(r["value_b"]), r["only_a"], r["only_b"], _json_number(r["p"])])
             titles[",".join(map(str, sel))] = ", ".join(f"{c}={describe(v)}" for c, v in {**fig.fixed, **fig.constants}.items())
-        limit = compare.colour_limit(measure, np.array(diffs, dtype=float))
+        limit = colour_limit(measure, np.array(diffs, dtype=float))
         panels.append({
             "id": f"difference-{name.replace('/', '-')}-{len(panels)}", "x": x, "y": y, "measure": measure,
-            "legend": f"{compare.measure_label(measure)} A \u2212 B", "rate": compare.is_outcome(measure),
-            "domain": [-limit, limit], "reverse": not compare.higher_is_better(measure),
-            "test": "McNemar p" if compare.is_outcome(measure) else "Wilcoxon p",
+            "legend": f"{measure_label(measure)} A \u2212 B", "rate": is_outcome(measure),
+            "domain": [-limit, limit], "reverse": not higher_is_better(measure),
+            "test": "McNemar p" if is_outcome(measure) else "Wilcoxon p",
             "xlabel": plots.axis_label(x, xs) if x else "", "ylabel": plots.axis_label(y, ys) if y and ys != (None,) else "",
             "xs": plots.tick_labels(list(xs)) if all(isinstance(v, (int, float)) for v in xs) else [str(v) for v in xs],
             "ys": (plots.tick_labels(list(ys)) if all(isinstance(v, (int, float)) for v in ys) else [str(v) for v in ys]) if y else [""],
@@ -420,7 +423,7 @@ def comparison_panels(spec, folder: Path, name: str, columns: list, rows: list[d
     return {
         "name": name, "a": settings[0]["a"], "b": settings[0]["b"], "settings": len({r["group"] for r in settings}),
         "measures": list(dict.fromkeys(r["measure"] for r in settings)),
-        "pooled": [{"measure": r["measure"], "rate": compare.is_outcome(r["measure"]), **{k: _json_number(r[k]) for k in stat}}
+        "pooled": [{"measure": r["measure"], "rate": is_outcome(r["measure"]), **{k: _json_number(r[k]) for k in stat}}
                    for r in pooled_rows],
         "panels": panels, "table": {"columns": table_cols, "rows": [[_json_number(r[c]) for c in table_cols] for r in ranked],
                                     "total": len(ranked), "kept": len(ranked), "rates": []},

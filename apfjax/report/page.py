@@ -9,7 +9,7 @@ import re
 from html import escape
 from importlib import resources
 
-from apfjax.compare import p_value
+from apfjax.compare.text import p_value
 from apfjax.report.content import MAX_CELLS
 
 SECTIONS = (("overview", "Overview"), ("heatmaps", "Heatmaps"), ("table", "Best and worst settings"),
