@@ -192,7 +192,6 @@ def build(run_folder: RunFolder, manifest: Manifest):
         what = (f"status {bad!r}" if bad is not None else f"source {unknown!r}" if unknown is not None
                 else f"grid_index outside 0..{len(points) - 1}")
         raise InputError(f"holds a value the sweep does not have ({what})", source=str(results))
-    _check_runs(cols, table, len(points), manifest.scenarios, results)
     steps = cols["steps"].astype(np.float64)
     kernel_s = float(kernel_s)
     share = kernel_s * steps / steps.sum() if steps.sum() > 0 else np.zeros_like(steps)  # each run's share of kernel time
@@ -203,6 +202,7 @@ def build(run_folder: RunFolder, manifest: Manifest):
     if sum(counts.values()) != manifest.scenarios:
         raise InputError(f"is damaged (scenarios: {manifest.scenarios!r}, but results.parquet holds {sum(counts.values())})",
                          source=str(manifest_path))
+    _check_runs(cols, table, len(points), manifest.scenarios, results)
     exp_columns, experiments = experiment_rows(spec, manifest, counts, times)
     status_code = {name: i for i, name in enumerate(STATUS_NAMES)}
     status = np.array([status_code[s] for s in cols["status"].astype(str)])

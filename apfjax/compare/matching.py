@@ -140,9 +140,9 @@ def folder_sides(folder_a: Path, folder_b: Path) -> Sides:
 
     extra_a, extra_b = [f"{c}={value_text(run_a.points[0][c])}" for c in differing], [f"{c}={value_text(run_b.points[0][c])}" for c in differing]
     for what in ("dtype", "max_steps"):
-        if run_a.manifest.get(what) != run_b.manifest.get(what):
-            extra_a.append(f"{what} {run_a.manifest.get(what)}")
-            extra_b.append(f"{what} {run_b.manifest.get(what)}")
+        if getattr(run_a.manifest, what) != getattr(run_b.manifest, what):
+            extra_a.append(f"{what} {getattr(run_a.manifest, what)}")
+            extra_b.append(f"{what} {getattr(run_b.manifest, what)}")
     if not extra_a and run_a.points == run_b.points:
         raise InputError(f"runs the same settings as {folder_a} (the same parameters, dtype and step limit): nothing tells A "
                          "from B; to compare two settings of one sweep, give one folder and --axis", source=str(folder_b), field="DIR_B")

@@ -13,9 +13,10 @@ import numpy as np
 
 from apfjax.compare.measures import METRICS, OUTCOMES, is_outcome
 from apfjax.errors import InputError, short
+from apfjax.manifest import Manifest
 from apfjax.metrics import METRIC_KINDS
 from apfjax.params import UNUSED_BY_VARIANT
-from apfjax.sweep import folder as runfolder
+from apfjax.run_folder import MANIFEST, RunFolder
 from apfjax.sweep.spec import ALL_PARAMS
 
 RESULTS, SWEEP, REFERENCE = "results.parquet", "sweep.toml", "reference.parquet"
@@ -27,7 +28,7 @@ class Run:
 
     folder: Path
     name: str  # the sweep's name
-    manifest: dict
+    manifest: Manifest
     grid: dict  # swept axes {name: [values]} (sweep.toml)
     params: dict  # fixed parameters (sweep.toml)
     heatmap: tuple  # (x, y) of sweep.toml's [heatmap], either may be None
@@ -68,10 +69,10 @@ def _arrow():
 
 
 
-def run_folder_manifest(folder: Path) -> dict | None:
+def run_folder_manifest(folder: Path) -> Manifest | None:
     """The folder's validated manifest (None without one), refusals worded for compare."""
     try:
-        return runfolder.read_manifest(folder)
+        return RunFolder(folder).read()
     except InputError as exc:
         head, _, tail = exc.detail.rpartition("; ")
         detail = head if head and "out folder" in tail else exc.detail  # advice about --out of apfjax sweep
@@ -206,12 +207,12 @@ def load_run(folder, field: str = "DIR") -> Run:
         raise InputError("is not a folder", source=str(folder), field=field)
     manifest = run_folder_manifest(folder)
     if manifest is None:
-        raise InputError(f"holds no {runfolder.MANIFEST}, so it is not an apfjax sweep folder", source=str(folder), field=field)
-    if not manifest["complete"]:
+        raise InputError(f"holds no {MANIFEST}, so it is not an apfjax sweep folder", source=str(folder), field=field)
+    if not manifest.complete:
         raise InputError("the sweep is unfinished (complete: false); finish it first (apfjax sweep SWEEP.toml --out DIR "
-                         "--resume)", source=str(folder / runfolder.MANIFEST), field="complete")
-    sweep = _read_sweep_file(runfolder.verified_output(folder, SWEEP, manifest))
-    results = runfolder.verified_output(folder, RESULTS, manifest)
+                         "--resume)", source=str(folder / MANIFEST), field="complete")
+    sweep = _read_sweep_file(RunFolder(folder).verified(manifest, SWEEP))
+    results = RunFolder(folder).verified(manifest, RESULTS)
     points, grid_index, status, names, sources, metric_columns = _read_results(results)
     heatmap = sweep.get("heatmap", {})
     return Run(folder, str(sweep.get("name", folder.name)), manifest, dict(sweep.get("grid", {})), dict(sweep.get("params", {})),
@@ -225,7 +226,7 @@ def _reference(run: Run):
         return None
     import pyarrow.parquet as pq
 
-    path = runfolder.verified_output(run.folder, REFERENCE, run.manifest)
+    path = RunFolder(run.folder).verified(run.manifest, REFERENCE)
     table = pq.read_table(path, columns=["scenario_index", "feasible", "shortest_length"])
     order = np.argsort(np.asarray(table.column("scenario_index")))
     return (np.asarray(table.column("feasible"), dtype=bool)[order], np.asarray(table.column("shortest_length"), dtype=float)[order])

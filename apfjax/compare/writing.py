@@ -23,7 +23,7 @@ from apfjax.compare.figures import draw_figure, heatmaps_of
 from apfjax.compare.reading import run_folder_manifest
 from apfjax.compare.statistics import Comparison
 from apfjax.errors import InputError
-from apfjax.sweep import folder as runfolder
+from apfjax.run_folder import MANIFEST, owning_run_folder
 
 CSV = "compare.csv"
 MARKER = "compare.json"  # in an --out folder outside any run folder: the files apfjax compare wrote there
@@ -60,8 +60,8 @@ def write(comp: Comparison, out=None) -> Written:
         raise InputError("is empty; name the folder for compare.csv and the heatmaps", source="command line", field="--out")
     out = Path(out) if out is not None else comp.folder
     owner = owning_run_folder(out)
-    if owner is not None and comp.sources and not any(_same_folder(owner[0], f) for f in comp.sources):
-        raise InputError(f"is inside the apfjax run folder {owner[0]}, which this comparison does not compare; a comparison goes "
+    if owner is not None and comp.sources and not any(_same_folder(owner[0].path, f) for f in comp.sources):
+        raise InputError(f"is inside the apfjax run folder {owner[0].path}, which this comparison does not compare; a comparison goes "
                          "into a folder it compares or outside every run folder", source=str(out), field="--out")
     _check_destination(out, owner)
     figures = heatmaps_of(comp)
@@ -83,19 +83,19 @@ def write(comp: Comparison, out=None) -> Written:
                 _remove_made(out, [*names, MARKER], made)
             raise
         return Written(out, out / CSV, [out / f.name for f in figures], None, left)
-    folder, rel = owner
+    run_folder, rel = owner
+    folder = run_folder.path
     listed = [f"{rel}/{n}" if rel else n for n in names]
     try:
-        lock = runfolder.FolderLock(folder)
+        run_folder.lock()
     except InputError as exc:
         raise InputError(exc.detail, source=exc.source) from None
     try:
         manifest = run_folder_manifest(folder)  # again, under the lock
         if manifest is None:
-            raise InputError(f"holds no {runfolder.MANIFEST} any more", source=str(folder))
-        earlier = [n for n in manifest["files"] if n.rpartition("/")[0] == rel and OWN_NAME.fullmatch(n.rpartition("/")[2])]
-        manifest["files"] = list(dict.fromkeys([*manifest["files"], *listed]))
-        runfolder.write_manifest(folder, manifest)  # listed before written
+            raise InputError(f"holds no {MANIFEST} any more", source=str(folder))
+        earlier = [n for n in manifest.files if n.rpartition("/")[0] == rel and OWN_NAME.fullmatch(n.rpartition("/")[2])]
+        manifest = run_folder.save(manifest.with_files(listed))  # listed before written
         made = _missing_folders(out)
         make_folder(out, "--out")
         try:
@@ -103,24 +103,20 @@ def write(comp: Comparison, out=None) -> Written:
         except BaseException:
             if made:  # unlisted again, and the folders this compare made removed: as before the command
                 _remove_made(out, names, made)
-                manifest["files"] = [n for n in manifest["files"] if n not in listed or n in earlier]
-                runfolder.write_manifest(folder, manifest)
+                run_folder.save(manifest.without_files([n for n in listed if n not in earlier]))
             raise
         from apfjax.files import sha256_file
 
-        sums = {n: v for n, v in (manifest.get("compare_outputs") or {}).items() if n not in earlier}
-        manifest["compare_outputs"] = {**sums, **{n: sha256_file(folder / n) for n in listed}}  # verified when read back
-        runfolder.write_manifest(folder, manifest)
+        sums = {n: v for n, v in manifest.compare_outputs.items() if n not in earlier}
+        sums.update({n: sha256_file(folder / n) for n in listed})  # verified when read back
+        manifest = run_folder.save(dataclasses.replace(manifest, compare_outputs=sums))
         stale = [n for n in earlier if n not in listed]
         for name in stale:
-            path = folder / name
-            if path.is_file() and not path.is_symlink():
-                _remove(path)
+            run_folder.remove_file(name)
         if stale:
-            manifest["files"] = [n for n in manifest["files"] if n not in stale]
-            runfolder.write_manifest(folder, manifest)
+            run_folder.save(manifest.without_files(stale))
     finally:
-        lock.release()
+        run_folder.release()
     return Written(out, out / CSV, [out / f.name for f in figures], folder, [])
 
 
@@ -157,28 +153,6 @@ def write_csv(comp: Comparison, path: Path) -> None:
 
 
 
-def _claims(folder: Path) -> bool:
-    """Whether ``folder`` holds a manifest that says the folder is apfjax's."""
-    try:
-        data = json.loads((folder / runfolder.MANIFEST).read_bytes().decode("utf-8"))
-    except (OSError, ValueError, RecursionError):
-        return False
-    return isinstance(data, dict) and data.get("format") == runfolder.FORMAT
-
-
-
-def owning_run_folder(out: Path) -> tuple[Path, str] | None:
-    """(the apfjax run folder that ``out`` is in or is, ``out`` relative to it in POSIX
-    form, "" for the folder itself), or None when ``out`` is in none."""
-    path = Path(os.path.abspath(out))
-    for folder in (path, *path.parents):
-        if _claims(folder):
-            rel = path.relative_to(folder).as_posix()
-            return folder, "" if rel == "." else rel
-    return None
-
-
-
 def _check_destination(out: Path, owner) -> None:
     """Refuse (before anything is written) an out folder that is a file, or one reached
     through a link or a file inside an apfjax run folder."""
@@ -186,7 +160,7 @@ def _check_destination(out: Path, owner) -> None:
         raise InputError("exists and is not a folder", source=str(out), field="--out")
     if owner is None:
         return
-    folder, rel = owner
+    folder, rel = owner[0].path, owner[1]
     if "\\" in rel or "\x00" in rel:
         raise InputError("a folder inside an apfjax run folder needs a plain name (no backslash)", source=str(out), field="--out")
     where = folder
@@ -244,14 +218,3 @@ def _mark(out: Path, names: list) -> None:
 
     with atomic_write(out / MARKER) as tmp:
         tmp.write_text(json.dumps({"format": MARKER_FORMAT, "files": names}, indent=1) + "\n")
-
-
-
-def _remove(path: Path) -> None:
-    from apfjax.errors import OutputError
-
-    try:
-        path.unlink(missing_ok=True)
-    except OSError as exc:
-        raise OutputError(path, exc, action="cannot remove") from None
-
