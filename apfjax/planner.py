@@ -4,7 +4,7 @@ batched, ``jit``-compiled rollout over scenarios and parameter grid points.
 Everything here is a pure function of explicit pytrees (:class:`ScenarioBatch`,
 :class:`Params`, :class:`PlanState`); the host-side entry point (validation, dtype,
 NumPy results) is :func:`apfjax.rollouts.rollout`, the sweep's work-queue kernel is
-:mod:`apfjax.sweep_kernel`, and the metrics are defined in :mod:`apfjax.metrics`.
+:mod:`apfjax.kernels`, and the metrics are defined in :mod:`apfjax.metrics`.
 
 Per scenario and parameter point (docs/method.md): pick the heading of least total
 potential (ties to the lowest index), step, test collision (at the new position, or along
@@ -16,7 +16,6 @@ Nothing raises inside ``jit``; statuses come back as integer codes.
 
 from __future__ import annotations
 
-import importlib
 import math
 from typing import NamedTuple
 
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from apfjax import culling, potentials
-from apfjax.metrics import COLLIDED, METRIC_NAMES, REACHED, STATUS_NAMES, TIMEOUT, Metrics
+from apfjax.metrics import COLLIDED, REACHED, TIMEOUT, Metrics
 from apfjax.params import Params, register_pytree
 from apfjax.scenarios import ScenarioBatch
 
@@ -33,9 +32,8 @@ register_pytree()  # Params is handed to JAX from here on
 
 RUNNING = -1  # internal: still stepping
 
-__all__ = [  # with the names that moved to apfjax.rollouts and apfjax.sweep_kernel (see __getattr__)
-    "COLLIDED", "METRIC_NAMES", "Metrics", "PlanState", "REACHED", "RUNNING", "STATUS_NAMES", "StepRecord", "TIMEOUT",
-    "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate", "simulate_batch",
+__all__ = [
+    "PlanState", "RUNNING", "StepRecord", "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate", "simulate_batch",
     "simulate_batch_jit", "simulate_runs", "simulate_runs_jit", "step_budget", "total_potential",
 ]
 
@@ -409,23 +407,3 @@ def simulate_runs(batch: ScenarioBatch, params: Params, *, max_steps: int, traje
 
 
 simulate_runs_jit = jax.jit(simulate_runs, static_argnames=("max_steps", "trajectories"))
-
-
-# Names that moved out of this module, still importable from it (``from apfjax.planner
-# import rollout``). Imported on first use: those modules import this one.
-_MOVED = {
-    "RolloutResult": "apfjax.rollouts",
-    "largest_budget": "apfjax.rollouts",
-    "rollout": "apfjax.rollouts",
-    "simulate_queue": "apfjax.sweep_kernel",
-    "simulate_queue_jit": "apfjax.sweep_kernel",
-    "simulate_queue_sharded": "apfjax.sweep_kernel",
-    "simulate_queue_sharded_jit": "apfjax.sweep_kernel",
-}
-__all__ += sorted(_MOVED)
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

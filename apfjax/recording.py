@@ -269,7 +269,7 @@ def _trajectories(scenarios: Scenarios, points: list[dict], scenario_index, grid
     for r in np.flatnonzero(~missing):
         positions[r], w2cur[r], status[r], steps[r] = kept[int(grid_index[r]), int(scenario_index[r])]
     if missing.any():
-        from apfjax.sweep_kernel import replay
+        from apfjax.kernels import replay
 
         rows = np.flatnonzero(missing)
         positions[rows], w2cur[rows], status[rows], steps[rows] = replay(

@@ -103,7 +103,7 @@ def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
     import apfjax
     from apfjax.sweep import chunks as chunking
     from apfjax.sweep import load_sweep
-    from apfjax.sweep.kernel import Kernel
+    from apfjax.sweep.programs import Kernel
 
     rows = []
     for count in counts:

@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from throughput import apfjax_runner  # noqa: E402
 
 import apfjax  # noqa: E402
-from apfjax import culling, sweep_kernel  # noqa: E402
+from apfjax import culling, kernels  # noqa: E402
 from apfjax.generators import generate  # noqa: E402
 
 MAX_STEPS = 300
@@ -85,10 +85,10 @@ def main() -> None:
         n = jnp.int32(len(sc) * 16)
         culled = culling.plan(sc.capacity, args.lanes) is not None  # the sweep runs culled chunks on one device
         if len(devices) > 1 and not culled:
-            compiled = sweep_kernel.simulate_queue_sharded_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes,
+            compiled = kernels.simulate_queue_sharded_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes,
                                                                      devices=devices).compile()
         else:
-            compiled = sweep_kernel.simulate_queue_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes).compile()
+            compiled = kernels.simulate_queue_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes).compile()
             batch = jax.device_put(batch, devices[0])
         run = lambda: jax.block_until_ready(compiled(batch, params, n))  # noqa: E731
         steps = np.asarray(run().steps).reshape(-1)

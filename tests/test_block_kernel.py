@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import apfjax
-from apfjax import planner, sweep_kernel
+from apfjax import kernels, planner
 from apfjax.generators import generate
 
 GRID = apfjax.Params(sigma=np.array([0.4, 0.8, 1.6]), w2=np.array([80.0, 300.0, 900.0]), lam=np.array([0.2, 0.2, 0.3]))
@@ -30,9 +30,9 @@ def test_block_equals_scan_with_trajectories_in_float64(random_scenarios, varian
     params = GRID.replace(variant=variant, restore=restore)
     with jax.enable_x64(True):
         plain, recs = planner.simulate_batch_jit(sc.batch("float64"), params.as_arrays("float64"), max_steps=150, grid=True)
-        canon, gradual = sweep_kernel.without_restore(params)
+        canon, gradual = kernels.without_restore(params)
         n = 3 * 40 - 5  # the last five runs are padding: never run
-        metrics, traj = sweep_kernel.simulate_block_grid_jit(sc.batch("float64"), canon.as_arrays("float64"), jnp.int32(n), gradual,
+        metrics, traj = kernels.simulate_block_grid_jit(sc.batch("float64"), canon.as_arrays("float64"), jnp.int32(n), gradual,
                                                              max_steps=150, record=True)
     flat = lambda t: jax.tree.map(lambda a: np.asarray(a).reshape((-1,) + np.shape(a)[2:])[:n], t)  # noqa: E731
     _assert_metrics_equal(flat(plain), flat(metrics))
@@ -46,10 +46,10 @@ def test_block_equals_scan_with_trajectories_in_float64(random_scenarios, varian
 def test_block_equals_queue_in_float32():
     """Small chunks and large ones go through different programs; they take the same steps."""
     sc = generate("random", {"count": 30, "seed": 8, "obstacles": [2, 9]})
-    params, gradual = sweep_kernel.without_restore(GRID.replace(restore="gradual"))
+    params, gradual = kernels.without_restore(GRID.replace(restore="gradual"))
     args = (sc.batch("float32"), params.as_arrays("float32"), jnp.int32(90))
-    queue = sweep_kernel.simulate_queue_jit(*args, 0, gradual, max_steps=120, lanes=4096)
-    block, _ = sweep_kernel.simulate_block_grid_jit(*args, gradual, max_steps=120, record=False)
+    queue = kernels.simulate_queue_jit(*args, 0, gradual, max_steps=120, lanes=4096)
+    block, _ = kernels.simulate_block_grid_jit(*args, gradual, max_steps=120, record=False)
     same = (np.asarray(queue.status) == np.asarray(block.status)) & (np.asarray(queue.steps) == np.asarray(block.steps))
     assert same.mean() >= 0.97  # float32 near-ties may go either way between programs (docs/method.md, numerics)
 
@@ -62,9 +62,9 @@ def test_traced_restore_equals_the_static_rule(random_scenarios):
         params = GRID.replace(restore=restore, kappa=0.5)
         with jax.enable_x64(True):
             args = (sc.batch("float64"), params.as_arrays("float64"))
-            static = sweep_kernel.simulate_queue_jit(*args, max_steps=150, lanes=64)
-            canon, gradual = sweep_kernel.without_restore(params)
-            traced = sweep_kernel.simulate_queue_jit(sc.batch("float64"), canon.as_arrays("float64"), None, 0, gradual,
+            static = kernels.simulate_queue_jit(*args, max_steps=150, lanes=64)
+            canon, gradual = kernels.without_restore(params)
+            traced = kernels.simulate_queue_jit(sc.batch("float64"), canon.as_arrays("float64"), None, 0, gradual,
                                                      max_steps=150, lanes=64)
         _assert_metrics_equal(static, traced, close=False)
 
@@ -77,9 +77,9 @@ def test_replay_uses_one_program_for_both_rules(random_scenarios):
               for r in ("reset", "gradual") for w in (100.0, 600.0)]
     g = np.repeat(np.arange(4), 12)
     s = np.tile(np.arange(12), 4)
-    sweep_kernel.run_lanes_jit.clear_cache()
-    positions, w2cur, status, steps = sweep_kernel.replay(sc, points, s, g, max_steps=120, dtype="float64")
-    assert sweep_kernel.run_lanes_jit._cache_size() == 1
+    kernels.run_lanes_jit.clear_cache()
+    positions, w2cur, status, steps = kernels.replay(sc, points, s, g, max_steps=120, dtype="float64")
+    assert kernels.run_lanes_jit._cache_size() == 1
     for i, p in enumerate(points):
         with jax.enable_x64(True):
             params = apfjax.Params(**{k: v for k, v in p.items()})

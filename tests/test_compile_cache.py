@@ -82,7 +82,8 @@ def test_a_kept_executable_that_fails_to_run_is_compiled_again(tiny, monkeypatch
     import jax
 
     from apfjax import compile_cache
-    from apfjax.sweep import chunks, kernel, load_sweep
+    from apfjax.sweep import chunks, programs
+    from apfjax.sweep.spec import load_sweep
 
     path, _, _ = tiny
     spec = load_sweep(path)
@@ -97,11 +98,11 @@ def test_a_kept_executable_that_fails_to_run_is_compiled_again(tiny, monkeypatch
     forgotten = []
     monkeypatch.setattr(compile_cache, "load_executable", lambda key, args: broken)
     monkeypatch.setattr(compile_cache, "forget_executable", lambda key, args: forgotten.append(key))
-    k = kernel.Kernel()
+    k = programs.Kernel()
     out = k.run(inputs)
     assert len(forgotten) == 1 and len(out["status"]) == plan.chunks[0].runs
     monkeypatch.undo()
-    again = kernel.Kernel().run(inputs)
+    again = programs.Kernel().run(inputs)
     for name, values in out.items():
         assert (values == again[name]).all(), name
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import apfjax
-from apfjax import culling, planner, sweep_kernel
+from apfjax import culling, kernels, planner
 from apfjax.generators import generate
 from tests import reference
 from tests.test_agreement import _replay_check
@@ -377,12 +377,12 @@ def test_sweep_kernels_culled_are_bit_identical(dtype):
     N = 3 * len(scenarios)
     with jax.enable_x64(dtype == "float64"):
         batch = scenarios.batch(dtype)
-        params, gradual = sweep_kernel.without_restore(point)
+        params, gradual = kernels.without_restore(point)
         params = params.as_arrays(dtype)
         runs = {}
         for cull in (0, 2):
-            queue = sweep_kernel.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=260, lanes=48, cull=cull)
-            block = sweep_kernel.simulate_block_grid_jit(batch, params, N, gradual, max_steps=260, record=True, cull=cull)
+            queue = kernels.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=260, lanes=48, cull=cull)
+            block = kernels.simulate_block_grid_jit(batch, params, N, gradual, max_steps=260, record=True, cull=cull)
             runs[cull] = (queue, block)
     assert jax.tree.all(jax.tree.map(lambda a, b: np.array_equal(_bits(a), _bits(b)), runs[2], runs[0]))
     statuses = np.bincount(np.asarray(runs[0][0].status).ravel(), minlength=3)
@@ -432,14 +432,14 @@ def test_sweep_results_unchanged_by_culling(tmp_path, monkeypatch):
     same with culling and without."""
     import pyarrow.parquet as pq
 
-    from apfjax.sweep import kernel
+    from apfjax.sweep import programs
     from apfjax.sweep.runner import run_sweep
     from apfjax.sweep.spec import load_sweep
     from tests.helpers import tables_equal
 
     path = tmp_path / "clutter.toml"
     path.write_text(CLUTTER_SWEEP)
-    monkeypatch.setattr(kernel.Kernel.__init__, "__defaults__", (16,))
+    monkeypatch.setattr(programs.Kernel.__init__, "__defaults__", (16,))
     tables = {}
     for name, above in (("culled", culling.CULL_ABOVE), ("all", 10**9)):
         monkeypatch.setattr(culling, "CULL_ABOVE", above)

@@ -183,19 +183,19 @@ def test_sweep_kernels_culled_are_bit_identical_with_the_cuts(dtype, check="swep
     (tests/test_culling.py checks the positions rule the same way)."""
     import jax
 
-    from apfjax import sweep_kernel
+    from apfjax import kernels
     from tests.test_culling import _equal
 
     scenarios = _leaky(24, [40, 90], seed=9, arena=15.0)
     with jax.enable_x64(dtype == "float64"):
         batch = scenarios.batch(dtype)
-        params, gradual = sweep_kernel.without_restore(
+        params, gradual = kernels.without_restore(
             apfjax.Params(**{**HOP, "sigma": np.array([0.1, 0.3]), "w2": np.array([3.0, 30.0])}, collision_check=check))
         params = params.as_arrays(dtype)
         runs = {}
         for cull in (0, 2):
-            queue = sweep_kernel.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=80, lanes=16, cull=cull)
-            block = sweep_kernel.simulate_block_grid_jit(batch, params, 48, gradual, max_steps=80, record=True, cull=cull)
+            queue = kernels.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=80, lanes=16, cull=cull)
+            block = kernels.simulate_block_grid_jit(batch, params, 48, gradual, max_steps=80, record=True, cull=cull)
             runs[cull] = (queue, block)
         assert _equal(runs[2], runs[0])
     queue, (block, _) = runs[0]
@@ -208,14 +208,14 @@ def test_sweep_kernels_culled_are_bit_identical_with_the_cuts(dtype, check="swep
 def test_replay_keeps_each_points_collision_check(scenes):
     """The replay of chosen runs groups them by program: a swept point and a positions point
     replayed together end as their own rollouts do."""
-    from apfjax import sweep_kernel
+    from apfjax import kernels
     from apfjax.params import NUMERIC_FIELDS, STATIC_FIELDS
 
     points = [{f: getattr(apfjax.Params(**HOP, collision_check=c), f) for f in NUMERIC_FIELDS + STATIC_FIELDS} for c in CHECKS]
     S = len(scenes)
     scenario_index = np.tile(np.arange(S), 2)
     grid_index = np.repeat([0, 1], S)
-    _, _, status, steps = sweep_kernel.replay(scenes, points, scenario_index, grid_index, max_steps=150, dtype="float64")
+    _, _, status, steps = kernels.replay(scenes, points, scenario_index, grid_index, max_steps=150, dtype="float64")
     for g, check in enumerate(CHECKS):
         want = apfjax.rollout(scenes, apfjax.Params(**HOP, collision_check=check), max_steps=150, dtype="float64",
                               trajectories=False)

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pytest
 
 import apfjax
-from apfjax import metrics, planner, sweep_kernel
+from apfjax import kernels, metrics, planner
 from apfjax.generators import generate
 from apfjax.sweep import chunks
 
@@ -26,7 +26,7 @@ DOCUMENTED = {
 
 
 def test_every_place_takes_the_names_from_the_definition():
-    assert apfjax.METRIC_NAMES == planner.METRIC_NAMES == metrics.Metrics._fields
+    assert apfjax.METRIC_NAMES == metrics.METRIC_NAMES == metrics.Metrics._fields
     assert tuple(metrics.METRIC_KINDS) == metrics.Metrics._fields
     assert tuple(chunks.METRIC_TYPES) == metrics.Metrics._fields
     fields = [f.name for f in dataclasses.fields(apfjax.RolloutResult)]
@@ -40,7 +40,7 @@ def test_column_types_match_what_the_kernel_computes(dtype):
     sc = generate("random", {"count": 3, "seed": 1})
     params = apfjax.Params(sigma=np.array([0.5, 1.0]))
     with jax.enable_x64(dtype == "float64"):
-        kernel = functools.partial(sweep_kernel.simulate_queue, max_steps=4, lanes=4)
+        kernel = functools.partial(kernels.simulate_queue, max_steps=4, lanes=4)
         out = jax.eval_shape(kernel, sc.batch(dtype), params.as_arrays(dtype))
         plain = jax.eval_shape(functools.partial(planner.simulate_batch, max_steps=4, trajectories=False, grid=True),
                                sc.batch(dtype), params.as_arrays(dtype))[0]
@@ -69,24 +69,10 @@ def test_a_metric_of_the_wrong_dtype_is_an_error():
 def test_table_columns_have_the_derived_types(random_scenarios):
     sc = random_scenarios.subset(range(5))
     params = apfjax.Params(sigma=np.array([0.5, 1.0]))
-    out = sweep_kernel.simulate_queue_jit(sc.batch("float32"), params.as_arrays("float32"), max_steps=30, lanes=4)
+    out = kernels.simulate_queue_jit(sc.batch("float32"), params.as_arrays("float32"), max_steps=30, lanes=4)
     flat = {name: np.asarray(v).reshape(-1) for name, v in out._asdict().items()}
     flat["grid_index"] = np.repeat(np.arange(2, dtype=np.int32), 5)
     flat["scenario_index"] = np.tile(np.arange(5, dtype=np.int32), 2)
     table = chunks.metrics_table(flat)
     assert table.schema == pa.schema([("grid_index", pa.int32()), ("scenario_index", pa.int32()), *DOCUMENTED.items()])
     assert set(table.column("status").to_pylist()) <= set(apfjax.STATUS_NAMES)
-
-
-def test_names_that_moved_still_import_from_planner():
-    """apfjax.planner keeps its public names: the rollout and the sweep kernel moved to
-    apfjax.rollouts and apfjax.sweep_kernel."""
-    from apfjax import rollouts
-    from apfjax.planner import RolloutResult, largest_budget, rollout, simulate_queue_jit, simulate_queue_sharded_jit
-
-    assert rollout is apfjax.rollout is rollouts.rollout and RolloutResult is apfjax.RolloutResult
-    assert largest_budget is rollouts.largest_budget
-    assert simulate_queue_jit is sweep_kernel.simulate_queue_jit
-    assert simulate_queue_sharded_jit is sweep_kernel.simulate_queue_sharded_jit
-    with pytest.raises(AttributeError):
-        planner.no_such_name  # noqa: B018

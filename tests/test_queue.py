@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import apfjax
-from apfjax import planner, sweep_kernel
+from apfjax import kernels, planner
 from apfjax.generators import generate
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
@@ -19,7 +19,7 @@ def _both(scenarios, params, dtype, lanes, max_steps=150, n_runs=None):
     with jax.enable_x64(dtype == "float64"):
         args = (scenarios.batch(dtype), params.as_arrays(dtype))
         plain, _ = planner.simulate_batch_jit(*args, max_steps=max_steps, trajectories=False, grid=True)
-        queued = sweep_kernel.simulate_queue_jit(*args, n_runs, max_steps=max_steps, lanes=lanes, refill_every=5)
+        queued = kernels.simulate_queue_jit(*args, n_runs, max_steps=max_steps, lanes=lanes, refill_every=5)
         return jax.tree.map(np.asarray, plain), jax.tree.map(np.asarray, queued)
 
 
@@ -56,11 +56,11 @@ def test_queue_with_few_refills_a_block(random_scenarios, monkeypatch, cull):
     """At most REFILL_LANES lanes are refilled a block, the others waiting: with 3, most
     free lanes wait a block or more, and every run still gives the scan's result (culled
     or not)."""
-    monkeypatch.setattr(sweep_kernel, "REFILL_LANES", 3)
+    monkeypatch.setattr(kernels, "REFILL_LANES", 3)
     scenarios = random_scenarios.subset(range(30))
     with jax.enable_x64(True):
         args = (scenarios.batch("float64"), GRID.as_arrays("float64"))
         plain, _ = planner.simulate_batch_jit(*args, max_steps=120, trajectories=False, grid=True)
-        queued = sweep_kernel.simulate_queue(*args, max_steps=120, lanes=32, refill_every=5, cull=cull)
+        queued = kernels.simulate_queue(*args, max_steps=120, lanes=32, refill_every=5, cull=cull)
     for name in ("status", "steps", "stall_events", "path_length", "min_clearance"):
         np.testing.assert_array_equal(np.asarray(getattr(plain, name)), np.asarray(getattr(queued, name)), err_msg=name)

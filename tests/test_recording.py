@@ -12,7 +12,7 @@ import pytest
 import apfjax
 import apfjax.sweep
 from apfjax import recording
-from apfjax.planner import STATUS_NAMES
+from apfjax.metrics import STATUS_NAMES
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 

@@ -16,7 +16,7 @@ SCRIPT = textwrap.dedent(
     jax.config.update("jax_num_cpu_devices", 2)
     jax.config.update("jax_enable_x64", True)
     import apfjax
-    from apfjax import sweep_kernel
+    from apfjax import kernels
     from apfjax.generators import generate
     assert len(jax.devices()) == 2
     sc = generate("random", {"count": 37, "seed": 5, "obstacles": [0, 12]})
@@ -24,8 +24,8 @@ SCRIPT = textwrap.dedent(
         p = apfjax.Params(sigma=np.array([0.5, 1.0, 2.0]), w2=np.array([100.0, 300.0, 50.0]), restore="gradual").as_arrays(dtype)
         args = (sc.batch(dtype), p)
         for n in (111, 100, 1):
-            one = sweep_kernel.simulate_queue_jit(*args, jnp.int32(n), max_steps=120, lanes=64)
-            two = sweep_kernel.simulate_queue_sharded_jit(*args, jnp.int32(n), max_steps=120, lanes=64, devices=tuple(jax.devices()))
+            one = kernels.simulate_queue_jit(*args, jnp.int32(n), max_steps=120, lanes=64)
+            two = kernels.simulate_queue_sharded_jit(*args, jnp.int32(n), max_steps=120, lanes=64, devices=tuple(jax.devices()))
             for name in apfjax.METRIC_NAMES:
                 a, b = np.asarray(getattr(one, name)), np.asarray(getattr(two, name))
                 assert a.shape == b.shape == (3, 37), name

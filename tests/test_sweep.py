@@ -153,17 +153,17 @@ def test_resume_refuses_a_changed_sweep(small_sweep, tmp_path):
 
 def test_each_program_compiles_once(small_sweep, tmp_path, monkeypatch):
     spec = load_sweep(small_sweep)
-    from apfjax.sweep import kernel as kernel_module
+    from apfjax.sweep import programs
 
     kernels = []
-    real = kernel_module.Kernel
+    real = programs.Kernel
 
     class Counting(real):
         def __init__(self):
             super().__init__()
             kernels.append(self)
 
-    monkeypatch.setattr(kernel_module, "Kernel", Counting)
+    monkeypatch.setattr(programs, "Kernel", Counting)
     run_sweep(spec, tmp_path / "o", chunk_runs=20, progress=False)
     # two variants -> two compiled programs, whatever the numeric values, restore rules and chunk count
     assert len(kernels[0]._compiled) == 2
@@ -171,7 +171,7 @@ def test_each_program_compiles_once(small_sweep, tmp_path, monkeypatch):
 
 def test_non_finite_chunk_is_reported_not_written(small_sweep, tmp_path, monkeypatch):
     spec = load_sweep(small_sweep)
-    from apfjax.sweep.kernel import Kernel
+    from apfjax.sweep.programs import Kernel
 
     real_run = Kernel.run
 

@@ -4,7 +4,7 @@ A chunk is an independent unit of work: its inputs follow from the sweep and its
 alone (:func:`chunk_inputs`), so it can run anywhere and in any order. Every chunk of a
 sweep has the same padded shape ``(grid points, scenarios)``, so each program (``variant``
 and ``K``; the restore rule is a traced value) compiles once and numeric values never
-recompile. Computing a chunk is :class:`apfjax.sweep.kernel.Kernel`'s (it needs JAX; this
+recompile. Computing a chunk is :class:`apfjax.sweep.programs.Kernel`'s (it needs JAX; this
 module does not).
 """
 
@@ -135,11 +135,3 @@ def metrics_table(metrics: dict[str, np.ndarray]) -> pa.Table:
         else:
             cols[name] = pa.array(np.asarray(metrics[name]).astype(typ.to_pandas_dtype()), typ)
     return pa.table(cols)
-
-
-def __getattr__(name: str):
-    if name == "Kernel":  # moved to apfjax.sweep.kernel (JAX is imported when a chunk is computed, not before)
-        from apfjax.sweep.kernel import Kernel
-
-        return Kernel
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

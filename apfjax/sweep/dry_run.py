@@ -108,7 +108,7 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
     import jax  # only now: the checks above answer without it
 
     from apfjax import compile_cache
-    from apfjax.sweep.kernel import Kernel, trajectory_bytes
+    from apfjax.sweep.programs import Kernel, trajectory_bytes
 
     kernel = Kernel()
     by_program: dict = {}

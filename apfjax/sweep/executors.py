@@ -7,7 +7,7 @@ way whatever the executor.
   "apfjax[ray]"``). A worker rebuilds nothing but the chunk's inputs, from the sweep and
   the chunk, and runs the same compiled code as the local executor: it gives its JAX as
   many CPU devices as the local executor has on the driver's machine, because the program
-  depends on the device count (one device: :func:`apfjax.sweep_kernel.simulate_queue`; several:
+  depends on the device count (one device: :func:`apfjax.kernels.simulate_queue`; several:
   its sharded form), and in float32 the two can round a run differently (in the one-device
   program the runs in a chunk's last few lanes take the scalar remainder of XLA's
   vectorised loops, which rounds differently from the vector body).
@@ -45,7 +45,7 @@ class LocalExecutor:
         return self.kernel.kernel_s if self.kernel else 0.0
 
     def run(self, spec: SweepSpec, scenarios: Scenarios, pending: Iterable[chunking.Chunk]) -> Iterator:
-        from apfjax.sweep.kernel import Kernel
+        from apfjax.sweep.programs import Kernel
 
         self.kernel = Kernel()
         for chunk in pending:
@@ -96,7 +96,7 @@ def _ray_chunk(spec: SweepSpec, scenarios: Scenarios, chunk: chunking.Chunk, dev
     import ray
 
     if _WORKER_KERNEL is None:  # one kernel (and its compiled programs) per worker process
-        from apfjax.sweep.kernel import Kernel
+        from apfjax.sweep.programs import Kernel
 
         _WORKER_KERNEL = Kernel(), _worker_devices(devices)
     kernel, got = _WORKER_KERNEL

@@ -3,9 +3,9 @@ read from the persistent compilation cache when one is on, :mod:`apfjax.compile_
 
 A chunk with at most ``lanes`` runs holds each run in a lane of its own and steps them
 all together, writing their trajectories as it goes
-(:func:`apfjax.sweep_kernel.simulate_block_grid`): the recording then takes the logged
+(:func:`apfjax.kernels.simulate_block_grid`): the recording then takes the logged
 runs' paths from the very computation that gave the table, and needs no second program.
-A larger chunk runs as a work queue (:func:`apfjax.sweep_kernel.simulate_queue`):
+A larger chunk runs as a work queue (:func:`apfjax.kernels.simulate_queue`):
 ``lanes`` runs step together and a finished run's lane takes the next pending run, so a
 chunk costs the steps its runs take, not ``max_steps`` for every run.
 
@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from apfjax import compile_cache, culling, sweep_kernel
+from apfjax import compile_cache, culling, kernels
 from apfjax.sweep.chunks import ChunkInputs
 
 RECORD_BYTES = 64 * 2**20  # a small chunk keeps its trajectories when they take at most this
@@ -63,7 +63,7 @@ class Kernel:
 
     def arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):
         """The program's arguments: (batch, params, n_runs[, first_run], gradual)."""
-        params, gradual = sweep_kernel.without_restore(inputs.params)
+        params, gradual = kernels.without_restore(inputs.params)
         args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jnp.asarray(np.int32(n_runs)))
         if kind == "queue" and len(self.devices(inputs)) == 1:
             args += (jnp.asarray(np.int32(0)),)  # first_run
@@ -99,13 +99,13 @@ class Kernel:
                 return loaded
             devices = self.devices(inputs)
             if kind == "block":
-                lowered = sweep_kernel.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, record=record,
+                lowered = kernels.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, record=record,
                                                                      devices=devices if len(devices) > 1 else None)
             elif len(devices) > 1:
-                lowered = sweep_kernel.simulate_queue_sharded_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes,
+                lowered = kernels.simulate_queue_sharded_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes,
                                                                         devices=devices)
             else:
-                lowered = sweep_kernel.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
+                lowered = kernels.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
             hits = compile_cache.counts()["hits"]
             self._compiled[key] = lowered.compile()
             # An executable JAX took from its own persistent cache serializes without all of its code (XLA CPU: it
