@@ -276,7 +276,9 @@ def _resume_hint(args: argparse.Namespace, out: Path) -> str:
 def _run_sweep(args: argparse.Namespace) -> int:
     from apfjax import interrupts
     from apfjax.limits import DEFAULT, Limits
-    from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
+    from apfjax.sweep.bundled import bundled_sweep
+    from apfjax.sweep.runner import run_sweep
+    from apfjax.sweep.spec import load_sweep
 
     trajectories = _parse_trajectories(args.trajectories)
     if args.memory_mb is not None and not args.memory_mb >= MIN_MEMORY_MB:
@@ -506,7 +508,7 @@ def _run_view(args: argparse.Namespace) -> int:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from apfjax.report import write_report
+    from apfjax.report.build import write_report
 
     path, info = write_report(Path(args.folder))
     print(f"wrote {path} ({info['bytes'] / 1e6:.1f} MB, in {info['seconds']:.1f} s); open it in a browser (it needs no network)")

@@ -334,7 +334,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
 
 
 class SweepRecorder:
-    """The ``record`` hook :func:`apfjax.sweep.run_sweep` calls after the tables:
+    """The ``record`` hook :func:`apfjax.sweep.runner.run_sweep` calls after the tables:
     ``per_point`` runs per grid point (an int, ``"all"`` or ``"none"``)."""
 
     def __init__(self, per_point, log: Callable[[str], None] = print):
@@ -383,7 +383,7 @@ class SweepRecorder:
 
 
 def sweep_recorder(per_point, log: Callable[[str], None] = print) -> SweepRecorder:
-    """The ``record`` hook for :func:`apfjax.sweep.run_sweep`: ``per_point`` runs per grid point."""
+    """The ``record`` hook for :func:`apfjax.sweep.runner.run_sweep`: ``per_point`` runs per grid point."""
     return SweepRecorder(per_point, log)
 
 

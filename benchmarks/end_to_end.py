@@ -102,8 +102,8 @@ def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
     use_all_cores()
     import apfjax
     from apfjax.sweep import chunks as chunking
-    from apfjax.sweep import load_sweep
     from apfjax.sweep.programs import Kernel
+    from apfjax.sweep.spec import load_sweep
 
     rows = []
     for count in counts:

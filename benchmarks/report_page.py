@@ -39,8 +39,8 @@ def _load_times(browser, path: Path) -> list[float]:
 def _one_heatmap_pages(folder: Path, tmp: Path) -> dict:
     """{library: page} of one heatmap drawn by each library, the data inlined."""
     from apfjax.report.assets import vega_bundle
-    from apfjax.sweep import load_sweep
     from apfjax.sweep.outputs import summarise
+    from apfjax.sweep.spec import load_sweep
 
     spec = load_sweep(folder / "sweep.toml")
     rows = [r for r in summarise(folder / "results.parquet", spec)
@@ -80,7 +80,9 @@ def main() -> None:
     common.setup()
     from apfjax import recording
     from apfjax.report import browser as rb
-    from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
+    from apfjax.sweep.bundled import bundled_sweep
+    from apfjax.sweep.runner import run_sweep
+    from apfjax.sweep.spec import load_sweep
 
     why = rb.missing()
     if why:

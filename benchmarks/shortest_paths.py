@@ -24,7 +24,8 @@ import common
 common.setup()
 
 from apfjax.generators import generate  # noqa: E402
-from apfjax.sweep import BUNDLED, bundled_sweep, load_sweep  # noqa: E402
+from apfjax.sweep.bundled import BUNDLED, bundled_sweep  # noqa: E402
+from apfjax.sweep.spec import load_sweep  # noqa: E402
 from apfjax.tangent_graph import shortest_paths  # noqa: E402
 
 # (obstacles, arena side, scenarios batched, scenarios timed alone, repeats, target ms a scenario or None)

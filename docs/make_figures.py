@@ -14,7 +14,9 @@ import tempfile
 from pathlib import Path
 
 from apfjax import compare, recording
-from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
+from apfjax.sweep.bundled import bundled_sweep
+from apfjax.sweep.runner import run_sweep
+from apfjax.sweep.spec import load_sweep
 
 FIGURES = {
     "paper_reset_lam0.1.png": "heatmaps/success_rate_variant=adaptive_restore=reset_kappa=0.5_lam=0.1.png",
@@ -39,7 +41,8 @@ def main() -> None:
 
 def screenshot(folder: Path, target: Path) -> None:
     """``target``: the top of ``folder``'s report, hovering a heatmap cell."""
-    from apfjax.report import browser, write_report
+    from apfjax.report import browser
+    from apfjax.report.build import write_report
 
     path, info = write_report(folder)
     why = browser.missing()

@@ -71,7 +71,8 @@ def tiny(tmp_path_factory):
     process): (sweep file, output folder, its results table)."""
     import pyarrow.parquet as pq
 
-    from apfjax.sweep import load_sweep, run_sweep
+    from apfjax.sweep.runner import run_sweep
+    from apfjax.sweep.spec import load_sweep
     from tests.helpers import TINY
 
     folder = tmp_path_factory.mktemp("tiny")

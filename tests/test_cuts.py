@@ -256,7 +256,8 @@ def test_sweep_with_collision_check_axis(tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from apfjax.sweep import load_sweep, run_sweep
+    from apfjax.sweep.runner import run_sweep
+    from apfjax.sweep.spec import load_sweep
 
     path = tmp_path / "cuts.toml"
     path.write_text(CUT_SWEEP)

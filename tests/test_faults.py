@@ -19,7 +19,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from apfjax.errors import OutputError
-from apfjax.sweep import load_sweep, run_sweep
+from apfjax.sweep.runner import run_sweep
+from apfjax.sweep.spec import load_sweep
 from tests.helpers import cli, tables_equal
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")

@@ -14,8 +14,9 @@ from PIL import Image
 
 from apfjax import plots
 from apfjax.errors import OutputError
-from apfjax.sweep import load_sweep, outputs
+from apfjax.sweep import outputs
 from apfjax.sweep.figures import HeatmapWorkers, split
+from apfjax.sweep.spec import load_sweep
 
 pytestmark = pytest.mark.slow  # a sweep from the command line and worker processes: left out of the quick loop
 

@@ -12,7 +12,8 @@ import pytest
 
 from apfjax.errors import InputError
 from apfjax.sweep import folder as runfolder
-from apfjax.sweep import load_sweep, run_sweep
+from apfjax.sweep.runner import run_sweep
+from apfjax.sweep.spec import load_sweep
 from tests.helpers import SMALL, cli, tables_equal
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")

@@ -9,8 +9,8 @@ import pytest
 
 import apfjax
 from apfjax.params import UNUSED_BY_VARIANT
-from apfjax.sweep import load_sweep, run_sweep
-from apfjax.sweep.spec import parse_sweep
+from apfjax.sweep.runner import run_sweep
+from apfjax.sweep.spec import load_sweep, parse_sweep
 from tests.helpers import cli
 
 pytestmark = pytest.mark.slow  # sweeps from the command line

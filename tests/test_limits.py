@@ -14,7 +14,8 @@ import pytest
 import apfjax
 from apfjax import limits
 from apfjax.errors import InputError, OutputError
-from apfjax.sweep import load_sweep, run_sweep
+from apfjax.sweep.runner import run_sweep
+from apfjax.sweep.spec import load_sweep
 from tests.helpers import cli
 
 BASE = 'name = "x"\nmax_steps = 50\n[[scenarios]]\ngenerator = "paper"\n'

@@ -14,8 +14,7 @@ from hypothesis import strategies as st
 import apfjax
 from apfjax.errors import InputError
 from apfjax.generators import GENERATORS, check_args
-from apfjax.sweep import load_sweep
-from apfjax.sweep.spec import parse_sweep
+from apfjax.sweep.spec import load_sweep, parse_sweep
 
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

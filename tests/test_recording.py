@@ -10,9 +10,9 @@ import pyarrow.parquet as pq
 import pytest
 
 import apfjax
-import apfjax.sweep
 from apfjax import recording
 from apfjax.metrics import STATUS_NAMES
+from apfjax.sweep.spec import load_sweep
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
@@ -114,7 +114,7 @@ def test_sweep_recording_matches_results_and_sampling(tmp_path):
     assert done.returncode == 0, done.stderr
     entities, blueprints = read(out / "trajectories.rrd")
     assert blueprints
-    scenarios = apfjax.sweep.load_sweep(path).load_scenarios()
+    scenarios = load_sweep(path).load_scenarios()
     table = pq.read_table(out / "results.parquet").to_pydict()
     g = np.array(table["grid_index"])
     s = np.array(table["scenario_index"])

@@ -11,9 +11,10 @@ import pytest
 import apfjax
 from apfjax import generators
 from apfjax.stats import wilson_interval
-from apfjax.sweep import load_sweep, run_sweep
 from apfjax.sweep import reference as stored
 from apfjax.sweep.executors import LocalExecutor
+from apfjax.sweep.runner import run_sweep
+from apfjax.sweep.spec import load_sweep
 from tests.helpers import TINY, cli, tables_equal
 
 # A source that makes infeasible scenes on purpose: big discs packed round start and goal.
@@ -231,7 +232,7 @@ def test_plan_prints_the_reference(tmp_path):
 
 def test_bundled_sweeps_and_default_generators_are_feasible():
     """What the README says of the bundled sweeps' scenes."""
-    from apfjax.sweep import bundled_sweep
+    from apfjax.sweep.bundled import bundled_sweep
 
     for name in ("paper", "random", "traps"):
         assert apfjax.shortest_paths(load_sweep(bundled_sweep(name)).load_scenarios()).feasible.all(), name

@@ -14,8 +14,8 @@ from apfjax import plots
 from apfjax.recording import select_runs
 from apfjax.report import gallery
 from apfjax.stats import wilson_interval
-from apfjax.sweep import load_sweep
 from apfjax.sweep.outputs import summarise
+from apfjax.sweep.spec import load_sweep
 from tests.helpers import cli
 
 # Two sources, both variants; the adaptive maps have two other axes (restore, lam), the
@@ -292,7 +292,7 @@ def test_damaged_manifest_values_and_names_needing_quotes(reported, tmp_path):
     import shlex
     import shutil
 
-    from apfjax.report import gather
+    from apfjax.report.build import gather
 
     _, out = reported
     copy = shutil.copytree(out, tmp_path / "my run;x")

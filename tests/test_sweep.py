@@ -15,9 +15,10 @@ import pyarrow.parquet as pq
 import pytest
 
 import apfjax
-from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 from apfjax.sweep import chunks as chunking
-from apfjax.sweep.runner import SweepError
+from apfjax.sweep.bundled import bundled_sweep
+from apfjax.sweep.runner import SweepError, run_sweep
+from apfjax.sweep.spec import load_sweep
 from tests.helpers import SMALL, cli, tables_equal
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")

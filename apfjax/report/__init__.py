@@ -8,7 +8,3 @@ it again from a finished run folder. :mod:`~apfjax.report.content` computes what
 HTML (with ``page.js`` and ``page.css``), :mod:`~apfjax.report.assets` provides Vega's
 scripts and :mod:`~apfjax.report.build` puts it together.
 """
-
-from apfjax.report.build import REPORT, gather, write_report
-
-__all__ = ["REPORT", "gather", "write_report"]

@@ -259,6 +259,15 @@ def finished_manifest(folder: Path, *, unlocked: bool = True) -> dict:
     return manifest
 
 
+def check_report_is_ours(out: Path, manifest: dict) -> None:
+    """InputError when ``out/report.html`` exists and the manifest does not list it: a file
+    apfjax did not write, which it never replaces."""
+    path = out / "report.html"
+    if (path.exists() or path.is_symlink()) and "report.html" not in manifest["files"]:
+        raise InputError("is not a file apfjax wrote (the folder's manifest.json does not list it), so it is not replaced; "
+                         "move it away, or run without a report (report=False)", source=str(path))
+
+
 def write_report(folder, *, lock: bool = True) -> tuple[Path, dict]:
     """Write ``folder/report.html`` (see the module's docstring). ``lock``: take the folder's
     lock (False: the caller holds it, as the sweep does). Returns (path, {"bytes",
@@ -277,8 +286,6 @@ def write_report(folder, *, lock: bool = True) -> tuple[Path, dict]:
         manifest = runfolder.read_manifest(folder)  # again, under the lock
         if manifest is None or not manifest["complete"]:
             raise InputError("changed while apfjax report waited for it; run apfjax report again", source=str(folder))
-        from apfjax.sweep.runner import check_report_is_ours
-
         check_report_is_ours(folder, manifest)
         report = gather(folder, manifest=manifest)
         if REPORT not in manifest["files"]:

@@ -1,7 +1,7 @@
 """``apfjax sweep --dry-run``: what a sweep would run, and about how long it would take,
 without writing anything into its folder.
 
-:func:`dry_run` checks the sweep as :func:`apfjax.sweep.run_sweep` does (the same errors,
+:func:`dry_run` checks the sweep as :func:`apfjax.sweep.runner.run_sweep` does (the same errors,
 before the same work), and the folder as the run would meet it: a folder the run could
 not create, lock, clear (``--force``) or write into is the run's own
 :class:`~apfjax.errors.OutputError` (exit status 1), found with ``os.access`` without
@@ -77,7 +77,7 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
             chunk_runs: int | None = None, memory_mb: float = chunking.DEFAULT_MEMORY_MB, record=None,
             limits: Limits = sizing.DEFAULT, figure_format: str = "png", dpi: int = 200, calibrate: bool = True,
             report: bool = True) -> DryRun:
-    """The sweep :func:`apfjax.sweep.run_sweep` would run with these arguments, checked the
+    """The sweep :func:`apfjax.sweep.runner.run_sweep` would run with these arguments, checked the
     same way (InputError for what it would refuse); nothing is written to ``out``."""
     out = Path(out)
     ready = runner.prepare_sweep(spec, out, resume=resume, force=force, dtype=dtype, chunk_runs=chunk_runs,
@@ -165,7 +165,7 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
 
 
 def check_writable(out: Path, previous: dict | None, *, force: bool, writes: bool, folders: bool = True) -> None:
-    """The :class:`OutputError` :func:`apfjax.sweep.run_sweep` would stop with in ``out``,
+    """The :class:`OutputError` :func:`apfjax.sweep.runner.run_sweep` would stop with in ``out``,
     found without writing: it makes the folder (or its parents), opens the lock file for
     writing, with ``force`` removes the previous sweep's files, then (``writes``) writes
     into the folder (its manifest, the report) and (``folders``) into its chunks and

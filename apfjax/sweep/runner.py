@@ -34,6 +34,8 @@ from apfjax.errors import InputError, SweepError, short
 from apfjax.files import atomic_write, make_folder, sha256_bytes, sha256_file, write_bytes
 from apfjax.limits import Limits
 from apfjax.params import NUMERIC_FIELDS
+from apfjax.report import assets as report_assets
+from apfjax.report.build import REPORT, check_report_is_ours, write_report
 from apfjax.scenarios import Scenarios
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep import folder as runfolder
@@ -174,15 +176,6 @@ def check_folder(out: Path, manifest: dict, *, resume: bool, force: bool, finger
         raise InputError(f"the sweep there was started with {started:,} runs per chunk, not {chunk_runs:,}; resume it "
                          f"with the same chunk size (chunk_runs={started}, or leave chunk_runs and memory_mb out)",
                          source=str(out), field="chunk_runs")
-
-
-def check_report_is_ours(out: Path, manifest: dict) -> None:
-    """InputError when ``out/report.html`` exists and the manifest does not list it: a file
-    apfjax did not write, which it never replaces."""
-    path = out / "report.html"
-    if (path.exists() or path.is_symlink()) and "report.html" not in manifest["files"]:
-        raise InputError("is not a file apfjax wrote (the folder's manifest.json does not list it), so it is not replaced; "
-                         "move it away, or run without a report (report=False)", source=str(path))
 
 
 def inspect_folder(out: Path) -> dict | None:
@@ -567,8 +560,6 @@ def run_sweep(
     :class:`~apfjax.errors.OutputError` when a file cannot be written and
     :class:`SweepError` if a chunk comes out non-finite; a later ``resume`` completes.
     """
-    from apfjax.report.build import REPORT, write_report
-
     t_start = time.perf_counter()
     out = Path(out)
     log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -579,8 +570,6 @@ def run_sweep(
     lock, previous = open_folder(out, resume=resume, force=force, fingerprint=fingerprint, dtype=spec.dtype,
                                  chunk_runs=asked, log=log, report=report)
     session = {"started": _now(), "resumed": previous is not None}
-    from apfjax.report import assets as report_assets
-
     bundling = report_assets.make_in_background() if report else None  # the page's scripts, made beside the chunks
     try:
         heatmaps = [m.name(figure_format) for m in spec.heatmaps()]

@@ -1,0 +1,15 @@
+"""The sweep files shipped with apfjax (``paper``, ``random``, ``traps``)."""
+
+from pathlib import Path
+
+BUNDLED = ("paper", "random", "traps")
+
+
+def bundled_sweep(name: str = "paper") -> Path:
+    """Path of a sweep file shipped with apfjax (``paper``, ``random``, ``traps``)."""
+    here = Path(__file__).resolve().parent.parent
+    for folder in (here / "_bundled_sweeps", here.parent / "sweeps"):
+        path = folder / f"{name}.toml"
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"no bundled sweep {name!r}")
