@@ -44,15 +44,15 @@ REACH_SLACK = 1e-4  # relative widening of the block's reach and of the distance
 WORD = 32  # slots per bit word in first_slots
 
 
-class Plan(NamedTuple):
-    """How :func:`advance` culls a batch (its keyword arguments)."""
+class CullLayout(NamedTuple):
+    """How :func:`advance` culls a batch: the near-slot capacities and how many lanes may spill."""
 
     capacity: int
     spill_capacity: int
     spill_lanes: int
 
 
-def plan(M: int, lanes: int, cull="auto") -> Plan | None:
+def choose_layout(M: int, lanes: int, cull="auto") -> CullLayout | None:
     """How to cull ``lanes`` lanes of ``M`` obstacle slots, or None for no culling.
 
     cull: ``"auto"`` (cull above :data:`CULL_ABOVE` slots with the default capacities),
@@ -70,7 +70,7 @@ def plan(M: int, lanes: int, cull="auto") -> Plan | None:
     if capacity is None:
         return None
     spill_capacity = min(M, SPILL_CAPACITY if cull == "auto" else 4 * capacity)
-    return Plan(capacity, spill_capacity, max(MIN_SPILL_LANES, lanes // SPILL_SHARE) if spill_capacity > capacity else 0)
+    return CullLayout(capacity, spill_capacity, max(MIN_SPILL_LANES, lanes // SPILL_SHARE) if spill_capacity > capacity else 0)
 
 
 class Slots(NamedTuple):
@@ -276,7 +276,7 @@ def gather_slots(scenario: ScenarioBatch, slots: Slots, picked) -> ScenarioBatch
     return lane_major(scenario, take_slots(slots, picked))
 
 
-def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *, steps: int, plan: Plan | None,
+def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *, steps: int, layout: CullLayout | None,
             slots: Slots | None = None, full=None, hint=None):
     """``block(scenario, lanes)``, ``B`` lanes' next ``steps`` steps, on the lanes' near
     obstacles; the same outputs as on all of them.
@@ -290,10 +290,10 @@ def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *
     obstacle leaves may be empty, and full: a function that gives the scenario with them
     (for the blocks stepped on every slot; default: the scenario).
 
-    Every lane gets its first ``plan.capacity`` near slots. Up to ``spill_lanes`` running
+    Every lane gets its first ``layout.capacity`` near slots. Up to ``spill_lanes`` running
     lanes with more are stepped again, on their first ``spill_capacity``, and their outputs
     put in place; when more lanes overflow, or one overflows the spill capacity too, the
-    whole batch steps the block on every slot (``plan``: the capacities, from :func:`plan`;
+    whole batch steps the block on every slot (``layout``: the capacities, from :func:`choose_layout`;
     None: just ``block(scenario, lanes)``). Each of the three ways is a compiled copy of
     the block (a fourth, every lane on its spill capacity, was measured to cost about 2 s
     more compile time a program).
@@ -301,13 +301,13 @@ def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *
     hint: None, or (slots (C + 2, B) int32, ok (B,) bool): the near slots the last block
     kept (:func:`first_slots`) and the two that attained its minima (``M`` for none), and
     whether each lane has them (False at the start, or for a lane given a new scenario);
-    C = ``plan.capacity``. When every running lane has them, the minima of the near rule
+    C = ``layout.capacity``. When every running lane has them, the minima of the near rule
     are taken over those slots only, which halves the pass over all slots (the same slots
     are kept, or a few more: the outputs are the same). Given, advance returns
     ``(outputs, next hint)``, the hint for the block that follows.
     """
     everything = (lambda: block(scenario, lanes)) if full is None else (lambda: block(full(), lanes))
-    if plan is None:
+    if layout is None:
         return everything() if hint is None else (everything(), hint)
     slots = slot_major(scenario) if slots is None else slots
     if hint is None:
@@ -316,13 +316,13 @@ def advance(block, scenario: ScenarioBatch, lanes, p, params: Params, running, *
         hinted = lambda: near_words(p, slots, scenario.robot_radius, params, steps, hint[0])  # noqa: E731
         unhinted = lambda: near_words(p, slots, scenario.robot_radius, params, steps)  # noqa: E731
         words, count = jax.lax.cond(jnp.any(running & ~hint[1]), unhinted, hinted)
-    picked = first_slots(words, plan.capacity, slots.mask.shape[0])
+    picked = first_slots(words, layout.capacity, slots.mask.shape[0])
     nearest = None if hint is None else (p, scenario.robot_radius, params, steps)
-    out, extra, ok = _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked, nearest)
+    out, extra, ok = _advance_culled(block, scenario, lanes, running, everything, layout, slots, words, count, picked, nearest)
     return out if hint is None else (out, (jnp.concatenate([picked, extra]), ok))
 
 
-def _advance_culled(block, scenario, lanes, running, everything, plan, slots, words, count, picked, nearest):
+def _advance_culled(block, scenario, lanes, running, everything, layout, slots, words, count, picked, nearest):
     """:func:`advance` once the near slots are known: (outputs, (2, B) int32, (B,) bool),
     the outputs and the rest of the next block's hint (nearest: (p, robot radius, params,
     steps) to find it, or None when no hint is wanted). A lane within its capacity keeps all
@@ -330,7 +330,7 @@ def _advance_culled(block, scenario, lanes, running, everything, plan, slots, wo
     them, so they are found again on its slots alone (:func:`near_words`, ``nearest``). A
     lane that overflowed into the block on every slot gets no hint (the next block's near
     rule makes both passes)."""
-    capacity, spill_capacity, spill_lanes = plan
+    capacity, spill_capacity, spill_lanes = layout
     B = running.shape[0]
     M = slots.mask.shape[0]
     over = running & (count > capacity)

@@ -63,7 +63,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     runs cost nothing: the loop ends when the last run does, and a free lane takes the
     next pending run at the end of its block (at most :data:`REFILL_LANES` lanes a block;
     more wait a block). Each run follows exactly the steps of :func:`apfjax.planner.simulate`.
-    cull: obstacle culling (:func:`apfjax.culling.plan`; the same results either way): the
+    cull: obstacle culling (:func:`apfjax.culling.choose_layout`; the same results either way): the
     lanes' obstacles are then kept slot-major and each block of ``refill_every`` steps runs
     on the lanes' near slots (:func:`apfjax.culling.advance`).
     """
@@ -71,8 +71,8 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     G = params.w2.shape[0]
     N = G * S
     B = min(lanes, N)
-    cull_plan = culling.plan(M, B, cull)
-    if cull_plan is not None:
+    cull_layout = culling.choose_layout(M, B, cull)
+    if cull_layout is not None:
         all_slots = culling.slot_major(batch)  # (M, S)
         lite = culling.without_obstacles(batch)
 
@@ -80,7 +80,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
         """(L,) runs -> their scenarios, slots, parameters, initial states and budgets."""
         safe = jnp.minimum(run, N - 1)
         pa = _take(params, safe // S)
-        if cull_plan is None:
+        if cull_layout is None:
             sc, sl = _take(batch, safe % S), None
             state = jax.vmap(init_state)(sc, pa)
         else:
@@ -122,12 +122,12 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
         # steps, and the gathers and scatters of a refill are paid once per block, for at
         # most R lanes (a free lane beyond them waits a block).
         holding = q.run < N
-        if cull_plan is None:
+        if cull_layout is None:
             state = steps(q.scenario, (q.state, q.params, q.budget))
         else:
             running = holding & (q.state.status == RUNNING) & (q.state.steps < q.budget)
             state = culling.advance(steps, q.scenario, (q.state, q.params, q.budget), q.state.p, q.params, running,
-                                    steps=refill_every, plan=cull_plan, slots=q.slots,
+                                    steps=refill_every, layout=cull_layout, slots=q.slots,
                                     full=lambda: culling.lane_major(q.scenario, q.slots))
         finished = holding & ((state.status != RUNNING) | (state.steps >= q.budget))
         metrics = jax.vmap(run_metrics)(state, q.scenario)
@@ -214,7 +214,7 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
     traced value (default ``params.restore``). Returns ``(Metrics (B,), Trajectories or
     None)``. Each live run follows exactly the steps of :func:`apfjax.planner.simulate`
     and its trajectory is what ``simulate`` records. cull: obstacle culling
-    (:func:`apfjax.culling.plan`; the same results either way).
+    (:func:`apfjax.culling.choose_layout`; the same results either way).
     """
     B = live.shape[0]
     dtype = scenario.start.dtype
@@ -225,8 +225,8 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
     per_lane = _lane_axis(gradual) == 0
     step = jax.vmap(lambda st, t, sc, pa, bu, g: plan_step(st, t, sc, pa, headings, bu, g),
                     in_axes=(0, None, 0, 0, 0, 0 if per_lane else None))
-    cull_plan = culling.plan(scenario.obstacle_mask.shape[-1], B, cull)
-    slots = culling.slot_major(scenario) if cull_plan is not None else None
+    cull_layout = culling.choose_layout(scenario.obstacle_mask.shape[-1], B, cull)
+    slots = culling.slot_major(scenario) if cull_layout is not None else None
     width = max_steps + refill_every  # room for the last block's (inactive) steps
     if record:
         positions = jnp.zeros((B, width + 1, 2), dtype).at[:, 0].set(scenario.start)
@@ -251,7 +251,7 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
             return st, (None if recs is None else jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs))  # lanes first
 
         lanes = (st, params, budget, gradual if per_lane else jnp.zeros((B,), bool))
-        st, recs = culling.advance(steps, scenario, lanes, st.p, params, running(st, t0), steps=refill_every, plan=cull_plan,
+        st, recs = culling.advance(steps, scenario, lanes, st.p, params, running(st, t0), steps=refill_every, layout=cull_layout,
                                    slots=slots)
         if record:
             zero = jnp.zeros((), jnp.int32)

@@ -306,17 +306,17 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
     Outputs lead with ``(G, S)`` (grid) or ``(S,)``. ``devices``: split the scenarios over
     these JAX devices (``shard_map``), ``S`` a multiple of their number; each device runs
     the same vectorised program on its share (None or one device: not split). ``cull``:
-    obstacle culling (:func:`apfjax.culling.plan`; the same results either way).
+    obstacle culling (:func:`apfjax.culling.choose_layout`; the same results either way).
     """
     S, M = batch.obstacle_mask.shape
-    # The plan from the whole batch's lanes, also when each device culls its share: every
+    # The layout from the whole batch's lanes, also when each device culls its share: every
     # device may then respill a 64th of the whole batch (measured at 1,000 obstacles, up to
     # 60 of 4,096 lanes overflow a block, more than a 64th of one device's share).
-    cull_plan = culling.plan(M, S * (params.w2.shape[0] if grid else 1), cull)
+    cull_layout = culling.choose_layout(M, S * (params.w2.shape[0] if grid else 1), cull)
 
     def batched(b, p):
-        if cull_plan is not None:
-            return _simulate_culled(b, p, max_steps=max_steps, trajectories=trajectories, grid=grid, cull_plan=cull_plan)
+        if cull_layout is not None:
+            return _simulate_culled(b, p, max_steps=max_steps, trajectories=trajectories, grid=grid, cull_layout=cull_layout)
         run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
         over_scenarios = jax.vmap(run, in_axes=(0, None))
         return jax.vmap(over_scenarios, in_axes=(None, 0))(b, p) if grid else over_scenarios(b, p)
@@ -338,7 +338,7 @@ CULL_BLOCK = 8  # steps per block of near obstacles in _simulate_culled
 
 
 def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool, grid: bool,
-                     cull_plan: culling.Plan):
+                     cull_layout: culling.CullLayout):
     """:func:`simulate_batch` (one device) as one batch of lanes stepped in blocks of
     ``CULL_BLOCK`` steps on their near obstacles (:func:`apfjax.culling.advance`): the
     same steps as ``simulate``, lane by lane."""
@@ -370,7 +370,7 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
 
         running = (state.status == RUNNING) & (state.steps < budget)
         (state, recs), hint = culling.advance(run, lite, (state, lane_params, budget), state.p, lane_params, running,
-                                              steps=T, plan=cull_plan, slots=slots, full=lambda: culling.lane_major(lite, slots),
+                                              steps=T, layout=cull_layout, slots=slots, full=lambda: culling.lane_major(lite, slots),
                                               hint=hint)
         return (state, hint), recs
 
@@ -381,7 +381,7 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
     lite = culling.without_obstacles(scenario)
     state0 = jax.vmap(init_state)(scenario, lane_params)
     M, B = slots.mask.shape
-    hint0 = (jnp.full((cull_plan.capacity + 2, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first pass is whole
+    hint0 = (jnp.full((cull_layout.capacity + 2, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first pass is whole
     (final, _), recs = jax.lax.scan(block, (state0, hint0), jnp.arange(-(-max_steps // T), dtype=jnp.int32))
     metrics = jax.vmap(run_metrics)(final, scenario)
     lead = (G, S) if grid else (S,)

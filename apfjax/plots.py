@@ -1,7 +1,7 @@
 """Heatmaps of any summary metric over two grid axes, one figure per combination of the others.
 
 A figure is a PNG, SVG or PDF (``fmt``; PNG at ``dpi`` dots per inch, default 200).
-What is drawn is planned first (:func:`plan_maps`, a :class:`Map` per figure: metric,
+What is drawn is chosen first (:func:`choose_maps`, a :class:`Map` per figure: metric,
 scenario source, variant, plotted and fixed axes), so that the file names are known
 before anything is drawn. Each variant is drawn over the axes it reads (a map's x or y
 axis that its variant ignores is replaced by its own swept axes). Each cell shows its
@@ -165,8 +165,8 @@ class Map:
         return slug("_".join(parts) + f".{fmt}")
 
 
-def plan_maps(groups: list[tuple[str, dict, list]], x: str | None, y: str | None, metrics=DEFAULT_METRICS,
-              sources: list[str] | None = None, pooled: str = "all") -> list[Map]:
+def choose_maps(groups: list[tuple[str, dict, list]], x: str | None, y: str | None, metrics=DEFAULT_METRICS,
+                sources: list[str] | None = None, pooled: str = "all") -> list[Map]:
     """Every figure to draw, in order: per variant group, metric, source, then combination
     of the non-plotted axes.
 
@@ -369,7 +369,7 @@ def metric_scales(rows: list[dict], metrics) -> dict:
 
 def write_heatmaps(folder: Path, rows: list[dict], maps: list[Map], fixed_params: dict, title: str, *, fmt: str = "png",
                    dpi: int = HEATMAP_DPI) -> list[Path]:
-    """Draw every map of ``maps`` (from :func:`plan_maps`) from the summary ``rows``;
+    """Draw every map of ``maps`` (from :func:`choose_maps`) from the summary ``rows``;
     returns the paths, named by :meth:`Map.name` (same ``fmt``).
 
     ``fmt``: "png", "svg" or "pdf"; ``dpi``: PNG resolution (an SVG or PDF is vector

@@ -96,7 +96,7 @@ def main() -> None:
         row = {"obstacles": M, "arena": arena}
         for variant in ("adaptive", "traditional"):
             for cull in (0, "auto"):
-                if cull == "auto" and culling.plan(M, n) is None:
+                if cull == "auto" and culling.choose_layout(M, n) is None:
                     continue
                 run, compile_s = runner(sc, steps, cull, variant)
                 key = f"{variant[:4]}_{'culled' if cull else 'all'}"

@@ -113,9 +113,9 @@ def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
             spec = load_sweep(path)
             scenarios, _ = spec.load_sources()
             spec = spec.with_max_steps(scenarios)
-        plan = chunking.plan_chunks(spec, len(scenarios), chunking.default_chunk_runs(120, scenarios.capacity))
-        assert len(plan) == 1
-        inputs = chunking.chunk_inputs(spec, plan.chunks[0], scenarios)
+        layout = chunking.layout_chunks(spec, len(scenarios), chunking.default_chunk_runs(120, scenarios.capacity))
+        assert len(layout) == 1
+        inputs = chunking.chunk_inputs(spec, layout.chunks[0], scenarios)
         kernel = Kernel()
         kernel.run(inputs)  # compiles
         sweep_s = common.best_time(lambda: kernel.run(inputs), repeats)

@@ -83,7 +83,7 @@ def main() -> None:
         params = apfjax.Params(sigma=sigma.ravel(), w2=w2.ravel()).as_arrays("float32")  # natural step budgets
         batch = sc.batch("float32")
         n = jnp.int32(len(sc) * 16)
-        culled = culling.plan(sc.capacity, args.lanes) is not None  # the sweep runs culled chunks on one device
+        culled = culling.choose_layout(sc.capacity, args.lanes) is not None  # the sweep runs culled chunks on one device
         if len(devices) > 1 and not culled:
             compiled = kernels.simulate_queue_sharded_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes,
                                                                      devices=devices).compile()
@@ -98,13 +98,13 @@ def main() -> None:
         scan()
         scan_rate = len(sc) * MAX_STEPS / common.best_time(scan, 3)
         useful_rate = steps.sum() / seconds
-        plan = schedule(steps, args.lanes, 1 if culled else len(devices), REFILL)
-        lane_rate = plan["lane_steps"] / seconds  # lane steps per second the queue ran at
+        replayed = schedule(steps, args.lanes, 1 if culled else len(devices), REFILL)
+        lane_rate = replayed["lane_steps"] / seconds  # lane steps per second the queue ran at
         rows.append({
             "obstacles": M, "arena": args.arena, "culled": culled, "runs": len(steps), "mean_steps": round(float(steps.mean()), 1), "queue_s": round(seconds, 3),
             "useful_M_s": round(useful_rate / 1e6, 3), "fixed_M_s": round(scan_rate / 1e6, 3),
             "useful_over_fixed": round(useful_rate / scan_rate, 3),
-            "idle_share": round(plan["idle"] / plan["lane_steps"], 3), "tail_share": round(plan["tail"] / plan["lane_steps"], 3),
+            "idle_share": round(replayed["idle"] / replayed["lane_steps"], 3), "tail_share": round(replayed["tail"] / replayed["lane_steps"], 3),
             "lane_steps_over_fixed": round(lane_rate / scan_rate, 3),
         })
         print(rows[-1], flush=True)

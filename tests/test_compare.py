@@ -385,7 +385,7 @@ def holm_by_hand(p):
 
 
 def check_figures(folder, comparison):
-    """Every planned heatmap exists and reads back as a PNG of the planned size."""
+    """Every expected heatmap exists and reads back as a PNG of the expected size."""
     import matplotlib.image as mpimg
 
     from apfjax import compare

@@ -89,8 +89,8 @@ def test_a_kept_executable_that_fails_to_run_is_compiled_again(tiny, monkeypatch
     spec = load_sweep(path)
     scenarios = spec.load_scenarios()
     spec = spec.with_max_steps(scenarios)
-    plan = chunks.plan_chunks(spec, len(scenarios), 8)
-    inputs = chunks.chunk_inputs(spec, plan.chunks[0], scenarios)
+    layout = chunks.layout_chunks(spec, len(scenarios), 8)
+    inputs = chunks.chunk_inputs(spec, layout.chunks[0], scenarios)
 
     def broken(*_):
         raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_broadcast.2 not found (type id: 1)")
@@ -100,7 +100,7 @@ def test_a_kept_executable_that_fails_to_run_is_compiled_again(tiny, monkeypatch
     monkeypatch.setattr(compile_cache, "forget_executable", lambda key, args: forgotten.append(key))
     k = programs.Kernel()
     out = k.run(inputs)
-    assert len(forgotten) == 1 and len(out["status"]) == plan.chunks[0].runs
+    assert len(forgotten) == 1 and len(out["status"]) == layout.chunks[0].runs
     monkeypatch.undo()
     again = programs.Kernel().run(inputs)
     for name, values in out.items():

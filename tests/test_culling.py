@@ -82,16 +82,16 @@ def _near_counts(scenarios, point, positions, steps=planner.CULL_BLOCK, dtype="f
 
 
 def test_plan_rules():
-    assert culling.plan(32, 4096) is None  # few slots: every slot is cheaper
-    assert culling.plan(100, 4096) == culling.Plan(culling.CAPACITY, culling.SPILL_CAPACITY, 4096 // culling.SPILL_SHARE)
-    assert culling.plan(33, 4096).spill_capacity == 33  # never more than every slot
-    assert culling.plan(40, 16).spill_lanes == culling.MIN_SPILL_LANES
-    assert culling.plan(1000, 64, 0) is None and culling.plan(1000, 64, None) is None
-    assert culling.plan(10, 64, 4) == culling.Plan(4, 10, culling.MIN_SPILL_LANES)
-    assert culling.plan(10, 64, 12) is None  # a capacity at or above M culls nothing
+    assert culling.choose_layout(32, 4096) is None  # few slots: every slot is cheaper
+    assert culling.choose_layout(100, 4096) == culling.CullLayout(culling.CAPACITY, culling.SPILL_CAPACITY, 4096 // culling.SPILL_SHARE)
+    assert culling.choose_layout(33, 4096).spill_capacity == 33  # never more than every slot
+    assert culling.choose_layout(40, 16).spill_lanes == culling.MIN_SPILL_LANES
+    assert culling.choose_layout(1000, 64, 0) is None and culling.choose_layout(1000, 64, None) is None
+    assert culling.choose_layout(10, 64, 4) == culling.CullLayout(4, 10, culling.MIN_SPILL_LANES)
+    assert culling.choose_layout(10, 64, 12) is None  # a capacity at or above M culls nothing
     for bad in (-1, 1.5, True, "yes"):
         with pytest.raises(ValueError):
-            culling.plan(100, 64, bad)
+            culling.choose_layout(100, 64, bad)
     with pytest.raises(ValueError, match="cull"):
         apfjax.rollout(_clutter(2, 40, 0), max_steps=5, cull="sometimes")
 
@@ -197,11 +197,11 @@ def test_the_next_hint_holds_the_minima_of_a_respilled_lane():
         params = jax.tree.map(lambda a: jnp.broadcast_to(a, (S,)), apfjax.Params(**ADAPTIVE).as_arrays("float64"))
         p = batch.start
         words, count, nearest = culling.near_words(p, slots, batch.robot_radius, params, planner.CULL_BLOCK, nearest=True)
-        plan = culling.Plan(capacity=2, spill_capacity=M, spill_lanes=S)
+        layout = culling.CullLayout(capacity=2, spill_capacity=M, spill_lanes=S)
         lanes = jnp.arange(S)
         hint0 = (jnp.full((4, S), M, jnp.int32), jnp.zeros((S,), bool))
         out, (hint, ok) = culling.advance(lambda sc, lanes: lanes, batch, lanes, p, params, jnp.ones((S,), bool),
-                                          steps=planner.CULL_BLOCK, plan=plan, slots=slots, hint=hint0)
+                                          steps=planner.CULL_BLOCK, layout=layout, slots=slots, hint=hint0)
     count, nearest, hint = np.asarray(count), np.asarray(nearest), np.asarray(hint)
     assert np.array_equal(np.asarray(out), np.arange(S)) and np.asarray(ok).all()
     spilled = count > 2
@@ -216,7 +216,7 @@ def test_float64_matches_reference_with_hundreds_of_obstacles(point):
     """200-500 obstacles, culled (and the culled path is the one taken): the headings are
     exactly the NumPy reference's."""
     scenarios = _clutter(6, [200, 500], seed=5)
-    assert culling.plan(scenarios.capacity, len(scenarios)) is not None
+    assert culling.choose_layout(scenarios.capacity, len(scenarios)) is not None
     result = apfjax.rollout(scenarios, apfjax.Params(**point), max_steps=120, dtype="float64")
     statuses = set()
     for i, sc in enumerate(reference.scenario_dicts(scenarios)):
@@ -230,10 +230,10 @@ def test_float64_matches_reference_with_hundreds_of_obstacles(point):
     if point is ADAPTIVE:  # (the traditional field traps the robot in every such clutter: all time out)
         assert len(statuses) >= 2, statuses
     # Every block of every running scene fitted the capacity or spilled: none fell back to all slots.
-    plan = culling.plan(scenarios.capacity, len(scenarios))
+    layout = culling.choose_layout(scenarios.capacity, len(scenarios))
     for b0 in range(0, 120, planner.CULL_BLOCK):
         counts = _near_counts(scenarios, point, result.positions[:, b0])[result.steps > b0]
-        assert (counts <= plan.spill_capacity).all() and (counts > plan.capacity).sum() <= plan.spill_lanes, (b0, counts)
+        assert (counts <= layout.spill_capacity).all() and (counts > layout.capacity).sum() <= layout.spill_lanes, (b0, counts)
 
 
 @pytest.mark.slow
@@ -320,7 +320,7 @@ def test_culled_rollout_is_bit_identical_at_large_w2(dtype, restore):
     a multiplication by its reciprocal), and w2cur and the step budgets are the method's."""
     scenarios = apfjax.Scenarios.concatenate([_clutter(5, [40, 64], seed=1, arena=40.0), _cages(2, 44, seed=3)])
     params = apfjax.Params(restore=restore, **LARGE_W2)
-    assert culling.plan(scenarios.capacity, len(scenarios) * params.grid_size) is not None
+    assert culling.choose_layout(scenarios.capacity, len(scenarios) * params.grid_size) is not None
     want = apfjax.rollout(scenarios, params, max_steps=260, dtype=dtype, cull=0)
     got = apfjax.rollout(scenarios, params, max_steps=260, dtype=dtype)
     differ = [name for name in ("positions", "w2cur", "heading", *apfjax.METRIC_NAMES)

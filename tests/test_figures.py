@@ -36,7 +36,7 @@ def test_reused_figures_draw_what_fresh_ones_draw(small_summary, tmp_path):
     spec, rows, _ = small_summary
     maps = spec.heatmaps()
     painter = plots.Painter()
-    assert painter.prepare(outputs.planned_rows(spec, spec.load_sources()[1]), maps, spec.params, spec.name) >= 1
+    assert painter.prepare(outputs.expected_rows(spec, spec.load_sources()[1]), maps, spec.params, spec.name) >= 1
     drawn = painter.write(tmp_path / "reused", rows, maps, spec.params, spec.name)
     assert len(drawn) == len(maps) and len(painter.drawn) < len(maps)  # layouts were shared
     for m, path in zip(maps, drawn):
@@ -64,15 +64,15 @@ def test_svg_from_a_reused_figure_holds_its_own_values(small_summary, tmp_path):
 def test_workers_draw_the_same_files(small_summary, tmp_path):
     spec, rows, _ = small_summary
     maps = spec.heatmaps()
-    planned = outputs.planned_rows(spec, spec.load_sources()[1])
+    expected = outputs.expected_rows(spec, spec.load_sources()[1])
     with HeatmapWorkers() as workers:
         assert len(workers.procs) == 2
-        workers.prepare(planned, maps, spec.params, spec.name, fmt="png", dpi=200)
+        workers.prepare(expected, maps, spec.params, spec.name, fmt="png", dpi=200)
         paths = workers.draw(tmp_path / "w", rows, maps, spec.params, spec.name, fmt="png", dpi=200)()
     assert [p.name for p in paths] == [m.name() for m in maps]
     for part in split(maps, 2):  # what each worker drew, drawn here by a painter of its own
         painter = plots.Painter()
-        painter.prepare(planned, part, spec.params, spec.name)
+        painter.prepare(expected, part, spec.params, spec.name)
         for path in painter.write(tmp_path / "here", rows, part, spec.params, spec.name):
             assert np.array_equal(_pixels(path), _pixels(tmp_path / "w" / path.name)), path.name
 
@@ -134,15 +134,15 @@ def test_workers_end_with_the_sweep_process(small_summary, tmp_path):
     assert "Traceback" not in err and "Error" not in err, err
 
 
-def test_planned_rows_hold_the_summary_runs(small_summary):
+def test_expected_rows_hold_the_summary_runs(small_summary):
     spec, rows, out = small_summary
     import pyarrow.parquet as pq
 
     ref = pq.read_table(out / "reference.parquet", columns=["feasible"]).column("feasible").to_numpy()
-    planned = outputs.planned_rows(spec, spec.load_sources()[1], ref)
+    expected = outputs.expected_rows(spec, spec.load_sources()[1], ref)
     key = lambda r: (r["grid_index"], r["source"])  # noqa: E731
-    assert sorted(map(key, planned)) == sorted(map(key, rows))
+    assert sorted(map(key, expected)) == sorted(map(key, rows))
     by_key = {key(r): r for r in rows}
-    for r in planned:
+    for r in expected:
         assert (r["runs"], r["feasible_runs"]) == (by_key[key(r)]["runs"], by_key[key(r)]["feasible_runs"])
         assert {k: r[k] for k in spec.params if k in r} == {k: by_key[key(r)][k] for k in spec.params if k in r}

@@ -31,7 +31,7 @@ def maps(axes, x, y, metrics=("success_rate",)):
     values = dict(axes)
     others = [(n, v) for n, v in axes if n != "variant"]
     groups = [(v, {"variant": v}, others) for v in values["variant"]] if "variant" in values else [("adaptive", {}, others)]
-    return plots.plan_maps(groups, x, y, metrics)
+    return plots.choose_maps(groups, x, y, metrics)
 
 
 def draw(folder, rows, axes, x, y, params, title, **kw):

@@ -194,10 +194,10 @@ def test_non_finite_chunk_is_reported_not_written(small_sweep, tmp_path, monkeyp
 def test_chunks_cover_every_run_once():
     spec = load_sweep(bundled_sweep("paper"))
     for runs in (1, 2, 5, 7, 100, 10_000):
-        plan = chunking.plan_chunks(spec, 3, runs)
+        layout = chunking.layout_chunks(spec, 3, runs)
         seen = set()
-        for c in plan.chunks:
-            assert c.shape == plan.chunks[0].shape
+        for c in layout.chunks:
+            assert c.shape == layout.chunks[0].shape
             for g in range(*c.grid):
                 for s in range(*c.scenarios):
                     assert (g, s) not in seen

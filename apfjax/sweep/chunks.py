@@ -48,7 +48,7 @@ class Chunk:
 
 
 @dataclasses.dataclass(frozen=True)
-class ChunkPlan:
+class ChunkLayout:
     chunk_runs: int
     chunks: tuple[Chunk, ...]
     block: int  # grid points of the largest categorical block
@@ -57,7 +57,7 @@ class ChunkPlan:
         return len(self.chunks)
 
 
-def plan_chunks(spec: SweepSpec, n_scenarios: int, chunk_runs: int) -> ChunkPlan:
+def layout_chunks(spec: SweepSpec, n_scenarios: int, chunk_runs: int) -> ChunkLayout:
     """Chunks covering every (grid point, scenario) once, in grid-index order.
 
     A chunk never spans two categorical blocks (:attr:`SweepSpec.blocks`; they may differ
@@ -80,7 +80,7 @@ def plan_chunks(spec: SweepSpec, n_scenarios: int, chunk_runs: int) -> ChunkPlan
             g1 = min(g0 + gb, end)
             for s0 in range(0, S, sb):
                 chunks.append(Chunk(len(chunks), (g0, g1), (s0, min(s0 + sb, S)), (gb, sb)))
-    return ChunkPlan(chunk_runs=chunk_runs, chunks=tuple(chunks), block=largest)
+    return ChunkLayout(chunk_runs=chunk_runs, chunks=tuple(chunks), block=largest)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -85,25 +85,25 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
                                  report=report)
     if ready.previous is not None:
         check_unlocked(out)  # refused, as the run would be, while another process works there
-    spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan
-    done = runner.verified_done(out, ready.previous, plan, lambda _: None) if resume else {}
+    spec, scenarios, layout = ready.spec, ready.scenarios, ready.plan
+    done = runner.verified_done(out, ready.previous, layout, lambda _: None) if resume else {}
     nothing_to_do = report_only = False
     if ready.previous is None:
         folder = "a new sweep folder" if not out.exists() else "an empty folder"
     elif force:
         folder = "replaces the sweep there (--force removes only its files)"
-    elif ready.previous["complete"] and len(done) == len(plan) and not runner.stale_outputs(out, ready.previous):
+    elif ready.previous["complete"] and len(done) == len(layout) and not runner.stale_outputs(out, ready.previous):
         nothing_to_do = True
         report_only = report and not runner._report_intact(out, ready.previous)  # missing or changed: written again
         folder = ("the sweep there is complete and every file checks out: the run would only write report.html again"
                   if report_only else "the sweep there is complete and every file checks out: the run would do nothing")
     else:
-        folder = f"resumes the sweep there: {len(done)} of {len(plan)} chunks already done"
+        folder = f"resumes the sweep there: {len(done)} of {len(layout)} chunks already done"
     check_writable(out, ready.previous, force=force, writes=not nothing_to_do or report_only, folders=not nothing_to_do)
-    pending = [c for c in plan.chunks if c.index not in done]
+    pending = [c for c in layout.chunks if c.index not in done]
     if nothing_to_do:
-        return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
-                      plan.chunks[0].shape, 0, [], 0.0, 0.0, 0, 0, {})
+        return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(layout),
+                      layout.chunks[0].shape, 0, [], 0.0, 0.0, 0, 0, {})
 
     import jax  # only now: the checks above answer without it
 
@@ -146,7 +146,7 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
                     estimate_s += per_loop_step * lane_steps / min(kernel.lanes, chunk.shape[0] * chunk.shape[1])
         programs.append(Program(kind, key[1], key[0], key[2], len(members), sum(c.runs for c, _ in members), cached, compile_s, n,
                                 calibration_s, estimate_s))
-    shape_runs = plan.chunks[0].shape[0] * plan.chunks[0].shape[1]
+    shape_runs = layout.chunks[0].shape[0] * layout.chunks[0].shape[1]
     memory = chunking.bytes_per_run(max(spec.values("K")), scenarios.capacity) * shape_runs
     if any(p.kind == "block" for p in programs):
         memory += trajectory_bytes(shape_runs, spec.max_steps, spec.dtype)
@@ -160,8 +160,8 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
     }
     if report:  # its tables stream the results; the gallery reads a few dozen logged runs back
         estimate["report"] = REPORT_S + REPORT_RUN_S * spec.grid_size * len(scenarios)
-    return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
-                  plan.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
+    return DryRun(spec, out, folder, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(layout),
+                  layout.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
 
 
 def check_writable(out: Path, previous: dict | None, *, force: bool, writes: bool, folders: bool = True) -> None:

@@ -4,7 +4,7 @@ other outputs (the recording above all): :class:`HeatmapWorkers`.
 The workers are started (``python -m apfjax.sweep.figures``) when the sweep starts; while
 the chunks run they import matplotlib and lay out the figures of the rate maps (whose
 scale is fixed, and whose titles need only the runs per cell,
-:func:`apfjax.sweep.outputs.planned_rows`), so that once the summary exists each map is
+:func:`apfjax.sweep.outputs.expected_rows`), so that once the summary exists each map is
 drawn onto a figure already laid out (:class:`apfjax.plots.Painter`). Each worker draws
 whole groups of maps of one layout. A worker writes its
 files as every apfjax file is written (a temporary renamed into place). It ends with the

@@ -186,7 +186,7 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     return rows
 
 
-def planned_rows(spec: SweepSpec, sources: np.ndarray, feasible: np.ndarray | None = None) -> list[dict]:
+def expected_rows(spec: SweepSpec, sources: np.ndarray, feasible: np.ndarray | None = None) -> list[dict]:
     """Summary rows as :func:`summarise` will give them, before any run: the grid
     points' parameters, ``source``, ``runs`` and ``feasible_runs`` only (what the heatmaps'
     titles say), from each scenario's source label and feasibility (S,; None: unknown

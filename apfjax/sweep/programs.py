@@ -77,7 +77,7 @@ class Kernel:
         two. (Since the queue refills at most REFILL_LANES lanes a block the two are close:
         3.4 against 3.2 at 16,384 runs, 3.5 against 3.9 at 32,768.)"""
         devices = tuple(jax.devices())
-        if len(devices) > 1 and culling.plan(inputs.scenarios.capacity, self.lanes) is not None:
+        if len(devices) > 1 and culling.choose_layout(inputs.scenarios.capacity, self.lanes) is not None:
             return devices[:1]
         return devices
 

@@ -69,7 +69,7 @@ class SweepRun:
 
     spec: SweepSpec
     scenarios: Scenarios
-    plan: chunking.ChunkPlan
+    plan: chunking.ChunkLayout
     out: Path
     manifest: dict
     done: dict  # chunk index -> record {index, sha256, rows, grid, scenarios}
@@ -120,7 +120,7 @@ def check_sweep_shape(spec: SweepSpec, limits: Limits) -> None:
         sizing.check_work(spec.grid_size * generated, spec.max_steps, limits, source)  # before generating them
 
 
-def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: Limits, logged_runs: int = 0) -> chunking.ChunkPlan:
+def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: Limits, logged_runs: int = 0) -> chunking.ChunkLayout:
     """Refuse the sweep (InputError, one line) if it exceeds ``limits`` or holds values its
     dtype cannot compute faithfully; else its chunk plan."""
     source = spec.path
@@ -140,7 +140,7 @@ def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: L
     if logged_runs:
         sizing.check_trajectories(logged_runs, spec.max_steps, limits, source, "record",
                                   "log fewer runs per grid point (sweep_recorder(N))")
-    plan = chunking.plan_chunks(spec, len(scenarios), chunk_runs)
+    plan = chunking.layout_chunks(spec, len(scenarios), chunk_runs)
     if sizing._over(len(plan), limits.chunks):
         raise InputError(f"{chunk_runs:,} runs per chunk make {len(plan):,} chunks, above the limit {limits.chunks:,}; "
                          f"use larger chunks ({sizing.LIFT})", source=source, field="chunk size")
@@ -222,7 +222,7 @@ def open_folder(out: Path, *, resume: bool, force: bool, fingerprint: str, dtype
         raise
 
 
-def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkPlan, fingerprint: str,
+def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkLayout, fingerprint: str,
                  previous: dict | None, heatmaps: list[str]) -> dict:
     """The write-ahead manifest: everything apfjax will write here is listed before it is."""
     files = [MANIFEST, runfolder.LOCK, stored_reference.FILE, *_output_names(heatmaps)]
@@ -251,7 +251,7 @@ def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkPlan
     }
 
 
-def verified_done(run_out: Path, previous: dict | None, plan: chunking.ChunkPlan, log) -> dict:
+def verified_done(run_out: Path, previous: dict | None, plan: chunking.ChunkLayout, log) -> dict:
     """The previous session's chunk records whose files are intact (checksum, range); a
     chunk that fails is said and computed again, never used."""
     if not previous:
@@ -477,7 +477,7 @@ class PreparedSweep:
     spec: SweepSpec  # max_steps resolved, dtype as it will run
     scenarios: Scenarios
     sources: np.ndarray  # (S,) each scenario's source label
-    plan: chunking.ChunkPlan
+    plan: chunking.ChunkLayout
     fingerprint: str
     previous: dict | None  # the manifest of the sweep already in the folder
     logged_runs: int
@@ -611,7 +611,7 @@ def run_sweep(
         if hasattr(record, "prepare"):
             record.prepare()
         with HeatmapWorkers() as figures:  # they start now and lay out the figures while the chunks run
-            figures.prepare(outputs.planned_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=figure_format, dpi=dpi)
+            figures.prepare(outputs.expected_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=figure_format, dpi=dpi)
             try:
                 chunk_timings = run_chunks(run, executor, progress, record)
             finally:

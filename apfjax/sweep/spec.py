@@ -155,7 +155,7 @@ class SweepSpec:
 
     def heatmap_groups(self) -> list[tuple[str, dict, list]]:
         """Per variant: (variant, {"variant": v} when swept else {}, [(axis, values)] swept
-        for it, categorical first): what :func:`apfjax.plots.plan_maps` draws over."""
+        for it, categorical first): what :func:`apfjax.plots.choose_maps` draws over."""
         out = []
         for v in dict.fromkeys(b.variant for b in self.blocks):
             mine = [b for b in self.blocks if b.variant == v]
@@ -168,7 +168,7 @@ class SweepSpec:
         """The sweep's heatmaps (:class:`apfjax.plots.Map`), in the order they are drawn."""
         from apfjax import plots
 
-        return plots.plan_maps(self.heatmap_groups(), self.heatmap_x, self.heatmap_y, self.heatmap_metrics,
+        return plots.choose_maps(self.heatmap_groups(), self.heatmap_x, self.heatmap_y, self.heatmap_metrics,
                                self.source_labels, POOLED)
 
     @property
