@@ -108,7 +108,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     headings = heading_constant(params.K, batch.start.dtype)
     step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu, gradual)[0])
 
-    R = max(1, min(B, REFILL_LANES))
+    L = max(1, min(B, REFILL_LANES))  # lanes refilled at most per block
 
     def cond(q: _Queue):
         return jnp.any(q.run < N) | (q.next_run < n_runs)
@@ -120,7 +120,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     def body(q: _Queue):
         # Several steps between refills: a finished run idles at most refill_every - 1
         # steps, and the gathers and scatters of a refill are paid once per block, for at
-        # most R lanes (a free lane beyond them waits a block).
+        # most L lanes (a free lane beyond them waits a block).
         holding = q.run < N
         if cull_layout is None:
             state = steps(q.scenario, (q.state, q.params, q.budget))
@@ -135,9 +135,9 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
         free = finished | ~holding
         rank = (jnp.cumsum(free.astype(jnp.int32)) - 1).astype(jnp.int32)
         candidate = q.next_run + rank
-        take = free & (rank < R) & (candidate < n_runs)
+        take = free & (rank < L) & (candidate < n_runs)
         run = jnp.where(take, candidate, jnp.where(free, N, q.run))
-        lane = jnp.nonzero(take, size=R, fill_value=B)[0]  # (R,) the lanes refilled, B: none
+        lane = jnp.nonzero(take, size=L, fill_value=B)[0]  # (L,) the lanes refilled, B: none
         sc_new, sl_new, pa_new, st_new, bu_new = load(run[jnp.minimum(lane, B - 1)])
         put = lambda old, new: old.at[lane].set(new, mode="drop")  # noqa: E731
         return _Queue(
@@ -195,15 +195,15 @@ simulate_queue_sharded_jit = jax.jit(simulate_queue_sharded,
 class Trajectories(NamedTuple):
     """The trajectories of a batch of runs (frozen once a run finishes)."""
 
-    position: jax.Array  # (R, max_steps + 1, 2) p_0 .. p_max_steps
-    w2cur: jax.Array  # (R, max_steps) the w2cur each step used
+    position: jax.Array  # (runs, max_steps + 1, 2) p_0 .. p_max_steps
+    w2cur: jax.Array  # (runs, max_steps) the w2cur each step used
 
 
 def _lane_axis(x):
     return None if x is None or jnp.ndim(x) == 0 else 0
 
 
-def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, max_steps: int, record: bool,
+def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, max_steps: int, trajectories: bool,
               refill_every: int = 8, cull="auto"):
     """Step ``B`` runs together, one per lane, from their first step until every live
     lane has finished (or ``max_steps``): no queue, one shared step index, so the
@@ -213,7 +213,7 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
     not live is idle from the start); gradual: () or (B,) bool, the restore rule as a
     traced value (default ``params.restore``). Returns ``(Metrics (B,), Trajectories or
     None)``. Each live run follows exactly the steps of :func:`apfjax.planner.simulate`
-    and its trajectory is what ``simulate`` records. cull: obstacle culling
+    and its trajectory is what ``simulate`` returns. cull: obstacle culling
     (:func:`apfjax.culling.choose_layout`; the same results either way).
     """
     B = live.shape[0]
@@ -228,7 +228,7 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
     cull_layout = culling.choose_layout(scenario.obstacle_mask.shape[-1], B, cull)
     slots = culling.slot_major(scenario) if cull_layout is not None else None
     width = max_steps + refill_every  # room for the last block's (inactive) steps
-    if record:
+    if trajectories:
         positions = jnp.zeros((B, width + 1, 2), dtype).at[:, 0].set(scenario.start)
         w2 = jnp.zeros((B, width), dtype)
     else:
@@ -244,27 +244,27 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
             st, pa, bu, g = lanes
 
             def one(st, j):
-                st, rec = step(st, t0 + j, sc, pa, bu, g if per_lane else gradual)
-                return st, ((rec.position, rec.w2cur) if record else None)
+                st, trace = step(st, t0 + j, sc, pa, bu, g if per_lane else gradual)
+                return st, ((trace.position, trace.w2cur) if trajectories else None)
 
-            st, recs = jax.lax.scan(one, st, jnp.arange(refill_every, dtype=jnp.int32))
-            return st, (None if recs is None else jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs))  # lanes first
+            st, traces = jax.lax.scan(one, st, jnp.arange(refill_every, dtype=jnp.int32))
+            return st, (None if traces is None else jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), traces))  # lanes first
 
         lanes = (st, params, budget, gradual if per_lane else jnp.zeros((B,), bool))
-        st, recs = culling.advance(steps, scenario, lanes, st.p, params, running(st, t0), steps=refill_every, layout=cull_layout,
+        st, traces = culling.advance(steps, scenario, lanes, st.p, params, running(st, t0), steps=refill_every, layout=cull_layout,
                                    slots=slots)
-        if record:
+        if trajectories:
             zero = jnp.zeros((), jnp.int32)
-            pos = jax.lax.dynamic_update_slice(pos, recs[0], (zero, t0 + 1, zero))
-            w = jax.lax.dynamic_update_slice(w, recs[1], (zero, t0))
+            pos = jax.lax.dynamic_update_slice(pos, traces[0], (zero, t0 + 1, zero))
+            w = jax.lax.dynamic_update_slice(w, traces[1], (zero, t0))
         return t0 + refill_every, st, pos, w
 
     t_end, state, positions, w2 = jax.lax.while_loop(lambda c: jnp.any(running(c[1], c[0])), block,
                                                      (jnp.asarray(0, jnp.int32), state, positions, w2))
     metrics = jax.vmap(run_metrics)(state, scenario)
-    if not record:
+    if not trajectories:
         return metrics, None
-    # Past the last block every run is frozen: its final position and w2cur, as simulate records them.
+    # Past the last block every run is frozen: its final position and w2cur, as simulate returns them.
     t_end = jnp.minimum(t_end, max_steps)
     j = jnp.arange(max_steps + 1)
     positions = jnp.where((j <= t_end)[None, :, None], positions[:, : max_steps + 1], state.p[:, None, :])
@@ -273,8 +273,8 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
 
 
 def simulate_block(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, gradual=None, *, max_steps: int,
-                   lanes: int, record: bool, refill_every: int = 8, cull="auto"):
-    """Metrics (and, with ``record``, trajectories) of the runs ``first_run <= r < n_runs``
+                   lanes: int, trajectories: bool, refill_every: int = 8, cull="auto"):
+    """Metrics (and, with ``trajectories``, the trajectories) of the runs ``first_run <= r < n_runs``
     of a chunk small enough to hold all its runs at once: run ``first_run + i`` in lane
     ``i`` of ``lanes``, all stepping together (:func:`run_lanes`), as the work queue
     would hold them when no run is pending. Shapes as :func:`simulate_queue`; returns
@@ -285,10 +285,10 @@ def simulate_block(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     run = jnp.asarray(first_run, jnp.int32) + jnp.arange(lanes, dtype=jnp.int32)
     safe = jnp.minimum(run, N - 1)
     return run_lanes(_take(batch, safe % S), _take(params, safe // S), run < n_runs, gradual, max_steps=max_steps,
-                     record=record, refill_every=refill_every, cull=cull)
+                     trajectories=trajectories, refill_every=refill_every, cull=cull)
 
 
-def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=None, *, max_steps: int, record: bool,
+def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=None, *, max_steps: int, trajectories: bool,
                         devices=None, refill_every: int = 8, cull="auto"):
     """:func:`simulate_block` over the whole chunk, split over ``devices`` (contiguous
     shares, as :func:`simulate_queue_sharded` splits them; None: one device). Returns
@@ -297,8 +297,8 @@ def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=No
     G = params.w2.shape[0]
     N = G * S
     if not devices or len(devices) == 1:
-        metrics, trajectories = simulate_block(batch, params, n_runs, 0, gradual, max_steps=max_steps, lanes=N, record=record,
-                                               refill_every=refill_every, cull=cull)
+        metrics, kept = simulate_block(batch, params, n_runs, 0, gradual, max_steps=max_steps, lanes=N, trajectories=trajectories,
+                                       refill_every=refill_every, cull=cull)
     else:
         from jax.sharding import Mesh
         from jax.sharding import PartitionSpec as P
@@ -308,18 +308,18 @@ def simulate_block_grid(batch: ScenarioBatch, params: Params, n_runs, gradual=No
 
         def share(batch, params, n_runs, gradual):
             d = jax.lax.axis_index("d")
-            return simulate_block(batch, params, n_runs, d * per, gradual, max_steps=max_steps, lanes=per, record=record,
+            return simulate_block(batch, params, n_runs, d * per, gradual, max_steps=max_steps, lanes=per, trajectories=trajectories,
                                   refill_every=refill_every, cull=cull)
 
-        metrics, trajectories = jax.shard_map(share, mesh=Mesh(np.array(devices), ("d",)), in_specs=(P(), P(), P(), P()),
-                                              out_specs=P("d"), check_vma=False)(batch, params, n_runs, gradual)
+        metrics, kept = jax.shard_map(share, mesh=Mesh(np.array(devices), ("d",)), in_specs=(P(), P(), P(), P()),
+                                      out_specs=P("d"), check_vma=False)(batch, params, n_runs, gradual)
     shaped = lambda a: a[:N].reshape((G, S) + a.shape[1:])  # noqa: E731
-    return jax.tree.map(shaped, metrics), (None if trajectories is None else jax.tree.map(shaped, trajectories))
+    return jax.tree.map(shaped, metrics), (None if kept is None else jax.tree.map(shaped, kept))
 
 
 simulate_block_grid_jit = jax.jit(simulate_block_grid,
-                                  static_argnames=("max_steps", "record", "devices", "refill_every", "cull"))
-run_lanes_jit = jax.jit(run_lanes, static_argnames=("max_steps", "record", "refill_every", "cull"))
+                                  static_argnames=("max_steps", "trajectories", "devices", "refill_every", "cull"))
+run_lanes_jit = jax.jit(run_lanes, static_argnames=("max_steps", "trajectories", "refill_every", "cull"))
 
 
 def without_restore(params: Params) -> tuple[Params, jax.Array]:
@@ -334,14 +334,14 @@ def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray,
     """Roll out the chosen runs again, keeping their trajectories (:func:`run_lanes`).
 
     Runs are grouped by program (``K``, ``variant``, ``collision_check``; the restore rule is a traced value)
-    and replayed in padded batches of at most REPLAY_BATCH. Returns (positions (R,
-    max_steps + 1, 2), w2cur (R, max_steps), status (R,), steps (R,)) in the order given.
+    and replayed in padded batches of at most REPLAY_BATCH. Returns (positions (runs,
+    max_steps + 1, 2), w2cur (runs, max_steps), status (runs,), steps (runs,)) in the order given.
     """
-    R = len(scenario_index)
-    positions = np.zeros((R, max_steps + 1, 2), dtype=dtype)
-    w2cur = np.zeros((R, max_steps), dtype=dtype)
-    status = np.zeros(R, dtype=np.int32)
-    steps = np.zeros(R, dtype=np.int32)
+    n_runs = len(scenario_index)
+    positions = np.zeros((n_runs, max_steps + 1, 2), dtype=dtype)
+    w2cur = np.zeros((n_runs, max_steps), dtype=dtype)
+    status = np.zeros(n_runs, dtype=np.int32)
+    steps = np.zeros(n_runs, dtype=np.int32)
     programs = {}
     for r, g in enumerate(grid_index):
         p = points[g]
@@ -356,13 +356,13 @@ def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray,
             gradual = np.array([p["restore"] == "gradual" for p in chosen])
             params = Params.stack({**p, "restore": RESTORES[0]} for p in chosen)
             with jax.enable_x64(dtype == "float64"):
-                metrics, recs = run_lanes_jit(
+                metrics, traces = run_lanes_jit(
                     scenarios.subset(scenario_index[pad]).batch(dtype), params.as_arrays(dtype), jnp.ones(size, bool),
-                    jnp.asarray(gradual), max_steps=max_steps, record=True,
+                    jnp.asarray(gradual), max_steps=max_steps, trajectories=True,
                 )
                 n = len(part)
-                positions[part] = np.asarray(recs.position)[:n]
-                w2cur[part] = np.asarray(recs.w2cur)[:n]
+                positions[part] = np.asarray(traces.position)[:n]
+                w2cur[part] = np.asarray(traces.w2cur)[:n]
                 status[part] = np.asarray(metrics.status)[:n]
                 steps[part] = np.asarray(metrics.steps)[:n]
     return positions, w2cur, status, steps

@@ -33,8 +33,8 @@ register_pytree()  # Params is handed to JAX from here on
 RUNNING = -1  # internal: still stepping
 
 __all__ = [
-    "PlanState", "RUNNING", "StepRecord", "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate", "simulate_batch",
-    "simulate_batch_jit", "simulate_runs", "simulate_runs_jit", "step_budget", "total_potential",
+    "PlanState", "RUNNING", "StepTrace", "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate",
+    "simulate_batch", "simulate_batch_jit", "simulate_runs", "simulate_runs_jit", "step_budget", "total_potential",
 ]
 
 
@@ -56,7 +56,7 @@ class PlanState(NamedTuple):
     cut_steps: jax.Array  # () int32 steps whose segment has a positive cut
 
 
-class StepRecord(NamedTuple):
+class StepTrace(NamedTuple):
     """What one step leaves in the trajectory."""
 
     position: jax.Array  # (2,) position after the step (repeats once finished)
@@ -133,7 +133,7 @@ def first_argmin(u):
 
 
 def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, headings, budget, gradual=None):
-    """One step of one run: ``(state, t) -> (state', record)``; absorbing once finished.
+    """One step of one run: ``(state, t) -> (state', trace)``; absorbing once finished.
 
     t: () int32 step index, budget: () int32 step budget, headings: (K, 2).
     gradual: () bool, the restore rule as a traced value (True: gradual, False: reset),
@@ -193,16 +193,16 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
         max_cut=jnp.maximum(state.max_cut, step_cut),
         cut_steps=state.cut_steps + (step_cut > 0).astype(jnp.int32),
     )
-    record = StepRecord(position=jnp.where(active, p_next, state.p), w2cur=state.w2cur, heading=jnp.where(active, k, -1))
+    trace = StepTrace(position=jnp.where(active, p_next, state.p), w2cur=state.w2cur, heading=jnp.where(active, k, -1))
     state = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, state)
-    return state, record
+    return state, trace
 
 
 def simulate(scenario: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True):
     """Roll out one scenario at one parameter point for ``max_steps`` steps.
 
     scenario: one scenario (no batch axis), params: scalar leaves.
-    Returns ``(Metrics, records)`` where ``records`` (or ``None`` when
+    Returns ``(Metrics, traces)`` where ``traces`` (or ``None`` when
     ``trajectories=False``) holds positions ``(max_steps + 1, 2)``, w2cur
     ``(max_steps,)`` and headings ``(max_steps,)``.
     """
@@ -210,16 +210,16 @@ def simulate(scenario: ScenarioBatch, params: Params, *, max_steps: int, traject
     headings = heading_constant(params.K, scenario.start.dtype)
 
     def body(state, t):
-        state, rec = plan_step(state, t, scenario, params, headings, budget)
-        return state, (rec if trajectories else None)
+        state, trace = plan_step(state, t, scenario, params, headings, budget)
+        return state, (trace if trajectories else None)
 
     state0 = init_state(scenario, params)
-    final, recs = jax.lax.scan(body, state0, jnp.arange(max_steps, dtype=jnp.int32))
+    final, traces = jax.lax.scan(body, state0, jnp.arange(max_steps, dtype=jnp.int32))
     metrics = run_metrics(final, scenario)
     if not trajectories:
         return metrics, None
-    positions = jnp.concatenate([scenario.start[None, :], recs.position], axis=0)
-    return metrics, StepRecord(position=positions, w2cur=recs.w2cur, heading=recs.heading)
+    positions = jnp.concatenate([scenario.start[None, :], traces.position], axis=0)
+    return metrics, StepTrace(position=positions, w2cur=traces.w2cur, heading=traces.heading)
 
 
 def run_metrics(state: PlanState, scenario: ScenarioBatch) -> Metrics:
@@ -362,17 +362,17 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
             state, pa, bu = lanes
 
             def one(st, j):
-                st, rec = step(st, b * T + j, sc, pa, bu)
-                return st, (rec if trajectories else None)
+                st, trace = step(st, b * T + j, sc, pa, bu)
+                return st, (trace if trajectories else None)
 
-            state, recs = jax.lax.scan(one, state, jnp.arange(T, dtype=jnp.int32))
-            return state, jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)  # lanes first
+            state, traces = jax.lax.scan(one, state, jnp.arange(T, dtype=jnp.int32))
+            return state, jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), traces)  # lanes first
 
         running = (state.status == RUNNING) & (state.steps < budget)
-        (state, recs), hint = culling.advance(run, lite, (state, lane_params, budget), state.p, lane_params, running,
+        (state, traces), hint = culling.advance(run, lite, (state, lane_params, budget), state.p, lane_params, running,
                                               steps=T, layout=cull_layout, slots=slots, full=lambda: culling.lane_major(lite, slots),
                                               hint=hint)
-        return (state, hint), recs
+        return (state, hint), traces
 
     # Once: the scenarios do not change. The blocks see the obstacles only as slots (with
     # the lane-major copy an operand of the loop, the culled program was measured a fifth
@@ -382,25 +382,25 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
     state0 = jax.vmap(init_state)(scenario, lane_params)
     M, B = slots.mask.shape
     hint0 = (jnp.full((cull_layout.capacity + 2, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first pass is whole
-    (final, _), recs = jax.lax.scan(block, (state0, hint0), jnp.arange(-(-max_steps // T), dtype=jnp.int32))
+    (final, _), traces = jax.lax.scan(block, (state0, hint0), jnp.arange(-(-max_steps // T), dtype=jnp.int32))
     metrics = jax.vmap(run_metrics)(final, scenario)
     lead = (G, S) if grid else (S,)
     shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731
     if not trajectories:
         return jax.tree.map(shaped, metrics), None
     # (blocks, lanes, T, ...) -> (lanes, max_steps, ...)
-    per_step = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1).reshape((a.shape[1], -1) + a.shape[3:])[:, :max_steps], recs)
+    per_step = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1).reshape((a.shape[1], -1) + a.shape[3:])[:, :max_steps], traces)
     positions = jnp.concatenate([scenario.start[:, None, :], per_step.position], axis=1)
-    records = StepRecord(position=positions, w2cur=per_step.w2cur, heading=per_step.heading)
-    return jax.tree.map(shaped, metrics), jax.tree.map(shaped, records)
+    traces = StepTrace(position=positions, w2cur=per_step.w2cur, heading=per_step.heading)
+    return jax.tree.map(shaped, metrics), jax.tree.map(shaped, traces)
 
 
 simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("max_steps", "trajectories", "grid", "devices", "cull"))
 
 
 def simulate_runs(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True):
-    """``simulate`` over ``R`` runs, each with its own scenario and parameter point:
-    ``batch`` leaves lead with ``(R,)`` and so do ``params``' numeric leaves. Used to
+    """``simulate`` over ``n`` runs, each with its own scenario and parameter point:
+    ``batch`` leaves lead with ``(n,)`` and so do ``params``' numeric leaves. Used to
     replay chosen runs of a sweep (for their trajectories) with one compiled program."""
     run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
     return jax.vmap(run, in_axes=(0, 0))(batch, params)

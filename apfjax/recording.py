@@ -151,16 +151,16 @@ class Recorder:
     def runs(self, key: str, positions, w2cur, status, steps, labels, robot_radius) -> None:
         """Log a batch of runs of one grid point: paths (static), robots and w2 over ``step``.
 
-        positions: (R, T + 1, 2), w2cur: (R, T), status, steps, robot_radius: (R,).
+        positions: (n, T + 1, 2), w2cur: (n, T), status, steps, robot_radius: (n,), for ``n`` runs.
         """
         rr = self.rr
-        R = len(status)
-        if R == 0:
+        n = len(status)
+        if n == 0:
             return
         status = np.asarray(status)
         steps = np.asarray(steps)
-        T = int(steps.max()) + 1 if R else 1  # nothing moves past the longest run
-        strips = [positions[r, : steps[r] + 1].astype(np.float32) for r in range(R)]
+        T = int(steps.max()) + 1 if n else 1  # nothing moves past the longest run
+        strips = [positions[r, : steps[r] + 1].astype(np.float32) for r in range(n)]
         self.rec.log(f"{key}/paths", rr.LineStrips2D(strips, class_ids=status.astype(np.uint16), labels=labels,
                                                       show_labels=False, radii=rr.Radius.ui_points(1.5)), static=True)
         pos = np.ascontiguousarray(positions[:, :T].transpose(1, 0, 2)).reshape(-1, 2).astype(np.float32)
@@ -168,7 +168,7 @@ class Recorder:
             f"{key}/robot",
             indexes=[rr.TimeColumn("step", sequence=np.arange(T))],
             columns=rr.Points2D.columns(positions=pos, radii=np.tile(np.asarray(robot_radius, np.float32), T),
-                                        class_ids=np.tile(status.astype(np.uint16), T)).partition(np.full(T, R)),
+                                        class_ids=np.tile(status.astype(np.uint16), T)).partition(np.full(T, n)),
         )
         colors = [OUTCOME_COLORS[int(s)] for s in status]
         self.rec.log(f"{key}/w2", rr.SeriesLines(names=labels, colors=colors, widths=1.0), static=True)
@@ -176,7 +176,7 @@ class Recorder:
         self.rec.send_columns(
             f"{key}/w2",
             indexes=[rr.TimeColumn("step", sequence=np.arange(max(T - 1, 1)))],
-            columns=rr.Scalars.columns(scalars=w2).partition(np.full(max(T - 1, 1), R)),
+            columns=rr.Scalars.columns(scalars=w2).partition(np.full(max(T - 1, 1), n)),
         )
 
     def heatmap(self, png: Path) -> None:
@@ -259,13 +259,13 @@ def _trajectories(scenarios: Scenarios, points: list[dict], scenario_index, grid
                   dtype: str):
     """(positions, w2cur, status, steps, replayed) of the chosen runs: those in ``kept``
     ({(grid index, scenario index): (positions, w2cur, status, steps)}, kept by the kernel
-    as their chunks ran) as they are, the others replayed (``replayed``: (R,) bool)."""
-    R = len(scenario_index)
+    as their chunks ran) as they are, the others replayed (``replayed``: (n,) bool, for the ``n`` chosen runs)."""
+    n = len(scenario_index)
     missing = np.array([(int(g), int(s)) not in kept for g, s in zip(grid_index, scenario_index)], dtype=bool)
-    positions = np.zeros((R, max_steps + 1, 2), dtype=dtype)
-    w2cur = np.zeros((R, max_steps), dtype=dtype)
-    status = np.zeros(R, dtype=np.int32)
-    steps = np.zeros(R, dtype=np.int32)
+    positions = np.zeros((n, max_steps + 1, 2), dtype=dtype)
+    w2cur = np.zeros((n, max_steps), dtype=dtype)
+    status = np.zeros(n, dtype=np.int32)
+    steps = np.zeros(n, dtype=np.int32)
     for r in np.flatnonzero(~missing):
         positions[r], w2cur[r], status[r], steps[r] = kept[int(grid_index[r]), int(scenario_index[r])]
     if missing.any():

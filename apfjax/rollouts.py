@@ -119,20 +119,20 @@ def rollout(
         if split:
             pad = -S % len(devices)  # the last scenario again, its copies' results dropped
             batch = jax.tree.map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]), batch)
-        metrics, recs = simulate_batch_jit(
+        metrics, traces = simulate_batch_jit(
             batch, params.as_arrays(dtype),
             max_steps=max_steps, trajectories=bool(trajectories), grid=grid, devices=devices if split else None, cull=cull,
         )
         keep = (lambda a: np.asarray(a)[:, :S]) if grid else (lambda a: np.asarray(a)[:S])
         metrics = jax.tree.map(keep, metrics)
-        recs = jax.tree.map(keep, recs) if recs is not None else None
+        traces = jax.tree.map(keep, traces) if traces is not None else None
     return RolloutResult(
         names=scenarios.names,
         params=params,
         max_steps=max_steps,
-        positions=recs.position if recs is not None else None,
-        w2cur=recs.w2cur if recs is not None else None,
-        heading=recs.heading if recs is not None else None,
+        positions=traces.position if traces is not None else None,
+        w2cur=traces.w2cur if traces is not None else None,
+        heading=traces.heading if traces is not None else None,
         **metrics._asdict(),
     )
 

@@ -126,7 +126,7 @@ def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
         a = kernel.run(inputs)
         b = apfjax.rollout(scenarios, params, max_steps=spec.max_steps, trajectories=False)
         agree = float((a["steps"] == b.steps.reshape(-1)).mean())
-        rows.append({"runs": count, "max_steps": spec.max_steps, "program": kernel.programs(inputs)[-2],
+        rows.append({"runs": count, "max_steps": spec.max_steps, "program": kernel.program_key(inputs)[-2],
                      "sweep kernel": f"{sweep_s:.3f} s", "rollout": f"{rollout_s:.3f} s", "rollout / kernel": f"{rollout_s / sweep_s:.2f}x",
                      "same steps": f"{agree:.1%}"})
     return rows

@@ -86,7 +86,7 @@ def main() -> None:
         culled = culling.choose_layout(sc.capacity, args.lanes) is not None  # the sweep runs culled chunks on one device
         if len(devices) > 1 and not culled:
             compiled = kernels.simulate_queue_sharded_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes,
-                                                                     devices=devices).compile()
+                                                                devices=devices).compile()
         else:
             compiled = kernels.simulate_queue_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes).compile()
             batch = jax.device_put(batch, devices[0])

@@ -29,14 +29,14 @@ def test_block_equals_scan_with_trajectories_in_float64(random_scenarios, varian
     sc = random_scenarios.subset(range(40))
     params = GRID.replace(variant=variant, restore=restore)
     with jax.enable_x64(True):
-        plain, recs = planner.simulate_batch_jit(sc.batch("float64"), params.as_arrays("float64"), max_steps=150, grid=True)
+        plain, traces = planner.simulate_batch_jit(sc.batch("float64"), params.as_arrays("float64"), max_steps=150, grid=True)
         canon, gradual = kernels.without_restore(params)
         n = 3 * 40 - 5  # the last five runs are padding: never run
         metrics, traj = kernels.simulate_block_grid_jit(sc.batch("float64"), canon.as_arrays("float64"), jnp.int32(n), gradual,
-                                                             max_steps=150, record=True)
+                                                        max_steps=150, trajectories=True)
     flat = lambda t: jax.tree.map(lambda a: np.asarray(a).reshape((-1,) + np.shape(a)[2:])[:n], t)  # noqa: E731
     _assert_metrics_equal(flat(plain), flat(metrics))
-    positions, w2 = flat(recs.position), flat(recs.w2cur)
+    positions, w2 = flat(traces.position), flat(traces.w2cur)
     np.testing.assert_allclose(flat(traj.position), positions, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(flat(traj.w2cur), w2)
     assert (np.asarray(metrics.steps).reshape(-1)[n:] == 0).all()
@@ -49,7 +49,7 @@ def test_block_equals_queue_in_float32():
     params, gradual = kernels.without_restore(GRID.replace(restore="gradual"))
     args = (sc.batch("float32"), params.as_arrays("float32"), jnp.int32(90))
     queue = kernels.simulate_queue_jit(*args, 0, gradual, max_steps=120, lanes=4096)
-    block, _ = kernels.simulate_block_grid_jit(*args, gradual, max_steps=120, record=False)
+    block, _ = kernels.simulate_block_grid_jit(*args, gradual, max_steps=120, trajectories=False)
     same = (np.asarray(queue.status) == np.asarray(block.status)) & (np.asarray(queue.steps) == np.asarray(block.steps))
     assert same.mean() >= 0.97  # float32 near-ties may go either way between programs (docs/method.md, numerics)
 
@@ -65,7 +65,7 @@ def test_traced_restore_equals_the_static_rule(random_scenarios):
             static = kernels.simulate_queue_jit(*args, max_steps=150, lanes=64)
             canon, gradual = kernels.without_restore(params)
             traced = kernels.simulate_queue_jit(sc.batch("float64"), canon.as_arrays("float64"), None, 0, gradual,
-                                                     max_steps=150, lanes=64)
+                                                max_steps=150, lanes=64)
         _assert_metrics_equal(static, traced, close=False)
 
 
@@ -83,6 +83,6 @@ def test_replay_uses_one_program_for_both_rules(random_scenarios):
     for i, p in enumerate(points):
         with jax.enable_x64(True):
             params = apfjax.Params(**{k: v for k, v in p.items()})
-            _, recs = planner.simulate_batch_jit(sc.batch("float64"), params.as_arrays("float64"), max_steps=120)
-        np.testing.assert_allclose(positions[g == i], np.asarray(recs.position), rtol=1e-12, atol=1e-12)
-        np.testing.assert_array_equal(w2cur[g == i], np.asarray(recs.w2cur))
+            _, traces = planner.simulate_batch_jit(sc.batch("float64"), params.as_arrays("float64"), max_steps=120)
+        np.testing.assert_allclose(positions[g == i], np.asarray(traces.position), rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(w2cur[g == i], np.asarray(traces.w2cur))

@@ -382,7 +382,7 @@ def test_sweep_kernels_culled_are_bit_identical(dtype):
         runs = {}
         for cull in (0, 2):
             queue = kernels.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=260, lanes=48, cull=cull)
-            block = kernels.simulate_block_grid_jit(batch, params, N, gradual, max_steps=260, record=True, cull=cull)
+            block = kernels.simulate_block_grid_jit(batch, params, N, gradual, max_steps=260, trajectories=True, cull=cull)
             runs[cull] = (queue, block)
     assert jax.tree.all(jax.tree.map(lambda a, b: np.array_equal(_bits(a), _bits(b)), runs[2], runs[0]))
     statuses = np.bincount(np.asarray(runs[0][0].status).ravel(), minlength=3)

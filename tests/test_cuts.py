@@ -195,7 +195,7 @@ def test_sweep_kernels_culled_are_bit_identical_with_the_cuts(dtype, check="swep
         runs = {}
         for cull in (0, 2):
             queue = kernels.simulate_queue_jit(batch, params, None, 0, gradual, max_steps=80, lanes=16, cull=cull)
-            block = kernels.simulate_block_grid_jit(batch, params, 48, gradual, max_steps=80, record=True, cull=cull)
+            block = kernels.simulate_block_grid_jit(batch, params, 48, gradual, max_steps=80, trajectories=True, cull=cull)
             runs[cull] = (queue, block)
         assert _equal(runs[2], runs[0])
     queue, (block, _) = runs[0]

@@ -241,11 +241,11 @@ def _direct(scenarios, params, max_steps, dtype):
     import jax
 
     with jax.enable_x64(dtype == "float64"):
-        metrics, recs = rollouts.simulate_batch_jit(scenarios.batch(dtype), params.as_arrays(dtype), max_steps=max_steps,
+        metrics, traces = rollouts.simulate_batch_jit(scenarios.batch(dtype), params.as_arrays(dtype), max_steps=max_steps,
                                                     trajectories=True, grid=params.grid_size is not None, devices=None,
                                                     cull="auto")
-        return {**{k: np.asarray(v) for k, v in metrics._asdict().items()}, "positions": np.asarray(recs.position),
-                "w2cur": np.asarray(recs.w2cur), "heading": np.asarray(recs.heading)}
+        return {**{k: np.asarray(v) for k, v in metrics._asdict().items()}, "positions": np.asarray(traces.position),
+                "w2cur": np.asarray(traces.w2cur), "heading": np.asarray(traces.heading)}
 
 
 @pytest.mark.parametrize("dtype", ["float64", pytest.param("float32", marks=pytest.mark.slow)])

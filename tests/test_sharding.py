@@ -54,7 +54,7 @@ ROLLOUT = textwrap.dedent(
         p = apfjax.Params(sigma=np.array([0.5, 2.0]), w2=np.array([100.0, 50.0])) if grid else apfjax.Params(restore="gradual")
         r = apfjax.rollout(sc, p, dtype=dtype, max_steps=150)
         with jax.enable_x64(dtype == "float64"):  # the same program on one device, unsplit
-            m, rec = planner.simulate_batch_jit(sc.batch(dtype), p.validate().as_arrays(dtype), max_steps=150, grid=grid)
+            m, trace = planner.simulate_batch_jit(sc.batch(dtype), p.validate().as_arrays(dtype), max_steps=150, grid=grid)
         assert r.steps.shape == ((2, count) if grid else (count,))
         rtol = 1e-14 if dtype == "float64" else 1e-5
         for name in apfjax.METRIC_NAMES:
@@ -64,7 +64,7 @@ ROLLOUT = textwrap.dedent(
                 assert np.array_equal(a, b), (count, grid, dtype, name)
             else:  # a distance may differ in its last unit (a differently vectorised program)
                 assert np.allclose(a, b, rtol=rtol, atol=0, equal_nan=True), (count, grid, dtype, name)
-        assert np.allclose(r.positions, np.asarray(rec.position), rtol=rtol, atol=1e-12), (count, grid, dtype)
+        assert np.allclose(r.positions, np.asarray(trace.position), rtol=rtol, atol=1e-12), (count, grid, dtype)
     print("ok")
     """
 )

@@ -114,7 +114,7 @@ def dry_run(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bo
     by_program: dict = {}
     for chunk in pending:
         inputs = chunking.chunk_inputs(spec, chunk, scenarios)
-        key = kernel.programs(inputs)
+        key = kernel.program_key(inputs)
         by_program.setdefault(key, []).append((chunk, inputs))
     programs = []
     for key, members in by_program.items():

@@ -28,8 +28,8 @@ BELOW_REFERENCE = {"float32": 1e-4, "float64": 1e-9}
 
 def below_reference(reached: np.ndarray, path_length: np.ndarray, final_distance: np.ndarray, shortest: np.ndarray,
                     dtype: str) -> np.ndarray:
-    """(R,) reached runs shorter than any free path allows (every reached run of an
-    infeasible scenario included): arrays of R."""
+    """(runs,) reached runs shorter than any free path allows (every reached run of an
+    infeasible scenario included): arrays of one value per run."""
     return reached & ~(path_length + final_distance >= shortest * (1.0 - BELOW_REFERENCE[dtype]))
 
 
@@ -56,9 +56,9 @@ def grid_table(spec: SweepSpec) -> pa.Table:
 
 
 def reference_columns(scenario_index: np.ndarray, status: np.ndarray, path_length: np.ndarray, reference) -> dict:
-    """Per run (arrays of R): ``feasible`` and ``shortest_length`` of its scenario, and
+    """Per run (arrays of one value per run): ``feasible`` and ``shortest_length`` of its scenario, and
     ``optimality = path_length / shortest_length`` for reached runs of feasible
-    scenarios (NaN otherwise). status: (R,) the status names."""
+    scenarios (NaN otherwise). status: (runs,) the status names."""
     feasible = reference.feasible[scenario_index]
     shortest = reference.length[scenario_index]
     ok = (status == "reached") & feasible

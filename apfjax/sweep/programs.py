@@ -25,7 +25,7 @@ import numpy as np
 from apfjax import compile_cache, culling, kernels
 from apfjax.sweep.chunks import ChunkInputs
 
-RECORD_BYTES = 64 * 2**20  # a small chunk keeps its trajectories when they take at most this
+KEPT_TRAJECTORY_BYTES = 64 * 2**20  # a small chunk keeps its trajectories when they take at most this
 
 
 def trajectory_bytes(runs: int, max_steps: int, dtype: str) -> int:
@@ -34,12 +34,12 @@ def trajectory_bytes(runs: int, max_steps: int, dtype: str) -> int:
 
 
 def program_of(inputs: ChunkInputs, lanes: int) -> tuple:
-    """``(kind, record)``: "block" (every run in a lane of its own; ``record``: it keeps
-    the trajectories) or "queue" (a work queue of ``lanes`` lanes; record False)."""
+    """``(kind, trajectories)``: "block" (every run in a lane of its own; ``trajectories``:
+    it keeps them) or "queue" (a work queue of ``lanes`` lanes; trajectories False)."""
     gb, sb = inputs.chunk.shape
     if gb * sb > lanes:
         return "queue", False
-    return "block", trajectory_bytes(gb * sb, inputs.max_steps, inputs.dtype) <= RECORD_BYTES
+    return "block", trajectory_bytes(gb * sb, inputs.max_steps, inputs.dtype) <= KEPT_TRAJECTORY_BYTES
 
 
 class Kernel:
@@ -55,7 +55,7 @@ class Kernel:
         self.compile_s = 0.0
         self.kernel_s = 0.0
 
-    def programs(self, inputs: ChunkInputs) -> tuple:
+    def program_key(self, inputs: ChunkInputs) -> tuple:
         """The key of the program that runs ``inputs`` (chunks with equal keys share one)."""
         params = inputs.params
         return (params.K, params.variant, params.collision_check, inputs.dtype, inputs.max_steps, inputs.chunk.shape, inputs.scenarios.capacity,
@@ -84,10 +84,10 @@ class Kernel:
     def compile(self, inputs: ChunkInputs, *, kept: bool = True):
         """The compiled program for ``inputs`` (compiled on first use; ``kept``: or loaded
         from the compile cache's kept executables)."""
-        key = self.programs(inputs)
+        key = self.program_key(inputs)
         if key in self._compiled:
             return self._compiled[key]
-        kind, record = key[-2:]
+        kind, trajectories = key[-2:]
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
             args = self.arguments(inputs, 0, kind)
@@ -99,11 +99,11 @@ class Kernel:
                 return loaded
             devices = self.devices(inputs)
             if kind == "block":
-                lowered = kernels.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, record=record,
-                                                                     devices=devices if len(devices) > 1 else None)
+                lowered = kernels.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, trajectories=trajectories,
+                                                                devices=devices if len(devices) > 1 else None)
             elif len(devices) > 1:
                 lowered = kernels.simulate_queue_sharded_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes,
-                                                                        devices=devices)
+                                                                   devices=devices)
             else:
                 lowered = kernels.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
             hits = compile_cache.counts()["hits"]
@@ -122,7 +122,7 @@ class Kernel:
         the chunk's program keeps trajectories."""
         chunk = inputs.chunk
         program = self.compile(inputs)
-        key = self.programs(inputs)
+        key = self.program_key(inputs)
         kind = key[-2]
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
