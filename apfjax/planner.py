@@ -4,7 +4,7 @@ batched, ``jit``-compiled rollout over scenarios and parameter grid points.
 Everything here is a pure function of explicit pytrees (:class:`ScenarioBatch`,
 :class:`Params`, :class:`PlanState`); the host-side entry point (validation, dtype,
 NumPy results) is :func:`apfjax.rollouts.rollout`, the sweep's work-queue kernel is
-:mod:`apfjax.sweep_kernel`, and the metrics are defined in :mod:`apfjax.metrics`.
+:mod:`apfjax.kernels`, and the metrics are defined in :mod:`apfjax.metrics`.
 
 Per scenario and parameter point (docs/method.md): pick the heading of least total
 potential (ties to the lowest index), step, test collision (at the new position, or along
@@ -16,7 +16,6 @@ Nothing raises inside ``jit``; statuses come back as integer codes.
 
 from __future__ import annotations
 
-import importlib
 import math
 from typing import NamedTuple
 
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from apfjax import culling, potentials
-from apfjax.metrics import COLLIDED, METRIC_NAMES, REACHED, STATUS_NAMES, TIMEOUT, Metrics
+from apfjax.metrics import COLLIDED, REACHED, TIMEOUT, Metrics
 from apfjax.params import Params, register_pytree
 from apfjax.scenarios import ScenarioBatch
 
@@ -33,10 +32,9 @@ register_pytree()  # Params is handed to JAX from here on
 
 RUNNING = -1  # internal: still stepping
 
-__all__ = [  # with the names that moved to apfjax.rollouts and apfjax.sweep_kernel (see __getattr__)
-    "COLLIDED", "METRIC_NAMES", "Metrics", "PlanState", "REACHED", "RUNNING", "STATUS_NAMES", "StepRecord", "TIMEOUT",
-    "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate", "simulate_batch",
-    "simulate_batch_jit", "simulate_runs", "simulate_runs_jit", "step_budget", "total_potential",
+__all__ = [
+    "PlanState", "RUNNING", "StepTrace", "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate",
+    "simulate_batch", "simulate_batch_jit", "simulate_runs", "simulate_runs_jit", "step_budget", "total_potential",
 ]
 
 
@@ -58,7 +56,7 @@ class PlanState(NamedTuple):
     cut_steps: jax.Array  # () int32 steps whose segment has a positive cut
 
 
-class StepRecord(NamedTuple):
+class StepTrace(NamedTuple):
     """What one step leaves in the trajectory."""
 
     position: jax.Array  # (2,) position after the step (repeats once finished)
@@ -135,7 +133,7 @@ def first_argmin(u):
 
 
 def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, headings, budget, gradual=None):
-    """One step of one run: ``(state, t) -> (state', record)``; absorbing once finished.
+    """One step of one run: ``(state, t) -> (state', trace)``; absorbing once finished.
 
     t: () int32 step index, budget: () int32 step budget, headings: (K, 2).
     gradual: () bool, the restore rule as a traced value (True: gradual, False: reset),
@@ -195,16 +193,16 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
         max_cut=jnp.maximum(state.max_cut, step_cut),
         cut_steps=state.cut_steps + (step_cut > 0).astype(jnp.int32),
     )
-    record = StepRecord(position=jnp.where(active, p_next, state.p), w2cur=state.w2cur, heading=jnp.where(active, k, -1))
+    trace = StepTrace(position=jnp.where(active, p_next, state.p), w2cur=state.w2cur, heading=jnp.where(active, k, -1))
     state = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, state)
-    return state, record
+    return state, trace
 
 
 def simulate(scenario: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True):
     """Roll out one scenario at one parameter point for ``max_steps`` steps.
 
     scenario: one scenario (no batch axis), params: scalar leaves.
-    Returns ``(Metrics, records)`` where ``records`` (or ``None`` when
+    Returns ``(Metrics, traces)`` where ``traces`` (or ``None`` when
     ``trajectories=False``) holds positions ``(max_steps + 1, 2)``, w2cur
     ``(max_steps,)`` and headings ``(max_steps,)``.
     """
@@ -212,16 +210,16 @@ def simulate(scenario: ScenarioBatch, params: Params, *, max_steps: int, traject
     headings = heading_constant(params.K, scenario.start.dtype)
 
     def body(state, t):
-        state, rec = plan_step(state, t, scenario, params, headings, budget)
-        return state, (rec if trajectories else None)
+        state, trace = plan_step(state, t, scenario, params, headings, budget)
+        return state, (trace if trajectories else None)
 
     state0 = init_state(scenario, params)
-    final, recs = jax.lax.scan(body, state0, jnp.arange(max_steps, dtype=jnp.int32))
+    final, traces = jax.lax.scan(body, state0, jnp.arange(max_steps, dtype=jnp.int32))
     metrics = run_metrics(final, scenario)
     if not trajectories:
         return metrics, None
-    positions = jnp.concatenate([scenario.start[None, :], recs.position], axis=0)
-    return metrics, StepRecord(position=positions, w2cur=recs.w2cur, heading=recs.heading)
+    positions = jnp.concatenate([scenario.start[None, :], traces.position], axis=0)
+    return metrics, StepTrace(position=positions, w2cur=traces.w2cur, heading=traces.heading)
 
 
 def run_metrics(state: PlanState, scenario: ScenarioBatch) -> Metrics:
@@ -308,17 +306,17 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
     Outputs lead with ``(G, S)`` (grid) or ``(S,)``. ``devices``: split the scenarios over
     these JAX devices (``shard_map``), ``S`` a multiple of their number; each device runs
     the same vectorised program on its share (None or one device: not split). ``cull``:
-    obstacle culling (:func:`apfjax.culling.plan`; the same results either way).
+    obstacle culling (:func:`apfjax.culling.choose_layout`; the same results either way).
     """
     S, M = batch.obstacle_mask.shape
-    # The plan from the whole batch's lanes, also when each device culls its share: every
+    # The layout from the whole batch's lanes, also when each device culls its share: every
     # device may then respill a 64th of the whole batch (measured at 1,000 obstacles, up to
     # 60 of 4,096 lanes overflow a block, more than a 64th of one device's share).
-    cull_plan = culling.plan(M, S * (params.w2.shape[0] if grid else 1), cull)
+    cull_layout = culling.choose_layout(M, S * (params.w2.shape[0] if grid else 1), cull)
 
     def batched(b, p):
-        if cull_plan is not None:
-            return _simulate_culled(b, p, max_steps=max_steps, trajectories=trajectories, grid=grid, cull_plan=cull_plan)
+        if cull_layout is not None:
+            return _simulate_culled(b, p, max_steps=max_steps, trajectories=trajectories, grid=grid, cull_layout=cull_layout)
         run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
         over_scenarios = jax.vmap(run, in_axes=(0, None))
         return jax.vmap(over_scenarios, in_axes=(None, 0))(b, p) if grid else over_scenarios(b, p)
@@ -340,7 +338,7 @@ CULL_BLOCK = 8  # steps per block of near obstacles in _simulate_culled
 
 
 def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool, grid: bool,
-                     cull_plan: culling.Plan):
+                     cull_layout: culling.CullLayout):
     """:func:`simulate_batch` (one device) as one batch of lanes stepped in blocks of
     ``CULL_BLOCK`` steps on their near obstacles (:func:`apfjax.culling.advance`): the
     same steps as ``simulate``, lane by lane."""
@@ -364,17 +362,17 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
             state, pa, bu = lanes
 
             def one(st, j):
-                st, rec = step(st, b * T + j, sc, pa, bu)
-                return st, (rec if trajectories else None)
+                st, trace = step(st, b * T + j, sc, pa, bu)
+                return st, (trace if trajectories else None)
 
-            state, recs = jax.lax.scan(one, state, jnp.arange(T, dtype=jnp.int32))
-            return state, jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)  # lanes first
+            state, traces = jax.lax.scan(one, state, jnp.arange(T, dtype=jnp.int32))
+            return state, jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), traces)  # lanes first
 
         running = (state.status == RUNNING) & (state.steps < budget)
-        (state, recs), hint = culling.advance(run, lite, (state, lane_params, budget), state.p, lane_params, running,
-                                              steps=T, plan=cull_plan, slots=slots, full=lambda: culling.lane_major(lite, slots),
+        (state, traces), hint = culling.advance(run, lite, (state, lane_params, budget), state.p, lane_params, running,
+                                              steps=T, layout=cull_layout, slots=slots, full=lambda: culling.lane_major(lite, slots),
                                               hint=hint)
-        return (state, hint), recs
+        return (state, hint), traces
 
     # Once: the scenarios do not change. The blocks see the obstacles only as slots (with
     # the lane-major copy an operand of the loop, the culled program was measured a fifth
@@ -383,49 +381,29 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
     lite = culling.without_obstacles(scenario)
     state0 = jax.vmap(init_state)(scenario, lane_params)
     M, B = slots.mask.shape
-    hint0 = (jnp.full((cull_plan.capacity + 2, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first pass is whole
-    (final, _), recs = jax.lax.scan(block, (state0, hint0), jnp.arange(-(-max_steps // T), dtype=jnp.int32))
+    hint0 = (jnp.full((cull_layout.capacity + 2, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first pass is whole
+    (final, _), traces = jax.lax.scan(block, (state0, hint0), jnp.arange(-(-max_steps // T), dtype=jnp.int32))
     metrics = jax.vmap(run_metrics)(final, scenario)
     lead = (G, S) if grid else (S,)
     shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731
     if not trajectories:
         return jax.tree.map(shaped, metrics), None
     # (blocks, lanes, T, ...) -> (lanes, max_steps, ...)
-    per_step = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1).reshape((a.shape[1], -1) + a.shape[3:])[:, :max_steps], recs)
+    per_step = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1).reshape((a.shape[1], -1) + a.shape[3:])[:, :max_steps], traces)
     positions = jnp.concatenate([scenario.start[:, None, :], per_step.position], axis=1)
-    records = StepRecord(position=positions, w2cur=per_step.w2cur, heading=per_step.heading)
-    return jax.tree.map(shaped, metrics), jax.tree.map(shaped, records)
+    traces = StepTrace(position=positions, w2cur=per_step.w2cur, heading=per_step.heading)
+    return jax.tree.map(shaped, metrics), jax.tree.map(shaped, traces)
 
 
 simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("max_steps", "trajectories", "grid", "devices", "cull"))
 
 
 def simulate_runs(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool = True):
-    """``simulate`` over ``R`` runs, each with its own scenario and parameter point:
-    ``batch`` leaves lead with ``(R,)`` and so do ``params``' numeric leaves. Used to
+    """``simulate`` over ``n`` runs, each with its own scenario and parameter point:
+    ``batch`` leaves lead with ``(n,)`` and so do ``params``' numeric leaves. Used to
     replay chosen runs of a sweep (for their trajectories) with one compiled program."""
     run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
     return jax.vmap(run, in_axes=(0, 0))(batch, params)
 
 
 simulate_runs_jit = jax.jit(simulate_runs, static_argnames=("max_steps", "trajectories"))
-
-
-# Names that moved out of this module, still importable from it (``from apfjax.planner
-# import rollout``). Imported on first use: those modules import this one.
-_MOVED = {
-    "RolloutResult": "apfjax.rollouts",
-    "largest_budget": "apfjax.rollouts",
-    "rollout": "apfjax.rollouts",
-    "simulate_queue": "apfjax.sweep_kernel",
-    "simulate_queue_jit": "apfjax.sweep_kernel",
-    "simulate_queue_sharded": "apfjax.sweep_kernel",
-    "simulate_queue_sharded_jit": "apfjax.sweep_kernel",
-}
-__all__ += sorted(_MOVED)
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

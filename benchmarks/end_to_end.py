@@ -102,8 +102,8 @@ def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
     use_all_cores()
     import apfjax
     from apfjax.sweep import chunks as chunking
-    from apfjax.sweep import load_sweep
-    from apfjax.sweep.kernel import Kernel
+    from apfjax.sweep.programs import Kernel
+    from apfjax.sweep.spec import load_sweep
 
     rows = []
     for count in counts:
@@ -113,9 +113,9 @@ def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
             spec = load_sweep(path)
             scenarios, _ = spec.load_sources()
             spec = spec.with_max_steps(scenarios)
-        plan = chunking.plan_chunks(spec, len(scenarios), chunking.default_chunk_runs(120, scenarios.capacity))
-        assert len(plan) == 1
-        inputs = chunking.chunk_inputs(spec, plan.chunks[0], scenarios)
+        layout = chunking.layout_chunks(spec, len(scenarios), chunking.default_chunk_runs(120, scenarios.capacity))
+        assert len(layout) == 1
+        inputs = chunking.chunk_inputs(spec, layout.chunks[0], scenarios)
         kernel = Kernel()
         kernel.run(inputs)  # compiles
         sweep_s = common.best_time(lambda: kernel.run(inputs), repeats)
@@ -126,7 +126,7 @@ def small_sweep_vs_rollout(counts=(1000, 4096), repeats: int = 3) -> list[dict]:
         a = kernel.run(inputs)
         b = apfjax.rollout(scenarios, params, max_steps=spec.max_steps, trajectories=False)
         agree = float((a["steps"] == b.steps.reshape(-1)).mean())
-        rows.append({"runs": count, "max_steps": spec.max_steps, "program": kernel.programs(inputs)[-2],
+        rows.append({"runs": count, "max_steps": spec.max_steps, "program": kernel.program_key(inputs)[-2],
                      "sweep kernel": f"{sweep_s:.3f} s", "rollout": f"{rollout_s:.3f} s", "rollout / kernel": f"{rollout_s / sweep_s:.2f}x",
                      "same steps": f"{agree:.1%}"})
     return rows

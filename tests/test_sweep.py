@@ -15,9 +15,10 @@ import pyarrow.parquet as pq
 import pytest
 
 import apfjax
-from apfjax.sweep import bundled_sweep, load_sweep, run_sweep
 from apfjax.sweep import chunks as chunking
-from apfjax.sweep.runner import SweepError
+from apfjax.sweep.bundled import bundled_sweep
+from apfjax.sweep.runner import SweepError, run_sweep
+from apfjax.sweep.spec import load_sweep
 from tests.helpers import SMALL, cli, tables_equal
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
@@ -153,17 +154,17 @@ def test_resume_refuses_a_changed_sweep(small_sweep, tmp_path):
 
 def test_each_program_compiles_once(small_sweep, tmp_path, monkeypatch):
     spec = load_sweep(small_sweep)
-    from apfjax.sweep import kernel as kernel_module
+    from apfjax.sweep import programs
 
     kernels = []
-    real = kernel_module.Kernel
+    real = programs.Kernel
 
     class Counting(real):
         def __init__(self):
             super().__init__()
             kernels.append(self)
 
-    monkeypatch.setattr(kernel_module, "Kernel", Counting)
+    monkeypatch.setattr(programs, "Kernel", Counting)
     run_sweep(spec, tmp_path / "o", chunk_runs=20, progress=False)
     # two variants -> two compiled programs, whatever the numeric values, restore rules and chunk count
     assert len(kernels[0]._compiled) == 2
@@ -171,7 +172,7 @@ def test_each_program_compiles_once(small_sweep, tmp_path, monkeypatch):
 
 def test_non_finite_chunk_is_reported_not_written(small_sweep, tmp_path, monkeypatch):
     spec = load_sweep(small_sweep)
-    from apfjax.sweep.kernel import Kernel
+    from apfjax.sweep.programs import Kernel
 
     real_run = Kernel.run
 
@@ -193,10 +194,10 @@ def test_non_finite_chunk_is_reported_not_written(small_sweep, tmp_path, monkeyp
 def test_chunks_cover_every_run_once():
     spec = load_sweep(bundled_sweep("paper"))
     for runs in (1, 2, 5, 7, 100, 10_000):
-        plan = chunking.plan_chunks(spec, 3, runs)
+        layout = chunking.layout_chunks(spec, 3, runs)
         seen = set()
-        for c in plan.chunks:
-            assert c.shape == plan.chunks[0].shape
+        for c in layout.chunks:
+            assert c.shape == layout.chunks[0].shape
             for g in range(*c.grid):
                 for s in range(*c.scenarios):
                     assert (g, s) not in seen

@@ -4,7 +4,7 @@ A chunk is an independent unit of work: its inputs follow from the sweep and its
 alone (:func:`chunk_inputs`), so it can run anywhere and in any order. Every chunk of a
 sweep has the same padded shape ``(grid points, scenarios)``, so each program (``variant``
 and ``K``; the restore rule is a traced value) compiles once and numeric values never
-recompile. Computing a chunk is :class:`apfjax.sweep.kernel.Kernel`'s (it needs JAX; this
+recompile. Computing a chunk is :class:`apfjax.sweep.programs.Kernel`'s (it needs JAX; this
 module does not).
 """
 
@@ -48,7 +48,7 @@ class Chunk:
 
 
 @dataclasses.dataclass(frozen=True)
-class ChunkPlan:
+class ChunkLayout:
     chunk_runs: int
     chunks: tuple[Chunk, ...]
     block: int  # grid points of the largest categorical block
@@ -57,7 +57,7 @@ class ChunkPlan:
         return len(self.chunks)
 
 
-def plan_chunks(spec: SweepSpec, n_scenarios: int, chunk_runs: int) -> ChunkPlan:
+def layout_chunks(spec: SweepSpec, n_scenarios: int, chunk_runs: int) -> ChunkLayout:
     """Chunks covering every (grid point, scenario) once, in grid-index order.
 
     A chunk never spans two categorical blocks (:attr:`SweepSpec.blocks`; they may differ
@@ -80,7 +80,7 @@ def plan_chunks(spec: SweepSpec, n_scenarios: int, chunk_runs: int) -> ChunkPlan
             g1 = min(g0 + gb, end)
             for s0 in range(0, S, sb):
                 chunks.append(Chunk(len(chunks), (g0, g1), (s0, min(s0 + sb, S)), (gb, sb)))
-    return ChunkPlan(chunk_runs=chunk_runs, chunks=tuple(chunks), block=largest)
+    return ChunkLayout(chunk_runs=chunk_runs, chunks=tuple(chunks), block=largest)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,11 +135,3 @@ def metrics_table(metrics: dict[str, np.ndarray]) -> pa.Table:
         else:
             cols[name] = pa.array(np.asarray(metrics[name]).astype(typ.to_pandas_dtype()), typ)
     return pa.table(cols)
-
-
-def __getattr__(name: str):
-    if name == "Kernel":  # moved to apfjax.sweep.kernel (JAX is imported when a chunk is computed, not before)
-        from apfjax.sweep.kernel import Kernel
-
-        return Kernel
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,7 +1,7 @@
 """``apfjax sweep --dry-run``: what a sweep would run, and about how long it would take,
 without writing anything into its folder.
 
-:func:`dry_run` checks the sweep as :func:`apfjax.sweep.run_sweep` does (the same errors,
+:func:`dry_run` checks the sweep as :func:`apfjax.sweep.runner.run_sweep` does (the same errors,
 before the same work), and the folder as the run would meet it: a folder the run could
 not create, lock, clear (``--force``) or write into is the run's own
 :class:`~apfjax.errors.OutputError` (exit status 1), found with ``os.access`` without
@@ -85,36 +85,36 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
     out = folder.path
     if ready.previous is not None:
         folder.check_unlocked()  # refused, as the run would be, while another process works there
-    spec, scenarios, plan = ready.spec, ready.scenarios, ready.plan
-    done = runner.verified_done(folder, ready.previous, plan, lambda _: None) if resume else {}
+    spec, scenarios, layout = ready.spec, ready.scenarios, ready.layout
+    done = runner.verified_done(folder, ready.previous, layout, lambda _: None) if resume else {}
     nothing_to_do = report_only = False
     if ready.previous is None:
         what = "a new sweep folder" if not out.exists() else "an empty folder"
     elif force:
         what = "replaces the sweep there (--force removes only its files)"
-    elif ready.previous.complete and len(done) == len(plan) and not runner.stale_outputs(folder, ready.previous):
+    elif ready.previous.complete and len(done) == len(layout) and not runner.stale_outputs(folder, ready.previous):
         nothing_to_do = True
         report_only = report and not folder.intact(ready.previous, REPORT)  # missing or changed: written again
         what = ("the sweep there is complete and every file checks out: the run would only write report.html again"
                   if report_only else "the sweep there is complete and every file checks out: the run would do nothing")
     else:
-        what = f"resumes the sweep there: {len(done)} of {len(plan)} chunks already done"
+        what = f"resumes the sweep there: {len(done)} of {len(layout)} chunks already done"
     check_writable(folder, ready.previous, force=force, writes=not nothing_to_do or report_only, folders=not nothing_to_do)
-    pending = [c for c in plan.chunks if c.index not in done]
+    pending = [c for c in layout.chunks if c.index not in done]
     if nothing_to_do:
-        return DryRun(spec, out, what, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
-                      plan.chunks[0].shape, 0, [], 0.0, 0.0, 0, 0, {})
+        return DryRun(spec, out, what, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(layout),
+                      layout.chunks[0].shape, 0, [], 0.0, 0.0, 0, 0, {})
 
     import jax  # only now: the checks above answer without it
 
     from apfjax import compile_cache
-    from apfjax.sweep.kernel import Kernel, trajectory_bytes
+    from apfjax.sweep.programs import Kernel, trajectory_bytes
 
     kernel = Kernel()
     by_program: dict = {}
     for chunk in pending:
         inputs = chunking.chunk_inputs(spec, chunk, scenarios)
-        key = kernel.programs(inputs)
+        key = kernel.program_key(inputs)
         by_program.setdefault(key, []).append((chunk, inputs))
     programs = []
     for key, members in by_program.items():
@@ -146,7 +146,7 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
                     estimate_s += per_loop_step * lane_steps / min(kernel.lanes, chunk.shape[0] * chunk.shape[1])
         programs.append(Program(kind, key[1], key[0], key[2], len(members), sum(c.runs for c, _ in members), cached, compile_s, n,
                                 calibration_s, estimate_s))
-    shape_runs = plan.chunks[0].shape[0] * plan.chunks[0].shape[1]
+    shape_runs = layout.chunks[0].shape[0] * layout.chunks[0].shape[1]
     memory = chunking.bytes_per_run(max(spec.values("K")), scenarios.capacity) * shape_runs
     if any(p.kind == "block" for p in programs):
         memory += trajectory_bytes(shape_runs, spec.max_steps, spec.dtype)
@@ -160,12 +160,12 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
     }
     if report:  # its tables stream the results; the gallery reads a few dozen logged runs back
         estimate["report"] = REPORT_S + REPORT_RUN_S * spec.grid_size * len(scenarios)
-    return DryRun(spec, out, what, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(plan),
-                  plan.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
+    return DryRun(spec, out, what, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(layout),
+                  layout.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
 
 
 def check_writable(folder: RunFolder, previous: Manifest | None, *, force: bool, writes: bool, folders: bool = True) -> None:
-    """The :class:`OutputError` :func:`apfjax.sweep.run_sweep` would stop with in ``out``,
+    """The :class:`OutputError` :func:`apfjax.sweep.runner.run_sweep` would stop with in ``out``,
     found without writing: it makes the folder (or its parents), opens the lock file for
     writing, with ``force`` removes the previous sweep's files, then (``writes``) writes
     into the folder (its manifest, the report) and (``folders``) into its chunks and

@@ -40,6 +40,7 @@ from apfjax.files import atomic_write, make_folder, sha256_bytes, sha256_file, w
 from apfjax.limits import Limits
 from apfjax.manifest import FORMAT_VERSION, ChunkEntry, Chunks, Manifest, ReferenceEntry, Session
 from apfjax.params import NUMERIC_FIELDS
+from apfjax.report import assets as report_assets
 from apfjax.report.build import REPORT, write_report
 from apfjax.run_folder import CHUNK_PATTERN, LOCK, MANIFEST, RunFolder, chunk_file
 from apfjax.scenarios import Scenarios
@@ -70,12 +71,12 @@ class SweepOutcome:
 
 @dataclasses.dataclass
 class SweepRun:
-    """What the phases share: the sweep, its scenarios and chunk plan, the folder (held)
+    """What the phases share: the sweep, its scenarios and chunk layout, the folder (held)
     and its latest manifest."""
 
     spec: SweepSpec
     scenarios: Scenarios
-    plan: chunking.ChunkPlan
+    layout: chunking.ChunkLayout
     folder: RunFolder
     manifest: Manifest
     done: dict  # chunk index -> ChunkEntry
@@ -134,9 +135,9 @@ def check_sweep_shape(spec: SweepSpec, limits: Limits) -> None:
         sizing.check_work(spec.grid_size * generated, spec.max_steps, limits, source)  # before generating them
 
 
-def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: Limits, logged_runs: int = 0) -> chunking.ChunkPlan:
+def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: Limits, logged_runs: int = 0) -> chunking.ChunkLayout:
     """Refuse the sweep (InputError, one line) if it exceeds ``limits`` or holds values its
-    dtype cannot compute faithfully; else its chunk plan."""
+    dtype cannot compute faithfully; else its chunk layout."""
     source = spec.path
     sizing.check_scenarios(len(scenarios), scenarios.capacity, limits, source)
     runs = spec.grid_size * len(scenarios)
@@ -154,11 +155,11 @@ def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: L
     if logged_runs:
         sizing.check_trajectories(logged_runs, spec.max_steps, limits, source, "record",
                                   "log fewer runs per grid point (sweep_recorder(N))")
-    plan = chunking.plan_chunks(spec, len(scenarios), chunk_runs)
-    if sizing._over(len(plan), limits.chunks):
-        raise InputError(f"{chunk_runs:,} runs per chunk make {len(plan):,} chunks, above the limit {limits.chunks:,}; "
+    layout = chunking.layout_chunks(spec, len(scenarios), chunk_runs)
+    if sizing._over(len(layout), limits.chunks):
+        raise InputError(f"{chunk_runs:,} runs per chunk make {len(layout):,} chunks, above the limit {limits.chunks:,}; "
                          f"use larger chunks ({sizing.LIFT})", source=source, field="chunk size")
-    return plan
+    return layout
 
 
 # ----------------------------------------------------------------------------- folder
@@ -221,7 +222,7 @@ def open_folder(folder: RunFolder, *, resume: bool, force: bool, fingerprint: st
         raise
 
 
-def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkPlan, fingerprint: str,
+def new_manifest(spec: SweepSpec, scenarios: Scenarios, layout: chunking.ChunkLayout, fingerprint: str,
                  previous: Manifest | None, heatmaps: list[str]) -> Manifest:
     """The write-ahead manifest: everything apfjax will write here is listed before it is."""
     files = [MANIFEST, LOCK, stored_reference.FILE, *_output_names(heatmaps)]
@@ -233,23 +234,23 @@ def new_manifest(spec: SweepSpec, scenarios: Scenarios, plan: chunking.ChunkPlan
         versions=_versions(), devices=tuple(_devices()),
         scenarios=len(scenarios), grid_points=spec.grid_size, runs=spec.grid_size * len(scenarios), max_steps=spec.max_steps,
         files=tuple(files),
-        chunks=Chunks(total=len(plan), chunk_size=plan.chunk_runs, runs_per_chunk=max(c.runs for c in plan.chunks),
-                      shape=tuple(plan.chunks[0].shape), file_pattern=CHUNK_PATTERN),
+        chunks=Chunks(total=len(layout), chunk_size=layout.chunk_runs, runs_per_chunk=max(c.runs for c in layout.chunks),
+                      shape=tuple(layout.chunks[0].shape), file_pattern=CHUNK_PATTERN),
         sessions=previous.sessions if previous else (),
         extra=previous.extra if previous else {},
     )
 
 
-def verified_done(folder: RunFolder, previous: Manifest | None, plan: chunking.ChunkPlan, log) -> dict:
+def verified_done(folder: RunFolder, previous: Manifest | None, layout: chunking.ChunkLayout, log) -> dict:
     """{index: ChunkEntry} of the previous session's chunks whose files are intact
     (checksum, range); a chunk that fails is said and computed again, never used."""
     if not previous:
         return {}
     good = {}
     for rec in previous.chunks.done:
-        chunk = plan.chunks[rec.index] if rec.index < len(plan) else None
+        chunk = layout.chunks[rec.index] if rec.index < len(layout) else None
         if chunk is None or rec.grid != chunk.grid or rec.scenarios != chunk.scenarios:
-            log(f"chunk {rec.index}: its record does not match this sweep's chunk plan; computing it again")
+            log(f"chunk {rec.index}: its record does not match this sweep's chunks; computing it again")
         elif folder.verify_chunk(rec) is None:
             log(f"chunk {rec.index}: {rec.file} is missing or changed since it was written (checksum); computing it again")
         else:
@@ -341,10 +342,10 @@ def run_chunks(run: SweepRun, executor, progress: bool, recorder=None) -> dict:
     trajectories its kernel kept. Returns timings."""
     from tqdm import tqdm
 
-    plan, out, done = run.plan, run.out, run.done
-    total_runs = sum(c.runs for c in plan.chunks)
-    done_runs = sum(plan.chunks[i].runs for i in done)
-    pending = [c for c in plan.chunks if c.index not in done]
+    layout, out, done = run.layout, run.out, run.done
+    total_runs = sum(c.runs for c in layout.chunks)
+    done_runs = sum(layout.chunks[i].runs for i in done)
+    pending = [c for c in layout.chunks if c.index not in done]
     make_folder(out / "chunks")
     write_s = 0.0
     bar = tqdm(total=total_runs, initial=done_runs, unit="run", unit_scale=True, disable=not progress,
@@ -416,7 +417,7 @@ def write_outputs(run: SweepRun, recorder=None, figures=None) -> tuple:
     results = out / "results.parquet"
 
     def tables():
-        for chunk in run.plan.chunks:
+        for chunk in run.layout.chunks:
             try:
                 yield read_chunk(run.folder, chunk, run.done[chunk.index])
             except SweepError:
@@ -450,12 +451,12 @@ def write_outputs(run: SweepRun, recorder=None, figures=None) -> tuple:
 @dataclasses.dataclass
 class PreparedSweep:
     """A sweep checked against its limits and its out folder, with its scenarios and
-    chunk plan, before anything is written (:func:`prepare_sweep`)."""
+    chunk layout, before anything is written (:func:`prepare_sweep`)."""
 
     spec: SweepSpec  # max_steps resolved, dtype as it will run
     scenarios: Scenarios
     sources: np.ndarray  # (S,) each scenario's source label
-    plan: chunking.ChunkPlan
+    layout: chunking.ChunkLayout
     fingerprint: str
     folder: RunFolder
     previous: Manifest | None  # the manifest of the sweep already in the folder
@@ -499,8 +500,8 @@ def prepare_sweep(spec: SweepSpec, out, options: SweepOptions | None = None, **c
         chunk_runs = (previous.chunks.chunk_size if o.resume and previous is not None
                       else chunking.default_chunk_runs(K, scenarios.capacity, o.memory_mb))
     logged = o.recorder.logged_runs(spec.grid_size, len(scenarios)) if o.recorder is not None else 0
-    plan = size_sweep(spec, scenarios, chunk_runs, o.limits, logged)
-    return PreparedSweep(spec, scenarios, sources, plan, fingerprint, folder, previous, logged, scenarios_s)
+    layout = size_sweep(spec, scenarios, chunk_runs, o.limits, logged)
+    return PreparedSweep(spec, scenarios, sources, layout, fingerprint, folder, previous, logged, scenarios_s)
 
 
 def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = None, **changes) -> SweepOutcome:
@@ -517,19 +518,17 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
     t_start = time.perf_counter()
     o = _options(options, changes)
     ready = prepare_sweep(spec, out, o)
-    spec, scenarios, sources, plan, fingerprint = ready.spec, ready.scenarios, ready.sources, ready.plan, ready.fingerprint
+    spec, scenarios, sources, layout, fingerprint = ready.spec, ready.scenarios, ready.sources, ready.layout, ready.fingerprint
     folder, log = ready.folder, o.log
     out = folder.path
     previous = open_folder(folder, resume=o.resume, force=o.force, fingerprint=fingerprint, dtype=spec.dtype,
                            chunk_runs=o.chunk_runs, log=log, report=o.report)
     session = Session(started=_now(), resumed=previous is not None, finished=None, chunks_computed=0)
-    from apfjax.report import assets as report_assets
-
     bundling = report_assets.make_in_background() if o.report else None  # the page's scripts, made beside the chunks
     try:
         heatmaps = [m.name(o.figure_format) for m in spec.heatmaps()]
-        done = verified_done(folder, previous, plan, log)
-        if previous is not None and previous.complete and len(done) == len(plan):
+        done = verified_done(folder, previous, layout, log)
+        if previous is not None and previous.complete and len(done) == len(layout):
             stale = stale_outputs(folder, previous)
             if not stale:
                 page = _existing(out / REPORT)
@@ -546,13 +545,13 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
                                     [out / "heatmaps" / h for h in heatmaps], _existing(out / "trajectories.rrd"),
                                     previous, computed=False, report=page)
             log(f"{out}: {', '.join(stale)} changed or missing since the sweep finished; writing the outputs again")
-        manifest = new_manifest(spec, scenarios, plan, fingerprint, previous, heatmaps)
+        manifest = new_manifest(spec, scenarios, layout, fingerprint, previous, heatmaps)
         # the session is recorded as it goes: an interrupted session stays in the history
         manifest = dataclasses.replace(manifest, sessions=(*manifest.sessions, session))
-        run = SweepRun(spec, scenarios, plan, folder, manifest, done, log, o.figure_format, o.dpi, None, sources)
+        run = SweepRun(spec, scenarios, layout, folder, manifest, done, log, o.figure_format, o.dpi, None, sources)
         run.save()
         if done:
-            log(f"resuming: {len(done)} of {len(plan)} chunks already done")
+            log(f"resuming: {len(done)} of {len(layout)} chunks already done")
         # The reference is computed (or read back) in a thread while the first chunk compiles (XLA leaves the
         # interpreter free then); it is joined, and recorded in the manifest, before the outputs are written.
         reference_job = run.reference_job = _Background(reference_for, out, previous, scenarios, log)
@@ -566,7 +565,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
         if o.recorder is not None:
             o.recorder.prepare()
         with HeatmapWorkers() as figures:  # they start now and lay out the figures while the chunks run
-            figures.prepare(outputs.planned_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=o.figure_format,
+            figures.prepare(outputs.expected_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=o.figure_format,
                             dpi=o.dpi)
             try:
                 chunk_timings = run_chunks(run, executor, o.progress, o.recorder)

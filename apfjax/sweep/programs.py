@@ -3,9 +3,9 @@ read from the persistent compilation cache when one is on, :mod:`apfjax.compile_
 
 A chunk with at most ``lanes`` runs holds each run in a lane of its own and steps them
 all together, writing their trajectories as it goes
-(:func:`apfjax.sweep_kernel.simulate_block_grid`): the recording then takes the logged
+(:func:`apfjax.kernels.simulate_block_grid`): the recording then takes the logged
 runs' paths from the very computation that gave the table, and needs no second program.
-A larger chunk runs as a work queue (:func:`apfjax.sweep_kernel.simulate_queue`):
+A larger chunk runs as a work queue (:func:`apfjax.kernels.simulate_queue`):
 ``lanes`` runs step together and a finished run's lane takes the next pending run, so a
 chunk costs the steps its runs take, not ``max_steps`` for every run.
 
@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from apfjax import compile_cache, culling, sweep_kernel
+from apfjax import compile_cache, culling, kernels
 from apfjax.sweep.chunks import ChunkInputs
 
-RECORD_BYTES = 64 * 2**20  # a small chunk keeps its trajectories when they take at most this
+KEPT_TRAJECTORY_BYTES = 64 * 2**20  # a small chunk keeps its trajectories when they take at most this
 
 
 def trajectory_bytes(runs: int, max_steps: int, dtype: str) -> int:
@@ -34,12 +34,12 @@ def trajectory_bytes(runs: int, max_steps: int, dtype: str) -> int:
 
 
 def program_of(inputs: ChunkInputs, lanes: int) -> tuple:
-    """``(kind, record)``: "block" (every run in a lane of its own; ``record``: it keeps
-    the trajectories) or "queue" (a work queue of ``lanes`` lanes; record False)."""
+    """``(kind, trajectories)``: "block" (every run in a lane of its own; ``trajectories``:
+    it keeps them) or "queue" (a work queue of ``lanes`` lanes; trajectories False)."""
     gb, sb = inputs.chunk.shape
     if gb * sb > lanes:
         return "queue", False
-    return "block", trajectory_bytes(gb * sb, inputs.max_steps, inputs.dtype) <= RECORD_BYTES
+    return "block", trajectory_bytes(gb * sb, inputs.max_steps, inputs.dtype) <= KEPT_TRAJECTORY_BYTES
 
 
 class Kernel:
@@ -55,7 +55,7 @@ class Kernel:
         self.compile_s = 0.0
         self.kernel_s = 0.0
 
-    def programs(self, inputs: ChunkInputs) -> tuple:
+    def program_key(self, inputs: ChunkInputs) -> tuple:
         """The key of the program that runs ``inputs`` (chunks with equal keys share one)."""
         params = inputs.params
         return (params.K, params.variant, params.collision_check, inputs.dtype, inputs.max_steps, inputs.chunk.shape, inputs.scenarios.capacity,
@@ -63,7 +63,7 @@ class Kernel:
 
     def arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):
         """The program's arguments: (batch, params, n_runs[, first_run], gradual)."""
-        params, gradual = sweep_kernel.without_restore(inputs.params)
+        params, gradual = kernels.without_restore(inputs.params)
         args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jnp.asarray(np.int32(n_runs)))
         if kind == "queue" and len(self.devices(inputs)) == 1:
             args += (jnp.asarray(np.int32(0)),)  # first_run
@@ -77,17 +77,17 @@ class Kernel:
         two. (Since the queue refills at most REFILL_LANES lanes a block the two are close:
         3.4 against 3.2 at 16,384 runs, 3.5 against 3.9 at 32,768.)"""
         devices = tuple(jax.devices())
-        if len(devices) > 1 and culling.plan(inputs.scenarios.capacity, self.lanes) is not None:
+        if len(devices) > 1 and culling.choose_layout(inputs.scenarios.capacity, self.lanes) is not None:
             return devices[:1]
         return devices
 
     def compile(self, inputs: ChunkInputs, *, kept: bool = True):
         """The compiled program for ``inputs`` (compiled on first use; ``kept``: or loaded
         from the compile cache's kept executables)."""
-        key = self.programs(inputs)
+        key = self.program_key(inputs)
         if key in self._compiled:
             return self._compiled[key]
-        kind, record = key[-2:]
+        kind, trajectories = key[-2:]
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
             args = self.arguments(inputs, 0, kind)
@@ -99,13 +99,13 @@ class Kernel:
                 return loaded
             devices = self.devices(inputs)
             if kind == "block":
-                lowered = sweep_kernel.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, record=record,
-                                                                     devices=devices if len(devices) > 1 else None)
+                lowered = kernels.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, trajectories=trajectories,
+                                                                devices=devices if len(devices) > 1 else None)
             elif len(devices) > 1:
-                lowered = sweep_kernel.simulate_queue_sharded_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes,
-                                                                        devices=devices)
+                lowered = kernels.simulate_queue_sharded_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes,
+                                                                   devices=devices)
             else:
-                lowered = sweep_kernel.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
+                lowered = kernels.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
             hits = compile_cache.counts()["hits"]
             self._compiled[key] = lowered.compile()
             # An executable JAX took from its own persistent cache serializes without all of its code (XLA CPU: it
@@ -122,7 +122,7 @@ class Kernel:
         the chunk's program keeps trajectories."""
         chunk = inputs.chunk
         program = self.compile(inputs)
-        key = self.programs(inputs)
+        key = self.program_key(inputs)
         kind = key[-2]
         t = time.perf_counter()
         with jax.enable_x64(inputs.dtype == "float64"):
