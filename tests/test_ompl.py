@@ -263,3 +263,33 @@ def test_stale_temporaries_under_this_pid_or_with_pid_like_names(exported, tmp_p
     live = tmp_path / f".x.tmp-{gone}.tmp-{os.getppid()}.db"
     shutil.copyfile(db, live)
     assert remove_stale_temporaries(odd) == [] and live.exists()
+
+
+def test_forged_results_are_refused_by_export_and_report(exported, tmp_path):
+    """A results table damaged with its checksum made to match: its values are checked
+    (statuses, counts, every run once), one line and exit 2, and nothing is written."""
+    import pyarrow as pa
+
+    from tests.test_compare import _set, copy_run, rewrite
+
+    folder, _, _ = exported
+
+    def twice(t):  # the first run again in place of the second: as many rows, one run missing
+        return pa.concat_tables([t.slice(0, 1), t.slice(0, 1), t.slice(2)])
+
+    changes = {"status": (lambda t: _set(t, "status", 3, "<script>x</script>"), "status"),
+               "steps": (lambda t: _set(t, "steps", 0, -5), "steps"),
+               "stall_events": (lambda t: _set(t, "stall_events", 1, None), "stall_events"),
+               "twice": (twice, "scenario_index")}
+    for name, (change, field) in changes.items():
+        copy = copy_run(folder, tmp_path / name)
+        rewrite(copy, "results.parquet", change)
+        db = tmp_path / f"{name}.db"
+        done = cli("export", str(copy), "--ompl", str(db))
+        assert done.returncode == 2 and field in done.stderr and "results.parquet" in done.stderr, (name, done.stderr)
+        assert len(done.stderr.strip().splitlines()) == 1 and not db.exists()
+        if name in ("status", "steps", "twice"):
+            page = (copy / "report.html").read_bytes()
+            done = cli("report", str(copy))
+            assert done.returncode == 2 and "results.parquet" in done.stderr, (name, done.stderr)
+            assert len(done.stderr.strip().splitlines()) == 1 and (copy / "report.html").read_bytes() == page
