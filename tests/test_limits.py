@@ -74,7 +74,7 @@ def test_allow_large_lifts_the_soft_limits_only():
 
     path = Path(tempfile.mkdtemp()) / "k.toml"
     path.write_text(spec_text)
-    from apfjax.sweep.runner import check_sweep_shape
+    from apfjax.sweep.sizing import check_sweep_shape
 
     with pytest.raises(InputError, match="K = 5,000"):
         check_sweep_shape(load_sweep(path), limits.DEFAULT)

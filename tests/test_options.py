@@ -9,7 +9,8 @@ from apfjax.errors import InputError
 from apfjax.recording import sweep_recorder
 from apfjax.sweep.executors import LocalExecutor
 from apfjax.sweep.options import Executor, Recorder, SweepOptions
-from apfjax.sweep.runner import prepare_sweep, run_sweep
+from apfjax.sweep.runner import run_sweep
+from apfjax.sweep.sizing import prepare_sweep
 from apfjax.sweep.spec import load_sweep
 from tests.helpers import TINY
 

@@ -27,8 +27,9 @@ from apfjax.params import Params
 from apfjax.report.build import REPORT
 from apfjax.run_folder import FOLDERS, LOCK, MANIFEST, RunFolder
 from apfjax.sweep import chunks as chunking
-from apfjax.sweep import runner
+from apfjax.sweep.opening import stale_outputs, verified_done
 from apfjax.sweep.options import SweepOptions
+from apfjax.sweep.sizing import prepare_sweep, resolve_options
 from apfjax.sweep.spec import SweepSpec
 
 CALIBRATION_RUNS = 64  # runs of each program's first chunk timed to estimate its speed
@@ -78,21 +79,21 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
     """The sweep :func:`apfjax.sweep.runner.run_sweep` would run with these options,
     checked the same way (InputError for what it would refuse); nothing is written to
     ``out``. ``calibrate``: time a short call of each program (False: compile only)."""
-    ready = runner.prepare_sweep(spec, out, options, **changes)
-    o = runner._options(options, changes)
+    ready = prepare_sweep(spec, out, options, **changes)
+    o = resolve_options(options, changes)
     resume, force, report = o.resume, o.force, o.report
     folder = ready.folder
     out = folder.path
     if ready.previous is not None:
         folder.check_unlocked()  # refused, as the run would be, while another process works there
     spec, scenarios, layout = ready.spec, ready.scenarios, ready.layout
-    done = runner.verified_done(folder, ready.previous, layout, lambda _: None) if resume else {}
+    done = verified_done(folder, ready.previous, layout, lambda _: None) if resume else {}
     nothing_to_do = report_only = False
     if ready.previous is None:
         what = "a new sweep folder" if not out.exists() else "an empty folder"
     elif force:
         what = "replaces the sweep there (--force removes only its files)"
-    elif ready.previous.complete and len(done) == len(layout) and not runner.stale_outputs(folder, ready.previous):
+    elif ready.previous.complete and len(done) == len(layout) and not stale_outputs(folder, ready.previous):
         nothing_to_do = True
         report_only = report and not folder.intact(ready.previous, REPORT)  # missing or changed: written again
         what = ("the sweep there is complete and every file checks out: the run would only write report.html again"

@@ -10,8 +10,8 @@ executors pick up where a run stopped) and ``.apfjax.lock``.
 :func:`run_sweep` drives the phases, each a function, with one
 :class:`~apfjax.sweep.options.SweepOptions`: *size* (:func:`prepare_sweep`: refuse what
 is too large, what the dtype cannot compute or what the folder forbids, before anything
-is written), *open* (:func:`open_folder`: lock, ownership, ``--force`` / ``--resume``,
-the write-ahead manifest), *reference* (:func:`reference_for`, in a thread beside the
+is written; :mod:`apfjax.sweep.sizing`), *open* (:func:`open_folder`: lock, ownership, ``--force`` / ``--resume``,
+the write-ahead manifest; :mod:`apfjax.sweep.opening`), *reference* (:func:`reference_for`, in a thread beside the
 chunks), *chunks* (:func:`run_chunks`: compute and record the missing chunks), *outputs*
 (:func:`write_outputs`: verified chunks into the tables, heatmaps, recording and resolved
 sweep) and *report* (``report.html``). The folder is a
@@ -22,8 +22,6 @@ sweep) and *report* (``report.html``). The folder is a
 from __future__ import annotations
 
 import dataclasses
-import datetime
-import platform
 import sys
 import time
 from pathlib import Path
@@ -33,25 +31,21 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from apfjax import limits as sizing
 from apfjax import plots
-from apfjax.errors import InputError, SweepError
-from apfjax.files import atomic_write, make_folder, sha256_bytes, sha256_file, write_bytes
-from apfjax.limits import Limits
-from apfjax.manifest import FORMAT_VERSION, ChunkEntry, Chunks, Manifest, ReferenceEntry, Session
-from apfjax.params import NUMERIC_FIELDS
+from apfjax.errors import SweepError
+from apfjax.files import atomic_write, make_folder, sha256_bytes, write_bytes
+from apfjax.manifest import FORMAT_VERSION, ChunkEntry, Manifest, ReferenceEntry, Session
 from apfjax.report import assets as report_assets
 from apfjax.report.build import REPORT, write_report
-from apfjax.run_folder import CHUNK_PATTERN, LOCK, MANIFEST, RunFolder, chunk_file
+from apfjax.run_folder import RunFolder, chunk_file
 from apfjax.scenarios import Scenarios
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep import outputs
 from apfjax.sweep import reference as stored_reference
+from apfjax.sweep.opening import new_manifest, now, open_folder, output_checksums, output_names, stale_outputs, verified_done
 from apfjax.sweep.options import SweepOptions
+from apfjax.sweep.sizing import prepare_sweep, resolve_options
 from apfjax.sweep.spec import SweepSpec
-
-OUTPUT_FILES = ("sweep.toml", "results.parquet", "summary.csv", "trajectories.rrd")
-REPORT_ADVICE = "move it away, or run without a report (report=False)"
 
 __all__ = ["FORMAT_VERSION", "SweepError", "SweepOptions", "SweepOutcome", "run_sweep"]
 
@@ -96,184 +90,7 @@ class SweepRun:
         self.manifest = self.folder.save(dataclasses.replace(self.manifest, **changes).with_done(self.done))
 
 
-def _now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-
-
-def _versions() -> dict:
-    import jax
-    import jaxlib
-    import numpy
-    import pyarrow
-
-    from apfjax import __version__
-
-    return {
-        "apfjax": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": numpy.__version__,
-        "pyarrow": pyarrow.__version__, "python": platform.python_version(),
-    }
-
-
-def _devices() -> list[str]:
-    import jax
-
-    return [f"{d.platform}:{d.id} {d.device_kind}" for d in jax.devices()]
-
-
-# ----------------------------------------------------------------------------- sizing
-
-
-def check_sweep_shape(spec: SweepSpec, limits: Limits) -> None:
-    """What the sweep file alone decides: grid points, headings and generated scenarios
-    (checked before any scenario is generated)."""
-    source = spec.path
-    sizing.check_grid(spec.grid_size, limits, source)
-    sizing.check_headings(spec.values("K"), limits, source, "grid.K" if any(a.name == "K" for a in spec.grid) else "params.K")
-    generated = sum(s.args.get("count", 3) for s in spec.sources if s.generator is not None)
-    sizing.check_scenario_count(generated, limits, source)
-    if spec.max_steps is not None:
-        sizing.check_work(spec.grid_size * generated, spec.max_steps, limits, source)  # before generating them
-
-
-def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: Limits, logged_runs: int = 0) -> chunking.ChunkLayout:
-    """Refuse the sweep (InputError, one line) if it exceeds ``limits`` or holds values its
-    dtype cannot compute faithfully; else its chunk layout."""
-    source = spec.path
-    sizing.check_scenarios(len(scenarios), scenarios.capacity, limits, source)
-    runs = spec.grid_size * len(scenarios)
-    sizing.check_work(runs, spec.max_steps, limits, source)
-    values = {f: np.array(spec.values(f), dtype=np.float64) for f in NUMERIC_FIELDS}
-    try:
-        sizing.check_numerics(scenarios, values, spec.dtype, source)
-    except InputError as exc:
-        field = exc.field
-        if any(a.name == field for a in spec.grid):
-            field = f"grid.{field}"
-        elif field in spec.params:
-            field = f"params.{field}"
-        raise InputError(exc.detail, source=source, field=field) from None
-    if logged_runs:
-        sizing.check_trajectories(logged_runs, spec.max_steps, limits, source, "record",
-                                  "log fewer runs per grid point (sweep_recorder(N))")
-    layout = chunking.layout_chunks(spec, len(scenarios), chunk_runs)
-    if sizing._over(len(layout), limits.chunks):
-        raise InputError(f"{chunk_runs:,} runs per chunk make {len(layout):,} chunks, above the limit {limits.chunks:,}; "
-                         f"use larger chunks ({sizing.LIFT})", source=source, field="chunk size")
-    return layout
-
-
-# ----------------------------------------------------------------------------- folder
-
-
-def check_folder(folder: RunFolder, manifest: Manifest, *, resume: bool, force: bool, fingerprint: str, dtype: str,
-                 chunk_runs: int | None, report: bool = False) -> None:
-    """Refuse (InputError) to start in a folder holding the apfjax sweep ``manifest``
-    unless ``force``, or ``resume`` of the same sweep in the same dtype and chunk size;
-    with ``report``, also a folder whose report.html apfjax did not write."""
-    out = folder.path
-    if report:
-        folder.check_listed(manifest, REPORT, REPORT_ADVICE)
-    if force:
-        return
-    if not resume:
-        if manifest.complete:
-            raise InputError("holds a finished sweep; use force=True to overwrite it", source=str(out), field="out")
-        raise InputError("holds an unfinished sweep; use resume=True to continue it or force=True to start over",
-                         source=str(out), field="out")
-    if manifest.fingerprint != fingerprint:
-        raise InputError("holds a different sweep (sweep file or scenario files changed); use force=True to start over",
-                         source=str(out), field="resume")
-    if manifest.dtype != dtype:
-        raise InputError(f"the sweep there runs in {manifest.dtype}; resume it in the same dtype"
-                         + (" (dtype='float64')" if manifest.dtype == "float64" else " (dtype='float32')"), source=str(out),
-                         field="resume")
-    started = manifest.chunks.chunk_size
-    if chunk_runs is not None and chunk_runs != started:
-        raise InputError(f"the sweep there was started with {started:,} runs per chunk, not {chunk_runs:,}; resume it "
-                         f"with the same chunk size (chunk_runs={started}, or leave chunk_runs and memory_mb out)",
-                         source=str(out), field="chunk_runs")
-
-
-def open_folder(folder: RunFolder, *, resume: bool, force: bool, fingerprint: str, dtype: str, chunk_runs: int | None,
-                log: Callable[[str], None], report: bool = False) -> Manifest | None:
-    """Lock ``folder`` (held until the caller releases it) and decide how to start (the
-    caller has already refused, with :meth:`RunFolder.inspect` and :func:`check_folder`,
-    what it could before the lock). Returns the manifest to resume from, or None for a
-    fresh start. With ``force`` the previous sweep's own files are removed (and nothing
-    else)."""
-    out = folder.path
-    make_folder(out)
-    folder.lock()
-    try:
-        previous = folder.inspect()  # again, under the lock: another process may have written it
-        if previous is None:
-            return None
-        check_folder(folder, previous, resume=resume, force=force, fingerprint=fingerprint, dtype=dtype, chunk_runs=chunk_runs,
-                     report=report)
-        if force:
-            n = folder.remove_owned(previous)
-            if n:
-                log(f"force: removed the {n} files of the previous sweep in {out} (nothing else)")
-            return None
-        folder.remove_stale_temporaries(previous)  # a killed process's half-written files
-        return previous
-    except BaseException:
-        folder.release()
-        raise
-
-
-def new_manifest(spec: SweepSpec, scenarios: Scenarios, layout: chunking.ChunkLayout, fingerprint: str,
-                 previous: Manifest | None, heatmaps: list[str]) -> Manifest:
-    """The write-ahead manifest: everything apfjax will write here is listed before it is."""
-    files = [MANIFEST, LOCK, stored_reference.FILE, *_output_names(heatmaps)]
-    if previous:  # keep claiming what an earlier session listed (a resumed sweep writes the same names)
-        files = list(dict.fromkeys([*previous.files, *files]))
-    return Manifest(
-        sweep=spec.name, fingerprint=fingerprint, dtype=spec.dtype, complete=False,
-        started=(previous.started or _now()) if previous else _now(),
-        versions=_versions(), devices=tuple(_devices()),
-        scenarios=len(scenarios), grid_points=spec.grid_size, runs=spec.grid_size * len(scenarios), max_steps=spec.max_steps,
-        files=tuple(files),
-        chunks=Chunks(total=len(layout), chunk_size=layout.chunk_runs, runs_per_chunk=max(c.runs for c in layout.chunks),
-                      shape=tuple(layout.chunks[0].shape), file_pattern=CHUNK_PATTERN),
-        sessions=previous.sessions if previous else (),
-        extra=previous.extra if previous else {},
-    )
-
-
-def verified_done(folder: RunFolder, previous: Manifest | None, layout: chunking.ChunkLayout, log) -> dict:
-    """{index: ChunkEntry} of the previous session's chunks whose files are intact
-    (checksum, range); a chunk that fails is said and computed again, never used."""
-    if not previous:
-        return {}
-    good = {}
-    for rec in previous.chunks.done:
-        chunk = layout.chunks[rec.index] if rec.index < len(layout) else None
-        if chunk is None or rec.grid != chunk.grid or rec.scenarios != chunk.scenarios:
-            log(f"chunk {rec.index}: its record does not match this sweep's chunks; computing it again")
-        elif folder.verify_chunk(rec) is None:
-            log(f"chunk {rec.index}: {rec.file} is missing or changed since it was written (checksum); computing it again")
-        else:
-            good[rec.index] = rec
-    return good
-
-
-def _output_names(heatmaps: list[str]) -> list[str]:
-    """The outputs of a finished sweep, relative to its folder (``heatmaps``: file names)."""
-    return [*OUTPUT_FILES, *(f"heatmaps/{h}" for h in heatmaps)]
-
-
-def output_checksums(out: Path, names: list[str]) -> dict:
-    """{name: SHA-256} of the outputs of ``names`` that exist."""
-    return {n: sha256_file(out / n) for n in names if (out / n).is_file()}
-
-
-def stale_outputs(folder: RunFolder, manifest: Manifest) -> list[str]:
-    """The outputs of a finished sweep that are missing or differ from their checksum."""
-    if not manifest.outputs:
-        return ["the outputs (no checksums recorded)"]
-    names = [*manifest.outputs, stored_reference.FILE]
-    return [n for n in names if not folder.intact(manifest, n)]
+# ----------------------------------------------------------------------------- reference
 
 
 def reference_for(out: Path, previous: Manifest | None, scenarios: Scenarios, log: Callable[[str], None]) -> tuple:
@@ -331,6 +148,7 @@ class _Background:
 
 def _existing(path: Path) -> Path | None:
     return path if path.is_file() else None
+
 
 
 # ----------------------------------------------------------------------------- chunks
@@ -448,60 +266,10 @@ def write_outputs(run: SweepRun, recorder=None, figures=None) -> tuple:
 # ----------------------------------------------------------------------------- the sweep
 
 
-@dataclasses.dataclass
-class PreparedSweep:
-    """A sweep checked against its limits and its out folder, with its scenarios and
-    chunk layout, before anything is written (:func:`prepare_sweep`)."""
-
-    spec: SweepSpec  # max_steps resolved, dtype as it will run
-    scenarios: Scenarios
-    sources: np.ndarray  # (S,) each scenario's source label
-    layout: chunking.ChunkLayout
-    fingerprint: str
-    folder: RunFolder
-    previous: Manifest | None  # the manifest of the sweep already in the folder
-    logged_runs: int
-    scenarios_s: float
 
 
-def _options(options: SweepOptions | None, changes: dict) -> SweepOptions:
-    try:
-        options = dataclasses.replace(options or SweepOptions(), **changes)
-    except TypeError as exc:
-        raise TypeError(f"{exc}; the options are the fields of apfjax.sweep.options.SweepOptions") from None
-    return options.checked()
 
 
-def prepare_sweep(spec: SweepSpec, out, options: SweepOptions | None = None, **changes) -> PreparedSweep:
-    """Phase *size*: everything :func:`run_sweep` checks before it writes (options,
-    limits, the out folder as it is now, the scenarios), and what follows from it; writes
-    nothing, takes no lock. ``changes``: fields of ``options`` to change. Raises
-    :class:`InputError` as :func:`run_sweep` does."""
-    o = _options(options, changes)
-    folder = RunFolder(out)
-    if o.dtype is not None:
-        spec = dataclasses.replace(spec, dtype=o.dtype)
-    check_sweep_shape(spec, o.limits)
-    previous = folder.inspect()
-    if o.resume and previous is not None and o.dtype is None and previous.dtype != spec.dtype:
-        spec = dataclasses.replace(spec, dtype=previous.dtype)  # resume as it was started
-    # The sweep as written (before max_steps is resolved, which follows from it); the dtype is checked on its own.
-    fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()
-    if previous is not None:  # refused before any scenario is generated and before the lock file is made
-        check_folder(folder, previous, resume=o.resume, force=o.force, fingerprint=fingerprint, dtype=spec.dtype,
-                     chunk_runs=o.chunk_runs, report=o.report)
-    t = time.perf_counter()
-    scenarios, sources = spec.load_sources()
-    spec = spec.with_max_steps(scenarios)
-    scenarios_s = time.perf_counter() - t
-    K = max(spec.values("K"))
-    chunk_runs = o.chunk_runs
-    if chunk_runs is None:
-        chunk_runs = (previous.chunks.chunk_size if o.resume and previous is not None
-                      else chunking.default_chunk_runs(K, scenarios.capacity, o.memory_mb))
-    logged = o.recorder.logged_runs(spec.grid_size, len(scenarios)) if o.recorder is not None else 0
-    layout = size_sweep(spec, scenarios, chunk_runs, o.limits, logged)
-    return PreparedSweep(spec, scenarios, sources, layout, fingerprint, folder, previous, logged, scenarios_s)
 
 
 def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = None, **changes) -> SweepOutcome:
@@ -516,14 +284,14 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
     :class:`SweepError` if a chunk comes out non-finite; a later ``resume`` completes.
     """
     t_start = time.perf_counter()
-    o = _options(options, changes)
+    o = resolve_options(options, changes)
     ready = prepare_sweep(spec, out, o)
     spec, scenarios, sources, layout, fingerprint = ready.spec, ready.scenarios, ready.sources, ready.layout, ready.fingerprint
     folder, log = ready.folder, o.log
     out = folder.path
     previous = open_folder(folder, resume=o.resume, force=o.force, fingerprint=fingerprint, dtype=spec.dtype,
                            chunk_runs=o.chunk_runs, log=log, report=o.report)
-    session = Session(started=_now(), resumed=previous is not None, finished=None, chunks_computed=0)
+    session = Session(started=now(), resumed=previous is not None, finished=None, chunks_computed=0)
     bundling = report_assets.make_in_background() if o.report else None  # the page's scripts, made beside the chunks
     try:
         heatmaps = [m.name(o.figure_format) for m in spec.heatmaps()]
@@ -582,10 +350,10 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
             "kernel_s": executor.kernel_s, **chunk_timings, **output_timings, "total_s": time.perf_counter() - t_start,
         }
         timings = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in timings.items()}
-        finished = _now()
+        finished = now()
         last = dataclasses.replace(run.manifest.sessions[-1], finished=finished, timings=timings)  # chunks were counted one by one
         run.save(complete=True, finished=finished, execution=executor.describe(), timings=timings,
-                 sessions=(*run.manifest.sessions[:-1], last), outputs=output_checksums(out, _output_names(heatmaps)),
+                 sessions=(*run.manifest.sessions[:-1], last), outputs=output_checksums(out, output_names(heatmaps)),
                  compile_cache={"folder": str(compile_cache.enabled_dir()) if compile_cache.enabled_dir() else None,
                                 "programs_loaded": cache["hits"] - cache0["hits"],
                                 "programs_written": cache["writes"] - cache0["writes"]},
