@@ -20,7 +20,7 @@ import numpy as np
 
 from apfjax import limits as sizing
 from apfjax.errors import InputError, short
-from apfjax.limits import Limits, largest_budget  # noqa: F401  (largest_budget: its old home)
+from apfjax.limits import Limits, largest_budget
 from apfjax.metrics import METRIC_NAMES, STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS, Params
 from apfjax.planner import simulate_batch_jit
@@ -97,6 +97,9 @@ def rollout(
         limits: what the call may cost (:class:`apfjax.limits.Limits`, as ``apfjax
             sweep`` and ``apfjax plan``; ``Limits.lifted()`` is their ``--allow-large``).
 
+    Compiled programs are kept in the persistent compile cache the command line uses
+    (:func:`use_compile_cache`), so a later process loads them instead of compiling.
+
     Raises :class:`~apfjax.errors.InputError` (``rollout: ARGUMENT: what``) before anything
     is compiled or allocated for an argument a scenario file or the command line would
     refuse (a non-finite coordinate, a negative radius, a start touching an obstacle,
@@ -110,6 +113,7 @@ def rollout(
     a near-tie between two headings can in principle go the other way.
     """
     scenarios, params, max_steps, dtype, cull = _checked(scenarios, params, max_steps, dtype, trajectories, cull, limits)
+    use_compile_cache()
     grid = params.grid_size is not None
     devices = tuple(jax.devices())
     S = len(scenarios)
@@ -150,6 +154,28 @@ def _as_argument(field):
 
 def _integer(value) -> bool:
     return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+_cache_decided = False
+
+
+def use_compile_cache() -> None:
+    """Switch on, once per process, the persistent compile cache that ``apfjax sweep`` and
+    ``apfjax plan`` use (:mod:`apfjax.compile_cache`), so that :func:`rollout` loads the
+    programs an earlier process compiled. Left off when ``APFJAX_COMPILE_CACHE=off``, when
+    it is already on, and when JAX's own persistent cache is configured in this process
+    (``jax_compilation_cache_dir``): apfjax never changes a cache the user chose. A folder
+    it cannot use is a warning, and the rollout compiles as without a cache."""
+    global _cache_decided
+    if _cache_decided:
+        return
+    _cache_decided = True
+    from apfjax import compile_cache
+
+    if compile_cache.enabled_dir() is not None or jax.config.jax_compilation_cache_dir:
+        return
+    if compile_cache.enable_compilation_cache() is not None:
+        compile_cache.listen()  # its hits and writes counted, as the sweep's
 
 
 def _checked(scenarios, params, max_steps, dtype, trajectories, cull, limits: Limits):

@@ -409,3 +409,37 @@ def test_swapped_entries_are_replaced_once_for_jaxs_own_reader(tmp_path):
     assert repaired.stdout == off and len(lines) == 1 and "compiled again and replaced" in lines[0], repaired.stderr
     again = run("on")
     assert again.stdout == off and again.stderr.strip() == ""
+
+
+_ROLLOUT = textwrap.dedent("""
+    import json, sys
+    import jax
+    if len(sys.argv) > 1:
+        jax.config.update("jax_compilation_cache_dir", sys.argv[1])  # the user's own JAX cache
+    import apfjax
+    from apfjax import compile_cache
+    sc = apfjax.paper_cases()
+    r = apfjax.rollout(sc, apfjax.Params(lam=0.1), max_steps=50, trajectories=False)
+    print(json.dumps({"counts": compile_cache.counts(), "dir": str(compile_cache.enabled_dir()),
+                      "jax_dir": jax.config.jax_compilation_cache_dir, "status": r.status.tolist()}))
+""")
+
+
+@pytest.mark.slow  # three fresh interpreters
+def test_rollout_loads_what_an_earlier_process_compiled(tmp_path):
+    cache = tmp_path / "cache"
+    env = {**os.environ, "APFJAX_COMPILE_CACHE": str(cache)}
+
+    def run(*args, env=env):
+        done = subprocess.run([sys.executable, "-c", _ROLLOUT, *args], capture_output=True, text=True, env=env, timeout=600)
+        assert done.returncode == 0, done.stderr
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    first, second = run(), run()
+    assert first["dir"].startswith(str(cache)) and first["counts"]["writes"] >= 1
+    assert second["counts"]["hits"] >= 1 and second["counts"]["writes"] == 0 and second["status"] == first["status"]
+    off = run(env={**env, "APFJAX_COMPILE_CACHE": "off"})
+    assert off["dir"] == "None" and off["counts"] == {"hits": 0, "writes": 0, "replaced": 0}
+    own = tmp_path / "users-own-jax-cache"
+    mine = run(str(own))  # a JAX cache the user set up: apfjax leaves it as it is
+    assert mine["dir"] == "None" and mine["jax_dir"] == str(own)
