@@ -35,7 +35,7 @@ PARAMS = dict(w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, kappa=0.5, w2_floor_ratio=
 BUDGET_RATIO = 1e6  # the budget never ends a run: a fixed workload, as benchmarks/throughput.py
 
 # consts layout (one array of the working dtype, so that every scalar in the kernel has that dtype)
-_LAM, _WA, _W2, _SIGMA, _KAPPA, _FLOOR, _STALL, _GOAL, _BUDGET, _ZERO, _ONE1, _TWO, _MTWO, _INF, _TOL = range(15)
+_LAM, _WA, _W2, _SIGMA, _KAPPA, _FLOOR, _STALL, _GOAL, _BUDGET, _ZERO, _ONE1, _TWO, _MTWO, _INF, _TOL, _WIDE, _WIDE_ABS = range(17)
 
 # ------------------------------------------------------------------ fast float32 exp
 
@@ -72,7 +72,11 @@ def _exp_neg_f32(x, out, bits):
         n = np.floor(a * _LOG2E + _HALF)
         r = (a - n * _C1) - n * _C2
         z = r * r
-        y = (((((_P0 * r + _P1) * r + _P2) * r + _P3) * r + _P4) * r + _P5) * z + r + _ONE
+        # 1 + r + z P(r), P's degree 5 by Estrin's scheme (a shorter dependency chain than Horner's)
+        q0 = _P5 + _P4 * r
+        q1 = _P3 + _P2 * r
+        q2 = _P1 + _P0 * r
+        y = (z * (q0 + z * (q1 + z * q2)) + r) + _ONE
         bits[k] = np.int32(n * _SCALE + _BIAS)
         out[k] = y
     for k in range(x.shape[0]):
@@ -111,11 +115,34 @@ def _pair(b, sx, sy, ux, uy):
 
 
 @numba.njit(fastmath=False, cache=True)
+def _fold_pairs(src, dst, b, sx, sy, count, ux, uy):
+    """Fold obstacles ``0 .. count-1`` (``count`` even; a padding slot is ``(inf, 0, 0)``)
+    into the running per-heading min ``src`` (K,), two obstacles a pass, each pass writing
+    the other buffer; returns the buffer that holds the result.
+
+    The ping-pong keeps every store unconditional: ``x[k] = v if v < x[k] else x[k]`` in
+    place is compiled to a masked store (``vmaskmovps``), which measured 6 times slower per
+    pair on this AMD CPU than a select into the other buffer, two obstacles a pass."""
+    for i in range(0, count, 2):
+        b0, sx0, sy0, b1, sx1, sy1 = b[i], sx[i], sy[i], b[i + 1], sx[i + 1], sy[i + 1]
+        for k in range(ux.shape[0]):
+            u, w = ux[k], uy[k]
+            v0 = _pair(b0, sx0, sy0, u, w)
+            v1 = _pair(b1, sx1, sy1, u, w)
+            m = v0 if v0 < v1 else v1
+            cur = src[k]
+            dst[k] = m if m < cur else cur
+        src, dst = dst, src
+    return src
+
+
+@numba.njit(fastmath=False, cache=True)
 def _run_scenario(s, start, goal, R, ox, oy, r2, inv, gap, n, ux, uy, c, steps, fast_exp, cull, record,
                   status_out, steps_out, stalls_out, headings_out, evaluated_out,
-                  ua, x, tot, bits, b, sx, sy, lb):
+                  ua, xa, xb, tot, bits, b, sx, sy, lb, ub, kb, ksx, ksy, dd, reach2, touch):
     """One scenario, all its steps. The present obstacles are ``ox[:n]`` ... (compacted);
-    the scratch arrays are the calling thread's."""
+    the scratch arrays (obstacle ones of M + 1 slots, for the padding slot) are the calling
+    thread's."""
     Kh = ux.shape[0]
     lam, w_a, w2 = c[_LAM], c[_WA], c[_W2]
     kappa, floor, stall_ratio, goal_ratio = c[_KAPPA], c[_FLOOR], c[_STALL], c[_GOAL]
@@ -139,6 +166,9 @@ def _run_scenario(s, start, goal, R, ox, oy, r2, inv, gap, n, ux, uy, c, steps, 
     floor_w2 = floor * w2
     stall_len = stall_ratio * lam
     goal_len = goal_ratio * lam
+    padded = n + n % 2
+    j = 0  # cull: the obstacle of least upper bound at the last step
+    b[n], sx[n], sy[n] = inf, zero, zero  # the padding slot of an odd count (no cull)
     for t in range(budget):
         # attractive: w_a (|g - p|^2 + lam^2) - 2 w_a lam u.(g - p)
         dgx, dgy = gx - px, gy - py
@@ -146,49 +176,45 @@ def _run_scenario(s, start, goal, R, ox, oy, r2, inv, gap, n, ux, uy, c, steps, 
         ax, ay = slope_a * dgx, slope_a * dgy
         for k in range(Kh):
             ua[k] = (offset + ax * ux[k]) + ay * uy[k]
-        # obstacle exponents: b_i + sx_i ux + sy_i uy, min over the present obstacles
+        # obstacle exponents b_i + sx_i ux + sy_i uy; x: their min over the present obstacles
         for i in range(n):
             dx, dy = px - ox[i], py - oy[i]
-            b[i] = ((((dx * dx + dy * dy) + lam2) - R2) - r2[i]) * inv[i]
+            dd[i] = dx * dx + dy * dy
+            b[i] = (((dd[i] + lam2) - R2) - r2[i]) * inv[i]
             sx[i] = (two_lam * dx) * inv[i]
             sy[i] = (two_lam * dy) * inv[i]
-        if n == 0:
-            for k in range(Kh):
-                x[k] = inf
-        elif not cull or n == 1:
-            for k in range(Kh):
-                x[k] = inf
-            for i in range(n):
-                bi, sxi, syi = b[i], sx[i], sy[i]
-                for k in range(Kh):
-                    v = _pair(bi, sxi, syi, ux[k], uy[k])
-                    x[k] = v if v < x[k] else x[k]
+        for k in range(Kh):
+            xa[k] = inf
+        near = 0
+        if not cull:
+            x = _fold_pairs(xa, xb, b, sx, sy, padded, ux, uy)
             evaluated += n
-        else:
-            # lb_i <= every computed exponent of obstacle i (see _lower_bounds); the obstacle
-            # j of least lb in full gives hi = max_k x_j(k) >= min_i x_i(k) at every k; an
-            # obstacle with lb_i > hi is above x_j at every heading and cannot be a minimum.
-            j = 0
+        elif n > 0:
+            # Bounds on every computed exponent of obstacle i over the headings (see
+            # _lower_bounds): lb_i <= x_i(k) <= ub_i. Any ub_j bounds min_i x_i(k) from above
+            # at every k, so an obstacle with lb_i > ub_j is never a minimum. j: the obstacle
+            # of least ub at the last step (ub's argmin is tracked on the way).
             for i in range(n):
                 si = np.sqrt(sx[i] * sx[i] + sy[i] * sy[i])
-                lb[i] = (b[i] - si) - tol * (abs(b[i]) + si)
-            for i in range(1, n):
-                if lb[i] < lb[j]:
-                    j = i
-            bj, sxj, syj = b[j], sx[j], sy[j]
-            for k in range(Kh):
-                x[k] = _pair(bj, sxj, syj, ux[k], uy[k])
-            hi = x[0]
-            for k in range(1, Kh):
-                hi = x[k] if x[k] > hi else hi
-            evaluated += 1
+                slack = tol * (abs(b[i]) + si)
+                lb[i] = (b[i] - si) - slack
+                ub[i] = (b[i] + si) + slack
+            hi = ub[j]
+            kept = 0
             for i in range(n):
-                if i != j and lb[i] <= hi:
-                    bi, sxi, syi = b[i], sx[i], sy[i]
-                    for k in range(Kh):
-                        v = _pair(bi, sxi, syi, ux[k], uy[k])
-                        x[k] = v if v < x[k] else x[k]
-                    evaluated += 1
+                if lb[i] <= hi:
+                    kb[kept], ksx[kept], ksy[kept] = b[i], sx[i], sy[i]
+                    kept += 1
+                if ub[i] < ub[j]:
+                    j = i
+                if dd[i] < reach2[i]:  # can be touched by this step
+                    touch[near] = i
+                    near += 1
+            kb[kept], ksx[kept], ksy[kept] = inf, zero, zero
+            x = _fold_pairs(xa, xb, kb, ksx, ksy, kept + kept % 2, ux, uy)
+            evaluated += kept
+        else:
+            x = xa
         # obstacle term w2cur exp(-x), exactly 0 when w2cur == 0; total; first minimum
         if w2cur > zero:
             if fast_exp:
@@ -203,17 +229,22 @@ def _run_scenario(s, start, goal, R, ox, oy, r2, inv, gap, n, ux, uy, c, steps, 
                 tot[k] = ua[k] + zero
         best = 0
         bv = tot[0]
-        for k in range(1, Kh):
+        for k in range(1, Kh):  # the first minimum (a strict <)
             if tot[k] < bv:
                 bv = tot[k]
                 best = k
         nx, ny = px + lam * ux[best], py + lam * uy[best]
         # status: collided (strict), then reached
-        collided = False
-        for i in range(n):
-            dx, dy = nx - ox[i], ny - oy[i]
-            if np.sqrt(dx * dx + dy * dy) < gap[i]:
-                collided = True
+        hits = 0
+        if cull:  # only the obstacles this step can reach (reach2: see _lower_bounds)
+            for q in range(near):
+                i = touch[q]
+                dx, dy = nx - ox[i], ny - oy[i]
+                hits += 1 if np.sqrt(dx * dx + dy * dy) < gap[i] else 0
+        else:
+            for i in range(n):
+                dx, dy = nx - ox[i], ny - oy[i]
+                hits += 1 if np.sqrt(dx * dx + dy * dy) < gap[i] else 0
         ex, ey = nx - gx, ny - gy
         reached = np.sqrt(ex * ex + ey * ey) <= goal_len
         fx, fy = nx - qx, ny - qy
@@ -225,7 +256,7 @@ def _run_scenario(s, start, goal, R, ox, oy, r2, inv, gap, n, ux, uy, c, steps, 
             headings_out[s, t] = best
         qx, qy = px, py
         px, py = nx, ny
-        if collided:
+        if hits:
             status = 1
             break
         if reached:
@@ -252,18 +283,26 @@ def _rollout_kernel(start, goal, R, oxy, orad, oinfl, omask, ux, uy, c, steps, f
     for ch in numba.prange(chunks):
         # one thread's scratch, allocated once for its chunk of scenarios
         ua = np.empty(Kh, dt)
-        x = np.empty(Kh, dt)
+        xa = np.empty(Kh, dt)
+        xb = np.empty(Kh, dt)
         tot = np.empty(Kh, dt)
         bits = np.empty(Kh, np.int32)
-        ox = np.empty(M, dt)
-        oy = np.empty(M, dt)
-        r2 = np.empty(M, dt)
-        inv = np.empty(M, dt)
-        gap = np.empty(M, dt)
-        b = np.empty(M, dt)
-        sx = np.empty(M, dt)
-        sy = np.empty(M, dt)
-        lb = np.empty(M, dt)
+        ox = np.empty(M + 1, dt)
+        oy = np.empty(M + 1, dt)
+        r2 = np.empty(M + 1, dt)
+        inv = np.empty(M + 1, dt)
+        gap = np.empty(M + 1, dt)
+        b = np.empty(M + 1, dt)
+        sx = np.empty(M + 1, dt)
+        sy = np.empty(M + 1, dt)
+        lb = np.empty(M + 1, dt)
+        ub = np.empty(M + 1, dt)
+        kb = np.empty(M + 1, dt)
+        ksx = np.empty(M + 1, dt)
+        ksy = np.empty(M + 1, dt)
+        dd = np.empty(M + 1, dt)
+        reach2 = np.empty(M + 1, dt)
+        touch = np.empty(M + 1, np.int64)
         lo = ch * S // chunks
         hi = (ch + 1) * S // chunks
         for s in range(lo, hi):
@@ -276,9 +315,12 @@ def _rollout_kernel(start, goal, R, oxy, orad, oinfl, omask, ux, uy, c, steps, f
                     w = sigma * oinfl[s, i]
                     inv[n] = c[_ONE1] / (w * w)  # 1 / (sigma s_i)^2
                     gap[n] = R[s] + orad[s, i]
+                    reach = (gap[n] + c[_LAM]) * c[_WIDE] + c[_WIDE_ABS]
+                    reach2[n] = reach * reach
                     n += 1
             _run_scenario(s, start[s], goal[s], R[s], ox, oy, r2, inv, gap, n, ux, uy, c, steps, fast_exp, cull, record,
-                          status_out, steps_out, stalls_out, headings_out, evaluated_out, ua, x, tot, bits, b, sx, sy, lb)
+                          status_out, steps_out, stalls_out, headings_out, evaluated_out,
+                          ua, xa, xb, tot, bits, b, sx, sy, lb, ub, kb, ksx, ksy, dd, reach2, touch)
 
 
 def rollout_numba(sc, params: dict, steps: int, dtype=np.float32, fast_exp: bool = True, cull: bool = True,
@@ -295,12 +337,13 @@ def rollout_numba(sc, params: dict, steps: int, dtype=np.float32, fast_exp: bool
     dtype = np.dtype(dtype).type
     f = lambda v: np.ascontiguousarray(np.asarray(v, dtype))  # noqa: E731
     u = heading_table(K).astype(dtype)
-    c = np.zeros(15, dtype)
+    c = np.zeros(17, dtype)
     for slot, name in ((_LAM, "lam"), (_WA, "w_a"), (_W2, "w2"), (_SIGMA, "sigma"), (_KAPPA, "kappa"), (_FLOOR, "w2_floor_ratio"),
                        (_STALL, "stall_ratio"), (_GOAL, "goal_ratio")):
         c[slot] = params[name]
     c[_BUDGET], c[_ZERO], c[_ONE1], c[_TWO], c[_MTWO], c[_INF] = budget_ratio, 0.0, 1.0, 2.0, -2.0, np.inf
-    c[_TOL] = 64 * np.finfo(dtype).eps  # the lower bounds' slack (_lower_bounds)
+    c[_TOL] = 64 * np.finfo(dtype).eps  # the exponent bounds' slack (_lower_bounds)
+    c[_WIDE], c[_WIDE_ABS] = 1 + 1e-3, 1e-3  # the reach of a step, widened (_lower_bounds)
     S, M = sc.obstacle_mask.shape
     status = np.empty(S, np.int32)
     taken = np.empty(S, np.int32)
