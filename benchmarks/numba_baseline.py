@@ -389,6 +389,56 @@ def _apfjax_rollout(sc, steps, dtype):
     return apfjax.rollout(sc, apfjax.Params(**PARAMS, budget_ratio=BUDGET_RATIO), max_steps=steps, dtype=dtype, trajectories=True)
 
 
+def dense_scenes(n: int, seed: int = 0, capacity: int = 100):
+    """``n`` crowded scenes for the cull's exactness: 60 to ``capacity`` obstacles (the rest
+    padding slots) of radius 0.1 to 0.6 and influence 0.5 to 2 in a 10 x 10 arena, robot
+    radius 0.1 to 0.4, start and goal clear of them."""
+    from apfjax.scenarios import Scenarios
+
+    rng = np.random.default_rng(seed)
+    records = []
+    for i in range(n):
+        R = float(rng.uniform(0.1, 0.4))
+        start, goal = rng.uniform(0, 2, 2), rng.uniform(8, 10, 2)
+        obstacles = []
+        for _ in range(int(rng.integers(60, capacity + 1))):
+            x, y, r, s = *rng.uniform(0, 10, 2), rng.uniform(0.1, 0.6), rng.uniform(0.5, 2.0)
+            if min(np.hypot(x - start[0], y - start[1]), np.hypot(x - goal[0], y - goal[1])) > R + r + 0.05:
+                obstacles.append([float(x), float(y), float(r), float(s)])
+        records.append({"name": f"dense{i}", "start": start.tolist(), "goal": goal.tolist(), "robot_radius": R, "obstacles": obstacles})
+    return Scenarios.from_records(records, capacity=capacity)
+
+
+def check_dense(n: int = 200, steps: int = 150) -> dict:
+    """Crowded scenes (:func:`dense_scenes`) at the benchmark parameters and at wide fields
+    (sigma 1.5, w2 100: many obstacles near the min at once): float64 decisions equal
+    apfjax's; the cull changes no bit in float64 or float32 (np.exp and fast exp)."""
+    import apfjax
+
+    out = {}
+    sc = dense_scenes(n, seed=7)
+    for label, params in (("benchmark params", PARAMS), ("sigma 1.5, w2 100", {**PARAMS, "sigma": 1.5, "w2": 100.0})):
+        ref = apfjax.rollout(sc, apfjax.Params(**params, budget_ratio=BUDGET_RATIO), max_steps=steps, dtype="float64", trajectories=True)
+        full = rollout_numba(sc, params, steps, np.float64, cull=False, details=True)
+        culled = rollout_numba(sc, params, steps, np.float64, cull=True, details=True)
+        equal_ref = int(np.sum((full[0] == ref.status) & (full[1] == ref.steps) & (full[2] == ref.stall_events) & (full[3] == ref.heading).all(axis=1)))
+        same = {"float64": all(np.array_equal(a, b) for a, b in zip(full[:4], culled[:4]))}
+        for fast in (False, True):
+            a = rollout_numba(sc, params, steps, np.float32, fast_exp=fast, cull=False, details=True)
+            b = rollout_numba(sc, params, steps, np.float32, fast_exp=fast, cull=True, details=True)
+            same[f"float32{' fast exp' if fast else ''}"] = all(np.array_equal(p, q) for p, q in zip(a[:4], b[:4]))
+        row = {"dense scenes": label, "scenarios": n, "steps": steps, "statuses (reached, collided, timeout)": np.bincount(full[0], minlength=3).tolist(),
+               "stall events": int(full[2].sum()), "f64 runs equal apfjax (status, steps, stalls, every heading)": f"{equal_ref}/{n}",
+               "cull == no cull (bits)": same, "f64 pairs evaluated, cull / all": float(culled[4].sum() / full[4].sum())}
+        out[label] = row
+        for key, value in row.items():
+            print(f"  {key}: {value}")
+        print(flush=True)
+        assert equal_ref == n, f"dense, {label}: float64 decisions differ from apfjax ({equal_ref}/{n} runs equal)"
+        assert all(same.values()), f"dense, {label}: the cull changed a result {same}"
+    return out
+
+
 def check(n: int = 300, steps: int = 150) -> dict:
     """float64: every decision equal apfjax's; cull on and off the same bits (both dtypes);
     float32: agreement fractions. Asserts the exact parts, returns the counts."""
@@ -505,6 +555,7 @@ def main() -> None:
         print(exp_error())
     if args.check:
         check(args.check_scenarios, args.check_steps)
+        check_dense(max(1, args.check_scenarios * 2 // 3), args.check_steps)
     if args.time:
         rows = time_all(args.scenarios, args.steps, args.repeats)
         print()
