@@ -57,13 +57,17 @@ _BIAS = np.float32(1065353216.0)  # 127 * 2^23
 @numba.njit(fastmath=False, cache=True)
 def _exp_neg_f32(x, out, bits):
     """``out[k] = exp(-x[k])`` for float32 ``x`` (K,), ``+inf`` giving 0; ``bits``: (K,)
-    int32 scratch. Two branch-free loops that LLVM vectorises: range reduction, the
-    polynomial and the exponent's bit pattern (made in float32, exact, then converted),
-    then the scale by ``2^n`` through an int32 -> float32 view.
+    int32 scratch. Two branch-free loops that LLVM vectorises (8 lanes, AVX2): the range
+    reduction, the polynomial and the bit pattern of ``2^n`` (formed in float32, where
+    ``n 2^23 + 127 2^23`` is exact, then converted), then the scale by ``2^n`` through an
+    int32 -> float32 view of the scratch.
 
-    Measured max relative error against ``np.exp`` in float64 (``--exp-error``: every
-    float32 in [-87.3, 30], 2^31 ... all of them, about 1.5e9 arguments on that range):
-    see :func:`exp_error`; 1.19e-7 (about 1 float32 ulp; np.exp in float32: 6.0e-8).
+    Measured max relative error against ``np.exp`` in float64 (:func:`exp_error`, 2e7
+    float32 arguments ``a = -x`` in [-87.3, 30], half random, half an even grid): 8.2e-8,
+    about 0.7 of a float32 ulp (libm ``expf``, which the kernel's float32 ``np.exp`` calls:
+    6.0e-8; NumPy's own float32 ``np.exp``: 2.1e-7). Below ``a = -87.34`` it gives 0 where
+    ``expf`` gives subnormals down to -103.3: ``w2cur`` times those is far below one ulp
+    of any total potential here.
     """
     fbits = bits.view(np.float32)
     for k in range(x.shape[0]):
@@ -91,17 +95,26 @@ def _exp_neg_array(x):
     return out
 
 
-def exp_error(lo: float = -87.3, hi: float = 30.0, n: int = 20_000_000, seed: int = 0) -> dict:
-    """Max relative error of :func:`_exp_neg_f32` (and of ``np.exp`` in float32) against
-    ``np.exp`` in float64 over ``exp(a)``, ``a`` in [lo, hi]: ``n`` random float32 plus an
-    even grid of the same size."""
+@numba.njit(fastmath=False, cache=True)
+def _exp_libm_array(a):
+    out = np.empty_like(a)
+    for k in range(a.shape[0]):
+        out[k] = np.exp(a[k])  # what the kernel's np.exp calls in float32 (libm expf)
+    return out
+
+
+def exp_error(lo: float = -87.3, hi: float = 30.0, n: int = 10_000_000, seed: int = 0) -> dict:
+    """Max relative error of :func:`_exp_neg_f32`, of libm's ``expf`` (the kernel's float32
+    ``np.exp``) and of NumPy's float32 ``np.exp`` against ``np.exp`` in float64, over
+    ``exp(a)``, ``a`` in [lo, hi]: ``n`` random float32 plus an even grid of the same size.
+    Exponents here run from about -(R^2 + r^2) / (sigma s)^2 (a candidate inside an
+    obstacle) up, so ``exp(-x)`` needs ``a <= 30`` or so; below -87.3 the fast exp gives 0."""
     rng = np.random.default_rng(seed)
     a = np.concatenate([rng.uniform(lo, hi, n), np.linspace(lo, hi, n)]).astype(np.float32)
     exact = np.exp(a.astype(np.float64))
-    fast = _exp_neg_array(-a).astype(np.float64)
-    libm = np.exp(a).astype(np.float64)
-    rel = lambda v: float(np.max(np.abs(v - exact) / exact))  # noqa: E731
-    return {"range": (lo, hi), "arguments": int(a.size), "fast": rel(fast), "np.exp float32": rel(libm)}
+    rel = lambda v: float(np.max(np.abs(v.astype(np.float64) - exact) / exact))  # noqa: E731
+    return {"range": (lo, hi), "arguments": int(a.size), "fast exp": rel(_exp_neg_array(-a)), "libm expf": rel(_exp_libm_array(a)),
+            "numpy float32 exp": rel(np.exp(a))}
 
 
 # ------------------------------------------------------------------ the kernel
@@ -365,18 +378,26 @@ def _lower_bounds():
     At position p, obstacle i's exponent at heading k is computed as
     ``v_ik = fl(fl(b_i + fl(sx_i ux_k)) + fl(sy_i uy_k))`` from the per-step numbers
     ``b_i, sx_i, sy_i`` (the same numbers and the same expression with and without the
-    cull). In exact arithmetic ``sx ux + sy uy >= -|s| |u_k|`` and ``|u_k| <= 1 + eps``
-    (the table rounded to the dtype); the three roundings move the value by at most
-    ``~3 eps (|b| + |sx ux| + |sy uy|) <= 3 eps (|b| + 1.5 |s|)``. So
-    ``v_ik >= b_i - |s_i| - 8 eps (|b_i| + |s_i|)`` for every k, and
-    ``lb_i = (b_i - |s_i|) - 64 eps (|b_i| + |s_i|)``, computed with its own few roundings
-    (``|s_i|`` by sqrt), is still below every ``v_ik``.
-    The obstacle j of least ``lb`` is evaluated at every heading, ``hi = max_k v_jk``.
-    An obstacle with ``lb_i > hi`` has ``v_ik > hi >= v_jk >= min over the kept ones`` at every
-    k: it is never the minimum, and leaving it out leaves each heading's min, a value
-    (the order of a min of non-NaN numbers does not change it; ``-0`` and ``+0`` both give
-    ``exp(0) = 1``), exactly as it was. So the potentials, headings, statuses are the
-    same bits. Collision and goal tests still look at every present obstacle.
+    cull: :func:`_pair`, no fused multiply-add). In exact arithmetic
+    ``|sx ux + sy uy| <= |s| |u_k|`` and ``|u_k| <= 1 + eps`` (the table rounded to the
+    dtype); the three roundings move the value by at most
+    ``~3 eps (|b| + |sx ux| + |sy uy|) <= 3 eps (|b| + 1.5 |s|)``. So for every k
+    ``b_i - |s_i| - 8 eps (|b_i| + |s_i|) <= v_ik <= b_i + |s_i| + 8 eps (|b_i| + |s_i|)``,
+    and ``lb_i = (b_i - |s_i|) - 64 eps (|b_i| + |s_i|)``, ``ub_i = (b_i + |s_i|) + 64 eps (...)``,
+    computed with their own few roundings (``|s_i|`` by a sqrt, a few eps relative), still
+    bracket every ``v_ik``.
+    For any obstacle j, ``ub_j >= v_jk >= min_i v_ik`` at every k. An obstacle with
+    ``lb_i > ub_j`` has ``v_ik > ub_j >= v_jk`` at every k: it is never the minimum (j is
+    kept, as ``lb_j <= b_j <= ub_j``), and leaving it out leaves each heading's min, a
+    value (the order of a min of non-NaN numbers does not change it; ``-0`` and ``+0``
+    both give ``exp(0) = 1``), exactly as it was. So the potentials, headings, statuses are
+    the same bits. j is the obstacle of least ``ub`` at the step before (any j is exact; a
+    good one keeps few: about 1.3 of 10 and 3.4 of 100 per step in the benchmark scenes).
+
+    The collision test after the step looks only at the obstacles with
+    ``|p - o_i|^2 < ((R + r_i + lam) (1 + 1e-3) + 1e-3)^2``: a step of length ``lam``
+    cannot come within ``R + r_i`` of the others, by a margin far above the rounding of
+    ``p + lam u``, the squares and the sqrt (for coordinates below about 1e3 in float32).
     """
 
 
@@ -483,7 +504,8 @@ def check(n: int = 300, steps: int = 150) -> dict:
 
 def time_all(scenarios: int = 4096, steps: int = 100, repeats: int = 3) -> list[dict]:
     """float32 scenario-steps/s of apfjax (benchmarks/throughput.py's compiled fixed-workload
-    runner) and the Numba variants, interleaved in one process, best of ``repeats``."""
+    runner) and the Numba variants, interleaved in one process, best of ``repeats`` (wall
+    time, and process CPU time: per CPU-second is the fairer figure on a loaded machine)."""
     import common
     import jax
 
@@ -510,17 +532,22 @@ def time_all(scenarios: int = 4096, steps: int = 100, repeats: int = 3) -> list[
             fns[name] = (lambda kw=kw: rollout_numba(sc, PARAMS, steps, np.float32, **kw))
             fns[name]()  # warm
         best = {name: math.inf for name in fns}
+        cpu = {name: math.inf for name in fns}
         for _ in range(repeats):  # interleaved
             for name, fn in fns.items():
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 fn()
                 best[name] = min(best[name], time.perf_counter() - t)
+                cpu[name] = min(cpu[name], time.process_time() - c)
         rate = {name: scenarios * steps / s for name, s in best.items()}
+        per_cpu = {name: scenarios * steps / s for name, s in cpu.items()}
         for name in fns:
             rows.append({"obstacles": M, "implementation": name, "M scenario-steps/s": f"{rate[name] / 1e6:.3f}",
-                         "x apfjax": f"{rate[name] / rate['apfjax']:.2f}", "best s": f"{best[name]:.3f}",
+                         "x apfjax": f"{rate[name] / rate['apfjax']:.2f}", "M per CPU-s": f"{per_cpu[name] / 1e6:.3f}",
+                         "x apfjax (CPU)": f"{per_cpu[name] / per_cpu['apfjax']:.2f}", "best s": f"{best[name]:.3f}",
                          "compile s": f"{compile_s:.1f}" if name == "apfjax" else ""})
-            print(f"M={M} {name}: {rate[name] / 1e6:.3f} M/s ({rate[name] / rate['apfjax']:.2f}x apfjax)", flush=True)
+            print(f"M={M} {name}: {rate[name] / 1e6:.3f} M/s ({rate[name] / rate['apfjax']:.2f}x apfjax), "
+                  f"{per_cpu[name] / 1e6:.3f} M per CPU-s ({per_cpu[name] / per_cpu['apfjax']:.2f}x)", flush=True)
     return rows
 
 
@@ -559,7 +586,7 @@ def main() -> None:
     if args.time:
         rows = time_all(args.scenarios, args.steps, args.repeats)
         print()
-        print(common.table(rows, ["obstacles", "implementation", "M scenario-steps/s", "x apfjax", "best s", "compile s"]))
+        print(common.table(rows, ["obstacles", "implementation", "M scenario-steps/s", "x apfjax", "M per CPU-s", "x apfjax (CPU)", "best s", "compile s"]))
         path = common.write("numba_baseline", {"scenarios": args.scenarios, "steps": args.steps, "rows": rows})
         print(f"\nwrote {path}")
 
