@@ -272,13 +272,9 @@ def _check_runs(cols: dict, table, G: int, S: int, results: Path) -> None:
     """InputError naming the column when the results do not hold every (grid point,
     scenario) run once, or hold a count that is negative or missing, or a scenario index
     outside the sweep's."""
-    import pyarrow.compute as pc
+    from apfjax.sweep.outputs import checked_status
 
-    for name, kind in METRIC_KINDS.items():
-        if kind == "count" and name in cols:
-            column = table.column(name)
-            if column.null_count or (len(column) and pc.min(column).as_py() < 0):
-                raise InputError("holds a count that is negative or missing", source=str(results), field=name)
+    checked_status(table, results, [name for name, kind in METRIC_KINDS.items() if kind == "count" and name in cols])
     s = np.asarray(cols["scenario_index"], dtype=np.int64)
     if len(s) and (s.min() < 0 or s.max() >= S):
         raise InputError(f"holds a value the sweep does not have (scenario_index outside 0..{S - 1})", source=str(results))

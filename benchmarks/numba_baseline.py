@@ -507,18 +507,7 @@ def time_all(scenarios: int = 4096, steps: int = 100, repeats: int = 3) -> list[
     runner) and the Numba variants, interleaved in one process, best of ``repeats`` (wall
     time, and process CPU time: per CPU-second is the fairer figure on a loaded machine)."""
     import common
-    import jax
-
-    import apfjax
-    from apfjax import planner
-
-    def apfjax_runner(sc, steps):  # as benchmarks/throughput.py's
-        p = apfjax.Params(**PARAMS, budget_ratio=BUDGET_RATIO).as_arrays("float32")
-        batch = common.sharded(sc.batch("float32"))
-        t = time.perf_counter()
-        compiled = planner.simulate_batch_jit.lower(batch, p, max_steps=steps, trajectories=False).compile()
-        compile_s = time.perf_counter() - t
-        return (lambda: jax.block_until_ready(compiled(batch, p)[0])), compile_s
+    from throughput import apfjax_runner  # the same parameters (PARAMS) and fixed workload
 
     variants = {"numba": dict(cull=False, fast_exp=False), "numba cull": dict(cull=True, fast_exp=False),
                 "numba cull + fast exp": dict(cull=True, fast_exp=True), "numba fast exp": dict(cull=False, fast_exp=True)}

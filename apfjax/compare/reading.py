@@ -17,6 +17,7 @@ from apfjax.manifest import Manifest
 from apfjax.metrics import METRIC_KINDS
 from apfjax.params import UNUSED_BY_VARIANT
 from apfjax.run_folder import MANIFEST, RunFolder
+from apfjax.sweep.outputs import checked_status
 from apfjax.sweep.spec import ALL_PARAMS
 
 RESULTS, SWEEP, REFERENCE = "results.parquet", "sweep.toml", "reference.parquet"
@@ -114,24 +115,16 @@ def _read_results(path: Path) -> tuple:
     extra = ["source"] if "source" in names_in else []
     counts = [c for c, kind in METRIC_KINDS.items() if kind == "count" and c in names_in]  # checked: integers >= 0
     columns = [*ID_COLUMNS, *extra, *params, *counts]
-    statuses = pa.array(list(OUTCOMES), pa.string())
     points, names = {}, {}
     gs, ss, codes = [], [], []
     try:
         for batch in pf.iter_batches(columns=columns, batch_size=65536):
             g = np.asarray(batch.column("grid_index"), dtype=np.int64)
             s = np.asarray(batch.column("scenario_index"), dtype=np.int64)
-            code = pc.index_in(batch.column("status"), value_set=statuses)
-            if code.null_count:
-                bad = batch.column("status").filter(pc.is_null(code)).to_pylist()[0]
-                raise InputError(f"a status is {short(bad)}, not one of {', '.join(OUTCOMES)}", source=str(path), field="status")
-            for c in counts:
-                column = batch.column(c)
-                if column.null_count or (len(column) and pc.min(column).as_py() < 0):
-                    raise InputError("holds a count that is negative or missing", source=str(path), field=c)
+            code = checked_status(batch, path, counts)
             gs.append(g)
             ss.append(s)
-            codes.append(np.asarray(code, dtype=np.int8))
+            codes.append(code)
             for values, store, cols in ((g, points, params), (s, names, ["scenario", *extra])):
                 uniq, first = np.unique(values, return_index=True)
                 new = [(int(u), int(i)) for u, i in zip(uniq, first) if int(u) not in store]

@@ -21,6 +21,7 @@ from apfjax.manifest import Manifest
 from apfjax.run_folder import LOCK, RunFolder
 
 REPORT = "report.html"
+REPORT_ADVICE = "move it away, or run without a report (report=False)"  # for a report.html apfjax did not write
 COMPARE_CSV = REPORTED_CSV  # the comparisons a report shows
 FILE_NOTES = {
     "results.parquet": "one row per run: parameters, outcome and metrics, the shortest-path reference",
@@ -249,7 +250,7 @@ def write_report(folder) -> tuple[Path, dict]:
         manifest = run_folder.read()  # again, under the lock
         if manifest is None or not manifest.complete:
             raise InputError("changed while apfjax report waited for it; run apfjax report again", source=str(folder))
-        run_folder.check_listed(manifest, REPORT, "move it away, or run without a report (report=False)")
+        run_folder.check_listed(manifest, REPORT, REPORT_ADVICE)
         report = gather(run_folder, manifest=manifest)
         if REPORT not in manifest.files:
             manifest = run_folder.save(manifest.with_files([REPORT]))  # listed before written

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from apfjax import plots
-from apfjax.errors import InputError, short
+from apfjax.errors import InputError
 from apfjax.metrics import STATUS_NAMES
 from apfjax.stats import wilson_interval
-from apfjax.sweep.outputs import by_source, pooled
+from apfjax.sweep.outputs import by_source, checked_status, pooled
 from apfjax.sweep.spec import ALL_PARAMS, POOLED
 from apfjax.tables import format_value
 
@@ -160,21 +160,6 @@ def _edges(lo: float, hi: float, integer: bool) -> np.ndarray:
     return np.linspace(lo, hi, BINS + 1)
 
 
-def _check_values(batch, path: Path) -> None:
-    """InputError naming the column when a batch of results holds a status that is not
-    one of the outcomes, or a count that is negative or missing."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    code = pc.index_in(batch.column("status"), value_set=pa.array(list(STATUS_NAMES), pa.string()))
-    if code.null_count:
-        bad = batch.column("status").filter(pc.is_null(code)).to_pylist()[0]
-        raise InputError(f"a status is {short(bad)}, not one of {', '.join(STATUS_NAMES)}", source=str(path), field="status")
-    column = batch.column("steps")
-    if column.null_count or (len(column) and pc.min(column).as_py() < 0):
-        raise InputError("holds a count that is negative or missing", source=str(path), field="steps")
-
-
 def scan_results(path: Path, spec, S: int, wanted: set) -> dict:
     """One pass over ``results.parquet`` (batch by batch) for what the report needs besides
     the summary: per metric of DISTRIBUTIONS its finite range, and (status, steps) of the
@@ -196,7 +181,7 @@ def scan_results(path: Path, spec, S: int, wanted: set) -> dict:
         if not (np.array_equal(g, rows // S) and np.array_equal(s, rows % S)):
             raise InputError("is not one row per (grid point, scenario) in order", source=str(path))
         offset += len(g)
-        _check_values(batch, path)
+        checked_status(batch, path, ["steps"])
         for c in names:
             v = batch.column(c).to_numpy(zero_copy_only=False).astype(float)
             v = v[np.isfinite(v)]

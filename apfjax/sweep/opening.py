@@ -13,7 +13,7 @@ from typing import Callable
 from apfjax.errors import InputError
 from apfjax.files import make_folder, sha256_file
 from apfjax.manifest import Chunks, Manifest
-from apfjax.report.build import REPORT
+from apfjax.report.build import REPORT, REPORT_ADVICE
 from apfjax.run_folder import CHUNK_PATTERN, LOCK, MANIFEST, RunFolder
 from apfjax.scenarios import Scenarios
 from apfjax.sweep import chunks as chunking
@@ -21,7 +21,6 @@ from apfjax.sweep import reference as stored_reference
 from apfjax.sweep.spec import SweepSpec
 
 OUTPUT_FILES = ("sweep.toml", "results.parquet", "summary.csv", "trajectories.rrd")
-REPORT_ADVICE = "move it away, or run without a report (report=False)"
 
 __all__ = ["OUTPUT_FILES", "check_folder", "new_manifest", "now", "open_folder", "output_checksums", "output_names", "stale_outputs",
            "verified_done"]

@@ -150,7 +150,6 @@ def _existing(path: Path) -> Path | None:
     return path if path.is_file() else None
 
 
-
 # ----------------------------------------------------------------------------- chunks
 
 
@@ -182,9 +181,8 @@ def run_chunks(run: SweepRun, executor, progress: bool, recorder=None) -> dict:
             data = sink.getvalue().to_pybytes()
             write_bytes(out / chunk_file(chunk.index), data)
             done[chunk.index] = ChunkEntry(chunk.index, sha256_bytes(data), chunk.runs, chunk.grid, chunk.scenarios)
-            last = run.manifest.sessions[-1]
-            changes = {"timings": {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s},
-                       "sessions": (*run.manifest.sessions[:-1], dataclasses.replace(last, chunks_computed=last.chunks_computed + 1))}
+            counted = run.manifest.with_last_session(chunks_computed=run.manifest.sessions[-1].chunks_computed + 1)
+            changes = {"timings": {"compile_s": executor.compile_s, "kernel_s": executor.kernel_s}, "sessions": counted.sessions}
             job = run.reference_job
             if job is not None and job.succeeded() and run.manifest.reference is None:  # kept, should the run stop now
                 changes["reference"] = job.result()[1]
@@ -266,12 +264,6 @@ def write_outputs(run: SweepRun, recorder=None, figures=None) -> tuple:
 # ----------------------------------------------------------------------------- the sweep
 
 
-
-
-
-
-
-
 def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = None, **changes) -> SweepOutcome:
     """Run ``spec`` into folder ``out`` and write every output.
 
@@ -351,9 +343,9 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
         }
         timings = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in timings.items()}
         finished = now()
-        last = dataclasses.replace(run.manifest.sessions[-1], finished=finished, timings=timings)  # chunks were counted one by one
+        ended = run.manifest.with_last_session(finished=finished, timings=timings)  # its chunks were counted one by one
         run.save(complete=True, finished=finished, execution=executor.describe(), timings=timings,
-                 sessions=(*run.manifest.sessions[:-1], last), outputs=output_checksums(out, output_names(heatmaps)),
+                 sessions=ended.sessions, outputs=output_checksums(out, output_names(heatmaps)),
                  compile_cache={"folder": str(compile_cache.enabled_dir()) if compile_cache.enabled_dir() else None,
                                 "programs_loaded": cache["hits"] - cache0["hits"],
                                 "programs_written": cache["writes"] - cache0["writes"]},
