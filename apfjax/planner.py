@@ -317,6 +317,8 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
     def batched(b, p):
         if cull_layout is not None:
             return _simulate_culled(b, p, max_steps=max_steps, trajectories=trajectories, grid=grid, cull_layout=cull_layout)
+        if not trajectories:
+            return _simulate_until_done(b, p, max_steps=max_steps, grid=grid)
         run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
         over_scenarios = jax.vmap(run, in_axes=(0, None))
         return jax.vmap(over_scenarios, in_axes=(None, 0))(b, p) if grid else over_scenarios(b, p)
@@ -335,6 +337,51 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
 
 
 CULL_BLOCK = 8  # steps per block of near obstacles in _simulate_culled
+STAGE_BLOCK = 8  # steps of the metrics-only rollout between its checks for a run still stepping
+
+
+def _lanes(batch: ScenarioBatch, params: Params, grid: bool):
+    """Each run's scenario and parameters as (L,)-leading lanes: ``L = G * S`` (grid point
+    major) or ``S``."""
+    S = batch.start.shape[0]
+    if not grid:
+        return batch, jax.tree.map(lambda a: jnp.broadcast_to(a, (S,) + jnp.shape(a)), params)
+    G = params.w2.shape[0]
+    scenario = jax.tree.map(lambda a: jnp.broadcast_to(a[None], (G,) + a.shape).reshape((G * S,) + a.shape[1:]), batch)
+    return scenario, jax.tree.map(lambda a: jnp.repeat(a, S, axis=0), params)
+
+
+def _simulate_until_done(batch: ScenarioBatch, params: Params, *, max_steps: int, grid: bool):
+    """:func:`simulate_batch`'s metrics (one device, every slot, no trajectories), stepped in
+    blocks of ``STAGE_BLOCK`` steps in a ``while_loop`` that ends once no run is still
+    stepping, instead of a ``scan`` of ``max_steps`` steps: the same steps as ``simulate``,
+    lane by lane (each lane holds its own parameters, as in the sweep kernels).
+
+    Measured (float32, 4,096 scenes of 10 obstacles, 2 CPU devices): as fast as the scan
+    while every run steps, and 2.2 times faster over 400 steps where 92% of the runs end
+    within 120 (steps of finished lanes cost next to nothing here, unlike in the scan).
+    Gathering the running lanes into batches of half the width, and a quarter, as they
+    finish gained at most 5% on top, within the noise, for a compiled copy of the step per
+    width, so it is not done."""
+    S = batch.start.shape[0]
+    scenario, lane_params = _lanes(batch, params, grid)
+    T = STAGE_BLOCK
+    headings = heading_constant(params.K, batch.start.dtype)
+    budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, lane_params)
+    step = jax.vmap(lambda st, t, sc, pa, bu: plan_step(st, t, sc, pa, headings, bu)[0], in_axes=(0, None, 0, 0, 0))
+
+    def going(carry):
+        b, state = carry
+        return (b * T < max_steps) & jnp.any((state.status == RUNNING) & (state.steps < budget))
+
+    def block(carry):  # T steps; the last block's steps past max_steps are no steps (t >= budget)
+        b, state = carry
+        return b + 1, jax.lax.fori_loop(0, T, lambda j, st: step(st, b * T + j, scenario, lane_params, budget), state)
+
+    _, final = jax.lax.while_loop(going, block, (jnp.zeros((), jnp.int32), jax.vmap(init_state)(scenario, lane_params)))
+    metrics = jax.vmap(run_metrics)(final, scenario)
+    lead = (params.w2.shape[0], S) if grid else (S,)
+    return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), metrics), None
 
 
 def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool, grid: bool,
@@ -343,13 +390,8 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
     ``CULL_BLOCK`` steps on their near obstacles (:func:`apfjax.culling.advance`): the
     same steps as ``simulate``, lane by lane."""
     S = batch.start.shape[0]
-    if grid:
-        G = params.w2.shape[0]
-        scenario = jax.tree.map(lambda a: jnp.broadcast_to(a[None], (G,) + a.shape).reshape((G * S,) + a.shape[1:]), batch)
-        lane_params = jax.tree.map(lambda a: jnp.repeat(a, S, axis=0), params)
-    else:
-        scenario = batch
-        lane_params = jax.tree.map(lambda a: jnp.broadcast_to(a, (S,) + jnp.shape(a)), params)
+    G = params.w2.shape[0] if grid else None
+    scenario, lane_params = _lanes(batch, params, grid)
     T = CULL_BLOCK
     headings = heading_constant(params.K, batch.start.dtype)
     budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, lane_params)

@@ -177,3 +177,27 @@ def test_first_argmin_is_numpys_argmin_with_ties_and_infinities():
     u[2, 119] = -1.0
     got = np.asarray(jax.jit(jax.vmap(planner.first_argmin))(jnp.asarray(u)))
     np.testing.assert_array_equal(got, np.argmin(u, axis=1))
+
+
+@pytest.mark.parametrize("variant", ["adaptive", "traditional"])
+def test_metrics_only_rollout_ends_early_with_the_same_results(scenarios, variant):
+    """Without trajectories the rollout stops once every run has ended (a while loop of
+    blocks of steps, not a scan of max_steps): the same metrics, bit for bit in float64,
+    for a grid, for a max_steps that is not a whole number of blocks, and for budgets
+    that end runs before max_steps."""
+    import jax
+
+    params = apfjax.Params(variant=variant, restore="gradual", sigma=[0.5, 1.0], lam=[0.2, 0.35], budget_ratio=3.0)
+    with jax.enable_x64(True):
+        batch, arrays = scenarios.batch("float64"), params.as_arrays("float64")
+        for steps in (planner.STAGE_BLOCK * 5 + 3, 400):  # runs still stepping at the end; all ended long before
+            fast, none = planner.simulate_batch_jit(batch, arrays, max_steps=steps, trajectories=False, grid=True, cull=0)
+            scan, _ = planner.simulate_batch_jit(batch, arrays, max_steps=steps, trajectories=True, grid=True, cull=0)
+            assert none is None
+            for name in apfjax.METRIC_NAMES:
+                if name == "final_distance":  # |p - g| of equal positions, in a program fused otherwise: its last bit may differ
+                    np.testing.assert_allclose(fast.final_distance, scan.final_distance, rtol=4e-16, atol=1e-300)
+                else:
+                    np.testing.assert_array_equal(getattr(fast, name), getattr(scan, name), err_msg=f"{name}, {steps} steps")
+        statuses = np.asarray(fast.status)
+        assert len(np.unique(statuses)) > 1 and int(np.asarray(fast.steps).max()) < 400  # every run ended by its budget
