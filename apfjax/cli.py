@@ -86,7 +86,7 @@ def _add_param_flags(parser: argparse.ArgumentParser) -> None:
 def _add_cache_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-compile-cache", action="store_true",
                         help="compile every program in this process instead of loading it from the persistent compile "
-                             "cache (also: APFJAX_COMPILE_CACHE=off; see README)")
+                             "cache (also: APFJAX_COMPILE_CACHE=off; see the documentation)")
 
 
 def _compile_cache(args: argparse.Namespace) -> None:
@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--trajectories", choices=("all", "none"), default="all",
                       help="record every run to DIR/trajectories.rrd (all, the default) or nothing (none)")
     plan.add_argument("--force", action="store_true", help="overwrite DIR/trajectories.rrd from an earlier plan")
-    plan.add_argument("--allow-large", action="store_true", help="lift the size limits (runs, steps, memory; see README)")
+    plan.add_argument("--allow-large", action="store_true", help="lift the size limits (runs, steps, memory; see Limits in the documentation)")
     _add_cache_flag(plan)
     _add_param_flags(plan)
     plan.set_defaults(run=_run_plan)
@@ -148,7 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="format of the heatmaps [png]; the recording shows PNG heatmaps only")
     sweep.add_argument("--dpi", type=int, default=200, metavar="N", help="resolution of PNG heatmaps [200]")
     sweep.add_argument("--allow-large", action="store_true",
-                       help="lift the size limits (grid points, runs, steps, memory, chunks; see README)")
+                       help="lift the size limits (grid points, runs, steps, memory, chunks; see Limits in the "
+                            "documentation)")
     sweep.add_argument("--executor", choices=("local", "ray"), default="local", help="where chunks run [local]")
     sweep.add_argument("--address", default=None, metavar="ADDRESS",
                        help="with --executor ray: the cluster, as ray.init takes it (auto, ray://host:port); "

@@ -29,6 +29,7 @@ common.setup()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from machine_limit import fma_peak  # noqa: E402
+from results_tables import culling_table  # noqa: E402
 from throughput import K_FLOPS, PARAMS  # noqa: E402
 
 import apfjax  # noqa: E402
@@ -61,18 +62,9 @@ def rate(run, runs: int, steps: int, repeats: int) -> float:
 
 
 def markdown_table(result: dict) -> str:
-    """Table 8 of the README, from a result of this benchmark (``results/culling.json``)."""
-    rate = lambda v: f"{v / 1e6:.2f}" if v >= 1e5 else f"{v / 1e6:.3f}"  # noqa: E731
-    base = next(r for r in result["rows"] if r["obstacles"] == 10)["adap_all"]
-    lines = ["| obstacles | arena | adaptive, every slot | adaptive, culled | vs 10 obstacles | traditional, every slot "
-             "| traditional, culled | compile, culled |", "|---|---|---|---|---|---|---|---|"]
-    for r in result["rows"]:
-        culled = "adap_culled" in r
-        cells = [f"{r['obstacles']:,}", f"{r['arena']:.0f}", rate(r["adap_all"]), rate(r["adap_culled"]) if culled else "-",
-                 f"{r.get('adap_culled', r['adap_all']) / base:.0%}", rate(r["trad_all"]),
-                 rate(r["trad_culled"]) if culled else "-", f"{r['adap_culled_compile_s']:.1f} s" if culled else "-"]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    """The cluttered-scenes table of the documentation's performance page, from a result of
+    this benchmark (``results/culling.json``)."""
+    return culling_table(result)
 
 
 def main() -> None:
@@ -82,7 +74,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--numpy-steps", type=int, default=30)
     ap.add_argument("--quick", action="store_true", help="1,024 scenarios, 50 steps")
-    ap.add_argument("--markdown", action="store_true", help="print the README's table 8 from results/culling.json, run nothing")
+    ap.add_argument("--markdown", action="store_true", help="print the performance page's culling table from results/culling.json, run nothing")
     args = ap.parse_args()
     if args.markdown:
         print(markdown_table(json.loads((Path(__file__).parent / "results" / "culling.json").read_text())))

@@ -1,7 +1,7 @@
-"""Regenerate the README's figures: run the bundled paper sweep, copy its two heatmaps
+"""Regenerate the documentation's figures: run the bundled paper sweep, copy its two heatmaps
 at lambda 0.1, kappa 0.5 (reset and gradual) into docs/, compare the restore rules
 (``apfjax compare DIR --axis restore``) and copy that comparison's difference heatmap at
-lambda 0.1, kappa 0.5; print the comparison's pooled line, which the README quotes. Then
+lambda 0.1, kappa 0.5; print the comparison's pooled line, which docs/comparing.md quotes. Then
 write the folder's report.html again (with the comparison) and take ``docs/report.png``,
 the top of the page with a cell's tooltip showing, in headless Chromium (Playwright; see
 apfjax/report/browser.py).

@@ -17,7 +17,7 @@ from apfjax.sweep import chunks
 
 pytestmark = pytest.mark.slow  # compiles both kernels: left out of the quick loop
 
-# The Parquet columns as the README documents them; a change here is a format change.
+# The Parquet columns as docs/run-folders.md documents them; a change here is a format change.
 DOCUMENTED = {
     "status": pa.string(), "steps": pa.int32(), "path_length": pa.float64(), "path_ratio": pa.float64(),
     "min_clearance": pa.float64(), "stall_events": pa.int32(), "final_distance": pa.float64(), "turning": pa.float64(),

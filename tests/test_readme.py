@@ -1,5 +1,6 @@
-"""Numbers in the README are checked here, not typed and left: every cell of the table of
-the paper's cases is run as it is written."""
+"""Numbers in the documentation are checked here, not typed and left: every cell of the table
+of the paper's cases (docs/commands.md) is run as it is written, and the performance page's
+culling table and figures are those of the recorded benchmark result."""
 
 import re
 from pathlib import Path
@@ -11,12 +12,13 @@ import apfjax
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+ROOT = Path(__file__).resolve().parent.parent
+COMMANDS = ROOT / "docs" / "commands.md"
 
 
 def paper_table():
-    """[(row parameters, column, eta/rho0 or None, [(status, steps)] * 3)] from the README."""
-    text = README.read_text()
+    """[(row parameters, column, eta/rho0 or None, [(status, steps)] * 3)] from docs/commands.md."""
+    text = COMMANDS.read_text()
     block = text[text.index("### The paper's cases, as apfjax prints them"):]
     table = block[block.index("\n|"):].split("\n\n")[0].strip().splitlines()
     lines = table[2:]  # after the header and the rule
@@ -60,7 +62,7 @@ def test_the_table_is_parsed_whole():
 
 
 @pytest.mark.parametrize("row,column,gains,expected", CELLS, ids=[f"{c[0]['restore']}-{c[0]['lam']}-{c[1]}-{c[2]}" for c in CELLS])
-def test_every_cell_of_the_readme_paper_table(row, column, gains, expected):
+def test_every_cell_of_the_paper_table(row, column, gains, expected):
     params = apfjax.Params(**row)
     if column == "kappa1":
         params = params.replace(kappa=1.0)
@@ -73,19 +75,24 @@ def test_every_cell_of_the_readme_paper_table(row, column, gains, expected):
     assert np.all(result.steps >= 1)
 
 
-def test_table_8_is_the_recorded_culling_benchmark():
-    """Table 8 (cluttered scenes) is what benchmarks/culling.py prints from the result it
-    recorded, and the targets' ratios quoted beside it are that result's."""
+def test_the_culling_table_is_the_recorded_culling_benchmark():
+    """The performance page's culling table is what benchmarks/culling.py prints from the
+    result it recorded, and the ratios quoted beside it are that result's."""
+    import importlib.util
     import json
     import subprocess
     import sys
 
-    root = README.parent
-    table = subprocess.run([sys.executable, "benchmarks/culling.py", "--markdown"], cwd=root, capture_output=True,
+    table = subprocess.run([sys.executable, "benchmarks/culling.py", "--markdown"], cwd=ROOT, capture_output=True,
                            text=True, check=True).stdout.strip()
-    text = README.read_text()
+    spec = importlib.util.spec_from_file_location("docs_hooks", ROOT / "docs" / "hooks.py")
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    page = (ROOT / "docs" / "performance.md").read_text()
+    assert "<!-- performance:culling -->" in page.splitlines() and "<!-- performance:culling_summary -->" in page.splitlines()
+    text = hooks.render(page)
     assert table in text
-    result = json.loads((root / "benchmarks" / "results" / "culling.json").read_text())
-    assert f"100 obstacles culled at {result['ratio_100']:.0%} of the 10-obstacle rate" in text
+    result = json.loads((ROOT / "benchmarks" / "results" / "culling.json").read_text())
+    assert f"100 obstacles run at {result['ratio_100']:.0%} of the 10-obstacle rate" in text
     assert f"1,000 obstacles at {result['ratio_1000']:.0%}" in text
-    assert f"is **{result['x_careful']:.1f}x** (target 30x" in text
+    assert f"is **{result['x_careful']:.1f}x** the best batched NumPy" in text

@@ -231,7 +231,7 @@ def test_plan_prints_the_reference(tmp_path):
 
 
 def test_bundled_sweeps_and_default_generators_are_feasible():
-    """What the README says of the bundled sweeps' scenes."""
+    """What docs/shortest-path-reference.md says of the bundled sweeps' scenes."""
     from apfjax.sweep.bundled import bundled_sweep
 
     for name in ("paper", "random", "traps"):

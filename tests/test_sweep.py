@@ -247,17 +247,17 @@ def test_bundled_paper_sweep_reproduces_the_spec_table(tmp_path):
             key = (table["restore"][i], table["lam"][i])
             escaped[key] = escaped.get(key, 0) + (table["status"][i] == "reached")
     assert escaped == {("reset", 0.2): 10, ("reset", 0.1): 0, ("gradual", 0.2): 32, ("gradual", 0.1): 28}
-    # The README's comparison of the restore rules (apfjax compare DIR --axis restore), as it quotes it.
+    # The comparison of the restore rules (apfjax compare DIR --axis restore), as docs/comparing.md quotes it.
     from apfjax.compare.statistics import compare
     from apfjax.compare.text import _pooled_lines
 
     comparison = compare([outcome.out], axis="restore")
     reached = comparison.rows_of("reached")
     assert len(reached) == 144 and (sum(r["only_a"] for r in reached), sum(r["only_b"] for r in reached)) == (1, 107)
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert "**107** (setting, case)" in readme and "reset in **1**" in readme
+    page = (Path(__file__).resolve().parents[1] / "docs" / "comparing.md").read_text()
+    assert "**107** (setting, case)" in page and "reset in **1**" in page
     table_lines = _pooled_lines(comparison)[1].splitlines()  # the pooled table as the tool prints it
-    assert table_lines[0] in readme and next(line for line in table_lines if line.startswith("reached")) in readme
+    assert table_lines[0] in page and next(line for line in table_lines if line.startswith("reached")) in page
 
 
 def test_scenarios_command_writes_a_shareable_file(tmp_path):
@@ -391,8 +391,8 @@ def test_paper_sweep_counts_in_float64(tmp_path):
     assert "float64, `--x64`, near-ties go the other way at a few points: 9 and 0, 32\n  and 29" in method
 
 
-def test_readme_best_against_best_on_the_bundled_traps(tmp_path):
-    """The README's --best example, as the tool prints it (float32, the sweep's dtype)."""
+def test_documented_best_against_best_on_the_bundled_traps(tmp_path):
+    """The --best example of docs/comparing.md, as the tool prints it (float32, the sweep's dtype)."""
     from apfjax.compare.statistics import compare
     from apfjax.compare.text import format_report
 
@@ -401,6 +401,6 @@ def test_readme_best_against_best_on_the_bundled_traps(tmp_path):
     outcome = run_sweep(spec, tmp_path / "traps", progress=False, report=False)
     comparison = compare([outcome.out], axis="variant", best="reached")
     printed = format_report(comparison).splitlines()
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    page = (Path(__file__).resolve().parents[1] / "docs" / "comparing.md").read_text()
     quoted = [line for line in printed if line.startswith(("best by", "  A chose", "  B chose", "n  ", "300 "))]
-    assert len(quoted) == 5 and all(line in readme for line in quoted), quoted
+    assert len(quoted) == 5 and all(line in page for line in quoted), quoted

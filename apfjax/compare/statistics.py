@@ -113,9 +113,9 @@ def compare(dirs, *, axis: str | None = None, values=None, outcome: str | None =
     """Compare two settings of one finished sweep or two finished sweeps.
 
     Args:
-      dirs: [DIR] (with ``axis``) or [DIR_A, DIR_B].
+      dirs (list[str | Path]): [DIR] (with ``axis``) or [DIR_A, DIR_B].
       axis: the swept parameter whose values are A and B (one folder).
-      values: (A, B), two values of ``axis``; needed when it has more than two.
+      values (tuple | None): (A, B), two values of ``axis``; needed when it has more than two.
       outcome: compare one outcome ("reached", "collided" or "timeout"); default all three.
       metric: compare a per-run metric of results.parquet instead (one of :data:`METRICS`).
       best: compare each side's best setting by this outcome or metric, chosen on one half of

@@ -1,4 +1,4 @@
-"""Sweep files (TOML; format in the README): parsing, validation, the resolved form.
+"""Sweep files (TOML; format in docs/sweep-files.md): parsing, validation, the resolved form.
 
 ```toml
 name = "paper"
