@@ -35,8 +35,15 @@ if TYPE_CHECKING:
     from apfjax.params import Params
     from apfjax.scenarios import ScenarioBatch
 
-CULL_ABOVE = 32  # obstacle capacities above this are culled (below, every slot is cheaper)
-CAPACITY = 16  # near slots every lane keeps
+# Measured (float32, 4,096 random scenes at benchmarks/culling.py's densities, fixed
+# workload, an AMD EPYC, 2 cores): culling in blocks of 8 steps with 8 near slots runs
+# 0.79x the every-slot program at 10 obstacles, 0.97x at 16, 1.21x at 24, 1.48x at 33,
+# 3.3x at 100, 6.7x at 300; 16 near slots ran 0.98x, 1.31x, 2.8x, 6.1x there, but at
+# 1,000 obstacles (four times denser) 8 overflow in too many lanes (0.86x) and 16 run 12x.
+CULL_ABOVE = 20  # obstacle capacities above this are culled (below, every slot is cheaper)
+CAPACITY = 8  # near slots every lane keeps, up to WIDE_ABOVE slots
+WIDE_ABOVE = 512  # above this many slots every lane keeps WIDE_CAPACITY
+WIDE_CAPACITY = 16
 SPILL_CAPACITY = 64  # near slots of a lane that has more than CAPACITY
 SPILL_SHARE = 64  # up to one lane in SPILL_SHARE (at least MIN_SPILL_LANES) may spill
 MIN_SPILL_LANES = 8
@@ -55,12 +62,13 @@ class CullLayout(NamedTuple):
 def choose_layout(M: int, lanes: int, cull="auto") -> CullLayout | None:
     """How to cull ``lanes`` lanes of ``M`` obstacle slots, or None for no culling.
 
-    cull: ``"auto"`` (cull above :data:`CULL_ABOVE` slots with the default capacities),
+    cull: ``"auto"`` (cull above :data:`CULL_ABOVE` slots, keeping :data:`CAPACITY` near
+    slots a lane, :data:`WIDE_CAPACITY` above :data:`WIDE_ABOVE` slots),
     ``0`` / ``None`` / ``False`` (never), or a capacity (cull whenever it is below ``M``;
     spill to four times as many slots).
     """
     if cull == "auto":
-        capacity = CAPACITY if M > CULL_ABOVE else None
+        capacity = None if M <= CULL_ABOVE else (CAPACITY if M <= WIDE_ABOVE else WIDE_CAPACITY)
     elif not cull:
         capacity = None
     elif isinstance(cull, bool) or not isinstance(cull, int) or cull < 1:

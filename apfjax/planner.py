@@ -424,7 +424,15 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
     state0 = jax.vmap(init_state)(scenario, lane_params)
     M, B = slots.mask.shape
     hint0 = (jnp.full((cull_layout.capacity + 2, B), M, jnp.int32), jnp.zeros((B,), bool))  # none yet: the first pass is whole
-    (final, _), traces = jax.lax.scan(block, (state0, hint0), jnp.arange(-(-max_steps // T), dtype=jnp.int32))
+    blocks = -(-max_steps // T)
+    if trajectories:
+        (final, _), traces = jax.lax.scan(block, (state0, hint0), jnp.arange(blocks, dtype=jnp.int32))
+    else:  # as _simulate_until_done: no block once every run has ended
+        def going(carry):
+            b, (state, _) = carry
+            return (b < blocks) & jnp.any((state.status == RUNNING) & (state.steps < budget))
+
+        _, (final, _) = jax.lax.while_loop(going, lambda c: (c[0] + 1, block(c[1], c[0])[0]), (jnp.zeros((), jnp.int32), (state0, hint0)))
     metrics = jax.vmap(run_metrics)(final, scenario)
     lead = (G, S) if grid else (S,)
     shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731

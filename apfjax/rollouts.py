@@ -90,7 +90,7 @@ def rollout(
         dtype: "float32" or "float64" (float64 is enabled for this call only).
         trajectories: keep positions / w2cur / headings (``False``: metrics only, which
             needs far less memory).
-        cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 32
+        cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 20
             obstacle slots), ``0`` (never) or a near-slot capacity; float64 results are
             the same bits either way (float32: the same but for a rare near-tie that the
             differently compiled arithmetic rounds the other way); only the speed differs.

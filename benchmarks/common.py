@@ -54,6 +54,23 @@ def scenarios(n: int, obstacles: int, seed: int = 0):
     return generate("random", {"count": n, "seed": seed, "obstacles": obstacles, "min_distance": 12.0})
 
 
+def numba_runner(sc, steps: int):
+    """The strongest Numba baseline (benchmarks/numba_baseline.py: a thread per scenario,
+    the exact per-step cull, the fast float32 exp) as a fixed-workload float32 rollout of
+    ``sc`` (warmed: compiled or loaded from numba's cache), or None without numba (the
+    ``bench`` extra)."""
+    try:
+        import numba_baseline
+    except ImportError:
+        return None
+
+    def run():
+        return numba_baseline.rollout_numba(sc, numba_baseline.PARAMS, steps, np.float32, cull=True, fast_exp=True)
+
+    run()
+    return run
+
+
 def sharded(tree):
     """``tree`` (arrays or a pytree of them) with its leading axis split over the host's
     JAX devices, one share per core; unchanged on one device or when the axis does not

@@ -1,4 +1,4 @@
-"""Benchmark 8: cluttered scenes with exact obstacle culling (issue 16).
+"""Benchmark 8: cluttered scenes with exact obstacle culling.
 
 The fixed-workload rate (every scenario runs every step, float32, the batch split over the
 host's CPU devices) from 0 to 1,000 obstacles, culled (``cull="auto"``, the default) and
@@ -10,6 +10,11 @@ Scenes: ``random`` clutter, radius 0.3-1, start and goal at least 12 apart. Up t
 obstacles the arena grows with the count so that the density stays that of the
 10-obstacle scenes (10 in 20 x 20: 0.025 per unit area); 300 and 1,000 obstacles fill a
 100 x 100 arena (0.03 and 0.1 per unit area, the latter four times denser).
+
+Beside apfjax at every size, the strongest Numba baseline of ``numba_baseline.py`` (a
+thread per scenario, an exact per-step cull, a fast float32 exp; with the ``bench``
+extra), and at 10 obstacles apfjax's share of the step's cost floor
+(``machine_limit.step_floor``) from peaks measured in the same run.
 
     python benchmarks/culling.py [--scenarios 4096] [--steps 100] [--quick] [--markdown]
 """
@@ -28,7 +33,7 @@ common.setup()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from machine_limit import fma_peak  # noqa: E402
+from machine_limit import limits, step_floor  # noqa: E402
 from results_tables import culling_table  # noqa: E402
 from throughput import K_FLOPS, PARAMS  # noqa: E402
 
@@ -94,6 +99,9 @@ def main() -> None:
                 key = f"{variant[:4]}_{'culled' if cull else 'all'}"
                 row[key] = rate(run, n, steps, args.repeats)
                 row[key + "_compile_s"] = compile_s
+        numba = common.numba_runner(sc, steps)  # the strongest Numba baseline (adaptive), None without numba
+        if numba is not None:
+            row["numba"] = n * steps / common.best_time(numba, args.repeats)
         rows.append(row)
         print({k: (round(v / 1e6, 3) if isinstance(v, float) and v > 1e3 else v) for k, v in row.items()}, flush=True)
 
@@ -109,6 +117,8 @@ def main() -> None:
             "traditional, every slot": f"{r['trad_all'] / 1e6:.3f}",
             "traditional, culled": f"{r['trad_culled'] / 1e6:.3f}" if "trad_culled" in r else "-",
             "compile culled (s)": f"{r['adap_culled_compile_s']:.1f}" if "adap_culled" in r else "-",
+            "Numba (cull, fast exp)": f"{r['numba'] / 1e6:.3f}" if "numba" in r else "-",
+            "apfjax / Numba": f"{best(r, 'adap') / r['numba']:.2f}" if "numba" in r else "-",
         })
     print("\nM scenario-steps/s (fixed workload, float32):")
     print(common.table(table, list(table[0])))
@@ -134,18 +144,27 @@ def main() -> None:
     simple = numpy_n * args.numpy_steps / (time.perf_counter() - t)
     run10, _ = runner(sc10, steps, "auto")
     jax10 = rate(run10, n, steps, args.repeats)
-    peak = fma_peak(1 << 20, 3, 12, 32)
+    lim = limits(1 << 20, 3)
+    peak = lim["fma_peak"]
+    floor10 = step_floor(10, peak, lim["exp_peak"])
     achieved = jax10 * K_FLOPS(10)["fma_flops"]
     print(f"\n10 obstacles: apfjax {jax10 / 1e6:.3f} M/s; careful batched NumPy {careful / 1e6:.3f} M/s "
           f"({jax10 / careful:.1f}x, target 30x: {'met' if jax10 / careful >= 30 else 'not met'}); "
           f"simple batched NumPy {simple / 1e6:.3f} M/s ({jax10 / simple:.1f}x); outcomes agree on {agree:.0%}")
-    print(f"machine limit: float32 FMA peak {peak / 1e9:.1f} GFLOP/s (12 chains, 256-bit); apfjax at 10 obstacles "
-          f"{achieved / 1e9:.1f} GFLOP/s of FMA = {achieved / peak:.0%}")
+    print(f"machine limit: float32 FMA peak {peak / 1e9:.1f} GFLOP/s, exp peak {lim['exp_peak'] / 1e9:.2f} G/s; apfjax at 10 "
+          f"obstacles {achieved / 1e9:.1f} GFLOP/s of FMA = {achieved / peak:.0%}; the step's cost floor "
+          f"{floor10 / 1e6:.2f} M scenario-steps/s, apfjax {jax10 / floor10:.0%} of it (target 50%)")
+    numba10 = next(r for r in rows if r["obstacles"] == 10).get("numba")
+    for r in rows:
+        if "numba" in r and r["obstacles"] in (10, 100, 1000):
+            x = best(r, "adap") / r["numba"]
+            print(f"{r['obstacles']:,} obstacles: apfjax {x:.2f}x the Numba baseline (target 1.2x: {'met' if x >= 1.2 else 'not met'})")
     path = common.write("culling", {
         "scenarios": n, "steps": steps, "rows": rows, "ratio_100": r100, "ratio_1000": r1000,
         "numpy_careful_steps_per_s": careful, "numpy_simple_steps_per_s": simple, "apfjax_10_steps_per_s": jax10,
         "x_careful": jax10 / careful, "x_simple": jax10 / simple, "numpy_agreement": agree, "fma_peak": peak,
-        "fma_fraction_10": achieved / peak, "nan_check": not any(math.isnan(v) for r in rows for v in r.values()),
+        "fma_fraction_10": achieved / peak, "exp_peak": lim["exp_peak"], "step_floor_10": floor10,
+        "floor_fraction_10": jax10 / floor10, "numba_10_steps_per_s": numba10, "nan_check": not any(math.isnan(v) for r in rows for v in r.values()),
     })
     print(f"\nwrote {path}")
 

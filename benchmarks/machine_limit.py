@@ -56,6 +56,30 @@ def exp_peak(n: int, repeats: int, chains: int, links: int = 16) -> float:
     return _rate(kernel, common.sharded(jnp.full((n,), -0.25, jnp.float32)), float(chains * links * n), repeats)
 
 
+def step_floor(M: int, fma_flops_per_s: float, exp_per_s: float) -> float:
+    """Scenario-steps/s of the adaptive step's cost floor at ``M`` obstacles: per heading
+    and obstacle two multiply-adds and a min (the min counted as one more FMA's issue
+    slot), and one exp per heading, at the measured peaks; every other part of a step
+    (the attractive term, the heading choice, the status and the metrics) counted free."""
+    fma_per_s = fma_flops_per_s / 2  # multiply-adds per second
+    seconds = common.K * M * 3 / fma_per_s + common.K / exp_per_s
+    return 1.0 / seconds
+
+
+def limits(elements: int = 1 << 22, repeats: int = 5) -> dict:
+    """The machine's measured limits: {"fma": {kernel: FLOP/s}, "exp": {kernel: exp/s},
+    "fma_peak", "exp_peak", "default_width_fma"}, as :func:`main` prints them."""
+    n, r = elements, repeats
+    fmas = {
+        "one dependent chain": fma_peak(n, r, 1, 64),
+        "12 independent chains": fma_peak(n // 4, r, 12, 32),
+        "12 chains, 512-bit vectors": fma_peak(n // 4, r, 12, 32, WIDE),
+    }
+    exps = {"one dependent chain": exp_peak(n, r, 1), "8 independent chains": exp_peak(n // 4, r, 8)}
+    return {"fma": fmas, "exp": exps, "fma_peak": max(fmas.values()), "exp_peak": max(exps.values()),
+            "default_width_fma": max(fmas["one dependent chain"], fmas["12 independent chains"])}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--elements", type=int, default=1 << 22)
@@ -63,15 +87,8 @@ def main() -> None:
     ap.add_argument("--scenarios", type=int, default=4096)
     ap.add_argument("--steps", type=int, default=100)
     args = ap.parse_args()
-    n, r = args.elements, args.repeats
-    fmas = {
-        "one dependent chain": fma_peak(n, r, 1, 64),
-        "12 independent chains": fma_peak(n // 4, r, 12, 32),
-        "12 chains, 512-bit vectors": fma_peak(n // 4, r, 12, 32, WIDE),
-    }
-    exps = {"one dependent chain": exp_peak(n, r, 1), "8 independent chains": exp_peak(n // 4, r, 8)}
-    fma, exp_best = max(fmas.values()), max(exps.values())
-    default_fma = max(fmas["one dependent chain"], fmas["12 independent chains"])
+    lim = limits(args.elements, args.repeats)
+    fmas, exps, fma, exp_best, default_fma = lim["fma"], lim["exp"], lim["fma_peak"], lim["exp_peak"], lim["default_width_fma"]
     sc = common.scenarios(args.scenarios, 100, seed=100)
     run, compile_s = apfjax_runner(sc, args.steps)
     run()

@@ -53,10 +53,12 @@ def mega(v: float) -> str:
 
 def throughput(results: Path = RESULTS) -> str:
     r = load("throughput", results)
+    numba = lambda x: [f"{mega(x['numba_steps_per_s'])} M/s", f"{x['x_numba']:.2f}x"] if x.get("numba_steps_per_s") else ["-", "-"]  # noqa: E731
     rows = [[f"{x['obstacles']:,}", f"{mega(x['apfjax_steps_per_s'])} M/s", f"{x['numpy_loop_steps_per_s'] / 1e3:.1f} k/s",
-             f"{x['numpy_batched_steps_per_s'] / 1e6:.3f} M/s", f"{x['x_loop']:.0f}x", f"{x['x_batched']:.0f}x", f"{x['compile_s']:.2f} s"]
+             f"{x['numpy_batched_steps_per_s'] / 1e6:.3f} M/s", *numba(x), f"{x['x_loop']:.0f}x", f"{x['x_batched']:.0f}x",
+             f"{x['compile_s']:.2f} s"]
             for x in r["rows"]]
-    table = grid(["obstacles", "apfjax", "NumPy loop", "batched NumPy", "vs loop", "vs batched", "compile"], rows)
+    table = grid(["obstacles", "apfjax", "NumPy loop", "batched NumPy", "Numba", "vs Numba", "vs loop", "vs batched", "compile"], rows)
     return _with_machine(f"{r['scenarios']:,} scenarios x {r['steps']:,} steps, float32, scenario-steps per second.\n\n{table}", r)
 
 
@@ -189,13 +191,14 @@ def culling_table(result: dict) -> str:
     """The cluttered-scenes table, from a result of ``benchmarks/culling.py``
     (``results/culling.json``); what ``culling.py --markdown`` prints."""
     base = next(r for r in result["rows"] if r["obstacles"] == 10)["adap_all"]
-    lines = ["| obstacles | arena | adaptive, every slot | adaptive, culled | vs 10 obstacles | traditional, every slot "
-             "| traditional, culled | compile, culled |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| obstacles | arena | adaptive, every slot | adaptive, culled | vs 10 obstacles | Numba (adaptive) | apfjax / Numba "
+             "| traditional, every slot | traditional, culled | compile, culled |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         culled = "adap_culled" in r
+        best = r.get("adap_culled", r["adap_all"])
         cells = [f"{r['obstacles']:,}", f"{r['arena']:.0f}", mega(r["adap_all"]), mega(r["adap_culled"]) if culled else "-",
-                 f"{r.get('adap_culled', r['adap_all']) / base:.0%}", mega(r["trad_all"]),
-                 mega(r["trad_culled"]) if culled else "-", f"{r['adap_culled_compile_s']:.1f} s" if culled else "-"]
+                 f"{best / base:.0%}", mega(r["numba"]) if "numba" in r else "-", f"{best / r['numba']:.2f}" if "numba" in r else "-",
+                 mega(r["trad_all"]), mega(r["trad_culled"]) if culled else "-", f"{r['adap_culled_compile_s']:.1f} s" if culled else "-"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -208,7 +211,10 @@ def culling_summary(results: Path = RESULTS) -> str:
             f"(`common.numpy_careful`, {r['numpy_careful_steps_per_s'] / 1e6:.3f} M/s on one core) and {r['x_simple']:.0f}x "
             f"the simpler batched NumPy of benchmark 1 ({r['numpy_simple_steps_per_s'] / 1e6:.3f} M/s); their outcomes "
             f"agreed on {r['numpy_agreement']:.0%} of the scenes checked. The machine's FMA peak in the same run was "
-            f"{r['fma_peak'] / 1e9:.0f} GFLOP/s; apfjax at 10 obstacles did {r['fma_fraction_10']:.0%} of it.")
+            f"{r['fma_peak'] / 1e9:.0f} GFLOP/s; apfjax at 10 obstacles did {r['fma_fraction_10']:.0%} of it"
+            + (f", and ran at {r['floor_fraction_10']:.0%} of the step's cost floor ({r['step_floor_10'] / 1e6:.1f} M "
+               "scenario-steps/s: two multiply-adds and a min per heading and obstacle and one exp per heading, at the "
+               "measured peaks, everything else free)." if "step_floor_10" in r else "."))
 
 
 # ------------------------------------------------------------------ benchmark 9: the Numba baseline

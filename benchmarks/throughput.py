@@ -3,7 +3,8 @@
 apfjax (every scenario runs every step: a ``lax.scan`` of ``max_steps`` steps, the batch
 split over the host's CPU devices) against two NumPy baselines run in the same process on
 the same scenarios: a per-scenario loop (float64, like a port of the paper's MATLAB code)
-and NumPy batched over scenarios (float32). At 1, 10 and 100 obstacles. Outcomes are
+and NumPy batched over scenarios (float32), and the strongest Numba baseline of
+``numba_baseline.py`` (with the ``bench`` extra). At 1, 10 and 100 obstacles. Outcomes are
 compared before anything is timed.
 
     python benchmarks/throughput.py [--scenarios 4096] [--steps 500] [--repeats 3]
@@ -83,12 +84,16 @@ def main() -> None:
         t_bat = common.best_time(lambda: common.numpy_batched(bsc, PARAMS, args.baseline_steps), max(1, args.repeats - 1))
         bat_rate = common.scenario_steps_per_s(len(bsc), args.baseline_steps, t_bat)
 
+        numba = common.numba_runner(sc, args.steps)  # the strongest Numba baseline, None without numba
+        numba_rate = common.scenario_steps_per_s(len(sc), args.steps, common.best_time(numba, args.repeats)) if numba else None
+
         flops = K_FLOPS(M)
         rows.append({
             "obstacles": M, "apfjax_steps_per_s": jax_rate, "compile_s": compile_s,
             "numpy_loop_steps_per_s": loop_rate, "numpy_batched_steps_per_s": bat_rate,
             "x_loop": jax_rate / loop_rate, "x_batched": jax_rate / bat_rate,
             "fma_gflops": jax_rate * flops["fma_flops"] / 1e9, "agree_loop": agree_loop, "agree_batched": agree_bat,
+            "numba_steps_per_s": numba_rate, "x_numba": jax_rate / numba_rate if numba_rate else None,
         })
         print(f"M={M}: apfjax {jax_rate / 1e6:.2f} M/s (compile {compile_s:.2f} s), loop {loop_rate / 1e3:.1f} k/s, "
               f"batched {bat_rate / 1e6:.3f} M/s", flush=True)
@@ -96,8 +101,11 @@ def main() -> None:
     print()
     print(common.table([{**r, "apfjax_steps_per_s": f"{r['apfjax_steps_per_s'] / 1e6:.2f} M", "numpy_loop_steps_per_s": f"{r['numpy_loop_steps_per_s'] / 1e3:.1f} k",
                          "numpy_batched_steps_per_s": f"{r['numpy_batched_steps_per_s'] / 1e6:.3f} M", "x_loop": f"{r['x_loop']:.0f}x",
-                         "x_batched": f"{r['x_batched']:.1f}x", "fma_gflops": f"{r['fma_gflops']:.1f}"} for r in rows],
-                       ["obstacles", "apfjax_steps_per_s", "compile_s", "numpy_loop_steps_per_s", "numpy_batched_steps_per_s", "x_loop", "x_batched", "fma_gflops"]))
+                         "x_batched": f"{r['x_batched']:.1f}x", "fma_gflops": f"{r['fma_gflops']:.1f}",
+                         "numba_steps_per_s": f"{r['numba_steps_per_s'] / 1e6:.2f} M" if r["numba_steps_per_s"] else "-",
+                         "x_numba": f"{r['x_numba']:.2f}x" if r["x_numba"] else "-"} for r in rows],
+                       ["obstacles", "apfjax_steps_per_s", "compile_s", "numpy_loop_steps_per_s", "numpy_batched_steps_per_s", "x_loop",
+                        "x_batched", "numba_steps_per_s", "x_numba", "fma_gflops"]))
     path = common.write("throughput", {"scenarios": args.scenarios, "steps": args.steps, "rows": rows})
     print(f"\nwrote {path}")
 

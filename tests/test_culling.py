@@ -82,8 +82,10 @@ def _near_counts(scenarios, point, positions, steps=planner.CULL_BLOCK, dtype="f
 
 
 def test_plan_rules():
-    assert culling.choose_layout(32, 4096) is None  # few slots: every slot is cheaper
+    assert culling.choose_layout(culling.CULL_ABOVE, 4096) is None  # few slots: every slot is cheaper
     assert culling.choose_layout(100, 4096) == culling.CullLayout(culling.CAPACITY, culling.SPILL_CAPACITY, 4096 // culling.SPILL_SHARE)
+    assert culling.choose_layout(culling.WIDE_ABOVE, 64).capacity == culling.CAPACITY
+    assert culling.choose_layout(culling.WIDE_ABOVE + 1, 64).capacity == culling.WIDE_CAPACITY  # dense clutter: more near slots
     assert culling.choose_layout(33, 4096).spill_capacity == 33  # never more than every slot
     assert culling.choose_layout(40, 16).spill_lanes == culling.MIN_SPILL_LANES
     assert culling.choose_layout(1000, 64, 0) is None and culling.choose_layout(1000, 64, None) is None
