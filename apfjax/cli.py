@@ -128,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--trajectories", choices=("all", "none"), default="all",
                       help="record every run to DIR/trajectories.rrd (all, the default) or nothing (none)")
     plan.add_argument("--force", action="store_true", help="overwrite DIR/trajectories.rrd from an earlier plan")
+    plan.add_argument("--quiet", action="store_true", help="no messages on standard error while it works")
     plan.add_argument("--allow-large", action="store_true", help="lift the size limits (runs, steps, memory; see Limits in the documentation)")
     _add_cache_flag(plan)
     _add_param_flags(plan)
@@ -157,6 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--dry-run", action="store_true",
                        help="check the sweep and print what it would run (runs, chunks, programs, memory, an estimated "
                             "time); write nothing")
+    sweep.add_argument("--no-calibrate", action="store_true",
+                       help="with --dry-run: estimate from typical costs, without compiling or timing anything")
     sweep.add_argument("--no-report", action="store_true", help="do not write DIR/report.html (apfjax report DIR writes it later)")
     _add_cache_flag(sweep)
     sweep.set_defaults(run=_run_sweep)
@@ -308,11 +311,13 @@ def _run_sweep(args: argparse.Namespace) -> int:
                            dpi=args.dpi, report=not args.no_report)
     if args.memory_mb is not None:
         options = dataclasses.replace(options, memory_mb=args.memory_mb)
+    if args.no_calibrate and not args.dry_run:
+        raise InputError("goes with --dry-run only", source="command line", field="--no-calibrate")
     if args.dry_run:
         from apfjax.sweep.dry_run import dry_run, format_dry_run
 
         interrupts.set_message("apfjax: interrupted (a dry run: nothing was written)")
-        print(_in_flags(format_dry_run(dry_run(spec, out, options))))
+        print(_in_flags(format_dry_run(dry_run(spec, out, options, calibrate=not args.no_calibrate))))
         return 0
     try:
         if args.executor == "ray":
@@ -407,7 +412,10 @@ def _run_plan(args: argparse.Namespace) -> int:
         make_folder(out)  # before the work: a folder that cannot be made fails now
     from apfjax.limits import DEFAULT, Limits
     from apfjax.rollouts import rollout  # JAX from here on, once the input is known good
+    from apfjax.text import plural
 
+    say = (lambda _: None) if args.quiet else _warn  # what each phase does, before it starts
+    say(f"compiling and stepping {plural(len(scenarios), 'scenario')} (up to {plural(max_steps, 'step')}, {dtype})")
     result = rollout(scenarios, params, max_steps=max_steps, dtype=dtype, trajectories=record,
                      limits=Limits.lifted() if args.allow_large else DEFAULT)  # it sizes the work again, with these limits
 
@@ -416,6 +424,7 @@ def _run_plan(args: argparse.Namespace) -> int:
     from apfjax.sweep.outputs import below_reference, reference_columns
     from apfjax.tangent_graph import shortest_paths
 
+    say(f"shortest paths for {plural(len(scenarios), 'scene')}")
     reference = shortest_paths(scenarios)
     metrics = result.metrics()
     status = np.array(result.status_names).ravel()
@@ -449,6 +458,7 @@ def _run_plan(args: argparse.Namespace) -> int:
         if recording.rerun_disabled():
             _warn(recording.RERUN_OFF_MESSAGE)
         else:
+            say(f"writing the recording of {plural(len(scenarios), 'run')}")
             path = recording.write_plan_recording(out / "trajectories.rrd", scenarios, params, result, reference)
             if not args.json:
                 print(f"recording: {path}")

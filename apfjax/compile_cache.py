@@ -525,6 +525,13 @@ def load_executable(key, args):
     return compiled
 
 
+def has_executable(key, args) -> bool:
+    """Whether a compiled program is kept for ``key`` and ``args`` (as :func:`load_executable`
+    would find it; it may still fail to load)."""
+    path = _executable_path((key, _signature(args)))
+    return path is not None and path.is_file()
+
+
 def forget_executable(key, args) -> None:
     """Remove the kept executable of ``key`` and ``args`` (one that failed to run)."""
     path = _executable_path((key, _signature(args)))

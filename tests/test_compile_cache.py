@@ -202,7 +202,8 @@ def test_dry_run_writes_nothing_and_says_what_it_would_run(tmp_path):
     assert done.returncode == 0, done.stderr
     text = done.stdout
     assert "48 runs = 6 grid points x 8 scenarios (paper: 3, random: 5)" in text
-    assert "chunks: 6 of 1 x 8 runs; 6 to compute" in text
+    assert "6 chunks of 1 grid point x 8 scenarios; 6 to compute" in text
+    assert "compiling 1 program to time it" in done.stderr  # it says why it takes a while, and how not to
     assert "programs: 1, 0 of them already in the compile cache" in text and "estimated time: about" in text
     assert "nothing was written" in text and not out.exists()
     again = cli("sweep", str(path), "--out", str(out), "--chunk-size", "8", "--dry-run", env=env)

@@ -31,6 +31,7 @@ from apfjax.sweep.opening import stale_outputs, verified_done
 from apfjax.sweep.options import SweepOptions
 from apfjax.sweep.sizing import prepare_sweep, resolve_options
 from apfjax.sweep.spec import SweepSpec
+from apfjax.text import plural
 
 CALIBRATION_RUNS = 64  # runs of each program's first chunk timed to estimate its speed
 HEATMAP_S = 0.1  # about what one heatmap costs one core here (drawn by HeatmapWorkers)
@@ -38,6 +39,16 @@ RECORDED_RUN_S = 2e-4  # about what logging one run's trajectory to the recordin
 REPORT_S = 0.2  # about what report.html costs whatever the sweep (the bundled sweeps: 0.13 to 0.38 s)
 REPORT_RUN_S = 2e-6  # and per run (its tables stream results.parquet)
 REFILL_IDLE_STEPS = 3.5  # steps a queue lane idles, on average, between a run's end and its refill (every 8 steps)
+# Without compiling (calibrate=False): typical costs of a 2-core CPU (an AMD EPYC, float32),
+# scaled by the cores. A scenario-step costs about STEP_S + SLOT_S per obstacle slot it
+# evaluates (every slot, or about CULLED_SLOTS when culled); a program compiles in about
+# COMPILE_S (CULLED_COMPILE_S culled), or loads from the compile cache in LOAD_S.
+STEP_S = 5e-8
+SLOT_S = 2.7e-8
+CULLED_SLOTS = 12
+COMPILE_S = 3.0
+CULLED_COMPILE_S = 10.0
+LOAD_S = 0.1
 
 
 @dataclasses.dataclass
@@ -49,10 +60,11 @@ class Program:
     chunks: int
     runs: int
     cached: bool | None  # None: the compile cache is off
-    compile_s: float
+    compile_s: float  # measured, or (not compiled) the typical cost
     calibration_runs: int
     calibration_s: float
     estimate_s: float  # the kernel time of its chunks
+    compiled: bool = True  # False: the dry run neither compiled nor timed it (calibrate=False)
 
 
 @dataclasses.dataclass
@@ -78,7 +90,9 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
             **changes) -> DryRun:
     """The sweep :func:`apfjax.sweep.runner.run_sweep` would run with these options,
     checked the same way (InputError for what it would refuse); nothing is written to
-    ``out``. ``calibrate``: time a short call of each program (False: compile only)."""
+    ``out``. ``calibrate``: compile each program and time a short call of it (False:
+    neither; the estimate then comes from typical costs and the runs' step budgets, an
+    upper bound on their steps)."""
     ready = prepare_sweep(spec, out, options, **changes)
     o = resolve_options(options, changes)
     resume, force, report = o.resume, o.force, o.report
@@ -118,9 +132,15 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
         key = kernel.program_key(inputs)
         by_program.setdefault(key, []).append((chunk, inputs))
     programs = []
+    if calibrate and by_program and o.progress:
+        o.log(f"compiling {plural(len(by_program), 'program')} to time {'it' if len(by_program) == 1 else 'them'} "
+              "(or loading from the compile cache); --no-calibrate estimates without compiling")
     for key, members in by_program.items():
         chunk0, inputs0 = members[0]
         kind = key[-2]
+        if not calibrate:
+            programs.append(_uncompiled(kernel, key, members))
+            continue
         before = compile_cache.counts()
         t = time.perf_counter()
         program = kernel.compile(inputs0)
@@ -128,23 +148,22 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
         after = compile_cache.counts()
         cached = None if compile_cache.enabled_dir() is None else (after["hits"] > before["hits"] and after["writes"] == before["writes"])
         n = min(CALIBRATION_RUNS, chunk0.runs)
-        calibration_s = estimate_s = 0.0
-        if calibrate:
-            with jax.enable_x64(inputs0.dtype == "float64"):
-                args = kernel.arguments(inputs0, n, kind)
-                t = time.perf_counter()
-                result = jax.block_until_ready(program(*args))
-                calibration_s = time.perf_counter() - t
-                metrics = result[0] if kind == "block" else result
-                steps = np.asarray(metrics.steps).reshape(-1)[:n]
-            loop_steps = max(1, int(steps.max()))
-            per_loop_step = calibration_s / loop_steps  # every lane of the program steps, live or idle
-            for chunk, _ in members:
-                if kind == "block":  # the chunk ends with its longest run: about the sample's longest
-                    estimate_s += per_loop_step * loop_steps
-                else:  # the lanes work through the runs' steps together
-                    lane_steps = chunk.runs * (float(steps.mean()) + REFILL_IDLE_STEPS)
-                    estimate_s += per_loop_step * lane_steps / min(kernel.lanes, chunk.shape[0] * chunk.shape[1])
+        with jax.enable_x64(inputs0.dtype == "float64"):
+            args = kernel.arguments(inputs0, n, kind)
+            t = time.perf_counter()
+            result = jax.block_until_ready(program(*args))
+            calibration_s = time.perf_counter() - t
+            metrics = result[0] if kind == "block" else result
+            steps = np.asarray(metrics.steps).reshape(-1)[:n]
+        loop_steps = max(1, int(steps.max()))
+        per_loop_step = calibration_s / loop_steps  # every lane of the program steps, live or idle
+        estimate_s = 0.0
+        for chunk, _ in members:
+            if kind == "block":  # the chunk ends with its longest run: about the sample's longest
+                estimate_s += per_loop_step * loop_steps
+            else:  # the lanes work through the runs' steps together
+                lane_steps = chunk.runs * (float(steps.mean()) + REFILL_IDLE_STEPS)
+                estimate_s += per_loop_step * lane_steps / min(kernel.lanes, chunk.shape[0] * chunk.shape[1])
         programs.append(Program(kind, key[1], key[0], key[2], len(members), sum(c.runs for c, _ in members), cached, compile_s, n,
                                 calibration_s, estimate_s))
     shape_runs = layout.chunks[0].shape[0] * layout.chunks[0].shape[1]
@@ -163,6 +182,39 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
         estimate["report"] = REPORT_S + REPORT_RUN_S * spec.grid_size * len(scenarios)
     return DryRun(spec, out, what, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(layout),
                   layout.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
+
+
+def _uncompiled(kernel, key, members) -> Program:
+    """A program of the dry run, not compiled: its compile (or load) and kernel time from
+    :data:`STEP_S` and the other typical costs, its runs taking their whole step budgets."""
+    import jax
+
+    from apfjax import compile_cache, culling
+
+    _, inputs0 = members[0]
+    M = inputs0.scenarios.capacity
+    culled = culling.choose_layout(M, kernel.lanes) is not None
+    with jax.enable_x64(inputs0.dtype == "float64"):
+        kept = compile_cache.has_executable((key, kernel.lanes), kernel.arguments(inputs0, 0, key[-2]))
+    cached = None if compile_cache.enabled_dir() is None else kept
+    compile_s = LOAD_S if kept else (CULLED_COMPILE_S if culled else COMPILE_S)
+    per_step = (STEP_S + SLOT_S * (min(M, CULLED_SLOTS) if culled else M)) * 2 / _cores()  # the typical costs are 2 cores'
+    lane_steps = 0.0
+    for chunk, inputs in members:
+        ng, ns = chunk.grid[1] - chunk.grid[0], chunk.scenarios[1] - chunk.scenarios[0]
+        p, sc = inputs.params, inputs.scenarios
+        dist = np.hypot(*(np.asarray(sc.goal, np.float64) - np.asarray(sc.start, np.float64)).T)[:ns]  # (ns,)
+        budget = np.minimum(np.ceil(np.asarray(p.budget_ratio, np.float64)[:ng, None] * dist / np.asarray(p.lam, np.float64)[:ng, None]),
+                            inputs.max_steps)
+        lane_steps += float(budget.sum())
+    return Program(key[-2], key[1], key[0], key[2], len(members), sum(c.runs for c, _ in members), cached, compile_s, 0, 0.0,
+                   lane_steps * per_step, compiled=False)
+
+
+def _cores() -> int:
+    from apfjax.devices import host_cores
+
+    return host_cores()
 
 
 def check_writable(folder: RunFolder, previous: Manifest | None, *, force: bool, writes: bool, folders: bool = True) -> None:
@@ -237,28 +289,39 @@ def format_dry_run(d: DryRun) -> str:
     lines = [f"{spec.name}: {d.runs:,} runs = {spec.grid_size:,} grid points x {d.scenarios:,} scenarios "
              f"({', '.join(f'{k}: {v:,}' for k, v in d.sources.items())}); max_steps {spec.max_steps:,}, {spec.dtype}",
              f"folder {d.out}: {d.folder}",
-             f"chunks: {d.chunks:,} of {d.chunk_shape[0]:,} x {d.chunk_shape[1]:,} runs; {d.pending:,} to compute"]
+             f"{plural(d.chunks, 'chunk')} of {d.chunk_shape[0]:,} grid {'point' if d.chunk_shape[0] == 1 else 'points'} x "
+             f"{plural(d.chunk_shape[1], 'scenario')}; {d.pending:,} to compute"]
     if not d.estimate:  # complete: nothing to run
         lines.append("nothing was written")
         return "\n".join(lines)
     cached = [p.cached for p in d.programs if p.cached is not None]
+    compiled = all(p.compiled for p in d.programs)
     if not d.programs:
         lines.append("programs: none (every chunk is done; the run would write the outputs)")
     else:
         lines.append(f"programs: {len(d.programs)}" + (f", {sum(cached)} of them already in the compile cache" if cached else
                                                        " (compile cache off)"))
     for p in d.programs:
+        check = "" if p.collision_check == Params().collision_check else f" collision_check={p.collision_check}"
+        head = f"  {p.kind} {p.variant} K={p.K}{check}: {plural(p.chunks, 'chunk')}, {plural(p.runs, 'run')};"
+        if not p.compiled:
+            load = "loads from the compile cache" if p.cached else "compiles"
+            lines.append(f"{head} {load} in about {p.compile_s:.1f} s (typical), chunks at most about {p.estimate_s:.2f} s")
+            continue
         state = "" if p.cached is None else (" cached," if p.cached else " compiled now,")
         calibration = (f"; {p.calibration_runs} runs in {p.calibration_s:.3f} s, chunks about {p.estimate_s:.2f} s"
                        if p.calibration_runs and p.calibration_s else "")
-        check = "" if p.collision_check == Params().collision_check else f" collision_check={p.collision_check}"
-        lines.append(f"  {p.kind} {p.variant} K={p.K}{check}: {p.chunks:,} chunks, {p.runs:,} runs;{state} {p.compile_s:.2f} s"
-                     f"{calibration}")
+        lines.append(f"{head}{state} {p.compile_s:.2f} s{calibration}")
     lines.append(f"working memory: about {d.memory_mb:,.0f} MB per chunk; recording: {d.logged_runs:,} runs logged "
                  f"(about {d.recording_mb:,.0f} MB); heatmaps: {d.heatmaps}")
     total = sum(d.estimate.values())
     parts = ", ".join(f"{k} {v:.1f} s" for k, v in d.estimate.items())
-    lines.append(f"estimated time: about {total:.1f} s ({parts}; compile as measured now, the rest from the calibration "
-                 "and typical costs)")
-    lines.append("nothing was written (the programs compiled now are in the compile cache, if it is on)")
+    if compiled:
+        lines.append(f"estimated time: about {total:.1f} s ({parts}; compile as measured now, the rest from the calibration "
+                     "and typical costs)")
+        lines.append("nothing was written (the programs compiled now are in the compile cache, if it is on)")
+    else:
+        lines.append(f"estimated time: at most about {total:.1f} s ({parts}; from typical costs of a 2-core CPU and every run "
+                     "taking its whole step budget, without compiling: drop --no-calibrate to measure)")
+        lines.append("nothing was written")
     return "\n".join(lines)

@@ -44,10 +44,18 @@ class LocalExecutor:
     def kernel_s(self) -> float:
         return self.kernel.kernel_s if self.kernel else 0.0
 
+    def programs(self, spec: SweepSpec, scenarios: Scenarios, pending: list[chunking.Chunk]) -> tuple[int, int]:
+        """``(programs, kept)``: the compiled programs :meth:`run` will need for these chunks,
+        and how many of them the compile cache keeps ready (loaded, not compiled)."""
+        from apfjax.sweep.programs import Kernel
+
+        self.kernel = self.kernel or Kernel()
+        return self.kernel.programs([chunking.chunk_inputs(spec, c, scenarios) for c in pending])
+
     def run(self, spec: SweepSpec, scenarios: Scenarios, pending: Iterable[chunking.Chunk]) -> Iterator:
         from apfjax.sweep.programs import Kernel
 
-        self.kernel = Kernel()
+        self.kernel = self.kernel or Kernel()
         for chunk in pending:
             yield chunk, self.kernel.run(chunking.chunk_inputs(spec, chunk, scenarios))
 

@@ -81,6 +81,19 @@ class Kernel:
             return devices[:1]
         return devices
 
+    def programs(self, inputs: list[ChunkInputs]) -> tuple[int, int]:
+        """``(programs, kept)``: how many programs these chunks need that this kernel has
+        not compiled yet, and how many of those the compile cache keeps ready."""
+        first = {}
+        for i in inputs:
+            first.setdefault(self.program_key(i), i)
+        new = {key: i for key, i in first.items() if key not in self._compiled}
+        kept = 0
+        for key, i in new.items():
+            with jax.enable_x64(i.dtype == "float64"):
+                kept += compile_cache.has_executable((key, self.lanes), self.arguments(i, 0, key[-2]))
+        return len(new), kept
+
     def compile(self, inputs: ChunkInputs, *, kept: bool = True):
         """The compiled program for ``inputs`` (compiled on first use; ``kept``: or loaded
         from the compile cache's kept executables)."""

@@ -46,6 +46,7 @@ from apfjax.sweep.opening import new_manifest, now, open_folder, output_checksum
 from apfjax.sweep.options import SweepOptions
 from apfjax.sweep.sizing import prepare_sweep, resolve_options
 from apfjax.sweep.spec import SweepSpec
+from apfjax.text import plural
 
 __all__ = ["FORMAT_VERSION", "SweepError", "SweepOptions", "SweepOutcome", "run_sweep"]
 
@@ -153,10 +154,11 @@ def _existing(path: Path) -> Path | None:
 # ----------------------------------------------------------------------------- chunks
 
 
-def run_chunks(run: SweepRun, executor, progress: bool, recorder=None) -> dict:
+def run_chunks(run: SweepRun, executor, progress: bool, recorder=None, say: Callable[[str], None] = lambda _: None) -> dict:
     """Compute every chunk not yet done; each is written, checksummed and recorded in the
     manifest before the next one is, and handed to ``recorder.collect`` for the
-    trajectories its kernel kept. Returns timings."""
+    trajectories its kernel kept. ``say``: told what is compiled before it is, when
+    ``executor`` tells (:meth:`~apfjax.sweep.executors.LocalExecutor.programs`). Returns timings."""
     from tqdm import tqdm
 
     layout, out, done = run.layout, run.out, run.done
@@ -164,6 +166,14 @@ def run_chunks(run: SweepRun, executor, progress: bool, recorder=None) -> dict:
     done_runs = sum(layout.chunks[i].runs for i in done)
     pending = [c for c in layout.chunks if c.index not in done]
     make_folder(out / "chunks")
+    programs = getattr(executor, "programs", None)
+    if pending and programs is not None:
+        needed, kept = programs(run.spec, run.scenarios, pending)
+        if needed > kept:
+            what = f"compiling {plural(needed - kept, 'program')}" + (f" (and loading {kept} from the compile cache)" if kept else "")
+        else:
+            what = f"loading {plural(needed, 'program')} from the compile cache" if needed else "no program to compile"
+        say(f"{what}, then {plural(len(pending), 'chunk')} of up to {plural(layout.chunks[0].runs, 'run')}")
     write_s = 0.0
     bar = tqdm(total=total_runs, initial=done_runs, unit="run", unit_scale=True, disable=not progress,
                desc=run.spec.name, dynamic_ncols=True, file=sys.stderr, smoothing=0.1)
@@ -221,15 +231,17 @@ def read_chunk(folder: RunFolder, chunk: chunking.Chunk, entry: ChunkEntry) -> p
 # ----------------------------------------------------------------------------- outputs
 
 
-def write_outputs(run: SweepRun, recorder=None, figures=None) -> tuple:
+def write_outputs(run: SweepRun, recorder=None, figures=None, say: Callable[[str], None] = lambda _: None) -> tuple:
     """results.parquet from the verified chunks, summary.csv, heatmaps, recording and the
     resolved sweep.toml. Returns (rows, heatmap paths, recording path, timings).
     ``figures``: :class:`apfjax.sweep.figures.HeatmapWorkers` that draw the heatmaps while
-    this process writes the recording (None: drawn here, first)."""
+    this process writes the recording (None: drawn here, first). ``say``: told what each
+    step writes, before it starts."""
     import tomli_w
 
     spec, out = run.spec, run.out
     t = time.perf_counter()
+    say(f"writing results.parquet and summary.csv ({plural(sum(c.runs for c in run.layout.chunks), 'run')})")
     results = out / "results.parquet"
 
     def tables():
@@ -247,6 +259,7 @@ def write_outputs(run: SweepRun, recorder=None, figures=None) -> tuple:
     tables_s = time.perf_counter() - t
     t = time.perf_counter()
     maps = spec.heatmaps()
+    say(f"writing {plural(len(maps), 'heatmap')}" + (" and the recording" if recorder is not None else ""))
     if figures is not None:
         heatmaps = figures.draw(out / "heatmaps", rows, maps, spec.params, spec.name, fmt=run.figure_format, dpi=run.dpi)
     else:
@@ -314,6 +327,9 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
             log(f"resuming: {len(done)} of {len(layout)} chunks already done")
         # The reference is computed (or read back) in a thread while the first chunk compiles (XLA leaves the
         # interpreter free then); it is joined, and recorded in the manifest, before the outputs are written.
+        say = log if o.progress else (lambda _: None)  # what each phase does, before it starts
+        if previous is None or previous.reference is None:
+            say(f"shortest paths for {plural(len(scenarios), 'scene')}, beside the chunks")
         reference_job = run.reference_job = _Background(reference_for, out, previous, scenarios, log)
 
         from apfjax import compile_cache
@@ -328,14 +344,14 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
             figures.prepare(outputs.expected_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=o.figure_format,
                             dpi=o.dpi)
             try:
-                chunk_timings = run_chunks(run, executor, o.progress, o.recorder)
+                chunk_timings = run_chunks(run, executor, o.progress, o.recorder, say=say)
             finally:
                 reference_job.wait()  # never leave it writing behind a stopped run
                 if reference_job.succeeded() and run.manifest.reference is None:
                     run.save(reference=reference_job.result()[1])
             run.reference, entry = reference_job.result()
             run.save(reference=entry)
-            rows, heatmap_paths, recording, output_timings = write_outputs(run, o.recorder, figures)
+            rows, heatmap_paths, recording, output_timings = write_outputs(run, o.recorder, figures, say=say)
         cache = compile_cache.counts()
         timings = {
             "scenarios_s": ready.scenarios_s, "reference_s": reference_job.seconds, "compile_s": executor.compile_s,
@@ -352,6 +368,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
                  report=None)  # the page of an earlier session no longer describes this folder
         page = None
         if o.report:
+            say(f"writing {REPORT}")
             report_assets.finish_background(bundling)
             page, _ = write_report(folder)
             run.manifest = folder.read()
