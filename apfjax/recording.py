@@ -4,7 +4,11 @@ What a recording holds (entity paths):
 
 * ``scenes/sNNNNNN``: one scenario, static: obstacles as circles of their true radii,
   the goal's tolerance circle (``goal_ratio * lam``), start and goal points labelled
-  with the scenario name.
+  with the scenario name. Each logged scene, with the runs on it, is drawn on a tile of
+  a contact sheet of its own (shifted so that no two scenes overlap; the shift is in
+  its frame's label).
+* ``scenes/sNNNNNN/frame``: the tile's frame, coloured by the worst outcome of the
+  scene's logged runs and labelled with its name, the outcomes and the shift.
 * ``scenes/sNNNNNN/shortest_path``: the scenario's shortest free path (the reference,
   :mod:`apfjax.tangent_graph`) as a thin line of its own colour, labelled with its
   length; an entity of its own, so the viewer can hide it.
@@ -19,7 +23,8 @@ What a recording holds (entity paths):
 * ``potential/sNNNNNN/image`` and ``/surface`` (plans only): the total potential over
   the arena at the start's w2, as an image and a 3-D surface.
 
-A default blueprint lays out the scene with paths, the w2 series and the heatmaps.
+A default blueprint (:meth:`Recorder.blueprint`) opens on the contact sheet, beside the
+w2 series, the heatmaps side by side and the legend.
 Recording is headless: nothing is spawned or served; the file is written with a
 ``RecordingStream`` and ``save``, then ``disconnect``ed. Writing goes to a temporary
 name and is renamed at the end, so a reader never sees half a recording.
@@ -46,6 +51,13 @@ SHORTEST_PATH_COLOR = (150, 80, 210)
 FAILURE_FIRST = {COLLIDED: 0, TIMEOUT: 1, REACHED: 2}  # order in which runs are picked
 POTENTIAL_PICTURES = 16  # plans: potential pictures for at most this many scenarios
 POTENTIAL_RESOLUTION = 128
+TILE_GAP = 0.25  # the contact sheet's gap between tiles, as a share of the larger tile side
+# The views' entity queries (Rerun's query expressions: a path, or a path ending in "/**" for
+# its whole subtree; no other wildcard). The scene view draws scenes, paths and robots (the
+# w2 series and the grid index table are not 2D data: it leaves them out by itself).
+SCENE_CONTENTS = ("+ /scenes/**", "+ /grid/**")
+W2_CONTENTS = ("+ /grid/**",)
+HEATMAP_GRID = 16  # heatmaps shown side by side in one grid view; more go in tabs of this many
 
 
 RERUN_OFF_MESSAGE = ("RERUN=off is set in the environment, which disables the Rerun SDK: trajectories.rrd is not "
@@ -73,6 +85,49 @@ def select_runs(grid_index: np.ndarray, scenario_index: np.ndarray, status: np.n
         rank = np.arange(len(g)) - np.repeat(first, np.diff(np.r_[first, len(g)]))
         chosen = order[rank < int(per_point)]
     return chosen[np.lexsort((scenario_index[chosen], grid_index[chosen]))]
+
+
+def scene_box(scenarios: Scenarios, index: int, tolerance: float = 0.0, paths=()) -> np.ndarray:
+    """(2, 2) float64 ``[[xmin, ymin], [xmax, ymax]]`` of what is drawn of scenario
+    ``index``: its present obstacles (grown by the robot's radius, where a path around
+    them runs), its start and goal (with the robot's radius, and the goal's tolerance),
+    and the points of ``paths`` (arrays (n, 2): its runs' positions, its shortest path),
+    each grown by the robot's radius."""
+    m = scenarios.obstacle_mask[index]
+    R = float(scenarios.robot_radius[index])
+    xy = np.asarray(scenarios.obstacle_xy[index][m], np.float64)
+    r = np.asarray(scenarios.obstacle_radius[index][m], np.float64) + R
+    points = [np.vstack([scenarios.start[index], scenarios.goal[index]]).astype(np.float64)]
+    points += [np.asarray(q, np.float64).reshape(-1, 2) for q in paths]
+    points = np.vstack(points)
+    pad = max(R, tolerance)
+    lo = np.vstack([xy - r[:, None], points - pad]).min(axis=0)
+    hi = np.vstack([xy + r[:, None], points + pad]).max(axis=0)
+    return np.stack([lo, hi])
+
+
+def contact_sheet(boxes: list[np.ndarray], gap: float = TILE_GAP) -> tuple[np.ndarray, np.ndarray]:
+    """Tiles for ``n`` scenes of bounding boxes ``boxes`` ((2, 2) each, :func:`scene_box`),
+    laid out row by row, ``ceil(sqrt(n))`` to a row, the first row on top, every tile the
+    size of the largest box plus a gap (twice that between rows, where the labels go): ``(offsets (n, 2), frames (n, 2, 2))``, the shift
+    that puts each scene in its tile (whole units, so that a shifted coordinate tells its
+    original exactly: subtract the shift) and the tile's frame ``[[xmin, ymin], [xmax,
+    ymax]]`` in the shifted coordinates. Each frame holds its shifted box; no two overlap."""
+    n = len(boxes)
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2, 2))
+    sizes = np.array([b[1] - b[0] for b in boxes])
+    w, h = sizes.max(axis=0)
+    pad = gap * max(w, h, 1.0)
+    # whole units: the centres, and so the shifts, are whole; rows twice the gap apart, for
+    # the frame's label under each tile
+    pitch = np.ceil(np.array([w, h]) + 1.0 + np.array([pad, 2 * pad]))
+    cols = int(np.ceil(np.sqrt(n)))
+    k = np.arange(n)
+    centres = np.stack([(k % cols) * pitch[0], -(k // cols) * pitch[1]], axis=1)
+    offsets = centres - np.round(np.array([(b[0] + b[1]) / 2 for b in boxes]))
+    half = np.array([w, h]) / 2 + 0.5 + pad / 4  # the box, its centre rounded (0.5), and a quarter of the gap
+    return offsets, np.stack([centres - half, centres + half], axis=1)
 
 
 def _circle_batch(centres, radii):
@@ -103,31 +158,65 @@ class Recorder:
         self.heatmaps: list[str] = []
         self.potentials: list[str] = []
         self._scenes: set[int] = set()
+        self.offsets: dict[int, np.ndarray] = {}  # scenario index -> its shift on the contact sheet
+        self.w2_max = 0.0
 
     def __enter__(self):
         self.stream = self.rec.binary_stream()
         rr = self.rr
         self.rec.log("/", rr.AnnotationContext([(code, name, OUTCOME_COLORS[code]) for code, name in enumerate(STATUS_NAMES)]), static=True)
-        legend = "\n".join(
-            [f"* <span style='color:rgb{OUTCOME_COLORS[c]}'>&#9632;</span> **{STATUS_NAMES[c]}**" for c in (REACHED, COLLIDED, TIMEOUT)]
-            + [f"* <span style='color:rgb{SHORTEST_PATH_COLOR}'>&#9632;</span> **shortest free path** (thin; "
-               "`scenes/*/shortest_path`)"]
-        )
-        self.rec.log("legend", rr.TextDocument(f"### Outcome colours\n{legend}\n\nPaths and robots are coloured by outcome; "
-                                               "hover a path for its scenario name, index and status.", media_type="text/markdown"), static=True)
+        names = {REACHED: "green", COLLIDED: "red", TIMEOUT: "orange"}
+        colours = ", ".join(f"**{STATUS_NAMES[c]}** {names[c]}" for c in (REACHED, COLLIDED, TIMEOUT))
+        self.rec.log("legend", rr.TextDocument(
+            f"Runs and robots: {colours}; **shortest free path** thin purple. A tile's frame takes the colour of the "
+            "worst logged outcome of its scene. Hover a path or a series for its scenario, index and status.",
+            media_type="text/markdown"), static=True)
         return self
+
+    def lay_out(self, scenarios: Scenarios, outcomes: dict[int, list[int]], tolerance: float = 0.0, paths=None,
+                reference=None) -> None:
+        """Give each scenario of ``outcomes`` ({scenario index: the status codes of its
+        logged runs}, in the order the tiles are to come) a tile of the contact sheet
+        (:func:`contact_sheet`) that holds everything drawn of it (``paths``: {scenario
+        index: [its logged runs' positions (n, 2)]}; ``reference``: for its shortest
+        path), and log its frame (static, ``scenes/sNNNNNN/frame``):
+        coloured by the worst logged outcome (collided, else timeout, else reached),
+        labelled with the scenario's name, index and its runs' outcomes. Every scene and run
+        logged after this is drawn shifted onto its tile (the start's and goal's hover labels
+        give their true coordinates and the shift)."""
+        rr = self.rr
+        order = list(outcomes)
+        paths = paths or {}
+        drawn = {i: list(paths.get(i, [])) + ([reference.paths[i]] if reference is not None and reference.feasible[i] else [])
+                 for i in order}
+        offsets, frames = contact_sheet([scene_box(scenarios, i, tolerance, drawn[i]) for i in order])
+        for i, offset, frame in zip(order, offsets, frames):
+            self.offsets[i] = offset
+            codes = outcomes[i]
+            worst = COLLIDED if COLLIDED in codes else TIMEOUT if TIMEOUT in codes else REACHED
+            counts = ", ".join(f"{codes.count(c)} {STATUS_NAMES[c]}" for c in (REACHED, COLLIDED, TIMEOUT) if codes.count(c))
+            label = f"{scenarios.names[i]} #{i}: {counts or 'no runs logged'}"
+            self.rec.log(f"scenes/s{i:06d}/frame", rr.Boxes2D(mins=[frame[0].astype(np.float32)],
+                                                               sizes=[(frame[1] - frame[0]).astype(np.float32)],
+                                                               colors=[OUTCOME_COLORS[worst]], labels=[label], show_labels=True,
+                                                               radii=rr.Radius.ui_points(2.0)), static=True)
+
+    def _shift(self, index: int):
+        return self.offsets.get(index, np.zeros(2))
 
     def scene(self, scenarios: Scenarios, index: int, tolerance: float, reference=None) -> None:
         """Log scenario ``index`` once (static), with its shortest path when ``reference``
-        (:class:`~apfjax.tangent_graph.ShortestPaths` of ``scenarios``) is given."""
+        (:class:`~apfjax.tangent_graph.ShortestPaths` of ``scenarios``) is given; on its
+        tile when :meth:`lay_out` gave it one."""
         if index in self._scenes:
             return
         self._scenes.add(index)
         rr = self.rr
         m = scenarios.obstacle_mask[index]
         name = scenarios.names[index]
+        shift = self._shift(index)
         centres, half = _circle_batch(
-            np.vstack([scenarios.obstacle_xy[index][m], scenarios.goal[index][None]]),
+            np.vstack([scenarios.obstacle_xy[index][m], scenarios.goal[index][None]]) + shift,
             np.r_[scenarios.obstacle_radius[index][m], tolerance],
         )
         colors = [(120, 120, 120)] * int(m.sum()) + [(46, 160, 67)]
@@ -137,21 +226,24 @@ class Recorder:
             path,
             rr.Ellipses2D(centers=centres, half_sizes=half, colors=colors, labels=labels, show_labels=False),
             rr.Points2D(
-                np.vstack([scenarios.start[index], scenarios.goal[index]]).astype(np.float32),
+                (np.vstack([scenarios.start[index], scenarios.goal[index]]) + shift).astype(np.float32),
                 radii=[float(scenarios.robot_radius[index]), 0.08], colors=[(40, 90, 220), (46, 160, 67)],
-                labels=[f"{name} start", f"{name} goal"], show_labels=False,
+                labels=[f"{name} {what} ({xy[0]:.4g}, {xy[1]:.4g}), drawn shifted by ({shift[0]:+.4g}, {shift[1]:+.4g})"
+                        for what, xy in (("start", scenarios.start[index]), ("goal", scenarios.goal[index]))],
+                show_labels=False,
             ),
             static=True,
         )
         if reference is not None and reference.feasible[index]:
             self.rec.log(f"{path}/shortest_path", rr.LineStrips2D(
-                [reference.paths[index].astype(np.float32)], colors=[SHORTEST_PATH_COLOR], radii=rr.Radius.ui_points(1.0),
+                [(reference.paths[index] + shift).astype(np.float32)], colors=[SHORTEST_PATH_COLOR], radii=rr.Radius.ui_points(1.0),
                 labels=[f"{name} shortest free path: {reference.length[index]:.4g}"], show_labels=False), static=True)
 
-    def runs(self, key: str, positions, w2cur, status, steps, labels, robot_radius) -> None:
+    def runs(self, key: str, positions, w2cur, status, steps, labels, robot_radius, scenario_index=None) -> None:
         """Log a batch of runs of one grid point: paths (static), robots and w2 over ``step``.
 
-        positions: (n, T + 1, 2), w2cur: (n, T), status, steps, robot_radius: (n,), for ``n`` runs.
+        positions: (n, T + 1, 2), w2cur: (n, T), status, steps, robot_radius, scenario_index
+        (their scenarios, for their tiles; None: unshifted): (n,), for ``n`` runs.
         """
         rr = self.rr
         n = len(status)
@@ -159,6 +251,9 @@ class Recorder:
             return
         status = np.asarray(status)
         steps = np.asarray(steps)
+        if scenario_index is not None and self.offsets:
+            positions = positions + np.stack([self._shift(int(i)) for i in scenario_index])[:, None, :].astype(positions.dtype)
+        self.w2_max = max(self.w2_max, float(np.max(w2cur[:, : max(int(steps.max()), 1)])))
         T = int(steps.max()) + 1 if n else 1  # nothing moves past the longest run
         strips = [positions[r, : steps[r] + 1].astype(np.float32) for r in range(n)]
         self.rec.log(f"{key}/paths", rr.LineStrips2D(strips, class_ids=status.astype(np.uint16), labels=labels,
@@ -203,20 +298,29 @@ class Recorder:
         self.potentials.append(key)
 
     def blueprint(self, title: str):
+        """The layout the viewer opens with: the contact sheet of every logged scene with its
+        runs (the robots at the step the timeline shows) beside the w2cur series (on an axis
+        from 0 to the largest logged w2cur), the heatmaps side by side (small multiples, up
+        to HEATMAP_GRID a grid) and the legend, on the ``step`` timeline."""
         import rerun.blueprint as rrb
 
-        side = [rrb.TimeSeriesView(name="w2cur over steps", origin="/grid", contents="+ /grid/**/w2")]
-        pictures = [rrb.Spatial2DView(name=k.split("/")[-1], origin=f"/{k}") for k in self.heatmaps]
+        side = [rrb.TimeSeriesView(name="w2cur over steps", origin="/grid", contents=list(W2_CONTENTS),
+                                   plot_legend=rrb.PlotLegend(visible=False),  # hover a series for its run
+                                   axis_y=rrb.ScalarAxis(range=(0.0, 1.05 * self.w2_max if self.w2_max > 0 else 1.0)))]
+        views = [rrb.Spatial2DView(name=k.split("/")[-1], origin=f"/{k}") for k in self.heatmaps]
+        grids = [rrb.Grid(*views[i:i + HEATMAP_GRID], name=f"heatmaps {i + 1}-{min(i + HEATMAP_GRID, len(views))}"
+                          if len(views) > HEATMAP_GRID else "heatmaps") for i in range(0, len(views), HEATMAP_GRID)]
+        pictures = list(grids)
         for k in self.potentials:
             pictures.append(rrb.Spatial2DView(name=f"{k.split('/')[-1]} potential", origin=f"/{k}/image"))
             pictures.append(rrb.Spatial3DView(name=f"{k.split('/')[-1]} surface", origin=f"/{k}/surface"))
         if pictures:
-            side.append(rrb.Tabs(*pictures, name="heatmaps and potentials"))
+            side.append(pictures[0] if len(pictures) == 1 else rrb.Tabs(*pictures, name="heatmaps and potentials"))
         side.append(rrb.TextDocumentView(name="legend", origin="/legend"))
-        scene = rrb.Spatial2DView(name=f"{title}: scenes and paths", origin="/",
-                                  contents=["+ /scenes/**", "+ /grid/**/paths", "+ /grid/**/robot"])
+        scene = rrb.Spatial2DView(name=f"{title}: every logged scene on a tile of its own, with its runs", origin="/",
+                                  contents=list(SCENE_CONTENTS))
         return rrb.Blueprint(rrb.Horizontal(scene, rrb.Vertical(*side, row_shares=[2, 3, 1][: len(side)]), column_shares=[3, 2]),
-                             rrb.TimePanel(state="expanded"), collapse_panels=False)
+                             rrb.TimePanel(state="expanded", timeline="step"), rrb.SelectionPanel(state="collapsed"))
 
     def close(self, title: str) -> Path:
         self.rec.send_blueprint(self.blueprint(title))
@@ -312,6 +416,12 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
         for g in np.unique(grid_index[rows]):
             index_lines.append(f"| g{g:06d} | " + " | ".join("-" if used[g][k] is None else str(used[g][k]) for k in swept) + " |")
         rec.text("grid/index", "### Grid points with logged runs\n" + "\n".join(index_lines))
+        outcomes: dict[int, list[int]] = {}
+        drawn: dict[int, list] = {}
+        for j, (s, st) in enumerate(zip(scenario_index[rows], rstatus)):
+            outcomes.setdefault(int(s), []).append(int(st))
+            drawn.setdefault(int(s), []).append(positions[j, : rsteps[j] + 1])
+        rec.lay_out(scenarios, dict(sorted(outcomes.items())), max(p["goal_ratio"] * p["lam"] for p in points), drawn, reference)
         starts = np.r_[0, np.flatnonzero(np.diff(grid_index[rows])) + 1, len(rows)]
         for a, b in zip(starts[:-1], starts[1:]):
             if a == b:
@@ -327,7 +437,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
                 + (f" [replay differs from the table: {STATUS_NAMES[status[rows[a + j]]]} in {steps_table[a + j]} steps]" if differs[a + j] else "")
                 for j, (s, st) in enumerate(zip(sel, rstatus[a:b]))
             ]
-            rec.runs(f"grid/g{g:06d}", positions[a:b], w2cur[a:b], rstatus[a:b], rsteps[a:b], labels, scenarios.robot_radius[sel])
+            rec.runs(f"grid/g{g:06d}", positions[a:b], w2cur[a:b], rstatus[a:b], rsteps[a:b], labels, scenarios.robot_radius[sel], sel)
         for png in (heatmaps() if callable(heatmaps) else heatmaps) or []:  # last: they may still be drawn elsewhere
             rec.heatmap(png)
         return rec.close(spec.name)
@@ -436,10 +546,13 @@ def write_plan_recording(path: Path, scenarios: Scenarios, params: Params, resul
     with Recorder(Path(path)) as rec:
         n = len(scenarios)
         tolerance = float(params.goal_ratio) * float(params.lam)
+        rec.lay_out(scenarios, {s: [int(result.status[s])] for s in range(n)}, tolerance,
+                    {s: [result.positions[s, : result.steps[s] + 1]] for s in range(n)}, reference)
         for s in range(n):
             rec.scene(scenarios, s, tolerance, reference)
         labels = [f"{scenarios.names[s]} #{s}: {result.status_names[s]}" for s in range(n)]
-        rec.runs("grid/g000000", result.positions, result.w2cur, result.status, result.steps, labels, scenarios.robot_radius)
+        rec.runs("grid/g000000", result.positions, result.w2cur, result.status, result.steps, labels, scenarios.robot_radius,
+                 np.arange(n))
         for s in range(min(n, POTENTIAL_PICTURES)):
             rec.potential(f"potential/s{s:06d}", *potential_picture(scenarios, s, params))
         return rec.close("plan")

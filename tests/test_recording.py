@@ -42,6 +42,66 @@ def read(path):
     return out, reader.blueprints()
 
 
+def views(path):
+    """{view name: (class, origin, query expressions)} of the recording's blueprint."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    parts = defaultdict(dict)
+    for chunk in reader.store(store=reader.blueprints()[0]).stream():
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if name.startswith(("ViewBlueprint:", "ViewContents:")):
+                view = chunk.entity_path.split("/")[2]
+                parts[view][name.split(":", 1)[1]] = batch.column(name).to_pylist()[-1]
+    return {p["display_name"][0]: (p["class_identifier"][0], p.get("space_origin", ["/"])[0], p.get("query", []))
+            for p in parts.values() if "display_name" in p}
+
+
+def shown(queries, origin, entity):
+    """Whether a view with these query expressions shows ``entity``, by Rerun's documented
+    rule: a path, or a path ending in "/**" for its subtree (no other wildcard); the most
+    specific matching rule wins, the last of equal specificity; no match, not shown."""
+    best = None
+    for q in queries:
+        q = q.strip().replace("$origin", origin.rstrip("/") or "")
+        sign, rule = (q[0], q[1:].strip()) if q[:1] in "+-" else ("+", q)
+        assert "*" not in rule.removesuffix("/**"), f"unsupported wildcard in {q!r}"
+        subtree = rule.endswith("/**")
+        base = rule.removesuffix("/**") or "/"
+        hit = entity == base or (subtree and (base == "/" or entity.startswith(base + "/")))
+        if hit:
+            rank = (len(base.strip("/").split("/")) if base != "/" else 0, not subtree)
+            if best is None or rank >= best[0]:
+                best = (rank, sign)
+    return best is not None and best[1] == "+"
+
+
+def check_views(path, entities):
+    """The scene view shows every scene, path and robot; the w2 view every w2 series."""
+    layout = views(path)
+    scene = next(v for name, v in layout.items() if "every logged scene" in name)
+    w2 = layout["w2cur over steps"]
+    assert scene[0] == "2D" and w2[0] == "TimeSeries"
+    drawn = [e for e in entities if e.startswith("/scenes/") or e.endswith(("/paths", "/robot"))]
+    series = [e for e in entities if e.startswith("/grid/") and e.endswith("/w2")]
+    assert drawn and series
+    for e in drawn:
+        assert shown(scene[2], scene[1], e), (e, scene)
+    for e in series:
+        assert shown(w2[2], w2[1], e), (e, w2)
+
+
+def test_shown_follows_the_documented_rule():
+    assert shown(["+ /world/**", "- /world", "- /world/car/**", "+ /world/car/driver"], "/", "/world/car/driver")
+    assert not shown(["+ /world/**", "- /world", "- /world/car/**", "+ /world/car/driver"], "/", "/world/car/hood")
+    assert not shown(["+ /world/**", "- /world"], "/", "/world")
+    assert shown(["+ /world/**", "- /world"], "/", "/world/house")
+    assert shown(["$origin/**"], "/grid", "/grid/g000001/w2") and not shown(["$origin/**"], "/grid", "/scenes/s000000")
+    with pytest.raises(AssertionError, match="unsupported wildcard"):
+        shown(["+ /grid/**/w2"], "/", "/grid/g000000/w2")
+
+
 def column(batches, name):
     return [b.column(name) for b in batches if name in b.schema.names]
 
@@ -56,6 +116,47 @@ def robot_positions(batches):
                 rows.append((int(s), np.array(cell.as_py(), dtype=np.float32)))
     rows.sort(key=lambda x: x[0])
     return np.stack([r for _, r in rows])
+
+
+def _shifts(entities, scenarios, indices) -> dict:
+    """{scene: (2,) its shift on the contact sheet}: where its start is drawn, less where it
+    is (the shifts are whole units, so this recovers them exactly)."""
+    out = {}
+    for i in indices:
+        drawn = np.array(column(entities[f"/scenes/s{int(i):06d}"], "Points2D:positions")[0][0].as_py()[0], float)
+        shift = np.round(drawn - scenarios.start[int(i)])
+        assert np.allclose(drawn - scenarios.start[int(i)], shift, atol=1e-3)
+        out[int(i)] = shift
+    return out
+
+
+def _inside(points, frame):
+    points = np.asarray(points, float).reshape(-1, 2)
+    return bool(np.all(points >= frame[0] - 1e-4) and np.all(points <= frame[1] + 1e-4))
+
+
+def check_tiles(entities, indices):
+    """{scene index: frame (2, 2)}, read back; the frames are pairwise disjoint and each
+    scene's obstacles (circles), start, goal and shortest path lie inside its own."""
+    frames = {}
+    for i in indices:
+        key = f"/scenes/s{int(i):06d}"
+        centre = np.array(column(entities[f"{key}/frame"], "Boxes2D:centers")[0][0].as_py()[0], float)
+        half = np.array(column(entities[f"{key}/frame"], "Boxes2D:half_sizes")[0][0].as_py()[0], float)
+        frame = np.stack([centre - half, centre + half])
+        frames[int(i)] = frame
+        c = np.array(column(entities[key], "Ellipses2D:centers")[0][0].as_py(), float)
+        h = np.array(column(entities[key], "Ellipses2D:half_sizes")[0][0].as_py(), float)
+        assert _inside(c - h, frame) and _inside(c + h, frame), (i, frame)
+        assert _inside(column(entities[key], "Points2D:positions")[0][0].as_py(), frame)
+        if f"{key}/shortest_path" in entities:
+            assert _inside(column(entities[f"{key}/shortest_path"], "LineStrips2D:strips")[0][0].as_py()[0], frame)
+    boxes = list(frames.values())
+    for a in range(len(boxes)):
+        for b in range(a + 1, len(boxes)):
+            apart = np.any(boxes[a][1] < boxes[b][0]) or np.any(boxes[b][1] < boxes[a][0])
+            assert apart, (boxes[a], boxes[b])
+    return frames
 
 
 def verify(path):
@@ -74,18 +175,27 @@ def test_plan_recording(tmp_path):
                  "/potential/s000000/image", "/potential/s000002/surface", "/legend", "/", "/scenes/s000001/shortest_path"):
         assert name in entities, name
     result = apfjax.rollout(apfjax.paper_cases(), apfjax.Params())
+    frames = check_tiles(entities, range(3))  # each scene on its own tile of the contact sheet
+    shift = np.stack(list(_shifts(entities, apfjax.paper_cases(), range(3)).values()))
     robot = robot_positions(entities["/grid/g000000/robot"])  # (T, 3, 2)
     T = robot.shape[0]
     assert T == result.steps.max() + 1
-    np.testing.assert_array_equal(robot.transpose(1, 0, 2), result.positions[:, :T].astype(np.float32))
+    np.testing.assert_array_equal(robot.transpose(1, 0, 2), (result.positions[:, :T] + shift[:, None].astype(np.float32)))
     strips = column(entities["/grid/g000000/paths"], "LineStrips2D:strips")[0][0].as_py()
     for i, strip in enumerate(strips):
-        np.testing.assert_array_equal(np.array(strip, np.float32), result.positions[i, : result.steps[i] + 1])
+        np.testing.assert_array_equal(np.array(strip, np.float32), result.positions[i, : result.steps[i] + 1] + shift[i].astype(np.float32))
+        assert _inside(np.array(strip), frames[i])
+    frame_labels = {i: column(entities[f"/scenes/s{i:06d}/frame"], "Boxes2D:labels")[0][0].as_py()[0] for i in range(3)}
+    assert frame_labels[2] == "case3 #2: 1 reached", frame_labels
+    points = column(entities["/scenes/s000002"], "Points2D:labels")[0][0].as_py()
+    start = apfjax.paper_cases().start[2]
+    assert points[0] == f"case3 start ({start[0]:.4g}, {start[1]:.4g}), drawn shifted by ({shift[2][0]:+.4g}, {shift[2][1]:+.4g})"
     labels = column(entities["/grid/g000000/paths"], "LineStrips2D:labels")[0][0].as_py()
     assert labels[2].startswith("case3 #2: reached")
     # obstacles with their true radii; the goal's tolerance circle is lam * goal_ratio
     half = np.array(column(entities["/scenes/s000002"], "Ellipses2D:half_sizes")[0][0].as_py())
     np.testing.assert_allclose(half, [[0.5, 0.5], [0.2, 0.2]], rtol=1e-6)
+    check_views(path, entities)
     verify(path)
 
 
@@ -114,7 +224,11 @@ def test_sweep_recording_matches_results_and_sampling(tmp_path):
     assert done.returncode == 0, done.stderr
     entities, blueprints = read(out / "trajectories.rrd")
     assert blueprints
+    check_views(out / "trajectories.rrd", entities)
     scenarios = load_sweep(path).load_scenarios()
+    logged_scenes = sorted(int(e.split("/")[2][1:]) for e in entities if e.endswith("/frame"))
+    frames = check_tiles(entities, logged_scenes)
+    shift = _shifts(entities, scenarios, logged_scenes)
     table = pq.read_table(out / "results.parquet").to_pydict()
     g = np.array(table["grid_index"])
     s = np.array(table["scenario_index"])
@@ -140,7 +254,8 @@ def test_sweep_recording_matches_results_and_sampling(tmp_path):
             assert label.startswith(f"{name} #{s[r]}: {table['status'][r]}"), label
             assert "differs" not in label  # float64: the replay takes the same decisions
             assert len(strip) == table["steps"][r] + 1
-            goal = scenarios.goal[s[r]]
+            assert _inside(strip, frames[int(s[r])])  # every path on its scene's tile
+            goal = scenarios.goal[s[r]] + shift[int(s[r])]
             assert abs(np.hypot(*(np.array(strip[-1]) - goal)) - table["final_distance"][r]) < 1e-5
         for r in rows:
             assert f"/scenes/s{s[r]:06d}" in entities
@@ -150,7 +265,7 @@ def test_sweep_recording_matches_results_and_sampling(tmp_path):
     for i in logged:
         batches = entities[f"/scenes/s{i:06d}/shortest_path"]
         strip = np.array(column(batches, "LineStrips2D:strips")[0][0].as_py()[0])
-        np.testing.assert_array_equal(strip, reference.paths[i].astype(np.float32))
+        np.testing.assert_array_equal(strip, (reference.paths[i] + shift[i]).astype(np.float32))
         label = column(batches, "LineStrips2D:labels")[0][0].as_py()[0]
         assert label == f"{scenarios.names[i]} shortest free path: {reference.length[i]:.4g}"
     assert not any(e.endswith("/shortest_path") and int(e.split("/")[2][1:]) not in logged for e in entities)
