@@ -111,6 +111,23 @@ def metric_label(metric: str) -> str:
     return metric.replace("_", " ")
 
 
+LOWER_IS_BETTER = ("collision_rate", "timeout_rate", "median_steps_success", "median_path_ratio_success",
+                   "median_optimality_success", "below_reference_runs", "cut_runs")
+
+
+def lower_is_better(metric: str) -> bool:
+    """Whether a lower value of a summary metric (or of its interval bounds) is better: the
+    failure rates, the medians of successes' steps, path ratio and optimality, the counts
+    of runs that cut corners."""
+    return metric.split("_ci_")[0] in LOWER_IS_BETTER
+
+
+def colour_rule(metric: str) -> str:
+    """The heatmaps' one colour rule, as their colour bars say it: yellow is better on
+    every map (viridis, reversed where lower is better)."""
+    return f"{metric_label(metric)} ({'lower' if lower_is_better(metric) else 'higher'} is better: yellow)"
+
+
 def heatmap_title(title: str, fixed: dict, fixed_params: dict, x: str | None, y: str | None, runs: np.ndarray,
                   axes: list[tuple[str, tuple]] | None = None, width: int = 80, metric: str = "success_rate",
                   source: str | None = None) -> str:
@@ -288,10 +305,11 @@ class _Drawn:
                       metadata=metadata)
 
 
-def _cell_text(text, v, lo, hi, rate) -> None:
-    """Set a cell's text to its value (or "no value"), in the colour that reads on it."""
+def _cell_text(text, v, lo, hi, rate, reverse: bool = False) -> None:
+    """Set a cell's text to its value (or "no value"), in the colour that reads on it
+    (``reverse``: the colour map runs the other way, light at ``lo``)."""
     if np.isfinite(v):
-        light = (v - lo) / (hi - lo) > 0.6 if hi > lo else False
+        light = ((hi - v) if reverse else (v - lo)) / (hi - lo) > 0.6 if hi > lo else False
         text.set_text(f"{v:.2f}" if rate else format_value(v))
         text.set_fontsize(FONT_SIZE)
         text.set_color("black" if light else "white")
@@ -305,7 +323,8 @@ def _draw(fig, grid, xs, ys, x, y, title_text, xlabel, ylabel, metric, scale) ->
     from matplotlib import colormaps
 
     ax = fig.add_subplot()
-    cmap = colormaps["viridis"].with_extremes(bad="lightgrey")
+    reverse = lower_is_better(metric)
+    cmap = colormaps["viridis_r" if reverse else "viridis"].with_extremes(bad="lightgrey")
     lo, hi = scale
     im = ax.imshow(grid, origin="lower", cmap=cmap, vmin=lo, vmax=hi, aspect="auto", interpolation="nearest")
     rate = is_rate(metric)
@@ -314,7 +333,7 @@ def _draw(fig, grid, xs, ys, x, y, title_text, xlabel, ylabel, metric, scale) ->
         row = []
         for j in range(grid.shape[1]):
             text = ax.text(j, i, "", ha="center", va="center")
-            _cell_text(text, grid[i, j], lo, hi, rate)
+            _cell_text(text, grid[i, j], lo, hi, rate, reverse)
             row.append(text)
         cells.append(row)
     ax.tick_params(labelsize=FONT_SIZE)
@@ -336,7 +355,7 @@ def _draw(fig, grid, xs, ys, x, y, title_text, xlabel, ylabel, metric, scale) ->
     # As tall as the map and about 0.15 inch wide: the bar's length over width is its aspect.
     map_height = fig.get_figheight() - 0.75 - 0.16 * (title_text.count("\n") + 1)
     cb = fig.colorbar(im, ax=ax, aspect=max(4.0, map_height / 0.15), pad=0.02)
-    cb.set_label(metric_label(metric), fontsize=FONT_SIZE)
+    cb.set_label(colour_rule(metric), fontsize=FONT_SIZE)
     cb.ax.tick_params(labelsize=FONT_SIZE - 1)
     if len(ys) == 1 and rate:
         cb.set_ticks([0.0, 0.5, 1.0])
@@ -349,7 +368,7 @@ def _redraw(drawn: _Drawn, grid, title_text, metric) -> None:
     lo, hi = drawn.scale
     for i, row in enumerate(drawn.cells):
         for j, text in enumerate(row):
-            _cell_text(text, grid[i, j], lo, hi, is_rate(metric))
+            _cell_text(text, grid[i, j], lo, hi, is_rate(metric), lower_is_better(metric))
     drawn.title.set_text(title_text)
 
 

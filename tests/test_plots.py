@@ -77,7 +77,7 @@ def test_png_size_follows_dpi(tmp_path):
 
 def test_svg_has_colour_bar_label_ticks_and_cells(svgs):
     texts = svg_texts(next(iter(svgs.values())))
-    assert "success rate" in texts  # the colour bar's label
+    assert "success rate (higher is better: yellow)" in texts  # the colour bar's label
     assert {"50", "91.03", "165.7", "301.7", "549.3", "1000"} <= set(texts)  # w2, as the terminal table prints it
     assert "91.0282" not in " ".join(texts)
     assert {"0.5", "0.75", "1", "1.5", "2", "3"} <= set(texts)

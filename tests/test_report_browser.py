@@ -2,9 +2,11 @@
 (``.ci/run`` installs both; elsewhere these tests skip, saying what is missing).
 
 The page is opened from ``file://`` as a user opens it: no console error, no request
-beyond the file itself, every section there, every heatmap drawn with a size, a hover
-that shows a cell's value, selectors that switch maps, a table that sorts and filters, the
-gallery's drawings, and a screenshot that is not blank."""
+beyond the file itself, every section there, every heatmap drawn with a size (the values
+of one categorical axis side by side, each map at least 300 px wide), a hover that shows a
+cell's value, selectors that switch maps, one colour rule, anchors below the sticky bar, a
+table that sorts and filters, the gallery's drawings, a screenshot that is not blank, and
+no console message on a sweep where nothing succeeds."""
 
 import json
 import re
@@ -59,12 +61,14 @@ def test_every_heatmap_panel_is_drawn_and_hover_shows_the_value(opened):
     panels = data["heatmaps"]["panels"] + [p for c in data["comparisons"] for p in c["panels"]]
     assert len(panels) == 5  # adaptive, traditional, one difference layout per outcome
     for p in panels:
-        svg = page.locator(f"#{p['id']} .chart svg").first
-        box = svg.bounding_box()
-        assert box and box["width"] > 100 and box["height"] > 30, p["id"]
+        facet = facet_of(p)
+        svgs = page.locator(f"#{p['id']} .chart svg")
+        assert svgs.count() == (len(p["selectors"][facet]["values"]) if facet >= 0 else 1), p["id"]  # small multiples
+        for i in range(svgs.count()):
+            box = svgs.nth(i).bounding_box()
+            assert box and box["width"] >= 300 and box["height"] > 30, p["id"]
         cells = page.locator(f"#{p['id']} .chart g.mark-rect.role-mark path")
-        f = {name: i for i, name in enumerate(p["fields"])}
-        first = [c for c in p["cells"] if all(c[k] == 0 for k in range(len(p["selectors"])))]
+        first = [c for c in p["cells"] if all(c[k] == 0 for k in range(len(p["selectors"])) if k != facet)]
         assert cells.count() == len(first), p["id"]
     # hover the adaptive panel's cell at the first x and the first y value (drawn at the bottom left)
     p = data["heatmaps"]["panels"][0]
@@ -87,22 +91,73 @@ def test_every_heatmap_panel_is_drawn_and_hover_shows_the_value(opened):
     assert problems == []
 
 
-def test_selectors_switch_the_map(opened):
+FACETS = ("restore", "source", "variant", "collision_check", "K")  # as page.js draws small multiples
+
+
+def facet_of(panel) -> int:
+    """The selector whose values page.js draws side by side (-1: none)."""
+    for name in FACETS:
+        for k, s in enumerate(panel["selectors"]):
+            if k > 0 and s["name"] == name and 2 <= len(s["values"]) <= 4:
+                return k
+    return -1
+
+
+def test_maps_side_by_side_and_selectors_switch_them(opened):
     page, out, problems, _, _ = opened
     data, _ = page_data(out / "report.html")
     p = data["heatmaps"]["panels"][0]
     f = {name: i for i, name in enumerate(p["fields"])}
-    texts = lambda: sorted(t for t in page.locator(f"#{p['id']} .chart g.mark-text.role-mark text").all_text_contents())
     names = [s["name"] for s in p["selectors"]]
     assert names == ["metric", "source", "restore", "lam"]
+    facet = names.index("restore")
+    assert facet_of(p) == facet and page.locator(f"#{p['id']} select[name=restore]").count() == 0  # both rules drawn at once
+    multiples = page.locator(f"#{p['id']} .multiple")
+    assert [multiples.nth(i).locator("h4").inner_text() for i in range(multiples.count())] == ["restore = reset", "restore = gradual"]
+    a, b = (multiples.nth(i).locator(".chart svg").bounding_box() for i in range(2))
+    assert a["x"] + a["width"] <= b["x"] and abs(a["y"] - b["y"]) < 60  # side by side, not below
+    texts = lambda i: sorted(multiples.nth(i).locator(".chart g.mark-text.role-mark text").all_text_contents())  # noqa: E731
     state = [0] * len(names)
-    for name, index in (("metric", 1), ("source", 2), ("lam", 1), ("restore", 1)):  # each choice kept as the next is made
+    for name, index in (("metric", 1), ("source", 2), ("lam", 1)):  # each choice kept as the next is made
         page.select_option(f"#{p['id']} select[name={name}]", str(index))
         state[names.index(name)] = index
-        expected = sorted(c[f["text"]] for c in p["cells"] if c[: len(names)] == state)
-        page.wait_for_function(f"document.querySelector('#{p['id']} pre.map-title').textContent === {json.dumps(p['titles'][','.join(map(str, state))])}")
-        page.wait_for_function(f"document.querySelectorAll('#{p['id']} .chart g.mark-text.role-mark text').length === {len(expected)}")
-        assert texts() == expected, name
+        for v in range(2):
+            shown = state[:facet] + [v] + state[facet + 1:]
+            expected = sorted(c[f["text"]] for c in p["cells"] if c[: len(names)] == shown)
+            title = json.dumps(p["titles"][",".join(map(str, shown))])
+            page.wait_for_function(f"document.querySelectorAll('#{p['id']} .multiple')[{v}].querySelector('pre.map-title').textContent === {title}")
+            page.wait_for_function(f"document.querySelectorAll('#{p['id']} .multiple')[{v}].querySelectorAll('.chart g.mark-text.role-mark text')"
+                                   f".length === {len(expected)}")
+            assert texts(v) == expected, (name, v)
+    assert problems == []
+
+
+def test_one_colour_rule_and_anchors_below_the_bar(opened):
+    page, out, problems, _, _ = opened
+    data, _ = page_data(out / "report.html")
+    legends = data["heatmaps"]["legends"]
+    assert legends["success_rate"].endswith("(higher is better: yellow)") and "success_rate" not in data["heatmaps"]["lower_better"]
+    for metric, legend in legends.items():  # failures: lower is better, and their scale is reversed
+        if metric.startswith(("collision", "timeout")):
+            assert legend.endswith("(lower is better: yellow)") and metric in data["heatmaps"]["lower_better"], metric
+    panel = data["heatmaps"]["panels"][0]
+    shown = page.locator(f"#{panel['id']} .chart svg").first.locator("text").all_text_contents()
+    metric = panel["selectors"][0]["values"][int(page.input_value(f"#{panel['id']} select[name=metric]"))]
+    name, rule = legends[metric].rsplit(" (", 1)
+    assert name + f"({rule}" in shown, shown  # the colour bar's title, whole, on two lines (two tspans)
+    assert not any(t.endswith("\u2026") for t in shown), shown  # nothing cut short
+    bar = page.locator("nav").bounding_box()
+    for link in ("heatmaps", "table", "gallery", "comparisons"):
+        page.locator(f"nav a[href='#{link}']").click()
+        page.wait_for_timeout(200)
+        top = page.locator(f"section#{link}").bounding_box()["y"]
+        assert top >= bar["height"] - 1, (link, top, bar)  # its heading is not under the sticky bar
+        heading = page.locator(f"section#{link} h2").first.bounding_box()
+        hit = page.evaluate("([x, y]) => { const e = document.elementFromPoint(x, y); return e ? e.closest('nav') === null : false; }",
+                            [heading["x"] + 5, heading["y"] + heading["height"] / 2])
+        assert hit, link  # what is under the heading's first letters is the heading, not the bar
+    table = page.locator("#summary .scroll").bounding_box()
+    assert table["x"] + table["width"] <= 1400  # the table scrolls inside its section instead of running off the page
     assert problems == []
 
 
@@ -187,5 +242,45 @@ def test_a_comparison_named_to_break_the_page_does_not(browser, reported, tmp_pa
     try:
         assert page.locator("#comparisons h3").first.inner_text().startswith("compare/")
         assert page.locator("#comparisons .panel").count() >= 2
+    finally:
+        page.close()
+
+
+NOTHING_SUCCEEDS = """
+name = "stuck"
+max_steps = 60
+[[scenarios]]
+generator = "trap"
+count = 4
+seed = 2
+[grid]
+restore = ["reset", "gradual"]
+sigma = [0.5, 2.0]
+"""
+
+
+def test_no_console_message_when_nothing_succeeds(browser, tmp_path):
+    """A sweep in which no run reaches its goal (U-traps, a short budget): empty success
+    maps and an empty optimality histogram, drawn without a console message."""
+    from tests.helpers import cli
+
+    path = tmp_path / "stuck.toml"
+    path.write_text(NOTHING_SUCCEEDS)
+    out = tmp_path / "out"
+    done = cli("sweep", str(path), "--out", str(out), "--trajectories", "1", "--quiet")
+    assert done.returncode == 0, done.stderr
+    import pyarrow.parquet as pq
+
+    assert "reached" not in set(pq.read_table(out / "results.parquet").column("status").to_pylist())
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    messages = []
+    page.on("console", lambda m: messages.append(f"{m.type}: {m.text}"))
+    page.on("pageerror", lambda e: messages.append(f"page error: {e}"))
+    try:
+        page.goto((out / "report.html").as_uri())
+        page.wait_for_selector("body[data-ready]", timeout=30_000)
+        assert page.get_attribute("body", "data-ready") == "1", messages
+        assert page.locator("#distribution-optimality").inner_text().count("no runs in this selection") == 1
+        assert messages == []
     finally:
         page.close()

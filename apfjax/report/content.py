@@ -122,6 +122,7 @@ def heatmap_panels(spec, rows: list[dict]) -> dict:
     drawn = {p["variant"] for p in panels}
     without = [v for v in dict.fromkeys(b.variant for b in spec.blocks) if v not in drawn]
     return {"panels": panels, "scales": {k: list(v) for k, v in scales.items()}, "rates": [k for k in scales if plots.is_rate(k)],
+            "lower_better": [k for k in scales if plots.lower_is_better(k)], "legends": {k: plots.colour_rule(k) for k in scales},
             "truncated": left, "without": without}
 
 

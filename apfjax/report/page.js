@@ -41,11 +41,11 @@
 
   // ------------------------------------------------------------------ heatmap panels
 
-  function selectorsOf(panel, onChange) {
+  function selectorsOf(panel, onChange, facet) {
     const state = panel.selectors.map(function () { return 0; });
     const box = el("div", { class: "controls" });
     panel.selectors.forEach(function (s, k) {
-      if (s.values.length < 2) return;
+      if (s.values.length < 2 || k === facet) return;  // the facet's values are all drawn
       const select = el("select", { name: s.name, "aria-label": s.name });
       s.labels.forEach(function (label, i) { select.appendChild(el("option", { value: String(i), text: label })); });
       select.addEventListener("change", function () { state[k] = +select.value; onChange(); });
@@ -80,15 +80,17 @@
     return rows;
   }
 
-  function heatmapSpec(panel, state, kind) {
+  function heatmapSpec(panel, state, kind, width) {
     const rows = cellRows(panel, state, kind);
     let domain, scheme, legend, valueTitle, reverse = false;
     if (kind === "difference") {
       // blue where A is better: the scale runs red to blue, reversed where lower is better
       domain = panel.domain; scheme = "redblue"; legend = panel.legend; valueTitle = "A \u2212 B"; reverse = panel.reverse;
     } else {
+      // one colour rule: yellow is better on every map (the scale reversed where lower is better)
       const metric = panel.selectors[0].values[state[0]];
-      domain = D.heatmaps.scales[metric]; scheme = "viridis"; legend = panel.selectors[0].labels[state[0]]; valueTitle = legend;
+      domain = D.heatmaps.scales[metric]; scheme = "viridis"; valueTitle = panel.selectors[0].labels[state[0]];
+      legend = (D.heatmaps.legends || {})[metric] || valueTitle; reverse = (D.heatmaps.lower_better || []).indexOf(metric) >= 0;
     }
     const tooltip = [];
     if (panel.x) tooltip.push({ field: "xl", title: panel.x });
@@ -106,11 +108,12 @@
     }
     const light = kind === "difference"
       ? "datum.value !== null && abs(datum.value) < " + 0.6 * domain[1]
-      : "datum.value !== null && (datum.value - " + domain[0] + ") / " + (domain[1] - domain[0]) + " > 0.6";
+      : "datum.value !== null && (" + (reverse ? domain[1] + " - datum.value" : "datum.value - " + domain[0]) + ") / "
+        + (domain[1] - domain[0]) + " > 0.6";
     const nx = panel.xs.length, ny = panel.ys.length;
     return {
       $schema: "https://vega.github.io/schema/vega-lite/v6.json",
-      width: Math.max(200, Math.min(900, 64 * nx)), height: Math.max(36, Math.min(640, 34 * ny)),
+      width: Math.max(MIN_MAP, Math.min(width || 900, 64 * nx)), height: Math.max(36, Math.min(640, 34 * ny)),
       data: { values: rows },
       encoding: {
         x: { field: "xl", type: "ordinal", sort: panel.xs, title: panel.xlabel || null, axis: { labelAngle: 0 } },
@@ -120,7 +123,9 @@
       layer: [
         { mark: { type: "rect" },
           encoding: { color: { condition: { test: "datum.value === null", value: "#d3d3d3" }, field: "value", type: "quantitative",
-            scale: { domain: domain, scheme: scheme, reverse: reverse }, title: legend } } },
+            scale: { domain: domain, scheme: scheme, reverse: reverse },
+            // the metric, then its colour rule "(... is better: yellow)" on a line of its own
+            title: String(legend).split(/ (?=\()/), legend: { titleLimit: 400 } } } },
         { mark: { type: "text", fontSize: 11 },
           encoding: { text: { field: "text" }, color: { condition: { test: light, value: "black" }, value: "white" } } },
       ],
@@ -128,20 +133,49 @@
     };
   }
 
+  // Small multiples: every value of the first of these axes a panel has (2 to MULTIPLES of
+  // them) gets a map of its own, side by side, each at least MIN_MAP pixels wide.
+  const FACETS = ["restore", "source", "variant", "collision_check", "K"];
+  const MULTIPLES = 4, MIN_MAP = 300;
+
+  function facetOf(panel) {
+    for (const name of FACETS) {
+      const k = panel.selectors.findIndex(function (s) { return s.name === name; });
+      if (k > 0 && panel.selectors[k].values.length >= 2 && panel.selectors[k].values.length <= MULTIPLES) return k;
+    }
+    return -1;
+  }
+
   function heatmapPanel(panel, parent, kind) {
     const box = el("div", { class: "panel", id: panel.id, "data-kind": kind });
     const heading = el("h3", { text: kind === "difference" ? panel.legend : "variant " + panel.variant });
-    const title = el("pre", { class: "map-title" });
-    const chart = el("div", { class: "chart" });
-    const controls = selectorsOf(panel, draw);
+    const facet = facetOf(panel);
+    const controls = selectorsOf(panel, draw, facet);
     if (heading.textContent) box.appendChild(heading);
     box.appendChild(controls.box);
-    box.appendChild(title);
-    box.appendChild(chart);
+    const values = facet < 0 ? [null] : panel.selectors[facet].values.map(function (_, i) { return i; });
+    const row = el("div", { class: "multiples" });
+    const maps = values.map(function (v) {
+      const cell = el("div", { class: "multiple" });
+      if (v !== null) cell.appendChild(el("h4", { class: "facet", text: panel.selectors[facet].name + " = " + panel.selectors[facet].labels[v] }));
+      const title = el("pre", { class: "map-title" });
+      const chart = el("div", { class: "chart" });
+      cell.appendChild(title);
+      cell.appendChild(chart);
+      row.appendChild(cell);
+      return { v: v, title: title, chart: chart };
+    });
+    box.appendChild(row);
     parent.appendChild(box);
+    // what each map may take of the page's width (main is at most 1,400 px), never below MIN_MAP
+    const width = Math.max(MIN_MAP, Math.floor((Math.min(1400, document.documentElement.clientWidth) - 120) / values.length) - 110);
     function draw() {
-      title.textContent = panel.titles[controls.state.join(",")] || "";
-      return embed(panel.id, chart, heatmapSpec(panel, controls.state, kind));
+      return Promise.all(maps.map(function (m, i) {
+        const state = controls.state.slice();
+        if (m.v !== null) state[facet] = m.v;
+        m.title.textContent = panel.titles[state.join(",")] || "";
+        return embed(i ? panel.id + "/" + i : panel.id, m.chart, heatmapSpec(panel, state, kind, width));
+      }));
     }
     return draw();
   }
@@ -288,6 +322,11 @@
       const title = { text: m.label, subtitle: data.length ? m.covers : m.covers + ": none in this selection" };
       const xscale = { domain: [m.edges[0], m.edges[m.edges.length - 1]], nice: false, zero: false };
       const xaxis = { labelOverlap: true, labelFlush: true };
+      if (!data.length) {  // nothing to draw: a note in the chart's place (an empty scale's extent would be infinite)
+        return { $schema: "https://vega.github.io/schema/vega-lite/v6.json", width: 300, height: 160, title: title,
+          data: { values: [{ note: "no runs in this selection" }] }, mark: { type: "text", fontSize: 12, color: "#5b6470" },
+          encoding: { text: { field: "note" } } };
+      }
       if (state.mode === "histogram") {
         return { $schema: "https://vega.github.io/schema/vega-lite/v6.json", width: 300, height: 160, title: title, data: { values: data },
           mark: { type: "bar", binSpacing: 0 },
@@ -307,6 +346,14 @@
   }
 
   // ------------------------------------------------------------------ the page
+
+  // What the page scrolls to (a link of the bar, an anchor) lands below the sticky bar, however many lines it takes.
+  function navHeight() {
+    const nav = document.querySelector("nav");
+    if (nav) document.documentElement.style.setProperty("--nav-height", nav.offsetHeight + "px");
+  }
+  navHeight();
+  window.addEventListener("resize", navHeight);
 
   const heatmaps = document.getElementById("heatmap-panels");
   D.heatmaps.panels.forEach(function (p) { pending.push(heatmapPanel(p, heatmaps, "heatmap")); });
