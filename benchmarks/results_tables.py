@@ -214,7 +214,19 @@ def culling_summary(results: Path = RESULTS) -> str:
             f"{r['fma_peak'] / 1e9:.0f} GFLOP/s; apfjax at 10 obstacles did {r['fma_fraction_10']:.0%} of it"
             + (f", and ran at {r['floor_fraction_10']:.0%} of the step's cost floor ({r['step_floor_10'] / 1e6:.1f} M "
                "scenario-steps/s: two multiply-adds and a min per heading and obstacle and one exp per heading, at the "
-               "measured peaks, everything else free)." if "step_floor_10" in r else "."))
+               "measured peaks, everything else free)." if "step_floor_10" in r else ".")
+            + numba_ratios(r))
+
+
+def numba_ratios(r: dict) -> str:
+    """`` Against the Numba baseline ...``: apfjax's rate over the strongest Numba
+    baseline's at 10, 100 and 1,000 obstacles, where the result has it (else empty)."""
+    cells = []
+    for row in r["rows"]:
+        if "numba" in row and row["obstacles"] in (10, 100, 1000):
+            cells.append(f"{row.get('adap_culled', row['adap_all']) / row['numba']:.2f}x at {row['obstacles']:,} obstacles")
+    return (" Against the strongest Numba baseline (a thread per scenario, an exact per-step cull, a fast float32 exp) "
+            f"apfjax ran {', '.join(cells)}.") if cells else ""
 
 
 # ------------------------------------------------------------------ benchmark 9: the Numba baseline
