@@ -12,6 +12,8 @@ and a system Chromium.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -71,7 +73,8 @@ def screenshot(rrd: Path, out: Path, *, width: int = 1600, height: int = 1000, s
 
     web, grpc = free_port(), free_port()
     server = subprocess.Popen([sys.executable, "-m", "rerun", "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
-                               "--port", str(grpc), str(rrd)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               "--port", str(grpc), str(rrd)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)  # its own process group: `python -m rerun` runs the viewer binary as a child
     try:
         wait_for(f"http://127.0.0.1:{web}/")
         source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
@@ -87,9 +90,27 @@ def screenshot(rrd: Path, out: Path, *, width: int = 1600, height: int = 1000, s
             finally:
                 b.close()
     finally:
-        server.terminate()
-        server.wait(timeout=10)
+        stop(server)
     return out
+
+
+def stop(server: subprocess.Popen, seconds: float = 10.0) -> None:
+    """End the server and the viewer binary it started: SIGTERM to the whole process group,
+    then SIGKILL to what is left of it after ``seconds``."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(server.pid, sig)
+        except ProcessLookupError:
+            break
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            server.poll()  # reap the leader, so that the group test below sees only live members
+            try:
+                os.killpg(server.pid, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.2)
+    server.poll()
 
 
 def main() -> None:
