@@ -1,6 +1,7 @@
 import math
 import os
 import shutil
+import sys
 import tempfile
 
 import jax  # noqa: F401  (imported first, as it was before apfjax's imports became lazy: this process keeps one CPU device)
@@ -20,10 +21,24 @@ def pytest_configure(config):
         config._apfjax_cache = folder
 
 
+def pytest_sessionfinish(session, exitstatus):
+    session.config._apfjax_exit = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
+    """Remove the session's compile cache; then, after pytest's summary and everything else,
+    end the process with pytest's exit status without the interpreter's teardown, where a
+    native library's leftover threads (XLA's, the Rerun SDK's, Ray's) were seen to crash a
+    passing session with a segmentation fault. APFJAX_TEST_HARD_EXIT=0 keeps the teardown."""
     folder = getattr(config, "_apfjax_cache", None)
     if folder:
         shutil.rmtree(folder, ignore_errors=True)
+    status = getattr(config, "_apfjax_exit", None)
+    if status is not None and os.environ.get("APFJAX_TEST_HARD_EXIT", "1") != "0":
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
 
 
 def make_random_records(n: int, seed: int, max_obstacles: int = 8) -> list[dict]:
