@@ -259,6 +259,34 @@ sigma = [0.5, 2.0]
 """
 
 
+def drawn_without_a_message(browser, report) -> list[str]:
+    """The console messages and page errors of ``report`` opened in Chromium (it must finish drawing)."""
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    messages = []
+    page.on("console", lambda m: messages.append(f"{m.type}: {m.text}"))
+    page.on("pageerror", lambda e: messages.append(f"page error: {e}"))
+    try:
+        page.goto(report.as_uri())
+        page.wait_for_selector("body[data-ready]", timeout=60_000)
+        assert page.get_attribute("body", "data-ready") == "1", messages
+        widths = page.evaluate("Array.from(document.querySelectorAll('#heatmaps .chart svg')).map(e => e.getBoundingClientRect().width)")
+        assert widths and min(widths) >= 300, widths
+    finally:
+        page.close()
+    return messages
+
+
+@pytest.mark.parametrize("name", ["paper", "traps", "random"])
+def test_no_console_message_on_a_bundled_sweep(browser, tmp_path, name):
+    from apfjax.sweep.bundled import bundled_sweep
+    from tests.helpers import cli
+
+    out = tmp_path / name
+    done = cli("sweep", str(bundled_sweep(name)), "--out", str(out), "--trajectories", "1", "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert drawn_without_a_message(browser, out / "report.html") == []
+
+
 def test_no_console_message_when_nothing_succeeds(browser, tmp_path):
     """A sweep in which no run reaches its goal (U-traps, a short budget): empty success
     maps and an empty optimality histogram, drawn without a console message."""
