@@ -259,8 +259,9 @@ sigma = [0.5, 2.0]
 """
 
 
-def drawn_without_a_message(browser, report) -> list[str]:
-    """The console messages and page errors of ``report`` opened in Chromium (it must finish drawing)."""
+def drawn_without_a_message(browser, report, check=None) -> list[str]:
+    """The console messages and page errors of ``report`` opened in Chromium (it must finish
+    drawing, every heatmap at least 300 px wide; ``check(page)``: more, before it closes)."""
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     messages = []
     page.on("console", lambda m: messages.append(f"{m.type}: {m.text}"))
@@ -271,6 +272,8 @@ def drawn_without_a_message(browser, report) -> list[str]:
         assert page.get_attribute("body", "data-ready") == "1", messages
         widths = page.evaluate("Array.from(document.querySelectorAll('#heatmaps .chart svg')).map(e => e.getBoundingClientRect().width)")
         assert widths and min(widths) >= 300, widths
+        if check is not None:
+            check(page)
     finally:
         page.close()
     return messages
@@ -300,15 +303,8 @@ def test_no_console_message_when_nothing_succeeds(browser, tmp_path):
     import pyarrow.parquet as pq
 
     assert "reached" not in set(pq.read_table(out / "results.parquet").column("status").to_pylist())
-    page = browser.new_page(viewport={"width": 1400, "height": 1000})
-    messages = []
-    page.on("console", lambda m: messages.append(f"{m.type}: {m.text}"))
-    page.on("pageerror", lambda e: messages.append(f"page error: {e}"))
-    try:
-        page.goto((out / "report.html").as_uri())
-        page.wait_for_selector("body[data-ready]", timeout=30_000)
-        assert page.get_attribute("body", "data-ready") == "1", messages
+
+    def one_note(page):
         assert page.locator("#distribution-optimality").inner_text().count("no runs in this selection") == 1
-        assert messages == []
-    finally:
-        page.close()
+
+    assert drawn_without_a_message(browser, out / "report.html", one_note) == []
