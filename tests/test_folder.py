@@ -149,8 +149,8 @@ def test_a_chunk_changed_during_the_run_is_refused_at_assembly(tiny, tmp_path, m
 
     real = runner.run_chunks
 
-    def then_tamper(run, executor, progress, record=None):
-        timings = real(run, executor, progress, record)
+    def then_tamper(run, executor, progress, record=None, **kw):
+        timings = real(run, executor, progress, record, **kw)
         _chunk(out, 2).write_bytes(_chunk(out, 0).read_bytes())  # after verification, before assembly
         return timings
 

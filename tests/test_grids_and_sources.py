@@ -107,9 +107,9 @@ def test_heatmaps_of_chosen_metrics_with_their_colour_bars(tmp_path):
         return ["".join(t.itertext()) for t in root.iter("{http://www.w3.org/2000/svg}text")]
 
     rate = texts("success_rate_source=all_variant=adaptive_restore=gradual.svg")
-    assert "success rate" in rate and {"0.0", "0.2", "0.4", "0.6", "0.8", "1.0"} <= set(rate)  # the fixed 0-1 scale
+    assert "success rate (higher is better: yellow)" in rate and {"0.0", "0.2", "0.4", "0.6", "0.8", "1.0"} <= set(rate)  # the fixed 0-1 scale
     trad = texts("median_optimality_success_source=all_variant=traditional.svg")
-    assert "median optimality success" in trad
+    assert "median optimality success (lower is better: yellow)" in trad
     assert "lam" in trad and "eta" in trad and "sigma" not in " ".join(trad)  # its own axes
     with open(out / "summary.csv") as fh:
         rows = list(csv.DictReader(fh))
