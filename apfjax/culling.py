@@ -49,6 +49,8 @@ SPILL_SHARE = 64  # up to one lane in SPILL_SHARE (at least MIN_SPILL_LANES) may
 MIN_SPILL_LANES = 8
 REACH_SLACK = 1e-4  # relative widening of the block's reach and of the distance bounds
 WORD = 32  # slots per bit word in first_slots
+NEAR_QUANTILE = 0.95  # measured_cull: this share of runs starts within the capacity
+NEAR_SAMPLE = 1024  # runs whose start counts measured_cull takes
 
 
 class CullLayout(NamedTuple):
@@ -65,10 +67,11 @@ def choose_layout(M: int, lanes: int, cull="auto") -> CullLayout | None:
     cull: ``"auto"`` (cull above :data:`CULL_ABOVE` slots, keeping :data:`CAPACITY` near
     slots a lane, :data:`WIDE_CAPACITY` above :data:`WIDE_ABOVE` slots),
     ``0`` / ``None`` / ``False`` (never), or a capacity (cull whenever it is below ``M``;
-    spill to four times as many slots).
+    spill to four times as many slots). :func:`measured_cull` turns ``"auto"`` into a
+    capacity that fits the scenes when the default one would overflow.
     """
     if cull == "auto":
-        capacity = None if M <= CULL_ABOVE else (CAPACITY if M <= WIDE_ABOVE else WIDE_CAPACITY)
+        capacity = default_capacity(M)
     elif not cull:
         capacity = None
     elif isinstance(cull, bool) or not isinstance(cull, int) or cull < 1:
@@ -79,6 +82,61 @@ def choose_layout(M: int, lanes: int, cull="auto") -> CullLayout | None:
         return None
     spill_capacity = min(M, SPILL_CAPACITY if cull == "auto" else 4 * capacity)
     return CullLayout(capacity, spill_capacity, max(MIN_SPILL_LANES, lanes // SPILL_SHARE) if spill_capacity > capacity else 0)
+
+
+def default_capacity(M: int) -> int | None:
+    """The near-slot capacity ``"auto"`` keeps for ``M`` slots (None: no culling)."""
+    return None if M <= CULL_ABOVE else (CAPACITY if M <= WIDE_ABOVE else WIDE_CAPACITY)
+
+
+def capacity_for(M: int, near: int) -> str | int:
+    """The ``cull`` argument for ``M`` slots when :data:`NEAR_QUANTILE` of the runs start
+    with at most ``near`` near slots: ``"auto"`` when its capacity holds them, else the
+    next power of two up from ``near`` while that is at most a third of the slots, else
+    ``0`` (no culling: a lane would keep most of its slots anyway)."""
+    default = default_capacity(M)
+    if default is None or near <= default:
+        return "auto"
+    capacity = 1 << (int(near) - 1).bit_length()
+    return capacity if 3 * capacity <= M else 0
+
+
+def start_near_counts(batch: ScenarioBatch, params: Params, *, grid: bool, steps: int = 8, sample: int = NEAR_SAMPLE):
+    """(n,) int32: how many near slots (:func:`near_words`, over ``steps`` steps) each of
+    up to ``sample`` runs has at its start, the runs spread evenly over every (grid point,
+    scenario) pair (``grid``: params has ``(G,)`` leaves and every scenario runs at every
+    point; else params are scalars or one per scenario)."""
+    import numpy as np
+
+    S = batch.start.shape[0]
+    leaves = [a for a in jax.tree.leaves(params) if getattr(a, "ndim", 0) > 0]
+    G = leaves[0].shape[0] if grid and leaves else 1
+    runs = np.unique(np.linspace(0, G * S - 1, min(sample, G * S)).round().astype(np.int64))
+    s, g = runs % S, runs // S
+    lanes = jax.tree.map(lambda a: np.asarray(a)[s], batch)
+    per_run = g if grid else s
+    lane_params = jax.tree.map(lambda a: np.asarray(a)[per_run] if np.ndim(a) else np.full(len(runs), a), params)
+    return np.asarray(_start_counts(lanes, lane_params, steps))
+
+
+@functools.partial(jax.jit, static_argnames="steps")
+def _start_counts(lanes, params, steps):
+    return near_words(lanes.start, slot_major(lanes), lanes.robot_radius, params, steps)[1]
+
+
+def measured_cull(batch: ScenarioBatch, params: Params, *, grid: bool) -> str | int:
+    """``"auto"`` made to fit the scenes: :func:`capacity_for` the :data:`NEAR_QUANTILE`
+    quantile of :func:`start_near_counts` (the count at a run's start was measured to
+    track the count along its path: at 100 obstacles in a 20 x 20 arena, quantiles 13,
+    20, 23 at the start and 16, 22, 24 over the first 100 steps for the median, 90% and
+    95%). Without culling by default (``M`` up to :data:`CULL_ABOVE`) nothing is
+    computed."""
+    import numpy as np
+
+    if default_capacity(batch.obstacle_mask.shape[-1]) is None:
+        return "auto"
+    counts = start_near_counts(batch, params, grid=grid)
+    return capacity_for(batch.obstacle_mask.shape[-1], int(np.ceil(np.quantile(counts, NEAR_QUANTILE))))
 
 
 class Slots(NamedTuple):

@@ -18,6 +18,7 @@ import numbers
 import jax
 import numpy as np
 
+from apfjax import culling
 from apfjax import limits as sizing
 from apfjax.errors import InputError, short
 from apfjax.limits import Limits, largest_budget
@@ -91,7 +92,8 @@ def rollout(
         trajectories: keep positions / w2cur / headings (``False``: metrics only, which
             needs far less memory).
         cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 20
-            obstacle slots), ``0`` (never) or a near-slot capacity; float64 results are
+            obstacle slots, keeping as many near slots a lane as 95% of the runs have at
+            their start: :func:`apfjax.culling.measured_cull`), ``0`` (never) or a near-slot capacity; float64 results are
             the same bits either way (float32: the same but for a rare near-tie that the
             differently compiled arithmetic rounds the other way); only the speed differs.
         limits: what the call may cost (:class:`apfjax.limits.Limits`, as ``apfjax
@@ -123,8 +125,11 @@ def rollout(
         if split:
             pad = -S % len(devices)  # the last scenario again, its copies' results dropped
             batch = jax.tree.map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]), batch)
+        arrays = params.as_arrays(dtype)
+        if isinstance(cull, str):  # "auto": a capacity that fits these scenes' near slots
+            cull = culling.measured_cull(batch, arrays, grid=grid)
         metrics, traces = simulate_batch_jit(
-            batch, params.as_arrays(dtype),
+            batch, arrays,
             max_steps=max_steps, trajectories=bool(trajectories), grid=grid, devices=devices if split else None, cull=cull,
         )
         keep = (lambda a: np.asarray(a)[:, :S]) if grid else (lambda a: np.asarray(a)[:S])

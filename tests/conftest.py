@@ -1,10 +1,11 @@
+import gc
 import math
 import os
 import shutil
 import sys
 import tempfile
 
-import jax  # noqa: F401  (imported first, as it was before apfjax's imports became lazy: this process keeps one CPU device)
+import jax  # imported first, as it was before apfjax's imports became lazy: this process keeps one CPU device
 import numpy as np
 import pytest
 
@@ -39,6 +40,16 @@ def pytest_unconfigure(config):
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(status)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """After each test module, drop the programs JAX keeps compiled in this process (a
+    later module that needs one again loads it from the session's compile cache): kept for
+    the whole session they grew the process by about 200 MB a minute."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 def make_random_records(n: int, seed: int, max_obstacles: int = 8) -> list[dict]:

@@ -98,6 +98,73 @@ def test_plan_rules():
         apfjax.rollout(_clutter(2, 40, 0), max_steps=5, cull="sometimes")
 
 
+def test_capacity_follows_the_near_slots_the_runs_start_with():
+    assert culling.capacity_for(culling.CULL_ABOVE, 50) == "auto"  # no culling at all there
+    assert culling.capacity_for(100, culling.CAPACITY) == "auto"
+    assert culling.capacity_for(100, 23) == 32 and culling.capacity_for(100, 17) == 32 and culling.capacity_for(100, 9) == 16
+    assert culling.capacity_for(100, 40) == 0  # 64 of 100 slots: every slot is as cheap
+    assert culling.capacity_for(1000, culling.WIDE_CAPACITY) == "auto" and culling.capacity_for(1000, 20) == 32
+    # Counted at the starts of every run (here 64 scenes), as apfjax.culling.near_words counts.
+    for arena, want in ((60.0, "auto"), (30.0, 16), (20.0, 32)):
+        scenes = _clutter(64, 100, 3, arena=arena)
+        with jax.enable_x64(True):
+            batch, params = scenes.batch("float64"), apfjax.Params(**ADAPTIVE).as_arrays("float64")
+            counts = culling.start_near_counts(batch, params, grid=False)
+            direct = _near_counts(scenes, ADAPTIVE, scenes.start)
+            assert np.array_equal(counts, direct)
+            near = int(np.ceil(np.quantile(counts, culling.NEAR_QUANTILE)))
+            assert culling.measured_cull(batch, params, grid=False) == culling.capacity_for(100, near) == want, (arena, near)
+    # A grid: the runs sampled spread over every point and scenario.
+    scenes = _clutter(8, 100, 3, arena=20.0)
+    grid = apfjax.Params(lam=np.array([0.1, 0.2, 0.4]), w2=150.0).as_arrays("float32")  # a longer step reaches farther
+    counts = culling.start_near_counts(scenes.batch("float32"), grid, grid=True, sample=24)
+    per_point = [culling.start_near_counts(scenes.batch("float32"), apfjax.Params(lam=lam, w2=150.0).as_arrays("float32"), grid=False)
+                 for lam in (0.1, 0.2, 0.4)]
+    assert np.array_equal(counts, np.concatenate(per_point)) and per_point[0].sum() < per_point[2].sum()
+
+
+@pytest.mark.slow
+def test_a_measured_capacity_gives_the_same_bits():
+    """Dense clutter (100 obstacles in a 20 x 20 arena): "auto" keeps 32 near slots a lane,
+    and the float64 rollout is the same as without culling."""
+    scenes = _clutter(16, 100, 5, arena=20.0)
+    with jax.enable_x64(True):
+        assert culling.measured_cull(scenes.batch("float64"), apfjax.Params(**ADAPTIVE).as_arrays("float64"), grid=False) == 32
+    want = apfjax.rollout(scenes, apfjax.Params(**ADAPTIVE), max_steps=60, dtype="float64", cull=0)
+    got = apfjax.rollout(scenes, apfjax.Params(**ADAPTIVE), max_steps=60, dtype="float64")
+    assert _equal(got.positions, want.positions) and _equal(got.status, want.status) and _equal(got.min_clearance, want.min_clearance)
+
+
+def test_a_sweep_block_culls_by_its_scenes():
+    """Every chunk of a sweep's block carries the capacity measured over the block's points
+    and all of the sweep's scenes, and its program is keyed by it."""
+    from apfjax.sweep import chunks
+    from apfjax.sweep.programs import Kernel
+    from apfjax.sweep.spec import load_sweep
+
+    spec = load_sweep(_write(CLUTTER_SWEEP))
+    scenarios = spec.load_scenarios()
+    layout = chunks.layout_chunks(spec, len(scenarios), 16)
+    for block in spec.blocks:
+        points = apfjax.Params.stack(spec.grid_point(i) for i in range(block.start, block.start + block.size))
+        with jax.enable_x64(True):
+            want = culling.measured_cull(scenarios.batch("float64"), points.as_arrays("float64"), grid=True)
+        assert want == 16
+        members = [c for c in layout.chunks if block.start <= c.grid[0] < block.start + block.size]
+        for chunk in members:
+            inputs = chunks.chunk_inputs(spec, chunk, scenarios)
+            assert inputs.cull == want and want in Kernel(16).program_key(inputs)
+
+
+def _write(text):
+    import tempfile
+    from pathlib import Path
+
+    path = Path(tempfile.mkdtemp(prefix="apfjax-test-")) / "sweep.toml"
+    path.write_text(text)
+    return path
+
+
 def test_first_slots_are_the_first_near_slots_in_order():
     rng = np.random.default_rng(0)
     for M in (1, 31, 32, 33, 70, 200):

@@ -90,6 +90,7 @@ class ChunkInputs:
     params: Params  # numeric fields of shape (chunk.shape[0],)
     dtype: str
     max_steps: int
+    cull: str | int = "auto"  # the obstacle culling of the chunk's block (block_cull)
 
 
 def chunk_inputs(spec: SweepSpec, chunk: Chunk, scenarios: Scenarios, dtype: str | None = None) -> ChunkInputs:
@@ -100,7 +101,38 @@ def chunk_inputs(spec: SweepSpec, chunk: Chunk, scenarios: Scenarios, dtype: str
     s = np.arange(chunk.scenarios[0], chunk.scenarios[1])
     s = np.concatenate([s, np.full(sb - len(s), s[-1])])
     params = Params.stack(spec.grid_point(i) for i in g)
-    return ChunkInputs(chunk, scenarios.subset(s), params, dtype or spec.dtype, spec.max_steps)
+    dtype = dtype or spec.dtype
+    block = next(b for b in spec.blocks if b.start <= chunk.grid[0] < b.start + b.size)
+    return ChunkInputs(chunk, scenarios.subset(s), params, dtype, spec.max_steps, block_cull(spec, block, scenarios, dtype))
+
+
+BLOCK_CULL_POINTS = 32  # grid points of a block whose runs block_cull samples
+_block_culls: dict = {}
+
+
+def block_cull(spec: SweepSpec, block, scenarios: Scenarios, dtype: str) -> str | int:
+    """The ``cull`` of every chunk of ``block`` (:func:`apfjax.culling.measured_cull` over
+    up to :data:`BLOCK_CULL_POINTS` of its grid points, spread evenly, and every
+    scenario): a function of the sweep alone, so that a resumed sweep runs each chunk
+    with the program an uninterrupted one used. Computed once a process per block."""
+    from apfjax import culling
+
+    if culling.default_capacity(scenarios.capacity) is None:
+        return "auto"
+    key = (id(spec), id(scenarios), block.start, dtype)
+    kept = _block_culls.get(key)
+    if kept is not None and kept[0] is spec and kept[1] is scenarios:
+        return kept[2]
+    import jax
+
+    points = np.unique(np.linspace(block.start, block.start + block.size - 1, min(block.size, BLOCK_CULL_POINTS)).round().astype(int))
+    with jax.enable_x64(dtype == "float64"):
+        params = Params.stack(spec.grid_point(int(i)) for i in points).as_arrays(dtype)
+        cull = culling.measured_cull(scenarios.batch(dtype), params, grid=True)
+    if len(_block_culls) >= 8:  # (each keeps its spec and scenarios)
+        _block_culls.clear()
+    _block_culls[key] = (spec, scenarios, cull)
+    return cull
 
 
 MAY_BE_INFINITE = ("min_clearance",)  # +inf without obstacles

@@ -193,7 +193,7 @@ def _uncompiled(kernel, key, members) -> Program:
 
     _, inputs0 = members[0]
     M = inputs0.scenarios.capacity
-    culled = culling.choose_layout(M, kernel.lanes) is not None
+    culled = culling.choose_layout(M, kernel.lanes, inputs0.cull) is not None
     with jax.enable_x64(inputs0.dtype == "float64"):
         kept = compile_cache.has_executable((key, kernel.lanes), kernel.arguments(inputs0, 0, key[-2]))
     cached = None if compile_cache.enabled_dir() is None else kept

@@ -59,7 +59,7 @@ class Kernel:
         """The key of the program that runs ``inputs`` (chunks with equal keys share one)."""
         params = inputs.params
         return (params.K, params.variant, params.collision_check, inputs.dtype, inputs.max_steps, inputs.chunk.shape, inputs.scenarios.capacity,
-                *program_of(inputs, self.lanes))
+                inputs.cull, *program_of(inputs, self.lanes))
 
     def arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):
         """The program's arguments: (batch, params, n_runs[, first_run], gradual)."""
@@ -77,7 +77,7 @@ class Kernel:
         two. (Since the queue refills at most REFILL_LANES lanes a block the two are close:
         3.4 against 3.2 at 16,384 runs, 3.5 against 3.9 at 32,768.)"""
         devices = tuple(jax.devices())
-        if len(devices) > 1 and culling.choose_layout(inputs.scenarios.capacity, self.lanes) is not None:
+        if len(devices) > 1 and culling.choose_layout(inputs.scenarios.capacity, self.lanes, inputs.cull) is not None:
             return devices[:1]
         return devices
 
@@ -113,12 +113,12 @@ class Kernel:
             devices = self.devices(inputs)
             if kind == "block":
                 lowered = kernels.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, trajectories=trajectories,
-                                                                devices=devices if len(devices) > 1 else None)
+                                                                devices=devices if len(devices) > 1 else None, cull=inputs.cull)
             elif len(devices) > 1:
                 lowered = kernels.simulate_queue_sharded_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes,
-                                                                   devices=devices)
+                                                                   devices=devices, cull=inputs.cull)
             else:
-                lowered = kernels.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes)
+                lowered = kernels.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes, cull=inputs.cull)
             hits = compile_cache.counts()["hits"]
             self._compiled[key] = lowered.compile()
             # An executable JAX took from its own persistent cache serializes without all of its code (XLA CPU: it
