@@ -200,6 +200,18 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--split-seed", default="0", metavar="N", help="the seed of --best's split of the scenes (default 0)")
     compare.set_defaults(run=_run_compare)
 
+    sens = sub.add_parser("sensitivity", help="Sobol' or Morris sensitivity indices of a finished design sweep's metric "
+                                              "(sensitivity.csv, sensitivity.png)")
+    sens.add_argument("folder", metavar="DIR", help="a finished apfjax sweep folder whose sweep has a sobol or morris [design]")
+    sens.add_argument("--metric", default="success_rate", metavar="M",
+                      help="success_rate (default), collision_rate, timeout_rate, or the per-run mean of a results.parquet "
+                           "column (steps, path_ratio, min_clearance, ...)")
+    sens.add_argument("--source", default=None, metavar="LABEL", help="one scenario source's scenes (default: all)")
+    sens.add_argument("--by", default=None, metavar="AXIS[,AXIS]",
+                      help="the categorical axes analysed apart (default: all of them; the others are averaged over at each "
+                           "point); the variant is always apart")
+    sens.set_defaults(run=_run_sensitivity)
+
     scen = sub.add_parser("scenarios", help="write generated scenarios to a scenario file")
     gens = scen.add_subparsers(dest="generator", metavar="GENERATOR")
     gens.required = True
@@ -534,6 +546,23 @@ def _run_export(args: argparse.Namespace) -> int:
     print(one_line(f"wrote {args.ompl} ({info['bytes'] / 1e6:.1f} MB): {n} experiment{'s' if n != 1 else ''} (one per "
                    f"scenario source), {info['planners']} planner configurations (one per grid point), {info['runs']:,} runs; "
                    "open it in Planner Arena"))
+    return 0
+
+
+def _run_sensitivity(args: argparse.Namespace) -> int:
+    from apfjax.sensitivity.command import compute, format_table, write
+
+    by = None if args.by is None else [a.strip() for a in args.by.split(",") if a.strip()]
+    result = compute(Path(args.folder), metric=args.metric, source=args.source, by=by)
+    print(format_table(result))
+    paths = write(result)
+    print("\n" + "\n".join(f"wrote {p}" for p in paths))
+    from apfjax.report.build import REPORT, write_report
+    from apfjax.run_folder import RunFolder
+
+    if REPORT in RunFolder(result.folder).finished().files:  # the sweep's page shows them too
+        path, _ = write_report(result.folder)
+        print(f"wrote {path} (with the indices)")
     return 0
 
 

@@ -193,7 +193,7 @@ class Session:
 
 _KNOWN = ("format", "format_version", "sweep", "fingerprint", "dtype", "complete", "started", "finished", "versions", "devices",
           "scenarios", "grid_points", "runs", "max_steps", "files", "chunks", "sessions", "outputs", "timings", "reference",
-          "compile_cache", "execution", "report", "compare_outputs")
+          "compile_cache", "execution", "report", "compare_outputs", "analysis_outputs")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,7 +202,8 @@ class Manifest:
 
     files: (F,) every file apfjax writes in the folder besides the chunk files, listed
     before it is written. outputs: {file: SHA-256} of a finished sweep's outputs;
-    compare_outputs: the same for what ``apfjax compare`` wrote into the folder.
+    compare_outputs: the same for what ``apfjax compare`` wrote into the folder;
+    analysis_outputs: for what ``apfjax sensitivity`` wrote.
     scenarios, grid_points, runs: the sweep's sizes (present in every finished sweep).
     extra: fields of the file this apfjax does not know, written back as they were.
     """
@@ -229,6 +230,7 @@ class Manifest:
     execution: Mapping[str, Any] | None = None
     report: ReportEntry | None = None
     compare_outputs: Mapping[str, str] = dataclasses.field(default_factory=_frozen)
+    analysis_outputs: Mapping[str, str] = dataclasses.field(default_factory=_frozen)
     extra: Mapping[str, Any] = dataclasses.field(default_factory=_frozen)
 
     # ------------------------------------------------------------------ reading
@@ -297,6 +299,7 @@ class Manifest:
             execution=_frozen(data["execution"]) if data.get("execution") is not None else None,
             report=ReportEntry(report["sha256"], report["bytes"], report.get("seconds")) if report is not None else None,
             compare_outputs=r.checksums(data, "compare_outputs"),
+            analysis_outputs=r.checksums(data, "analysis_outputs"),
             extra=_frozen({k: v for k, v in data.items() if k not in _KNOWN}),
         )
 
@@ -321,6 +324,8 @@ class Manifest:
             out["report"] = self.report.to_json()
         if self.compare_outputs:
             out["compare_outputs"] = dict(self.compare_outputs)
+        if self.analysis_outputs:
+            out["analysis_outputs"] = dict(self.analysis_outputs)
         return out
 
     # ------------------------------------------------------------------ changes
@@ -358,7 +363,7 @@ class Manifest:
             return self.reference.sha256 if self.reference else None
         if name == "report.html" and self.report is not None:
             return self.report.sha256
-        return self.outputs.get(name) or self.compare_outputs.get(name)
+        return self.outputs.get(name) or self.compare_outputs.get(name) or self.analysis_outputs.get(name)
 
 
 def _read_chunks(r: _Reader, chunks: dict) -> Chunks:

@@ -228,7 +228,7 @@ class RowIndex:
         """The row of map ``m``'s source and variant at ``point`` ({axis: value}), or None."""
         keys = tuple(n for n, _ in m.axes)
         if keys not in self._by:
-            self._by[keys] = {(r.get("source", "all"), r.get("variant"), *(r[k] for k in keys)): r for r in self.rows}
+            self._by[keys] = {(r.get("source", "all"), r.get("variant"), *(r.get(k) for k in keys)): r for r in self.rows}
         by, at = self._by[keys], tuple(point[k] for k in keys)
         found = by.get((m.source or "all", m.variant, *at))
         return found if found is not None else by.get((m.source or "all", None, *at))  # rows that name no variant

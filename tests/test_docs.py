@@ -157,3 +157,22 @@ def test_the_quickstart_prints_what_it_quotes(tmp_path):
     for line in quoted + quoted_page:
         assert "..." in line or line.rstrip() in printed, line
     assert (tmp_path / "runs" / "q" / "report.html").is_file()
+
+
+@pytest.mark.slow
+def test_the_sensitivity_example_prints_what_it_quotes(tmp_path):
+    """The README's sensitivity example run as written (from the repository's root, into a
+    temporary runs folder): every line it quotes is a line the commands printed."""
+    text = section(README.read_text(), "Which parameter matters?")
+    blocks = fenced_blocks(text)
+    shell = [c for lang, body in blocks if lang == "bash" for c in commands(body)]
+    quoted = [line for lang, body in blocks if lang in ("", "text") for line in body.splitlines()]
+    assert len(shell) == 2 and quoted
+    printed = set()
+    for command in shell:
+        args = [a.replace("runs/s", str(tmp_path / "s")) for a in shlex.split(command)[1:]]
+        done = cli(*args, cwd=ROOT)
+        assert done.returncode == 0, (command, done.stderr)
+        printed |= {line.rstrip() for line in done.stdout.splitlines()}
+    for line in quoted:
+        assert "..." in line or line.rstrip() in printed, line

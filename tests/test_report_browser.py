@@ -279,7 +279,7 @@ def drawn_without_a_message(browser, report, check=None) -> list[str]:
     return messages
 
 
-@pytest.mark.parametrize("name", ["paper", "traps", "random"])
+@pytest.mark.parametrize("name", ["paper", "traps", "random", "sensitivity"])
 def test_no_console_message_on_a_bundled_sweep(browser, tmp_path, name):
     from apfjax.sweep.bundled import bundled_sweep
     from tests.helpers import cli
@@ -288,6 +288,18 @@ def test_no_console_message_on_a_bundled_sweep(browser, tmp_path, name):
     done = cli("sweep", str(bundled_sweep(name)), "--out", str(out), "--trajectories", "1", "--quiet")
     assert done.returncode == 0, done.stderr
     assert drawn_without_a_message(browser, out / "report.html") == []
+    if name == "sensitivity":  # the design's binned maps above; its indices added to the page by apfjax sensitivity
+        done = cli("sensitivity", str(out))
+        assert done.returncode == 0, done.stderr
+
+        def indices_shown(page):
+            section = page.locator("#sensitivity")
+            text = section.inner_text()
+            assert "variant=adaptive, restore=gradual: 384 points" in text and "variant=traditional: 320 points" in text
+            box = section.locator("img.sensitivity").bounding_box()
+            assert box and box["width"] >= 600 and page.evaluate("document.querySelector('img.sensitivity').naturalWidth") > 0
+
+        assert drawn_without_a_message(browser, out / "report.html", indices_shown) == []
 
 
 def test_no_console_message_when_nothing_succeeds(browser, tmp_path):

@@ -146,6 +146,29 @@ def _comparisons(folder: Path, manifest: Manifest, spec) -> list:
     return out
 
 
+def _sensitivity(folder: Path, manifest: Manifest, spec) -> dict | None:
+    """A design sweep's sensitivity section: the rows of sensitivity.csv and its chart
+    (base64), verified against the manifest; {"error": ...} for a changed or missing file;
+    {} before ``apfjax sensitivity`` ran; None for a sweep without a design."""
+    import base64
+    import csv
+
+    from apfjax.files import sha256_file
+
+    if spec.design is None:
+        return None
+    names = ("sensitivity.csv", "sensitivity.png")
+    if not all(n in manifest.analysis_outputs for n in names):
+        return {}
+    for name in names:
+        path = folder / name
+        if not path.is_file() or sha256_file(path) != manifest.analysis_outputs[name]:
+            return {"error": f"left out: {path} is missing or changed since apfjax sensitivity wrote it; run it again"}
+    with open(folder / names[0], newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {"rows": rows, "png": base64.b64encode((folder / names[1]).read_bytes()).decode("ascii")}
+
+
 def _further(folder: Path, has_recording: bool) -> str:
     rec = ("<p><code>apfjax view DIR</code> opens <code>trajectories.rrd</code> in the Rerun viewer (it needs a display), or "
            "<code>rerun DIR/trajectories.rrd</code> where <code>rerun-sdk</code> is installed, or <code>rerun --web-viewer DIR/trajectories.rrd</code> "
@@ -186,6 +209,7 @@ def gather(folder, *, manifest: Manifest | None = None) -> dict:
 
     from apfjax import __version__
     from apfjax.report import assets, content
+    from apfjax.sweep.binning import binned_rows
     from apfjax.sweep.outputs import summarise
     from apfjax.sweep.spec import load_sweep
 
@@ -199,6 +223,7 @@ def gather(folder, *, manifest: Manifest | None = None) -> dict:
     S = manifest.scenarios
     try:
         rows = summarise(results, spec)
+        map_rows = rows if spec.design is None else binned_rows(results, spec)  # a design's maps bin its points
         names = _first_names(results, S)
         if len(names) != S:
             raise InputError(f"holds {len(names)} scenarios, not the {S} manifest.json says", source=str(results))
@@ -216,11 +241,12 @@ def gather(folder, *, manifest: Manifest | None = None) -> dict:
                  f"(Vega {v['vega']}, inlined: the page needs no network).")
     return {
         "overview": content.overview(spec, manifest, rows, folder),
-        "heatmaps": content.heatmap_panels(spec, rows),
+        "heatmaps": content.heatmap_panels(spec, map_rows),
         "table": content.summary_table(spec, rows),
         "distributions": dist,
         "gallery": gallery,
         "comparisons": _comparisons(folder, manifest, spec),
+        "sensitivity": _sensitivity(folder, manifest, spec),
         "further": _further(folder, "trajectories.rrd" in manifest.outputs),
         "files": _files(folder, manifest),
         "generated": generated,

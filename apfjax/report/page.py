@@ -126,6 +126,42 @@ def _comparisons(comparisons: list) -> str:
     return "".join(out)
 
 
+def _sensitivity(section: dict) -> str:
+    """The static sensitivity section: a table per analysis (variant and the --by axes) and the chart."""
+    if section.get("error"):
+        return f'<p class="warning">{escape(section["error"])}</p>'
+    if not section.get("rows"):
+        return ("<p class=note>This sweep samples a design. <code>apfjax sensitivity DIR</code> computes the Sobol' or Morris "
+                "indices of a metric (success rate by default) and adds them here.</p>")
+    rows = section["rows"]
+    first = rows[0]
+    fixed = ("source", "metric", "design", "parameter", "index", "value", "conf", "scene_low", "scene_high", "points", "scenes")
+    group_keys = [k for k in first if k not in fixed]
+    out = [f"<p class=note>Indices of <code>{escape(first['metric'])}</code> (source {escape(first['source'])}) from a "
+           f"{escape(first['design'])} design, computed by SALib: ± is its 95% interval over the design, [low, high] the 95% "
+           "interval over resamples of the scenes (wide: too few scenes a point for stable indices).</p>"]
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault(tuple((k, r[k]) for k in group_keys if r[k] != ""), []).append(r)
+    for key, members in groups.items():
+        label = ", ".join(f"{k}={v}" for k, v in key)
+        indices = list(dict.fromkeys(r["index"] for r in members))
+        head = "".join(f"<th>{escape(i)}</th><th>±</th><th>over scenes</th>" for i in indices)
+        body = []
+        for p in dict.fromkeys(r["parameter"] for r in members):
+            cells = []
+            for i in indices:
+                r = next(m for m in members if m["parameter"] == p and m["index"] == i)
+                scene = f"[{float(r['scene_low']):.2f}, {float(r['scene_high']):.2f}]" if r["scene_low"] not in ("", "nan") else ""
+                conf = "" if r["conf"] in ("", "nan") else f"{float(r['conf']):.3f}"
+                cells.append(f"<td class=n>{float(r['value']):.3f}</td><td class=n>{conf}</td><td class=n>{scene}</td>")
+            body.append(f"<tr><td>{escape(p)}</td>{''.join(cells)}</tr>")
+        out.append(f"<h3>{escape(label)}: {int(members[0]['points']):,} points × {int(members[0]['scenes']):,} scenes</h3>"
+                   f"<table class=pooled><tr><th>parameter</th>{head}</tr>{''.join(body)}</table>")
+    out.append(f'<img class="sensitivity" alt="bar chart of the indices" src="data:image/png;base64,{section["png"]}">')
+    return "".join(out)
+
+
 def _signed(v, rate: bool) -> str:
     if v is None:
         return "\u2013"
@@ -164,7 +200,8 @@ def render(report: dict) -> str:
     # comparisons with an error have no element to draw into: keep the indices of page.js and the HTML the same
     shown = [c for c in report["comparisons"] if not c.get("error")] + [c for c in report["comparisons"] if c.get("error")]
     title = f"apfjax report: {o['name']}"
-    nav = "".join(f'<a href="#{k}">{escape(v)}</a>' for k, v in SECTIONS)
+    sections = SECTIONS if report.get("sensitivity") is None else (*SECTIONS[:2], ("sensitivity", "Sensitivity"), *SECTIONS[2:])
+    nav = "".join(f'<a href="#{k}">{escape(v)}</a>' for k, v in sections)
     heat_note = ("<p class=note>Every heatmap the sweep defines, one panel per variant: choose the metric"
                  + (", the scenario source" if len(o["sources"]) > 1 else "") + " and the values of the other axes; hover a cell for its "
                  "parameters, value, 95% Wilson interval (rates) and runs. Rates are on a fixed 0\u20131 scale, other metrics on one scale shared "
@@ -172,19 +209,25 @@ def render(report: dict) -> str:
     if report["heatmaps"]["truncated"]:
         heat_note += (f'<p class="warning">{report["heatmaps"]["truncated"]} maps are left out of this page (it holds at most '
                       f'{MAX_CELLS:,} cells); their PNG files are in heatmaps/.</p>')
+    if report.get("sensitivity") is not None:
+        heat_note += ("<p class=note>A design has no grid: each map bins two of the sampled parameters (six bins each, in the "
+                      "logarithm for a log range) and a cell holds every run whose point falls in it, whatever the other "
+                      "parameters; the cell's runs are in its tooltip.</p>")
     if not report["heatmaps"]["panels"]:
         heat_note = "<p class=note>This sweep sweeps no axis, so it has no heatmap.</p>"
     elif report["heatmaps"]["without"]:
         heat_note += (f"<p class=note>No panel for variant {escape(', '.join(report['heatmaps']['without']))}: the sweep sweeps no axis "
                       "that it reads, so it has one setting; its rates are in the table below (filter <code>variant=...</code>).</p>")
     further = report["further"]
+    sensitivity = ("" if report.get("sensitivity") is None else
+                   f'<section id="sensitivity"><h2>Sensitivity</h2>{_sensitivity(report["sensitivity"])}</section>\n')
     body = f"""
 <header><h1>{escape(title)}</h1><p>{escape(report['generated'])}</p></header>
 <nav>{nav}</nav>
 <main>
 <section id="overview"><h2>Overview</h2>{_overview(o)}</section>
 <section id="heatmaps"><h2>Heatmaps</h2>{heat_note}<div id="heatmap-panels"></div></section>
-<section id="table"><h2>Best and worst settings</h2><p class=note>The summary, one row per grid point (source <code>all</code>) and per scenario
+{sensitivity}<section id="table"><h2>Best and worst settings</h2><p class=note>The summary, one row per grid point (source <code>all</code>) and per scenario
 source, best success rate first: click a column to sort by it (a rate starts best first: success high, collision and timeout
 low; click again for the other way), type in the box to filter (<code>source=all</code>, <code>success_rate&gt;=0.5</code>,
 <code>restore!=reset</code>, <code>w2&lt;300</code>, or any words).</p><div id="summary-table"></div></section>

@@ -1,12 +1,12 @@
-"""The sweep files shipped with apfjax (``paper``, ``random``, ``traps``)."""
+"""The sweep files shipped with apfjax (``paper``, ``random``, ``traps``, ``sensitivity``)."""
 
 from pathlib import Path
 
-BUNDLED = ("paper", "random", "traps")
+BUNDLED = ("paper", "random", "traps", "sensitivity")
 
 
 def bundled_sweep(name: str = "paper") -> Path:
-    """Path of a sweep file shipped with apfjax (``paper``, ``random``, ``traps``)."""
+    """Path of a sweep file shipped with apfjax (``paper``, ``random``, ``traps``, ``sensitivity``)."""
     here = Path(__file__).resolve().parent.parent
     for folder in (here / "_bundled_sweeps", here.parent / "sweeps"):
         path = folder / f"{name}.toml"

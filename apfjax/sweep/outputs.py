@@ -107,6 +107,10 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
     return rows
 
 
+SUMMARY_INPUTS = ("status", "steps", "path_ratio", "path_length", "final_distance", "feasible", "shortest_length", "optimality",
+                  "max_cut")  # the results columns a summary row is made of
+
+
 def _summary_row(c: dict, dtype: str) -> dict:
     """The summary columns of one group of runs (``c``: column name -> (n,) array)."""
     status = c["status"]
@@ -171,8 +175,7 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     points = spec.grid_points()
     labels = spec.source_labels
     rows: list[dict] = []
-    columns = ["grid_index", "source", "status", "steps", "path_ratio", "path_length", "final_distance", "feasible",
-               "shortest_length", "optimality", "max_cut"]
+    columns = ["grid_index", "source", *SUMMARY_INPUTS]
     pf = pq.ParquetFile(results_path)
     columns = [c for c in columns if c != "max_cut" or c in pf.schema_arrow.names]  # (not in a table written before it)
     values = columns[2:]

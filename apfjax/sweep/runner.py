@@ -39,8 +39,8 @@ from apfjax.report import assets as report_assets
 from apfjax.report.build import REPORT, write_report
 from apfjax.run_folder import RunFolder, chunk_file
 from apfjax.scenarios import Scenarios
+from apfjax.sweep import binning, outputs
 from apfjax.sweep import chunks as chunking
-from apfjax.sweep import outputs
 from apfjax.sweep import reference as stored_reference
 from apfjax.sweep.opening import new_manifest, now, open_folder, output_checksums, output_names, stale_outputs, verified_done
 from apfjax.sweep.options import SweepOptions
@@ -260,11 +260,16 @@ def write_outputs(run: SweepRun, recorder=None, figures=None, say: Callable[[str
     t = time.perf_counter()
     maps = spec.heatmaps()
     say(f"writing {plural(len(maps), 'heatmap')}" + (" and the recording" if recorder is not None else ""))
+    map_rows = rows if spec.design is None else binning.binned_rows(results, spec)  # a design's maps bin its points
     if figures is not None:
-        heatmaps = figures.draw(out / "heatmaps", rows, maps, spec.params, spec.name, fmt=run.figure_format, dpi=run.dpi)
+        heatmaps = figures.draw(out / "heatmaps", map_rows, maps, spec.params, spec.name, fmt=run.figure_format, dpi=run.dpi)
     else:
-        drawn = plots.write_heatmaps(out / "heatmaps", rows, maps, spec.params, spec.name, fmt=run.figure_format, dpi=run.dpi)
+        drawn = plots.write_heatmaps(out / "heatmaps", map_rows, maps, spec.params, spec.name, fmt=run.figure_format, dpi=run.dpi)
         heatmaps = lambda: drawn  # noqa: E731
+    if spec.design is not None:
+        drawing = heatmaps
+        lines = binning.write_partial_dependence(out / "heatmaps", results, spec, fmt=run.figure_format, dpi=run.dpi)
+        heatmaps = lambda: [*drawing(), *lines]  # noqa: E731
     # The recording is written while the heatmaps are drawn; it takes them (waiting for them) last.
     recording = recorder(out, spec, run.scenarios, rows, heatmaps, reference=run.reference) if recorder is not None else None
     paths = heatmaps()
@@ -300,6 +305,8 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
     bundling = report_assets.make_in_background() if o.report else None  # the page's scripts, made beside the chunks
     try:
         heatmaps = [m.name(o.figure_format) for m in spec.heatmaps()]
+        if spec.design is not None:
+            heatmaps += binning.partial_dependence_names(spec, o.figure_format)
         done = verified_done(folder, previous, layout, log)
         if previous is not None and previous.complete and len(done) == len(layout):
             stale = stale_outputs(folder, previous)
@@ -341,7 +348,8 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
         if o.recorder is not None:
             o.recorder.prepare()
         with HeatmapWorkers() as figures:  # they start now and lay out the figures while the chunks run
-            figures.prepare(outputs.expected_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=o.figure_format,
+            figures.prepare(outputs.expected_rows(spec, sources) if spec.design is None else
+                            binning.expected_binned_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=o.figure_format,
                             dpi=o.dpi)
             try:
                 chunk_timings = run_chunks(run, executor, o.progress, o.recorder, say=say)

@@ -30,6 +30,7 @@ Unknown keys, wrong types, empty or reversed ranges and out-of-range values rais
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import math
@@ -44,8 +45,9 @@ from apfjax.generators import GENERATORS, check_args, generate
 from apfjax.limits import MAX_STEPS, finite_float, is_number
 from apfjax.params import COLLISION_CHECKS, NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params, reads
 from apfjax.scenarios import Scenarios, load_scenarios, read_text_file
+from apfjax.sweep.designs import Design, parse_design
 
-TOP_KEYS = ("name", "description", "max_steps", "dtype", "scenarios", "params", "grid", "heatmap")
+TOP_KEYS = ("name", "description", "max_steps", "dtype", "scenarios", "params", "grid", "design", "heatmap")
 ALL_PARAMS = NUMERIC_FIELDS + STATIC_FIELDS
 POOLED = "all"  # the source label of the rows and heatmaps that pool every source
 LABEL_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")  # ASCII: a label names heatmap files on any file system
@@ -103,15 +105,21 @@ class Block:
     variant: str
     categories: dict
     axes: tuple[Axis, ...]
+    names: tuple[str, ...] = ()  # a design's block: the sampled parameters, and
+    points: tuple | None = None  # (P,) tuples of len(names): their values at its points, in grid-index order
 
     @property
     def size(self) -> int:
-        return math.prod(len(a.values) for a in self.axes)
+        return len(self.points) if self.points is not None else math.prod(len(a.values) for a in self.axes)
 
     @property
     def swept(self) -> list[tuple[str, tuple]]:
-        """(name, values) of every axis swept in this block, categorical first (variant excepted)."""
+        """(name, values) of every axis swept in this block, categorical first (variant excepted);
+        a design's parameters with the values its points take, in increasing order."""
         cats = [(k, (v,)) for k, v in self.categories.items() if k != "variant"]
+        if self.points is not None:
+            values = np.asarray(self.points, np.float64).reshape(len(self.points), len(self.names))
+            return cats + [(n, tuple(np.unique(values[:, j]).tolist())) for j, n in enumerate(self.names)]
         return cats + [(a.name, a.values) for a in self.axes]
 
 
@@ -135,10 +143,12 @@ class SweepSpec:
     heatmap_x: str | None
     heatmap_y: str | None
     heatmap_metrics: tuple[str, ...] = DEFAULT_HEATMAP_METRICS
+    design: Design | None = None  # a sampling design of the numeric parameters (then grid holds their values)
 
-    @property
+    @functools.cached_property
     def blocks(self) -> tuple[Block, ...]:
-        """The grid's categorical blocks, in grid-index order (see the class docstring)."""
+        """The grid's categorical blocks, in grid-index order (see the class docstring). With a
+        design, each block's points are the design's over the parameters its variant reads."""
         categorical = [a for a in self.grid if a.categorical and a.name != "variant"]
         numeric = [a for a in self.grid if not a.categorical]
         swept = next((a for a in self.grid if a.name == "variant"), None)
@@ -146,9 +156,16 @@ class SweepSpec:
         out, start = [], 0
         for v in variants:
             cats = [a for a in categorical if reads(v, a.name)]
-            axes = tuple(a for a in numeric if reads(v, a.name))
+            design = {}
+            if self.design is not None:
+                ranges = self.design.reading(lambda name, v=v: reads(v, name))
+                design = {"names": tuple(r.name for r in ranges), "points": tuple(map(tuple, self.design.points(ranges).tolist()))}
+                axes = ()
+            else:
+                axes = tuple(a for a in numeric if reads(v, a.name))
             for combo in itertools.product(*(a.values for a in cats)):
-                block = Block(start, v, {**({"variant": v} if swept else {}), **{a.name: c for a, c in zip(cats, combo)}}, axes)
+                block = Block(start, v, {**({"variant": v} if swept else {}), **{a.name: c for a, c in zip(cats, combo)}}, axes,
+                              **design)
                 out.append(block)
                 start += block.size
         return tuple(out)
@@ -165,9 +182,14 @@ class SweepSpec:
         return out
 
     def heatmaps(self, fmt: str = "png") -> list:
-        """The sweep's heatmaps (:class:`apfjax.plots.Map`), in the order they are drawn."""
+        """The sweep's heatmaps (:class:`apfjax.plots.Map`), in the order they are drawn (a
+        design's bin two of its parameters: :mod:`apfjax.sweep.binning`)."""
         from apfjax import plots
 
+        if self.design is not None:
+            from apfjax.sweep import binning
+
+            return binning.maps(self)
         return plots.choose_maps(self.heatmap_groups(), self.heatmap_x, self.heatmap_y, self.heatmap_metrics,
                                self.source_labels, POOLED)
 
@@ -180,19 +202,30 @@ class SweepSpec:
         point.update(self.params)
         point["variant"] = block.variant
         point.update(block.categories)
-        point.update({a.name: a.values[int(c)] for a, c in zip(block.axes, coords)})
+        if block.points is not None:  # coords: the point's row
+            point.update({n: float(v) for n, v in zip(block.names, block.points[coords])})
+        else:
+            point.update({a.name: a.values[int(c)] for a, c in zip(block.axes, coords)})
         return point
 
     def grid_points(self) -> list[dict]:
         """Every grid point's full parameter dict (fixed values, defaults, swept values;
         a parameter the point's variant does not read keeps its fixed or default value,
         which nothing uses: :func:`unread` names them)."""
-        return [self._point(b, coords) for b in self.blocks for coords in itertools.product(*(range(len(a.values)) for a in b.axes))]
+        return [self._point(b, coords) for b in self.blocks for coords in self._coords(b)]
+
+    @staticmethod
+    def _coords(block: Block):
+        if block.points is not None:
+            return range(len(block.points))
+        return itertools.product(*(range(len(a.values)) for a in block.axes))
 
     def grid_point(self, index: int) -> dict:
         """Grid point ``index``'s full parameter dict, without building the whole grid."""
         for block in self.blocks:
             if block.start <= index < block.start + block.size:
+                if block.points is not None:
+                    return self._point(block, int(index) - block.start)
                 coords = np.unravel_index(int(index) - block.start, [len(a.values) for a in block.axes]) if block.axes else ()
                 return self._point(block, coords)
         raise IndexError(index)
@@ -240,11 +273,23 @@ class SweepSpec:
             out["description"] = self.description
         out.update({"max_steps": self.max_steps, "dtype": self.dtype, "scenarios": [s.as_toml() for s in self.sources]})
         out["params"] = {f: (v if not isinstance(v, float) else float(v)) for f, v in self.params.items()}
-        out["grid"] = {a.name: list(a.values) for a in self.grid}
+        out["grid"] = {a.name: list(a.values) for a in self.grid if self.design is None or a.categorical}
+        if self.design is not None:
+            out["design"] = {**self.design.as_toml(), "sha256": self.sample_sha256()}
         if self.heatmap_x:
             out["heatmap"] = {"x": self.heatmap_x, **({"y": self.heatmap_y} if self.heatmap_y else {}),
                               "metrics": list(self.heatmap_metrics)}
         return out
+
+    def sample_sha256(self) -> str:
+        """sha256 of every design point's float64 values, block by block (a library that
+        samples otherwise changes it); "" without a design."""
+        if self.design is None:
+            return ""
+        h = hashlib.sha256()
+        for block in self.blocks:
+            h.update(",".join(block.names).encode() + np.ascontiguousarray(block.points, np.float64).tobytes())
+        return h.hexdigest()
 
     def fingerprint(self) -> str:
         """sha256 of the resolved sweep and the bytes of every scenario file it reads."""
@@ -307,9 +352,48 @@ def parse_sweep(data: dict, path: str | Path, *, files_must_exist: bool = True) 
         if not any(reads(v, a.name) for v in variants):
             raise _fail(path, f"grid.{a.name}", f"no variant of this sweep reads {a.name} (it runs {', '.join(variants)}): "
                                                 "sweeping it would change nothing; remove the axis")
+    raw_design = data.get("design")
+    digest = None
+    if isinstance(raw_design, dict) and "sha256" in raw_design:  # a resolved sweep.toml: the points it was run with
+        digest = raw_design["sha256"]
+        raw_design = {k: v for k, v in raw_design.items() if k != "sha256"}
+    design = parse_design(raw_design, NUMERIC_FIELDS, lambda key, why: _fail(path, key, why))
+    if design is not None:
+        grid = _with_design(design, grid, params, variants, path)
     hx, hy = _parse_heatmap(data.get("heatmap"), grid, path)
     metrics = _parse_metrics((data.get("heatmap") or {}).get("metrics") if isinstance(data.get("heatmap"), dict) else None, path)
-    return SweepSpec(str(path), name, description, max_steps, dtype, tuple(sources), params, tuple(grid), hx, hy, metrics)
+    spec = SweepSpec(str(path), name, description, max_steps, dtype, tuple(sources), params, tuple(grid), hx, hy, metrics, design)
+    if digest is not None and digest != spec.sample_sha256():
+        raise _fail(path, "design.sha256", "the design's points differ from those this sweep was run with (another SALib or "
+                                           "SciPy version samples otherwise): run it with the version that made it")
+    return spec
+
+
+def _with_design(design: Design, grid: list[Axis], params: dict, variants, path) -> list[Axis]:
+    """The grid's categorical axes and, for each design parameter, an axis of the values
+    its points take; InputError for a design that a grid axis, a fixed value or the
+    variants contradict."""
+    for a in grid:
+        if not a.categorical:
+            raise _fail(path, f"grid.{a.name}", f"a sweep with a [design] samples its numeric parameters: give {a.name} a "
+                                                "range in [design], or fix it in [params]")
+    for r in design.ranges:
+        key = f"design.{r.name}"
+        if r.name in params:
+            raise _fail(path, key, "is both fixed in [params] and sampled in [design]")
+        if not any(reads(v, r.name) for v in variants):
+            raise _fail(path, key, f"no variant of this sweep reads {r.name} (it runs {', '.join(variants)}): sampling it "
+                                   "would change nothing; remove it")
+        try:
+            Params(**{r.name: np.array([r.low, r.high])}).validate()
+        except InputError as exc:
+            raise _fail(path, key, exc.detail) from None
+    values = {}
+    for v in variants:
+        ranges = design.reading(lambda name, v=v: reads(v, name))
+        for j, r in enumerate(ranges):
+            values.setdefault(r.name, set()).update(design.points(ranges)[:, j].tolist())
+    return grid + [Axis(r.name, tuple(sorted(values[r.name]))) for r in design.ranges]
 
 
 def _parse_metrics(raw, path) -> tuple[str, ...]:
