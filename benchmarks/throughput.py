@@ -23,17 +23,19 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import apfjax  # noqa: E402
-from apfjax import planner  # noqa: E402
+from apfjax import culling, planner  # noqa: E402
 
 PARAMS = dict(w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, kappa=0.5, w2_floor_ratio=1e-3, stall_ratio=1.5, goal_ratio=1.0)
 
 
 def apfjax_runner(sc, steps: int):
-    """A compiled fixed-workload rollout of ``sc`` and its compile time."""
+    """A compiled fixed-workload rollout of ``sc`` and its compile time, with the near-slot
+    capacity :func:`apfjax.rollout` measures for these scenes."""
     params = apfjax.Params(**PARAMS, budget_ratio=1e6).as_arrays("float32")  # the budget never ends a run
     batch = common.sharded(sc.batch("float32"))
+    cull = culling.measured_cull(batch, params, grid=False)
     t = time.perf_counter()
-    compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False).compile()
+    compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False, cull=cull).compile()
     compile_s = time.perf_counter() - t
 
     def run():

@@ -228,12 +228,14 @@ def test_a_design_sweep_draws_binned_maps_and_partial_dependence(design_run):
 
     _, out = design_run
     spec = load_sweep(out / "sweep.toml", files_must_exist=False)
-    names = [m.name() for m in spec.heatmaps()] + binning.partial_dependence_names(spec)
+    names = [m.name() for m in binning.heatmaps(spec)] + binning.partial_dependence_names(spec)
     assert sorted(names) == sorted(p.name for p in (out / "heatmaps").iterdir())
     assert "success_rate_variant=traditional.png" in names and "partial_dependence_variant=adaptive.png" in names
     for name in names:
         assert (out / "heatmaps" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    maps = spec.heatmaps()
+    maps = binning.heatmaps(spec)
+    with pytest.raises(ValueError, match="binned"):
+        spec.heatmaps()  # a design has no grid to draw
     assert {(m.variant, m.x, m.y) for m in maps} == {("adaptive", "sigma", "lam"), ("traditional", "lam", "eta")}
     rows = binning.binned_rows(out / "results.parquet", spec)
     table = pq.read_table(out / "results.parquet")

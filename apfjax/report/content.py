@@ -21,6 +21,7 @@ from apfjax import plots
 from apfjax.errors import InputError
 from apfjax.metrics import STATUS_NAMES
 from apfjax.stats import wilson_interval
+from apfjax.sweep import binning
 from apfjax.sweep.outputs import by_source, checked_status, pooled
 from apfjax.sweep.spec import ALL_PARAMS, POOLED
 from apfjax.tables import format_value
@@ -77,7 +78,7 @@ def heatmap_panels(spec, rows: list[dict]) -> dict:
     selector value indices, x index, y index, value, ci low, ci high, runs, text),
     titles {selector indices joined by ",": the PNG's title}.
     """
-    maps = spec.heatmaps()
+    maps = binning.heatmaps(spec)
     scales = plots.metric_scales(rows, list(dict.fromkeys(m.metric for m in maps)))
     groups: dict = {}
     for m in maps:

@@ -45,6 +45,12 @@ def pair(spec: SweepSpec, names: tuple[str, ...]) -> tuple[str | None, str | Non
     return (rest[0] if rest else None), (rest[1] if len(rest) > 1 else None)
 
 
+def heatmaps(spec: SweepSpec) -> list:
+    """The sweep's heatmaps (:class:`apfjax.plots.Map`) in the order they are drawn: a
+    grid's (:meth:`SweepSpec.heatmaps`) or a design's binned maps (:func:`maps`)."""
+    return maps(spec) if spec.design is not None else spec.heatmaps()
+
+
 def maps(spec: SweepSpec) -> list:
     """The design's binned maps (:class:`apfjax.plots.Map`), in the order they are drawn."""
     from apfjax import plots

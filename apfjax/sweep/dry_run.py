@@ -26,6 +26,7 @@ from apfjax.manifest import Manifest
 from apfjax.params import Params
 from apfjax.report.build import REPORT
 from apfjax.run_folder import FOLDERS, LOCK, MANIFEST, RunFolder
+from apfjax.sweep import binning
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep.opening import stale_outputs, verified_done
 from apfjax.sweep.options import SweepOptions
@@ -170,7 +171,7 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
     memory = chunking.bytes_per_run(max(spec.values("K")), scenarios.capacity) * shape_runs
     if any(p.kind == "block" for p in programs):
         memory += trajectory_bytes(shape_runs, spec.max_steps, spec.dtype)
-    heatmaps = len(spec.heatmaps())
+    heatmaps = len(binning.heatmaps(spec))
     recording_mb = ready.logged_runs * (3 * spec.max_steps + 2) * np.dtype(spec.dtype).itemsize / 2**20
     estimate = {
         "compile": sum(p.compile_s for p in programs),

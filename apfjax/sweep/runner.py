@@ -258,7 +258,7 @@ def write_outputs(run: SweepRun, recorder=None, figures=None, say: Callable[[str
     outputs.write_summary(out / "summary.csv", rows)
     tables_s = time.perf_counter() - t
     t = time.perf_counter()
-    maps = spec.heatmaps()
+    maps = binning.heatmaps(spec)
     say(f"writing {plural(len(maps), 'heatmap')}" + (" and the recording" if recorder is not None else ""))
     map_rows = rows if spec.design is None else binning.binned_rows(results, spec)  # a design's maps bin its points
     if figures is not None:
@@ -304,7 +304,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
     session = Session(started=now(), resumed=previous is not None, finished=None, chunks_computed=0)
     bundling = report_assets.make_in_background() if o.report else None  # the page's scripts, made beside the chunks
     try:
-        heatmaps = [m.name(o.figure_format) for m in spec.heatmaps()]
+        heatmaps = [m.name(o.figure_format) for m in binning.heatmaps(spec)]
         if spec.design is not None:
             heatmaps += binning.partial_dependence_names(spec, o.figure_format)
         done = verified_done(folder, previous, layout, log)
@@ -349,7 +349,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
             o.recorder.prepare()
         with HeatmapWorkers() as figures:  # they start now and lay out the figures while the chunks run
             figures.prepare(outputs.expected_rows(spec, sources) if spec.design is None else
-                            binning.expected_binned_rows(spec, sources), spec.heatmaps(), spec.params, spec.name, fmt=o.figure_format,
+                            binning.expected_binned_rows(spec, sources), binning.heatmaps(spec), spec.params, spec.name, fmt=o.figure_format,
                             dpi=o.dpi)
             try:
                 chunk_timings = run_chunks(run, executor, o.progress, o.recorder, say=say)

@@ -182,14 +182,13 @@ class SweepSpec:
         return out
 
     def heatmaps(self, fmt: str = "png") -> list:
-        """The sweep's heatmaps (:class:`apfjax.plots.Map`), in the order they are drawn (a
-        design's bin two of its parameters: :mod:`apfjax.sweep.binning`)."""
+        """A grid sweep's heatmaps (:class:`apfjax.plots.Map`), in the order they are drawn.
+        A design has no grid to draw: :func:`apfjax.sweep.binning.heatmaps` gives either
+        kind's maps (a design's bin two of its parameters)."""
         from apfjax import plots
 
         if self.design is not None:
-            from apfjax.sweep import binning
-
-            return binning.maps(self)
+            raise ValueError("a design's maps are binned: apfjax.sweep.binning.heatmaps(spec)")
         return plots.choose_maps(self.heatmap_groups(), self.heatmap_x, self.heatmap_y, self.heatmap_metrics,
                                self.source_labels, POOLED)
 
