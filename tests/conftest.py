@@ -42,6 +42,23 @@ def pytest_unconfigure(config):
         os._exit(status)
 
 
+TOGETHER = {"tests/test_ray_security.py": "tests/test_ray.py"}  # modules one worker runs (each starts local Ray instances)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """With ``-n`` (pytest-xdist), a worker takes whole test modules, so that a module's
+    fixtures are set up once, and the modules of :data:`TOGETHER` go to one worker."""
+    from xdist.scheduler import LoadScopeScheduling
+
+    class Modules(LoadScopeScheduling):
+        def _split_scope(self, nodeid):
+            module = nodeid.split("::", 1)[0]
+            return TOGETHER.get(module, module)
+
+    return Modules(config, log)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """After each test module, drop the programs JAX keeps compiled in this process (a
