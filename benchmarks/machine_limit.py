@@ -6,8 +6,10 @@ measures FMA latency more than throughput), as 12 independent chains per element
 to fill the FMA pipelines), and the same 12 chains compiled with 512-bit vectors
 (``xla_cpu_prefer_vector_width=512``; XLA:CPU emits 256-bit vectors by default). The peak
 is the best of them. Peak ``exp`` throughput likewise: one chain of ``exp`` per element and
-8 independent ones. Then apfjax's adaptive kernel at 100 obstacles (fixed workload), with
-the flops per scenario-step of ``throughput.K_FLOPS``, as a fraction of each peak.
+8 independent ones. Then apfjax's adaptive kernel at 100 obstacles (fixed workload) on
+every obstacle slot, with the flops per scenario-step of ``throughput.K_FLOPS``, as a
+fraction of each peak (culled, the kernel skips most of those flops, so their count
+would overstate what it computes).
 
     python benchmarks/machine_limit.py
 """
@@ -90,7 +92,7 @@ def main() -> None:
     lim = limits(args.elements, args.repeats)
     fmas, exps, fma, exp_best, default_fma = lim["fma"], lim["exp"], lim["fma_peak"], lim["exp_peak"], lim["default_width_fma"]
     sc = common.scenarios(args.scenarios, 100, seed=100)
-    run, compile_s = apfjax_runner(sc, args.steps)
+    run, compile_s = apfjax_runner(sc, args.steps, cull=0)
     run()
     t = common.best_time(run, 3)
     rate = args.scenarios * args.steps / t
@@ -99,14 +101,14 @@ def main() -> None:
     rows = [{"what": f"float32 FMA, {k}", "value": f"{v / 1e9:.1f} GFLOP/s"} for k, v in fmas.items()]
     rows += [{"what": f"exp, {k}", "value": f"{v / 1e9:.2f} G exp/s"} for k, v in exps.items()]
     rows += [
-        {"what": "apfjax, 100 obstacles", "value": f"{rate / 1e6:.3f} M scenario-steps/s"},
+        {"what": "apfjax, 100 obstacles, every slot", "value": f"{rate / 1e6:.3f} M scenario-steps/s"},
         {"what": "FMA flops per scenario-step", "value": f"{flops['fma_flops']}"},
         {"what": "apfjax FMA throughput", "value": f"{achieved / 1e9:.1f} GFLOP/s"},
         {"what": "  of the peak (best kernel)", "value": f"{achieved / fma:.0%}"},
         {"what": "  of the 256-bit peak (XLA's default)", "value": f"{achieved / default_fma:.0%}"},
         {"what": "  of the one-chain kernel", "value": f"{achieved / fmas['one dependent chain']:.0%}"},
         {"what": "apfjax exp throughput", "value": f"{rate * flops['exp'] / 1e9:.3f} G exp/s = {rate * flops['exp'] / exp_best:.0%} of peak"},
-        {"what": "compile time at 100 obstacles", "value": f"{compile_s:.2f} s"},
+        {"what": "compile time at 100 obstacles, every slot", "value": f"{compile_s:.2f} s"},
     ]
     print(common.table(rows, ["what", "value"]))
     path = common.write("machine_limit", {

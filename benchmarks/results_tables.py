@@ -69,11 +69,11 @@ def machine_limit(results: Path = RESULTS) -> str:
     r = load("machine_limit", results)
     rows = [[f"FMA, {k}", f"{v / 1e9:.1f} GFLOP/s"] for k, v in r["fma_flops_per_s"].items()]
     rows += [[f"exp, {k}", f"{v / 1e9:.2f} G exp/s"] for k, v in r["exp_per_s"].items()]
-    rows += [["apfjax at 100 obstacles", f"{mega(r['apfjax_steps_per_s_100'])} M scenario-steps/s "
+    rows += [["apfjax at 100 obstacles, every slot", f"{mega(r['apfjax_steps_per_s_100'])} M scenario-steps/s "
               f"({r['fma_flops_per_step']:,} FMA flops a step)"],
              ["apfjax's share of the FMA peak", f"{r['fraction_of_fma_peak']:.0%}"],
              ["apfjax's share of the 256-bit FMA peak", f"{r['fraction_of_default_width_peak']:.0%}"],
-             ["compile at 100 obstacles", f"{r['compile_s_100']:.2f} s"]]
+             ["compile at 100 obstacles, every slot", f"{r['compile_s_100']:.2f} s"]]
     return _with_machine(grid(["kernel", "rate"], rows), r)
 
 

@@ -28,12 +28,13 @@ from apfjax import culling, planner  # noqa: E402
 PARAMS = dict(w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, kappa=0.5, w2_floor_ratio=1e-3, stall_ratio=1.5, goal_ratio=1.0)
 
 
-def apfjax_runner(sc, steps: int):
+def apfjax_runner(sc, steps: int, cull=None):
     """A compiled fixed-workload rollout of ``sc`` and its compile time, with the near-slot
-    capacity :func:`apfjax.rollout` measures for these scenes."""
+    capacity :func:`apfjax.rollout` measures for these scenes (or ``cull``: 0 steps on
+    every obstacle slot)."""
     params = apfjax.Params(**PARAMS, budget_ratio=1e6).as_arrays("float32")  # the budget never ends a run
     batch = common.sharded(sc.batch("float32"))
-    cull = culling.measured_cull(batch, params, grid=False)
+    cull = culling.measured_cull(batch, params, grid=False) if cull is None else cull
     t = time.perf_counter()
     compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False, cull=cull).compile()
     compile_s = time.perf_counter() - t
