@@ -4,9 +4,9 @@
 argument (the scenarios as a scenario file is checked, the parameters, the scan length),
 sizes the work as the command line does (:mod:`apfjax.limits`: runs, steps, trajectory
 and working memory, what the dtype can compute), all on the host before anything is
-compiled or allocated, then runs the compiled :func:`apfjax.planner.simulate_batch` in
-the requested dtype and returns a :class:`RolloutResult` of NumPy arrays. Bad or too
-large input is one :class:`~apfjax.errors.InputError`, ``rollout: ARGUMENT: what``.
+compiled or allocated, then runs the compiled :func:`apfjax.planner.simulate_batch` (or,
+for metrics only, the work queue :func:`apfjax.kernels.simulate_queue`) in the requested
+dtype and returns a :class:`RolloutResult` of NumPy arrays. Bad or too large input is one :class:`~apfjax.errors.InputError`, ``rollout: ARGUMENT: what``.
 """
 
 from __future__ import annotations
@@ -26,6 +26,23 @@ from apfjax.metrics import METRIC_NAMES, STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS, Params
 from apfjax.planner import simulate_batch_jit
 from apfjax.scenarios import Scenarios, validate_scenarios
+
+QUEUE_RUNS = 256  # runs a device from which a metrics-only rollout goes through the work queue
+
+
+def queue_lanes(runs: int) -> int | None:
+    """Lanes a device for a metrics-only rollout of ``runs`` runs a device: a sixteenth of
+    them (a power of two, 64 to 4,096), or None below :data:`QUEUE_RUNS` (every run in a
+    lane of its own). The queue refills a finished run's lane with a waiting run, so a run
+    that ends early stops costing work. Measured on 2 cores (AMD EPYC, float32, 4,096
+    scenes, 2,048 runs a device): at 10 obstacles 1.4x the every-lane program over 100
+    steps and 4x over 500 (runs take a mean of 114 steps), within 10% of it where most runs
+    use every step (100 dense obstacles, 100 steps); 128 and 256 lanes a device were
+    fastest, 512 and more slower."""
+    if runs < QUEUE_RUNS:
+        return None
+    return int(min(4096, max(64, 1 << ((runs // 16).bit_length() - 1))))
+
 
 SOURCE = "rollout"  # the errors' source: rollout: ARGUMENT[: FIELD]: what is wrong
 DTYPES = ("float32", "float64")
@@ -90,7 +107,9 @@ def rollout(
             budget, so that the budget decides).
         dtype: "float32" or "float64" (float64 is enabled for this call only).
         trajectories: keep positions / w2cur / headings (``False``: metrics only, which
-            needs far less memory).
+            needs far less memory and, from :data:`QUEUE_RUNS` runs a device, runs as a
+            work queue that gives a finished run's lane to a waiting run:
+            :func:`queue_lanes`; the same metrics, bit for bit in float64 on one device).
         cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 20
             obstacle slots, keeping as many near slots a lane as 95% of the runs have at
             their start: :func:`apfjax.culling.measured_cull`), ``0`` (never) or a near-slot capacity; float64 results are
@@ -111,8 +130,8 @@ def rollout(
     With several JAX devices (one per CPU core: :func:`apfjax.use_all_cores` before JAX
     starts) the scenarios are split over all of them, each device running the same
     vectorised program on its share: the decisions (status, steps, stalls) are those of
-    one device in float64 (tested); a distance may differ in its last unit, and in float32
-    a near-tie between two headings can in principle go the other way.
+    one device in float64 (tested); a distance or ``path_ratio`` may differ in its last
+    unit, and in float32 a near-tie between two headings can in principle go the other way.
     """
     scenarios, params, max_steps, dtype, cull = _checked(scenarios, params, max_steps, dtype, trajectories, cull, limits)
     use_compile_cache()
@@ -120,8 +139,12 @@ def rollout(
     devices = tuple(jax.devices())
     S = len(scenarios)
     split = len(devices) > 1 and S > 1  # every device takes a share of the scenarios
+    G = params.grid_size if grid else 1
+    lanes = None if trajectories else queue_lanes(-(-G * S // len(devices)))
     with jax.enable_x64(dtype == "float64"):
         batch = scenarios.batch(dtype)
+        if lanes is not None:
+            return _result(scenarios, params, max_steps, None, _queued(batch, params.as_arrays(dtype), grid, max_steps, cull, devices, lanes))
         if split:
             pad = -S % len(devices)  # the last scenario again, its copies' results dropped
             batch = jax.tree.map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]), batch)
@@ -135,6 +158,26 @@ def rollout(
         keep = (lambda a: np.asarray(a)[:, :S]) if grid else (lambda a: np.asarray(a)[:S])
         metrics = jax.tree.map(keep, metrics)
         traces = jax.tree.map(keep, traces) if traces is not None else None
+    return _result(scenarios, params, max_steps, traces, metrics)
+
+
+def _queued(batch, arrays: Params, grid: bool, max_steps: int, cull, devices: tuple, lanes: int):
+    """Metrics of every run through the work queue (:func:`apfjax.kernels.simulate_queue`,
+    split over ``devices``): (G, S) leaves with a grid, else (S,)."""
+    from apfjax import kernels
+
+    points = arrays if grid else jax.tree.map(lambda a: np.asarray(a)[None], arrays)  # one grid point
+    if isinstance(cull, str):
+        cull = culling.measured_cull(batch, points, grid=True)
+    n_runs = np.int32(points.w2.shape[0] * batch.start.shape[0])
+    if len(devices) > 1:
+        metrics = kernels.simulate_queue_sharded_jit(batch, points, n_runs, max_steps=max_steps, lanes=lanes, devices=devices, cull=cull)
+    else:
+        metrics = kernels.simulate_queue_jit(batch, points, n_runs, max_steps=max_steps, lanes=lanes, cull=cull)
+    return jax.tree.map(lambda a: np.asarray(a) if grid else np.asarray(a)[0], metrics)
+
+
+def _result(scenarios: Scenarios, params: Params, max_steps: int, traces, metrics) -> RolloutResult:
     return RolloutResult(
         names=scenarios.names,
         params=params,

@@ -92,7 +92,7 @@ def main() -> None:
     lim = limits(args.elements, args.repeats)
     fmas, exps, fma, exp_best, default_fma = lim["fma"], lim["exp"], lim["fma_peak"], lim["exp_peak"], lim["default_width_fma"]
     sc = common.scenarios(args.scenarios, 100, seed=100)
-    run, compile_s = apfjax_runner(sc, args.steps, cull=0)
+    run, compile_s = apfjax_runner(sc, args.steps, cull=0, every_lane=True)
     run()
     t = common.best_time(run, 3)
     rate = args.scenarios * args.steps / t

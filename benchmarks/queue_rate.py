@@ -94,7 +94,7 @@ def main() -> None:
         steps = np.asarray(run().steps).reshape(-1)
         seconds = common.best_time(run, 3)
         # the fixed workload as the throughput benchmark runs it: a plain scan of MAX_STEPS steps over the same scenes
-        scan, _ = apfjax_runner(sc, MAX_STEPS)
+        scan, _ = apfjax_runner(sc, MAX_STEPS, every_lane=True)
         scan()
         scan_rate = len(sc) * MAX_STEPS / common.best_time(scan, 3)
         useful_rate = steps.sum() / seconds

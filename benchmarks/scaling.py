@@ -1,5 +1,6 @@
 """Benchmark 3: how time grows with scenarios, obstacles, steps and grid points; peak
-memory; compile time against obstacle capacity. Fixed workload, float32.
+memory; compile time against obstacle capacity. Fixed workload, float32, every run in a lane
+of its own until the last has ended (the program the machine's limit is measured on).
 
     python benchmarks/scaling.py [--quick]
 """
@@ -44,15 +45,15 @@ def main() -> None:
     out = {"scenarios": [], "obstacles": [], "steps": [], "grid": []}
     sizes = [1, 16, 256, 4096, 16384] if args.quick else [1, 16, 256, 4096, 16384, 65536]
     for n in sizes:
-        run, c = apfjax_runner(common.scenarios(n, 10, seed=1), steps)
+        run, c = apfjax_runner(common.scenarios(n, 10, seed=1), steps, every_lane=True)
         out["scenarios"].append({"scenarios": n, "compile_s": c, **measure(run, n, steps)})
         print("scenarios", out["scenarios"][-1], flush=True)
     for m in [0, 1, 4, 16, 64, 128, 256] if not args.quick else [0, 4, 16, 64]:
-        run, c = apfjax_runner(common.scenarios(1024, m, seed=2), steps)
+        run, c = apfjax_runner(common.scenarios(1024, m, seed=2), steps, every_lane=True)
         out["obstacles"].append({"obstacles": m, "compile_s": c, **measure(run, 1024, steps)})
         print("obstacles", out["obstacles"][-1], flush=True)
     for t in [10, 50, 200, 800]:
-        run, c = apfjax_runner(common.scenarios(1024, 10, seed=3), t)
+        run, c = apfjax_runner(common.scenarios(1024, 10, seed=3), t, every_lane=True)
         out["steps"].append({"steps": t, "compile_s": c, **measure(run, 1024, t)})
         print("steps", out["steps"][-1], flush=True)
     for g in [1, 4, 16, 64]:

@@ -1,6 +1,7 @@
 """Benchmark 1: planner throughput in scenario-steps per second (float32, fixed workload).
 
-apfjax (every scenario runs every step: a ``lax.scan`` of ``max_steps`` steps, the batch
+apfjax (the program ``apfjax.rollout`` runs without trajectories: every run takes its
+steps until its goal, a collision or ``max_steps``, the budget never ending one; the runs
 split over the host's CPU devices) against two NumPy baselines run in the same process on
 the same scenarios: a per-scenario loop (float64, like a port of the paper's MATLAB code)
 and NumPy batched over scenarios (float32), and the strongest Numba baseline of
@@ -28,20 +29,38 @@ from apfjax import culling, planner  # noqa: E402
 PARAMS = dict(w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, kappa=0.5, w2_floor_ratio=1e-3, stall_ratio=1.5, goal_ratio=1.0)
 
 
-def apfjax_runner(sc, steps: int, cull=None):
-    """A compiled fixed-workload rollout of ``sc`` and its compile time, with the near-slot
-    capacity :func:`apfjax.rollout` measures for these scenes (or ``cull``: 0 steps on
-    every obstacle slot)."""
+def apfjax_runner(sc, steps: int, cull=None, every_lane: bool = False):
+    """A compiled fixed-workload rollout of ``sc`` and its compile time: the program
+    :func:`apfjax.rollout` runs without trajectories (the work queue of
+    :func:`apfjax.rollouts.queue_lanes` where it takes one, which refills finished runs'
+    lanes), with the near-slot capacity it measures for these scenes. ``cull``: a capacity
+    instead (0: every obstacle slot). ``every_lane``: every run in a lane of its own until
+    the last has ended (:func:`apfjax.planner.simulate_batch`), the work that the flop
+    counts of the machine's limit assume."""
+    from apfjax import kernels, rollouts
+
     params = apfjax.Params(**PARAMS, budget_ratio=1e6).as_arrays("float32")  # the budget never ends a run
-    batch = common.sharded(sc.batch("float32"))
-    cull = culling.measured_cull(batch, params, grid=False) if cull is None else cull
-    t = time.perf_counter()
-    compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False, cull=cull).compile()
-    compile_s = time.perf_counter() - t
+    devices = tuple(jax.devices())
+    lanes = None if every_lane else rollouts.queue_lanes(-(-len(sc) // len(devices)))
+    if lanes is None:
+        batch = common.sharded(sc.batch("float32"))
+        cull = culling.measured_cull(batch, params, grid=False) if cull is None else cull
+        t = time.perf_counter()
+        compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False, cull=cull).compile()
+        compile_s = time.perf_counter() - t
+        call = lambda: compiled(batch, params)[0]  # noqa: E731
+    else:  # as rollouts._queued
+        batch, points, n = sc.batch("float32"), jax.tree.map(lambda a: np.asarray(a)[None], params), np.int32(len(sc))
+        cull = culling.measured_cull(batch, points, grid=True) if cull is None else cull
+        program = kernels.simulate_queue_sharded_jit if len(devices) > 1 else kernels.simulate_queue_jit
+        extra = {"devices": devices} if len(devices) > 1 else {}
+        t = time.perf_counter()
+        compiled = program.lower(batch, points, n, max_steps=steps, lanes=lanes, cull=cull, **extra).compile()
+        compile_s = time.perf_counter() - t
+        call = lambda: compiled(batch, points, n)  # noqa: E731
 
     def run():
-        metrics, _ = compiled(batch, params)
-        return jax.block_until_ready(metrics)
+        return jax.block_until_ready(call())
 
     return run, compile_s
 

@@ -154,11 +154,15 @@ def _planner_calls(monkeypatch) -> list:
     arguments) and stopped with :class:`Started`, so that no test here compiles for it."""
     calls = []
 
-    def planner(batch, params, **kw):
+    def planner(batch, params, *args, **kw):
         calls.append((batch, params, kw))
         raise Started
 
+    from apfjax import kernels
+
     monkeypatch.setattr(rollouts, "simulate_batch_jit", planner)
+    monkeypatch.setattr(kernels, "simulate_queue_jit", planner)  # metrics only, from rollouts.QUEUE_RUNS runs
+    monkeypatch.setattr(kernels, "simulate_queue_sharded_jit", planner)
     return calls
 
 

@@ -65,6 +65,20 @@ ROLLOUT = textwrap.dedent(
             else:  # a distance may differ in its last unit (a differently vectorised program)
                 assert np.allclose(a, b, rtol=rtol, atol=0, equal_nan=True), (count, grid, dtype, name)
         assert np.allclose(r.positions, np.asarray(trace.position), rtol=rtol, atol=1e-12), (count, grid, dtype)
+    # metrics only, 300 runs a device: the work queue, each device with its share of the runs
+    sc = generate("random", {"count": 600, "seed": 7, "obstacles": [0, 12]})
+    for dtype in ("float64", "float32"):
+        p = apfjax.Params(restore="gradual", budget_ratio=2.0)
+        r = apfjax.rollout(sc, p, dtype=dtype, max_steps=200, trajectories=False)
+        with jax.enable_x64(dtype == "float64"):
+            m, _ = planner.simulate_batch_jit(sc.batch(dtype), p.validate().as_arrays(dtype), max_steps=200, trajectories=False)
+        same = (r.status == np.asarray(m.status)) & (r.steps == np.asarray(m.steps)) & (r.stall_events == np.asarray(m.stall_events))
+        if dtype == "float64":
+            assert same.all(), int((~same).sum())
+            for name in apfjax.METRIC_NAMES:
+                assert np.allclose(getattr(r, name), np.asarray(getattr(m, name)), rtol=1e-14, atol=0, equal_nan=True), name
+        else:  # float32: a near-tie between two headings may go the other way in another program
+            assert same.mean() >= 0.99, same.mean()
     print("ok")
     """
 )

@@ -1,0 +1,37 @@
+"""A metrics-only rollout runs as a work queue: the metrics of every run held in a lane of
+its own, bit for bit in float64 (one device; two devices: tests/test_sharding.py)."""
+
+import jax
+import numpy as np
+import pytest
+
+import apfjax
+from apfjax import kernels, rollouts
+from apfjax.generators import generate
+
+
+def test_lanes_are_a_sixteenth_of_the_runs_from_the_threshold():
+    assert rollouts.queue_lanes(rollouts.QUEUE_RUNS - 1) is None
+    assert rollouts.queue_lanes(rollouts.QUEUE_RUNS) == 64
+    assert rollouts.queue_lanes(2048) == 128 and rollouts.queue_lanes(3000) == 128
+    assert rollouts.queue_lanes(10**7) == 4096
+    for runs in (256, 1000, 4096, 65536, 10**6):
+        lanes = rollouts.queue_lanes(runs)
+        assert lanes & (lanes - 1) == 0 and 64 <= lanes <= min(4096, runs)
+
+
+@pytest.mark.parametrize("obstacles, grid", [([0, 12], False), ([0, 12], True), ([40, 60], False)], ids=["plain", "grid", "culled"])
+def test_queued_metrics_equal_every_lane_in_float64(obstacles, grid, monkeypatch):
+    sc = generate("random", {"count": 150 if grid else 300, "seed": 11, "obstacles": obstacles})
+    params = apfjax.Params(sigma=[0.5, 1.5], restore="gradual", budget_ratio=2.0) if grid else apfjax.Params(budget_ratio=2.0)
+    calls = []
+    queue = kernels.simulate_queue_jit
+    monkeypatch.setattr(kernels, "simulate_queue_jit", lambda *a, **kw: calls.append(kw["lanes"]) or queue(*a, **kw))
+    fast = apfjax.rollout(sc, params, max_steps=260, dtype="float64", trajectories=False)
+    full = apfjax.rollout(sc, params, max_steps=260, dtype="float64", trajectories=True)
+    assert calls == [rollouts.queue_lanes(300)] and len(jax.devices()) == 1  # the queue ran, on this process's one device
+    assert full.positions is not None and fast.positions is None
+    for name in apfjax.METRIC_NAMES:
+        np.testing.assert_array_equal(getattr(fast, name), getattr(full, name), err_msg=name)
+    steps = fast.steps.ravel()
+    assert steps.min() < 100 and len(np.unique(fast.status)) > 1  # runs end at different times: lanes were refilled
