@@ -6,7 +6,8 @@ sizes the work as the command line does (:mod:`apfjax.limits`: runs, steps, traj
 and working memory, what the dtype can compute), all on the host before anything is
 compiled or allocated, then runs the compiled :func:`apfjax.planner.simulate_batch` (or,
 for metrics only, the work queue :func:`apfjax.kernels.simulate_queue`) in the requested
-dtype and returns a :class:`RolloutResult` of NumPy arrays. Bad or too large input is one :class:`~apfjax.errors.InputError`, ``rollout: ARGUMENT: what``.
+dtype and returns a :class:`RolloutResult` of NumPy arrays. Bad or too large input is one
+:class:`~apfjax.errors.InputError`, ``rollout: ARGUMENT: what``.
 """
 
 from __future__ import annotations
