@@ -191,6 +191,9 @@ BAD_DESIGNS = [
     ('kind = "lhs"\nn = 8\nsigma = {low = 0.3, high = 3.0}\n[params]\nsigma = 1.0', "design.sigma", "both fixed"),
     ('kind = "lhs"\nn = 8\nsigma = {low = 0.3, high = 3.0}\n[grid]\nw2 = [100.0, 300.0]', "grid.w2", "samples its numeric"),
     ('kind = "lhs"\nn = 8\nsigma = {low = 0.3, high = 3.0}\nsigma = {low = 0.3, high = 2.0}', None, "not valid TOML"),
+    ('kind = "sobol"\nn = 1\nsigma = {low = 0.3, high = 3.0}', "design.n", "n >= 2"),
+    # the range's end, not a sampled point, whatever the seed (both seeds sample below 1e15)
+    ('kind = "lhs"\nn = 4\nseed = 1\nw2 = {low = 1.0, high = 1e16, scale = "log"}', "design.w2", "1e+16 is beyond what float32"),
 ]
 
 
@@ -214,6 +217,8 @@ def test_sensitivity_refuses_what_it_cannot_analyse(design_run, small_run, tmp_p
     for args, field in ((["--metric", "smell"], "--metric"), (["--by", "K"], "--by"), (["--source", "nowhere"], "--source")):
         done = cli("sensitivity", str(out), *args)
         assert done.returncode == 2 and field in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    done = cli("sensitivity", str(out), "--by", "variant")  # the variant is always apart: the same as --by ""
+    assert done.returncode == 0 and done.stdout == cli("sensitivity", str(out), "--by", "").stdout, done.stderr
     done = cli("sensitivity", str(grid_out))
     assert done.returncode == 2 and "design.kind" in done.stderr and "sobol or morris" in done.stderr, done.stderr
     lhs = tmp_path / "lhs"

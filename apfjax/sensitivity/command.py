@@ -67,7 +67,7 @@ def compute(folder, metric: str = "success_rate", source: str | None = None, by:
         raise InputError(f"{short(metric)} is not a metric here (one of {', '.join([*RATES, *RUN_METRICS])})", source=CLI,
                          field="--metric")
     categorical = [a.name for a in spec.grid if a.categorical and a.name != "variant"]
-    by = tuple(categorical if by is None else by)
+    by = tuple(categorical if by is None else (a for a in by if a != "variant"))  # the variant is always apart
     for axis in by:
         if axis not in categorical:
             raise InputError(f"{short(axis)} is not a categorical axis of this sweep ({', '.join(categorical) or 'it has none'})",

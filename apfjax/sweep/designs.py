@@ -158,8 +158,8 @@ def parse_design(raw, numeric: tuple[str, ...], fail) -> Design | None:
     if kind == "sobol" and n & (n - 1):
         raise fail("design.n", f"a Sobol' design needs a power of two (its balance properties), got {n}: "
                                f"use {1 << (n - 1).bit_length()} or {1 << (n.bit_length() - 1)}")
-    if kind in ("lhs", "halton") and n < 2:
-        raise fail("design.n", f"a space-filling design needs n >= 2, got {n}")
+    if n < 2:  # one Saltelli block or one Morris trajectory leaves the indices' variance undefined
+        raise fail("design.n", f"a {kind} design needs n >= 2, got {n}")
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
         raise fail("design.seed", f"must be an integer >= 0, got {_short(seed)}")

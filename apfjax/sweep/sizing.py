@@ -48,12 +48,20 @@ def size_sweep(spec: SweepSpec, scenarios: Scenarios, chunk_runs: int, limits: L
     sizing.check_scenarios(len(scenarios), scenarios.capacity, limits, source)
     runs = spec.grid_size * len(scenarios)
     sizing.check_work(runs, spec.max_steps, limits, source)
+    sampled = {r.name for r in spec.design.ranges} if spec.design is not None else set()
+    if sampled:  # a design's range ends bound every point it samples, whatever the seed
+        try:
+            sizing.check_parameters({r.name: [r.low, r.high] for r in spec.design.ranges}, spec.dtype, source)
+        except InputError as exc:
+            raise InputError(exc.detail, source=source, field=f"design.{exc.field}") from None
     values = {f: np.array(spec.values(f), dtype=np.float64) for f in NUMERIC_FIELDS}
     try:
         sizing.check_numerics(scenarios, values, spec.dtype, source)
     except InputError as exc:
         field = exc.field
-        if any(a.name == field for a in spec.grid):
+        if field in sampled:
+            field = f"design.{field}"
+        elif any(a.name == field for a in spec.grid):
             field = f"grid.{field}"
         elif field in spec.params:
             field = f"params.{field}"
