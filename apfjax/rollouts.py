@@ -163,19 +163,28 @@ def rollout(
 
 
 def _queued(batch, arrays: Params, grid: bool, max_steps: int, cull, devices: tuple, lanes: int):
-    """Metrics of every run through the work queue (:func:`apfjax.kernels.simulate_queue`,
-    split over ``devices``): (G, S) leaves with a grid, else (S,)."""
+    """Metrics of every run through the work queue (:func:`queue_program`): (G, S) leaves
+    with a grid, else (S,)."""
+    program, args, static = queue_program(batch, arrays, grid=grid, max_steps=max_steps, cull=cull, devices=devices, lanes=lanes)
+    metrics = program(*args, **static)
+    return jax.tree.map(lambda a: np.asarray(a) if grid else np.asarray(a)[0], metrics)
+
+
+def queue_program(batch, arrays: Params, *, grid: bool, max_steps: int, cull, devices: tuple, lanes: int):
+    """The work queue a metrics-only :func:`rollout` runs (:func:`apfjax.kernels.simulate_queue`,
+    split over ``devices``): (the jitted program, its arguments, its static arguments).
+    Without a grid ``arrays``' scalars become one grid point; ``cull="auto"`` is measured
+    on the scenes (:func:`apfjax.culling.measured_cull`)."""
     from apfjax import kernels
 
     points = arrays if grid else jax.tree.map(lambda a: np.asarray(a)[None], arrays)  # one grid point
     if isinstance(cull, str):
         cull = culling.measured_cull(batch, points, grid=True)
-    n_runs = np.int32(points.w2.shape[0] * batch.start.shape[0])
+    args = (batch, points, np.int32(points.w2.shape[0] * batch.start.shape[0]))
+    static = {"max_steps": max_steps, "lanes": lanes, "cull": cull}
     if len(devices) > 1:
-        metrics = kernels.simulate_queue_sharded_jit(batch, points, n_runs, max_steps=max_steps, lanes=lanes, devices=devices, cull=cull)
-    else:
-        metrics = kernels.simulate_queue_jit(batch, points, n_runs, max_steps=max_steps, lanes=lanes, cull=cull)
-    return jax.tree.map(lambda a: np.asarray(a) if grid else np.asarray(a)[0], metrics)
+        return kernels.simulate_queue_sharded_jit, args, {**static, "devices": devices}
+    return kernels.simulate_queue_jit, args, static
 
 
 def _result(scenarios: Scenarios, params: Params, max_steps: int, traces, metrics) -> RolloutResult:

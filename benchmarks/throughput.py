@@ -37,7 +37,7 @@ def apfjax_runner(sc, steps: int, cull=None, every_lane: bool = False):
     instead (0: every obstacle slot). ``every_lane``: every run in a lane of its own until
     the last has ended (:func:`apfjax.planner.simulate_batch`), the work that the flop
     counts of the machine's limit assume."""
-    from apfjax import kernels, rollouts
+    from apfjax import rollouts
 
     params = apfjax.Params(**PARAMS, budget_ratio=1e6).as_arrays("float32")  # the budget never ends a run
     devices = tuple(jax.devices())
@@ -49,15 +49,13 @@ def apfjax_runner(sc, steps: int, cull=None, every_lane: bool = False):
         compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False, cull=cull).compile()
         compile_s = time.perf_counter() - t
         call = lambda: compiled(batch, params)[0]  # noqa: E731
-    else:  # as rollouts._queued
-        batch, points, n = sc.batch("float32"), jax.tree.map(lambda a: np.asarray(a)[None], params), np.int32(len(sc))
-        cull = culling.measured_cull(batch, points, grid=True) if cull is None else cull
-        program = kernels.simulate_queue_sharded_jit if len(devices) > 1 else kernels.simulate_queue_jit
-        extra = {"devices": devices} if len(devices) > 1 else {}
+    else:
+        program, args, static = rollouts.queue_program(sc.batch("float32"), params, grid=False, max_steps=steps,
+                                                       cull="auto" if cull is None else cull, devices=devices, lanes=lanes)
         t = time.perf_counter()
-        compiled = program.lower(batch, points, n, max_steps=steps, lanes=lanes, cull=cull, **extra).compile()
+        compiled = program.lower(*args, **static).compile()
         compile_s = time.perf_counter() - t
-        call = lambda: compiled(batch, points, n)  # noqa: E731
+        call = lambda: compiled(*args)  # noqa: E731
 
     def run():
         return jax.block_until_ready(call())

@@ -209,7 +209,7 @@ def gather(folder, *, manifest: Manifest | None = None) -> dict:
 
     from apfjax import __version__
     from apfjax.report import assets, content
-    from apfjax.sweep.binning import binned_rows
+    from apfjax.sweep import binning
     from apfjax.sweep.outputs import summarise
     from apfjax.sweep.spec import load_sweep
 
@@ -223,7 +223,7 @@ def gather(folder, *, manifest: Manifest | None = None) -> dict:
     S = manifest.scenarios
     try:
         rows = summarise(results, spec)
-        map_rows = rows if spec.design is None else binned_rows(results, spec)  # a design's maps bin its points
+        map_rows = binning.map_rows(results, spec, rows)
         names = _first_names(results, S)
         if len(names) != S:
             raise InputError(f"holds {len(names)} scenarios, not the {S} manifest.json says", source=str(results))

@@ -84,19 +84,32 @@ def _cells(spec: SweepSpec) -> dict:
     return out
 
 
+def map_rows(results_path, spec: SweepSpec, rows: list[dict]) -> list[dict]:
+    """The rows the sweep's heatmaps draw: a grid's summary ``rows``, or a design's
+    :func:`binned_rows`."""
+    return rows if spec.design is None else binned_rows(results_path, spec)
+
+
+def expected_map_rows(spec: SweepSpec, sources: np.ndarray) -> list[dict]:
+    """:func:`map_rows` before any run (:func:`apfjax.sweep.outputs.expected_rows` or
+    :func:`expected_binned_rows`)."""
+    from apfjax.sweep.outputs import expected_rows
+
+    return expected_rows(spec, sources) if spec.design is None else expected_binned_rows(spec, sources)
+
+
 def binned_rows(results_path, spec: SweepSpec) -> list[dict]:
     """Summary rows (as :func:`apfjax.sweep.outputs.summarise` gives per grid point) per
     map cell and source: the runs of every design point in the cell."""
     import pyarrow.parquet as pq
 
-    from apfjax.sweep.outputs import SUMMARY_INPUTS, _summary_row
+    from apfjax.sweep.outputs import SUMMARY_INPUTS, column_arrays, group_rows
 
     pf = pq.ParquetFile(results_path)
     columns = [c for c in SUMMARY_INPUTS if c in pf.schema_arrow.names]
     table = pf.read(columns=["grid_index", "source", *columns])
     g = np.asarray(table.column("grid_index"), np.int64)
-    data = {k: (np.asarray(table.column(k).to_pylist(), dtype=object) if k in ("status", "source")
-                else table.column(k).to_numpy(zero_copy_only=False)) for k in ["source", *columns]}
+    data = column_arrays(table, ["source", *columns])
     cells = _cells(spec)
     keys = [tuple(sorted(cells[i].items())) for i in range(spec.grid_size)]
     cell_of = {}
@@ -109,14 +122,7 @@ def binned_rows(results_path, spec: SweepSpec) -> list[dict]:
     bounds = np.searchsorted(cell[order], np.arange(len(cell_of) + 1))
     for key, c in cell_of.items():
         mine = order[bounds[c]:bounds[c + 1]]
-        group = {k: v[mine] for k, v in data.items()}
-        base = dict(key)
-        rows.append({**base, "source": POOLED, **_summary_row(group, spec.dtype)})
-        if len(labels) > 1:
-            for label in labels:
-                sel = group["source"] == label
-                if sel.any():
-                    rows.append({**base, "source": label, **_summary_row({k: v[sel] for k, v in group.items()}, spec.dtype)})
+        rows.extend(group_rows(dict(key), {k: v[mine] for k, v in data.items()}, labels, spec.dtype))
     return rows
 
 

@@ -144,6 +144,27 @@ def _summary_row(c: dict, dtype: str) -> dict:
     )
 
 
+def group_rows(keys: dict, c: dict, labels, dtype: str) -> list[dict]:
+    """The summary rows of one group of runs (``c``: column name -> (n,) array, ``source``
+    among them): the row pooling every source, then, when the sweep has more than one
+    source (``labels``), one row per source with runs in the group; each starts with
+    ``keys``."""
+    rows = [{**keys, "source": POOLED, **_summary_row(c, dtype)}]
+    if len(labels) > 1:
+        for label in labels:
+            mine = c["source"] == label
+            if mine.any():
+                rows.append({**keys, "source": label, **_summary_row({k: v[mine] for k, v in c.items()}, dtype)})
+    return rows
+
+
+def column_arrays(batch, names) -> dict:
+    """{name: (n,) array} of a pyarrow table or record batch: ``status`` and ``source`` as
+    object arrays of strings, the rest as NumPy's."""
+    return {k: (np.asarray(batch.column(k).to_pylist(), dtype=object) if k in ("status", "source")
+                else batch.column(k).to_numpy(zero_copy_only=False)) for k in names}
+
+
 def checked_status(batch, path: Path, counts=()) -> np.ndarray:
     """(n,) int8 status codes (into ``STATUS_NAMES``) of a batch of results read back, after
     checking its values: InputError naming the column for a status that is not an outcome,
@@ -185,19 +206,11 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
         if state["g"] is None:
             return
         c = {k: np.concatenate(state[k]) for k in ["source", *values]}
-        params = used_params(points[state["g"]])
-        rows.append({"grid_index": state["g"], **params, "source": POOLED, **_summary_row(c, spec.dtype)})
-        if len(labels) > 1:
-            for label in labels:
-                mine = c["source"] == label
-                if mine.any():
-                    rows.append({"grid_index": state["g"], **params, "source": label,
-                                 **_summary_row({k: v[mine] for k, v in c.items()}, spec.dtype)})
+        rows.extend(group_rows({"grid_index": state["g"], **used_params(points[state["g"]])}, c, labels, spec.dtype))
 
     for batch in pf.iter_batches(columns=columns, batch_size=65536):
         g = batch.column("grid_index").to_numpy()
-        arrays = {k: (np.asarray(batch.column(k).to_pylist(), dtype=object) if k in ("status", "source")
-                      else batch.column(k).to_numpy(zero_copy_only=False)) for k in columns[1:]}
+        arrays = column_arrays(batch, columns[1:])
         cuts = np.flatnonzero(np.diff(g)) + 1
         for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(g)]):
             if g[a] != state["g"]:

@@ -260,7 +260,7 @@ def write_outputs(run: SweepRun, recorder=None, figures=None, say: Callable[[str
     t = time.perf_counter()
     maps = binning.heatmaps(spec)
     say(f"writing {plural(len(maps), 'heatmap')}" + (" and the recording" if recorder is not None else ""))
-    map_rows = rows if spec.design is None else binning.binned_rows(results, spec)  # a design's maps bin its points
+    map_rows = binning.map_rows(results, spec, rows)
     if figures is not None:
         heatmaps = figures.draw(out / "heatmaps", map_rows, maps, spec.params, spec.name, fmt=run.figure_format, dpi=run.dpi)
     else:
@@ -348,8 +348,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
         if o.recorder is not None:
             o.recorder.prepare()
         with HeatmapWorkers() as figures:  # they start now and lay out the figures while the chunks run
-            figures.prepare(outputs.expected_rows(spec, sources) if spec.design is None else
-                            binning.expected_binned_rows(spec, sources), binning.heatmaps(spec), spec.params, spec.name, fmt=o.figure_format,
+            figures.prepare(binning.expected_map_rows(spec, sources), binning.heatmaps(spec), spec.params, spec.name, fmt=o.figure_format,
                             dpi=o.dpi)
             try:
                 chunk_timings = run_chunks(run, executor, o.progress, o.recorder, say=say)
