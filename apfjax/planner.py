@@ -132,6 +132,22 @@ def first_argmin(u):
     return k
 
 
+def _computed_once(k, steps):
+    """() int32 ``k`` itself, from its own compiled loop, so that the heading scan that
+    makes it runs once a step.
+
+    XLA:CPU otherwise fuses the scan (120 compares and selects, cheap each) into the
+    gather that reads the chosen heading, which evaluates its index once for every
+    element it writes and every coordinate of the index: the scan ran several times a
+    step and took as long as the potential itself (measured on AVX2, 10 obstacles). An
+    integer division is one of the operations XLA will not copy into a consumer that reads
+    an element more than once, so dividing by a one that the compiler cannot see is one
+    (``steps >= 0``, always true: steps: () int32 count of steps taken) keeps the scan in a
+    loop of its own whose (lanes,) result the gather reads. The value is exactly ``k``.
+    """
+    return jax.lax.div(k, (steps >= 0).astype(jnp.int32))
+
+
 def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, headings, budget, gradual=None):
     """One step of one run: ``(state, t) -> (state', trace)``; absorbing once finished.
 
@@ -145,10 +161,10 @@ def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, head
 
     u = total_potential(state.p, state.w2cur, scenario, params, headings)
     # One gather from a (K, 3) table of (u_x, u_y, k) takes everything the rest of the
-    # step needs from the chosen heading: with k's only consumer a gather, XLA computes
-    # the heading scan once instead of fusing a copy of it into every use of k.
+    # step needs from the chosen heading, and the index it reads is computed once
+    # (:func:`_computed_once`).
     table = jnp.concatenate([headings, jnp.arange(K, dtype=headings.dtype)[:, None]], axis=1)
-    chosen = table[first_argmin(u)]
+    chosen = table[_computed_once(first_argmin(u), state.steps)]
     k = chosen[2].astype(jnp.int32)
     p_next = state.p + params.lam * chosen[:2]
 
