@@ -35,12 +35,14 @@ if TYPE_CHECKING:
     from apfjax.params import Params
     from apfjax.scenarios import ScenarioBatch
 
-# Measured (float32, 4,096 random scenes at benchmarks/culling.py's densities, fixed
-# workload, an AMD EPYC, 2 cores): culling in blocks of 8 steps with 8 near slots runs
-# 0.79x the every-slot program at 10 obstacles, 0.97x at 16, 1.21x at 24, 1.48x at 33,
-# 3.3x at 100, 6.7x at 300; 16 near slots ran 0.98x, 1.31x, 2.8x, 6.1x there, but at
-# 1,000 obstacles (four times denser) 8 overflow in too many lanes (0.86x) and 16 run 12x.
-CULL_ABOVE = 20  # obstacle capacities above this are culled (below, every slot is cheaper)
+# Measured (float32, 4,096 random scenes at benchmarks/culling.py's densities, 100 steps,
+# the work queue, an AMD EPYC, 2 cores): culling in blocks of 8 steps with 8 near slots runs
+# 0.98x the every-slot program at 10 obstacles, 1.08x at 11, 1.06x at 12, 1.21x at 14, 1.29x
+# at 16 and 1.43x at 20 (4 near slots overflow too often: 0.6 to 0.7x there); culled with
+# the measured capacity, 5.1x at 100, 9x at 300 and 15x at 1,000 (benchmarks/results/
+# culling.json). At 1,000 obstacles (four times denser) 8 slots overflow in too many lanes
+# and 16 do not. A culled program compiles two to three times longer than an unculled one.
+CULL_ABOVE = 12  # obstacle capacities above this are culled (below, every slot is as fast)
 CAPACITY = 8  # near slots every lane keeps, up to WIDE_ABOVE slots
 WIDE_ABOVE = 512  # above this many slots every lane keeps WIDE_CAPACITY
 WIDE_CAPACITY = 16
