@@ -259,6 +259,9 @@ class Recorder:
         self.rec.log(f"{key}/paths", rr.LineStrips2D(strips, class_ids=status.astype(np.uint16), labels=labels,
                                                       show_labels=False, radii=rr.Radius.ui_points(1.5)), static=True)
         pos = np.ascontiguousarray(positions[:, :T].transpose(1, 0, 2)).reshape(-1, 2).astype(np.float32)
+        # No outcome label on each robot: robots that end in one place (a U-trap's pocket)
+        # would stack their labels; the tile's caption counts the outcomes, the colour tells them.
+        self.rec.log(f"{key}/robot", rr.Points2D.from_fields(show_labels=False), static=True)
         self.rec.send_columns(
             f"{key}/robot",
             indexes=[rr.TimeColumn("step", sequence=np.arange(T))],

@@ -247,6 +247,8 @@ def test_sweep_recording_matches_results_and_sampling(tmp_path):
         key = f"/grid/g{gp:06d}"
         for part in ("paths", "robot", "w2"):
             assert f"{key}/{part}" in entities
+        # robots carry no outcome label (a trap's robots end in one place: labels would stack)
+        assert column(entities[f"{key}/robot"], "Points2D:show_labels")[0][0].as_py() == [False]
         labels = column(entities[f"{key}/paths"], "LineStrips2D:labels")[0][0].as_py()
         strips = column(entities[f"{key}/paths"], "LineStrips2D:strips")[0][0].as_py()
         for label, strip, r in zip(labels, strips, rows):
