@@ -35,14 +35,16 @@ if TYPE_CHECKING:
     from apfjax.params import Params
     from apfjax.scenarios import ScenarioBatch
 
-# Measured (float32, 4,096 random scenes at benchmarks/culling.py's densities, 100 steps,
-# the work queue, an AMD EPYC, 2 cores): culling in blocks of 8 steps with 8 near slots runs
-# 0.98x the every-slot program at 10 obstacles, 1.08x at 11, 1.06x at 12, 1.21x at 14, 1.29x
-# at 16 and 1.43x at 20 (4 near slots overflow too often: 0.6 to 0.7x there); culled with
-# the measured capacity, 5.1x at 100, 9x at 300 and 15x at 1,000 (benchmarks/results/
+# Measured (float32, random scenes at benchmarks/culling.py's densities, the work queue, an
+# AMD EPYC, 2 cores). With 128 lanes a device (apfjax.rollout of 4,096 scenes, 100 steps),
+# blocks of 8 steps with 8 near slots run 0.98x the every-slot program at 10 obstacles,
+# 1.08x at 11, 1.06x at 12, 1.21x at 14, 1.29x at 16 and 1.43x at 20 (4 near slots: 0.6 to
+# 0.7x). With a sweep chunk's 4,096 lanes (16,384 runs, 300 steps) more lanes overflow: 0.77x
+# at 14 (culled on one device, as the sweep runs it; 0.70x on two) and 1.26x at 20. Culled
+# with the measured capacity, 5.1x at 100, 9x at 300 and 15x at 1,000 (benchmarks/results/
 # culling.json). At 1,000 obstacles (four times denser) 8 slots overflow in too many lanes
 # and 16 do not. A culled program compiles two to three times longer than an unculled one.
-CULL_ABOVE = 12  # obstacle capacities above this are culled (below, every slot is as fast)
+CULL_ABOVE = 20  # obstacle capacities above this are culled (below, every slot is cheaper in a sweep)
 CAPACITY = 8  # near slots every lane keeps, up to WIDE_ABOVE slots
 WIDE_ABOVE = 512  # above this many slots every lane keeps WIDE_CAPACITY
 WIDE_CAPACITY = 16

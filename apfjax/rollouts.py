@@ -111,7 +111,7 @@ def rollout(
             needs far less memory and, from :data:`QUEUE_RUNS` runs a device, runs as a
             work queue that gives a finished run's lane to a waiting run:
             :func:`queue_lanes`; the same metrics, bit for bit in float64 on one device).
-        cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 12
+        cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 20
             obstacle slots, keeping as many near slots a lane as 95% of the runs have at
             their start: :func:`apfjax.culling.measured_cull`), ``0`` (never) or a near-slot capacity; float64 results are
             the same bits either way (float32: the same but for a rare near-tie that the

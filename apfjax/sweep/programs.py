@@ -71,7 +71,7 @@ class Kernel:
 
     def devices(self, inputs: ChunkInputs) -> tuple:
         """The JAX devices a chunk's program runs on: every one, split by shard_map, except
-        for culled capacities (above 12 obstacle slots, :mod:`apfjax.culling`), whose
+        for culled capacities (above 20 obstacle slots, :mod:`apfjax.culling`), whose
         one-device program XLA spreads over the cores itself: measured at 100 obstacles
         (16,384 runs, two cores), 3.5 M useful scenario-steps/s on one device against 1.9 on
         two. (Since the queue refills at most REFILL_LANES lanes a block the two are close:
