@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from apfjax import culling
+from apfjax import choice, culling
 from apfjax.metrics import TIMEOUT, Metrics, check_dtypes
 from apfjax.params import RESTORES, Params
 from apfjax.planner import RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, step_budget
@@ -80,6 +80,7 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     N = G * S
     B = min(lanes, N)
     cull_layout = culling.choose_layout(M, B, cull)
+    capacity = choice.step_capacity(M, params, cull) if cull_layout is None else None  # the per-step cull's
     if cull_layout is not None:
         all_slots = culling.slot_major(batch)  # (M, S)
         lite = culling.without_obstacles(batch)
@@ -114,7 +115,14 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
         return jax.tree.map(lambda a: a.reshape(G, S), out0)
 
     headings = heading_constant(params.K, batch.start.dtype)
-    step = jax.vmap(lambda st, sc, pa, bu: plan_step(st, st.steps, sc, pa, headings, bu, gradual)[0])
+    lane_step = jax.vmap(lambda st, sc, pa, bu, k: plan_step(st, st.steps, sc, pa, headings, bu, gradual, heading=k)[0],
+                         in_axes=(0, 0, 0, 0, 0))
+
+    def step(st, sc, pa, bu, slots):
+        if slots is None:
+            return lane_step(st, sc, pa, bu, None)
+        k = choice.choose_headings(st.p, st.w2cur, (st.status == RUNNING) & (st.steps < bu), sc, slots, pa, capacity)
+        return lane_step(st, sc, pa, bu, k)
 
     L = max(1, min(B, REFILL_LANES, max(MIN_REFILL_LANES, B // REFILL_SHARE)))  # lanes refilled at most per block
 
@@ -123,7 +131,10 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
 
     def steps(sc, lanes):
         st, pa, bu = lanes
-        return jax.lax.fori_loop(0, refill_every, lambda _, st: step(st, sc, pa, bu), st)
+        # Without block culling the heading choice is culled per step (apfjax.choice), on the
+        # lanes' obstacles slot-major, made once a block (the scenarios do not change within it).
+        slots = culling.slot_major(sc) if capacity is not None else None
+        return jax.lax.fori_loop(0, refill_every, lambda _, st: step(st, sc, pa, bu, slots), st)
 
     def body(q: _Queue):
         # Several steps between refills: a finished run idles at most refill_every - 1
@@ -231,10 +242,19 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
     budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, params)
     headings = heading_constant(params.K, dtype)
     per_lane = _lane_axis(gradual) == 0
-    step = jax.vmap(lambda st, t, sc, pa, bu, g: plan_step(st, t, sc, pa, headings, bu, g),
-                    in_axes=(0, None, 0, 0, 0, 0 if per_lane else None))
+    lane_step = jax.vmap(lambda st, t, sc, pa, bu, g, k: plan_step(st, t, sc, pa, headings, bu, g, heading=k),
+                         in_axes=(0, None, 0, 0, 0, 0 if per_lane else None, 0))
     cull_layout = culling.choose_layout(scenario.obstacle_mask.shape[-1], B, cull)
-    slots = culling.slot_major(scenario) if cull_layout is not None else None
+    capacity = choice.step_capacity(scenario.obstacle_mask.shape[-1], params, cull) if cull_layout is None else None
+    # Slot-major obstacles: for the block cull's near rule, or, without it, for the heading
+    # choice culled per step (apfjax.choice).
+    slots = culling.slot_major(scenario) if cull_layout is not None or capacity is not None else None
+
+    def step(st, t, sc, pa, bu, g):
+        if capacity is None:  # every slot, or (block culled) sc holds the block's near slots
+            return lane_step(st, t, sc, pa, bu, g, None)
+        k = choice.choose_headings(st.p, st.w2cur, (st.status == RUNNING) & (t < bu), sc, slots, pa, capacity)
+        return lane_step(st, t, sc, pa, bu, g, k)
     width = max_steps + refill_every  # room for the last block's (inactive) steps
     if trajectories:
         positions = jnp.zeros((B, width + 1, 2), dtype).at[:, 0].set(scenario.start)

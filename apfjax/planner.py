@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from apfjax import culling, potentials
+from apfjax import choice, culling, potentials
+from apfjax.choice import first_argmin, heading_constant, total_potential
 from apfjax.metrics import COLLIDED, REACHED, TIMEOUT, Metrics
 from apfjax.params import Params, register_pytree
 from apfjax.scenarios import ScenarioBatch
@@ -71,14 +72,6 @@ def step_budget(scenario: ScenarioBatch, params: Params, max_steps: int):
     return jnp.minimum(raw, max_steps).astype(jnp.int32)
 
 
-def heading_constant(K: int, dtype):
-    """(K, 2) the heading table of :func:`potentials.heading_table`, made inside the
-    traced program so that it is a compile-time constant: XLA then folds the headings
-    into the compiled potential, which runs about 1.7 times faster than with the table
-    passed in as a runtime argument."""
-    return jnp.asarray(potentials.heading_table(K), dtype=dtype)
-
-
 def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
     """The state before the first step of one run (one scenario, one parameter point)."""
     dtype = scenario.start.dtype
@@ -101,37 +94,6 @@ def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:
     )
 
 
-def total_potential(p, w2cur, scenario: ScenarioBatch, params: Params, headings):
-    """(K,) attractive + obstacle potential at the candidates ``p + lam * u_k``.
-
-    p: (2,), w2cur: (), headings: (K, 2); ``params.variant`` picks the obstacle term.
-    """
-    u_a = potentials.attractive(p, scenario, params, headings)
-    if params.variant == "adaptive":
-        x = potentials.adaptive_exponent(p, scenario, params, headings)
-        return u_a + potentials.adaptive_obstacle(x, w2cur)
-    return u_a + potentials.traditional_obstacle(p, scenario, params, headings)
-
-
-def first_argmin(u):
-    """() int32 index of the first minimum of u: (K,). Ties go to the lowest k.
-
-    A sequential scan over the headings (keep the running best, replace it only when
-    strictly smaller), unrolled, so that under ``vmap`` it is one fused elementwise loop
-    over the batch. XLA:CPU compiles ``jnp.argmin`` (a variadic value/index reduction),
-    and even a min followed by a min of matching indices, to reductions along the short
-    heading axis that cost several times more.
-    """
-    cols = potentials.rows(u)
-    best = cols[0]
-    k = jnp.zeros((), jnp.int32)
-    for j in range(1, len(cols)):
-        better = cols[j] < best
-        k = jax.lax.select(better, jnp.full((), j, jnp.int32), k)
-        best = jax.lax.select(better, cols[j], best)
-    return k
-
-
 def _computed_once(k, steps):
     """() int32 ``k`` itself, from its own compiled loop, so that the heading scan that
     makes it runs once a step.
@@ -148,23 +110,26 @@ def _computed_once(k, steps):
     return jax.lax.div(k, (steps >= 0).astype(jnp.int32))
 
 
-def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, headings, budget, gradual=None):
+def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, headings, budget, gradual=None, heading=None):
     """One step of one run: ``(state, t) -> (state', trace)``; absorbing once finished.
 
     t: () int32 step index, budget: () int32 step budget, headings: (K, 2).
     gradual: () bool, the restore rule as a traced value (True: gradual, False: reset),
     so that one compiled program serves both; default ``params.restore`` (static). The
-    same arithmetic either way, so both give the same steps.
+    same arithmetic either way, so both give the same steps. heading: () int32, the
+    heading this step takes when the caller has chosen it (:func:`apfjax.choice.choose_headings`,
+    the same value as chosen here), or None.
     """
     K = headings.shape[0]
     active = (state.status == RUNNING) & (t < budget)
 
-    u = total_potential(state.p, state.w2cur, scenario, params, headings)
+    if heading is None:
+        heading = first_argmin(total_potential(state.p, state.w2cur, scenario, params, headings))
     # One gather from a (K, 3) table of (u_x, u_y, k) takes everything the rest of the
     # step needs from the chosen heading, and the index it reads is computed once
     # (:func:`_computed_once`).
     table = jnp.concatenate([headings, jnp.arange(K, dtype=headings.dtype)[:, None]], axis=1)
-    chosen = table[_computed_once(first_argmin(u), state.steps)]
+    chosen = table[_computed_once(heading, state.steps)]
     k = chosen[2].astype(jnp.int32)
     p_next = state.p + params.lam * chosen[:2]
 
@@ -242,12 +207,12 @@ def run_metrics(state: PlanState, scenario: ScenarioBatch) -> Metrics:
     """:class:`Metrics` with () leaves: one run's, from its final (or current) state; a run
     still stepping counts as a timeout. Each metric's dtype is its kind's (int32 or the state's
     float dtype; :func:`apfjax.metrics.check_dtypes` tells a mismatch)."""
-    straight = _norm(scenario.goal - scenario.start)
+    straight = _exact_norm(scenario.goal - scenario.start)
     return Metrics(
         status=jnp.where(state.status == RUNNING, TIMEOUT, state.status).astype(jnp.int32),
         steps=state.steps,
         path_length=state.path_length,
-        path_ratio=state.path_length / straight,
+        path_ratio=_quotient(state.path_length, straight),  # correctly rounded in every program (see _quotient)
         min_clearance=state.min_clearance,
         stall_events=state.stall_events,
         final_distance=_norm(state.p - scenario.goal),
@@ -276,6 +241,16 @@ def _quotient(a, b):
 def _quotient_vmap(axis_size, in_batched, a, b):
     a, b = (x if batched else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)) for x, batched in zip((a, b), in_batched))
     return _quotient(a, b), True
+
+
+def _exact_norm(v):
+    """``_norm(v)`` with each square rounded on its own, in every program: XLA:CPU contracts
+    a product and a sum into one fused multiply-add where both land in one loop, so the
+    same expression rounds differently in differently fused programs. Each square goes
+    through a division by a one the compiler cannot see (exact), which no multiply-add
+    absorbs."""
+    hidden_one = (v[..., 0] == v[..., 0]).astype(v.dtype)  # 1: v is never NaN here
+    return jnp.sqrt(v[..., 0] * v[..., 0] / hidden_one + v[..., 1] * v[..., 1] / hidden_one)
 
 
 def _norm(v):
@@ -334,7 +309,7 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
         if cull_layout is not None:
             return _simulate_culled(b, p, max_steps=max_steps, trajectories=trajectories, grid=grid, cull_layout=cull_layout)
         if not trajectories:
-            return _simulate_until_done(b, p, max_steps=max_steps, grid=grid)
+            return _simulate_until_done(b, p, max_steps=max_steps, grid=grid, cull=cull)
         run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
         over_scenarios = jax.vmap(run, in_axes=(0, None))
         return jax.vmap(over_scenarios, in_axes=(None, 0))(b, p) if grid else over_scenarios(b, p)
@@ -367,7 +342,7 @@ def _lanes(batch: ScenarioBatch, params: Params, grid: bool):
     return scenario, jax.tree.map(lambda a: jnp.repeat(a, S, axis=0), params)
 
 
-def _simulate_until_done(batch: ScenarioBatch, params: Params, *, max_steps: int, grid: bool):
+def _simulate_until_done(batch: ScenarioBatch, params: Params, *, max_steps: int, grid: bool, cull="auto"):
     """:func:`simulate_batch`'s metrics (one device, every slot, no trajectories), stepped in
     blocks of ``STAGE_BLOCK`` steps in a ``while_loop`` that ends once no run is still
     stepping, instead of a ``scan`` of ``max_steps`` steps: the same steps as ``simulate``,
@@ -384,7 +359,17 @@ def _simulate_until_done(batch: ScenarioBatch, params: Params, *, max_steps: int
     T = STAGE_BLOCK
     headings = heading_constant(params.K, batch.start.dtype)
     budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, lane_params)
-    step = jax.vmap(lambda st, t, sc, pa, bu: plan_step(st, t, sc, pa, headings, bu)[0], in_axes=(0, None, 0, 0, 0))
+    capacity = choice.step_capacity(batch.obstacle_mask.shape[-1], params, cull)  # the heading choice's per-step cull
+    slots = culling.slot_major(scenario) if capacity is not None else None
+    lane_step = jax.vmap(lambda st, t, sc, pa, bu, k: plan_step(st, t, sc, pa, headings, bu, heading=k)[0],
+                         in_axes=(0, None, 0, 0, 0, 0))
+
+    def step(state, t, scenario, lane_params, budget):
+        if capacity is None:
+            return lane_step(state, t, scenario, lane_params, budget, None)
+        active = (state.status == RUNNING) & (t < budget)
+        k = choice.choose_headings(state.p, state.w2cur, active, scenario, slots, lane_params, capacity)
+        return lane_step(state, t, scenario, lane_params, budget, k)
 
     def going(carry):
         b, state = carry

@@ -72,19 +72,21 @@ def adaptive_exponent(p, scenario: ScenarioBatch, params: Params, headings):
 
     ``+inf`` where no obstacle is present, so ``exp(-x)`` is then 0. Uses
     ``|c_k - o_i|^2 = |p - o_i|^2 + 2 lam u_k.(p - o_i) + lam^2`` so that each
-    (heading, obstacle) pair costs two multiply-adds and a min (docs/method.md, numerics).
+    (heading, obstacle) pair costs two multiply-adds and a min (docs/method.md, numerics):
+    :func:`exponent_min` of :func:`exponent_terms`.
 
     p: (2,), headings: (K, 2); the scenario's obstacle_xy: (M, 2), its other obstacle
     fields: (M,).
     """
+    return exponent_min(*exponent_terms(p, scenario, params), headings)
+
+
+def exponent_terms(p, scenario: ScenarioBatch, params: Params):
+    """((M,), (M,), (M,)): each obstacle slot's exponent at heading ``u`` is
+    ``base + slope_x u_x + slope_y u_y``; ``+inf``, 0, 0 for an absent slot. p: (2,)."""
     lam, sigma = params.lam, params.sigma
     robot_radius, obstacle_xy, obstacle_radius = scenario.robot_radius, scenario.obstacle_xy, scenario.obstacle_radius
     obstacle_influence, obstacle_mask = scenario.obstacle_influence, scenario.obstacle_mask
-    K = headings.shape[0]
-    M = obstacle_xy.shape[0]
-    dtype = headings.dtype
-    if M == 0:
-        return jnp.full((K,), jnp.inf, dtype=dtype)
     d = p - obstacle_xy  # (M, 2)
     inv_width2 = 1.0 / (sigma * obstacle_influence) ** 2  # (M,)
     base = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + lam * lam - robot_radius * robot_radius - obstacle_radius * obstacle_radius) * inv_width2
@@ -93,14 +95,23 @@ def adaptive_exponent(p, scenario: ScenarioBatch, params: Params, headings):
     # make NaNs from whatever coordinates the padding holds.
     base = jnp.where(obstacle_mask, base, jnp.inf)
     slope = jnp.where(obstacle_mask[:, None], slope, 0.0)
+    return base, slope[:, 0], slope[:, 1]
+
+
+def exponent_min(base, slope_x, slope_y, headings):
+    """(K,) ``min_i base_i + slope_x_i u_x + slope_y_i u_y`` over the slots (M,) of the
+    columns, ``+inf`` with none; headings: (K, 2)."""
+    K = headings.shape[0]
+    dtype = headings.dtype
+    if base.shape[0] == 0:
+        return jnp.full((K,), jnp.inf, dtype=dtype)
     ux, uy = headings[:, 0], headings[:, 1]
 
     def group_min(x, base, slope_x, slope_y):  # one group's (G,) columns
         terms = [b + sx * ux + sy * uy for b, sx, sy in zip(rows(base), rows(slope_x), rows(slope_y))]
         return select_min(x, tree_min(terms))
 
-    columns = (base, slope[:, 0], slope[:, 1])
-    return fold_obstacles(group_min, jnp.full((K,), jnp.inf, dtype=dtype), columns, (jnp.inf, 0.0, 0.0))
+    return fold_obstacles(group_min, jnp.full((K,), jnp.inf, dtype=dtype), (base, slope_x, slope_y), (jnp.inf, 0.0, 0.0))
 
 
 GROUP = 32  # obstacle slots unrolled per step of the obstacle fold

@@ -84,10 +84,24 @@ def sharded(tree):
     return jax.device_put(tree, NamedSharding(Mesh(np.array(devices), ("s",)), PartitionSpec("s")))
 
 
+# Each timed call starts after this pause. Numba's OpenMP worker threads keep spinning for
+# a while after a parallel loop ends (and XLA's after a program), and a contender started
+# right after them was measured to lose up to 15% (apfjax after the Numba baseline: 12.4
+# against 14.1 M scenario-steps/s after a 50 ms pause, 10 obstacles, AMD EPYC, 2 cores).
+SETTLE_S = 0.1
+
+
+def settle() -> None:
+    """Let the worker threads of the previous contender go idle before timing the next."""
+    time.sleep(SETTLE_S)
+
+
 def best_time(fn, repeats: int = 3) -> float:
-    """Best wall time of ``repeats`` calls of ``fn`` (which must block until done)."""
+    """Best wall time of ``repeats`` calls of ``fn`` (which must block until done), each
+    after :func:`settle`."""
     times = []
     for _ in range(repeats):
+        settle()
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)

@@ -38,7 +38,7 @@ from results_tables import culling_table  # noqa: E402
 from throughput import K_FLOPS, PARAMS  # noqa: E402
 
 import apfjax  # noqa: E402
-from apfjax import culling, planner  # noqa: E402
+from apfjax import choice, culling, planner  # noqa: E402
 from apfjax.generators import generate  # noqa: E402
 
 SIZES = [(0, 20.0), (1, 20.0), (10, 20.0), (33, 36.3), (100, 63.2), (300, 100.0), (1000, 100.0)]
@@ -93,8 +93,8 @@ def main() -> None:
         row = {"obstacles": M, "arena": arena}
         for variant in ("adaptive", "traditional"):
             for cull in (0, "auto"):
-                if cull == "auto" and culling.choose_layout(M, n) is None:
-                    continue
+                if cull == "auto" and culling.choose_layout(M, n) is None and choice.step_capacity(M, apfjax.Params(variant=variant)) is None:
+                    continue  # nothing is culled: "auto" is every slot
                 run, compile_s = runner(sc, steps, cull, variant)
                 key = f"{variant[:4]}_{'culled' if cull else 'all'}"
                 row[key] = rate(run, n, steps, args.repeats)
@@ -105,8 +105,8 @@ def main() -> None:
         rows.append(row)
         print({k: (round(v / 1e6, 3) if isinstance(v, float) and v > 1e3 else v) for k, v in row.items()}, flush=True)
 
-    base = next(r for r in rows if r["obstacles"] == 10)["adap_all"]
     best = lambda r, v: r.get(f"{v}_culled", r[f"{v}_all"])  # noqa: E731
+    base = best(next(r for r in rows if r["obstacles"] == 10), "adap")  # the default (culled per step) rate
     table = []
     for r in rows:
         table.append({
@@ -117,6 +117,7 @@ def main() -> None:
             "traditional, every slot": f"{r['trad_all'] / 1e6:.3f}",
             "traditional, culled": f"{r['trad_culled'] / 1e6:.3f}" if "trad_culled" in r else "-",
             "compile culled (s)": f"{r['adap_culled_compile_s']:.1f}" if "adap_culled" in r else "-",
+            "compile every slot (s)": f"{r['adap_all_compile_s']:.1f}",
             "Numba (cull, fast exp)": f"{r['numba'] / 1e6:.3f}" if "numba" in r else "-",
             "apfjax / Numba": f"{best(r, 'adap') / r['numba']:.2f}" if "numba" in r else "-",
         })

@@ -524,6 +524,7 @@ def time_all(scenarios: int = 4096, steps: int = 100, repeats: int = 3) -> list[
         cpu = {name: math.inf for name in fns}
         for _ in range(repeats):  # interleaved
             for name, fn in fns.items():
+                common.settle()  # the last contender's worker threads idle first
                 t, c = time.perf_counter(), time.process_time()
                 fn()
                 best[name] = min(best[name], time.perf_counter() - t)

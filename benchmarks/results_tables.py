@@ -190,15 +190,17 @@ def culling(results: Path = RESULTS) -> str:
 def culling_table(result: dict) -> str:
     """The cluttered-scenes table, from a result of ``benchmarks/culling.py``
     (``results/culling.json``); what ``culling.py --markdown`` prints."""
-    base = next(r for r in result["rows"] if r["obstacles"] == 10)["adap_all"]
+    at10 = next(r for r in result["rows"] if r["obstacles"] == 10)
+    base = at10.get("adap_culled", at10["adap_all"])  # the default at 10 obstacles (its heading choice culled per step)
     lines = ["| obstacles | arena | adaptive, every slot | adaptive, culled | vs 10 obstacles | Numba (adaptive) | apfjax / Numba "
-             "| traditional, every slot | traditional, culled | compile, culled |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| traditional, every slot | traditional, culled | compile, every slot / culled |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         culled = "adap_culled" in r
         best = r.get("adap_culled", r["adap_all"])
+        compile_s = f"{r['adap_all_compile_s']:.1f} / {r['adap_culled_compile_s']:.1f} s" if culled else f"{r['adap_all_compile_s']:.1f} s / -"
         cells = [f"{r['obstacles']:,}", f"{r['arena']:.0f}", mega(r["adap_all"]), mega(r["adap_culled"]) if culled else "-",
                  f"{best / base:.0%}", mega(r["numba"]) if "numba" in r else "-", f"{best / r['numba']:.2f}" if "numba" in r else "-",
-                 mega(r["trad_all"]), mega(r["trad_culled"]) if culled else "-", f"{r['adap_culled_compile_s']:.1f} s" if culled else "-"]
+                 mega(r["trad_all"]), mega(r["trad_culled"]) if "trad_culled" in r else "-", compile_s]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
