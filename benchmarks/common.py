@@ -87,7 +87,7 @@ def sharded(tree):
 # Each timed call starts after this pause. Numba's OpenMP worker threads keep spinning for
 # a while after a parallel loop ends (and XLA's after a program), and a contender started
 # right after them was measured to lose up to 15% (apfjax after the Numba baseline: 12.4
-# against 14.1 M scenario-steps/s after a 50 ms pause, 10 obstacles, AMD EPYC, 2 cores).
+# against 14.1 M scenario-steps/s after a 50 ms pause, 10 obstacles, AMD EPYC with AVX-512, 2 cores).
 SETTLE_S = 0.1
 
 
