@@ -215,7 +215,7 @@ def run_metrics(state: PlanState, scenario: ScenarioBatch) -> Metrics:
         path_ratio=_quotient(state.path_length, straight),  # correctly rounded in every program (see _quotient)
         min_clearance=state.min_clearance,
         stall_events=state.stall_events,
-        final_distance=_norm(state.p - scenario.goal),
+        final_distance=_exact_norm(state.p - scenario.goal),
         turning=state.turning,
         max_cut=state.max_cut,
         cut_steps=state.cut_steps,
@@ -310,6 +310,9 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
             return _simulate_culled(b, p, max_steps=max_steps, trajectories=trajectories, grid=grid, cull_layout=cull_layout)
         if not trajectories:
             return _simulate_until_done(b, p, max_steps=max_steps, grid=grid, cull=cull)
+        capacity = choice.step_capacity(M, p, cull)
+        if capacity is not None:
+            return _simulate_choices_culled(b, p, max_steps=max_steps, grid=grid, capacity=capacity)
         run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
         over_scenarios = jax.vmap(run, in_axes=(0, None))
         return jax.vmap(over_scenarios, in_axes=(None, 0))(b, p) if grid else over_scenarios(b, p)
@@ -383,6 +386,34 @@ def _simulate_until_done(batch: ScenarioBatch, params: Params, *, max_steps: int
     metrics = jax.vmap(run_metrics)(final, scenario)
     lead = (params.w2.shape[0], S) if grid else (S,)
     return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), metrics), None
+
+
+def _simulate_choices_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, grid: bool, capacity: int):
+    """:func:`simulate_batch` with trajectories (one device, no block culling), as one batch of
+    lanes (each with its own parameters) whose heading choice is culled per step
+    (:func:`apfjax.choice.choose_headings`, ``capacity`` slots a lane): a ``scan`` of
+    ``max_steps`` steps, the same steps and trajectories as ``simulate``, lane by lane."""
+    S = batch.start.shape[0]
+    scenario, lane_params = _lanes(batch, params, grid)
+    headings = heading_constant(params.K, batch.start.dtype)
+    budget = jax.vmap(lambda s, p: step_budget(s, p, max_steps))(scenario, lane_params)
+    slots = culling.slot_major(scenario)
+    lane_step = jax.vmap(lambda st, t, sc, pa, bu, k: plan_step(st, t, sc, pa, headings, bu, heading=k),
+                         in_axes=(0, None, 0, 0, 0, 0))
+
+    def body(state, t):
+        active = (state.status == RUNNING) & (t < budget)
+        k = choice.choose_headings(state.p, state.w2cur, active, scenario, slots, lane_params, capacity)
+        return lane_step(state, t, scenario, lane_params, budget, k)
+
+    final, traces = jax.lax.scan(body, jax.vmap(init_state)(scenario, lane_params), jnp.arange(max_steps, dtype=jnp.int32))
+    metrics = jax.vmap(run_metrics)(final, scenario)
+    per_step = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), traces)  # (lanes, max_steps, ...)
+    positions = jnp.concatenate([scenario.start[:, None, :], per_step.position], axis=1)
+    traces = StepTrace(position=positions, w2cur=per_step.w2cur, heading=per_step.heading)
+    lead = (params.w2.shape[0], S) if grid else (S,)
+    shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731
+    return jax.tree.map(shaped, metrics), jax.tree.map(shaped, traces)
 
 
 def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool, grid: bool,

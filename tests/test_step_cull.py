@@ -80,8 +80,8 @@ def test_capacity_rule():
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_programs_culled_per_step_give_the_same_results(dtype, monkeypatch):
-    """The every-lane metrics program, the work queue and the block program (with its
-    trajectories) cull per step at 12 obstacles. Against the same programs with the cull
+    """The every-lane metrics program, the rollout with trajectories, the work queue and the
+    block program (with its trajectories) cull per step at 12 obstacles. Against the same programs with the cull
     made unreachable, every metric and trajectory is the same bits in float64. In float32
     a run may take the other heading at a near-tie (XLA:CPU contracts multiplies and adds
     into fused multiply-adds differently in differently fused programs, docs/numerics.md):
@@ -94,9 +94,10 @@ def test_programs_culled_per_step_give_the_same_results(dtype, monkeypatch):
         with jax.enable_x64(dtype == "float64"):
             batch, arrays = scenes.batch(dtype), params.as_arrays(dtype)
             until_done, _ = planner.simulate_batch_jit(batch, arrays, max_steps=200, trajectories=False, grid=True)
+            scan, scan_traces = planner.simulate_batch_jit(batch, arrays, max_steps=200, trajectories=True, grid=True)
             queue = kernels.simulate_queue_jit(batch, arrays, max_steps=200, lanes=64)
             block, traces = kernels.simulate_block(batch, arrays, max_steps=200, lanes=192, trajectories=True)
-            return [[np.asarray(a).reshape(192, -1) for a in m] for m in (until_done, queue, block, traces)]
+            return [[np.asarray(a).reshape(192, -1) for a in m] for m in (until_done, scan, scan_traces, queue, block, traces)]
 
     culled = everything()
     monkeypatch.setattr(choice, "STEP_CULL_ABOVE", 10**6)
