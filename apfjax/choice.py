@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 
 # Measured (float32, random scenes of 10 obstacles in a 20 x 20 arena, 100 steps): a running
 # lane keeps 1.27 slots on average; 2.6% of the lane-steps keep more than 2, 0.15% more than
-# 3, none more than 4. At 100 obstacles in that arena (ten times denser), 8% keep more than 4.
+# 3, fewer than 0.01% more than 4 (at most 5). At 100 obstacles in that arena (ten times denser), 8% keep more than 4.
 # apfjax.rollout's work queue (4,096 of those scenes, AMD EPYC with AVX-512, 2 cores) against every slot:
 # 1.19x at 10 obstacles, 1.23x at 14, 1.15x at 20 with 4 slots a lane (3 slots: 1.14x, 1.17x,
 # 1.13x; 2 slots at 10: 1.07x), and 1.0x at 7.
