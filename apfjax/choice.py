@@ -15,7 +15,7 @@ speed does.
 
 XLA:CPU fuses a cheap value into each loop that reads it, and computes it again for every
 element it writes there: the arrays that several loops, or one loop once per heading,
-read are made once by :func:`_made_once`.
+read are made once by :func:`made_once`.
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ def remaining_slots(p, slots: Slots, robot_radius, params: Params, capacity: int
     spread = spread + SLACK * eps * (jnp.abs(base) + spread)
     lo = jnp.where(slots.mask, base - spread, jnp.inf)
     hi = jnp.where(slots.mask, base + spread, jnp.inf)
-    top = _made_once(potentials.tree_min(potentials.rows(hi)))  # (B,)
+    top = made_once(potentials.tree_min(potentials.rows(hi)))  # (B,)
     return _first_kept(lo <= top, capacity, dtype)
 
 
@@ -159,7 +159,7 @@ def _first_kept(keep, capacity: int, dtype):
     lane, as slot numbers in ``dtype`` (a float type: ``M`` for none), and whether a lane
     keeps more."""
     M, B = keep.shape
-    flags = potentials.rows(_made_once(keep.astype(dtype)))  # (M,) rows of (B,): 1 kept, 0 not
+    flags = potentials.rows(made_once(keep.astype(dtype)))  # (M,) rows of (B,): 1 kept, 0 not
     before, rank = [], jnp.zeros((B,), dtype)
     for f in flags:  # each slot's rank among the kept, unrolled
         before.append(rank)
@@ -170,7 +170,7 @@ def _first_kept(keep, capacity: int, dtype):
         for i in range(c, M):
             v = jax.lax.select((flags[i] > 0) & (before[i] == c), jnp.full((B,), i, dtype), v)
         picked.append(v)
-    picked = _made_once(jnp.stack(picked))
+    picked = made_once(jnp.stack(picked))
     return picked[:capacity], picked[capacity] < M
 
 
@@ -189,22 +189,15 @@ def _take_rows(a, picked):
 
 def _first_least(p, w2cur, scenario: ScenarioBatch, params: Params, slots: Slots, picked):
     """(B,) int32 the first heading of least total potential over the slots ``picked``
-    (C, B) of each lane (``M``: none): the kept slots' exponent terms, slot-major, with the
-    expressions of :func:`apfjax.potentials.exponent_terms`, then the potential and its
+    (C, B) of each lane (``M``: none): the kept slots' exponent terms, slot-major
+    (:func:`apfjax.potentials.exponent_columns`), then the potential and its
     first minimum lane by lane (vectorised over the headings)."""
     M, B = slots.mask.shape
     dtype = p.dtype
     ox, oy, r, s = (_take_rows(a, picked) for a in (slots.x, slots.y, slots.radius, slots.influence))
-    present = picked < M
-    lam, sigma = params.lam, params.sigma
-    R = scenario.robot_radius
-    dx, dy = p[:, 0] - ox, p[:, 1] - oy  # as exponent_terms' p - o
-    inv_width2 = 1.0 / (sigma * s) ** 2
-    base = (dx * dx + dy * dy + lam * lam - R * R - r * r) * inv_width2
-    two_lam = 2.0 * lam
-    base = _made_once(jnp.where(present, base, jnp.inf))
-    sx = _made_once(jnp.where(present, two_lam * dx * inv_width2, 0.0))
-    sy = _made_once(jnp.where(present, two_lam * dy * inv_width2, 0.0))
+    columns = potentials.exponent_columns(p[:, 0] - ox, p[:, 1] - oy, r, s, picked < M, scenario.robot_radius,
+                                          params.lam, params.sigma)  # (C, B) each
+    base, sx, sy = (made_once(a) for a in columns)
 
     def lane(p, w2cur, scenario, params, b, sx, sy):
         headings = heading_constant(params.K, dtype)
@@ -214,8 +207,9 @@ def _first_least(p, w2cur, scenario: ScenarioBatch, params: Params, slots: Slots
     return jax.vmap(lane, in_axes=(0, 0, 0, 0, 1, 1, 1))(p, w2cur, scenario, params, base, sx, sy)
 
 
-def _made_once(a):
+def made_once(a):
     """``a`` bit for bit, in a compiled loop of its own: divided by a one that the compiler
     cannot see is one (``a >= -inf`` for a NaN-free ``a``, elementwise). XLA does not copy
-    a division into a consumer that reads its elements more than once."""
+    a division into a consumer that reads its elements more than once, and no fused
+    multiply-add absorbs a product that goes through it."""
     return a / (a >= -jnp.inf).astype(a.dtype)

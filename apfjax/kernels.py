@@ -25,7 +25,7 @@ import numpy as np
 from apfjax import choice, culling
 from apfjax.metrics import TIMEOUT, Metrics, check_dtypes
 from apfjax.params import RESTORES, Params
-from apfjax.planner import RUNNING, PlanState, heading_constant, init_state, plan_step, run_metrics, step_budget
+from apfjax.planner import RUNNING, PlanState, culled_headings, heading_constant, init_state, plan_step, run_metrics, step_budget
 from apfjax.scenarios import ScenarioBatch, Scenarios
 
 REPLAY_BATCH = 1024  # runs per replay call (padded, so one compile per program)
@@ -115,14 +115,10 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
         return jax.tree.map(lambda a: a.reshape(G, S), out0)
 
     headings = heading_constant(params.K, batch.start.dtype)
-    lane_step = jax.vmap(lambda st, sc, pa, bu, k: plan_step(st, st.steps, sc, pa, headings, bu, gradual, heading=k)[0],
-                         in_axes=(0, 0, 0, 0, 0))
+    lane_step = jax.vmap(lambda st, sc, pa, bu, k: plan_step(st, st.steps, sc, pa, headings, bu, gradual, heading=k)[0])
 
     def step(st, sc, pa, bu, slots):
-        if slots is None:
-            return lane_step(st, sc, pa, bu, None)
-        k = choice.choose_headings(st.p, st.w2cur, (st.status == RUNNING) & (st.steps < bu), sc, slots, pa, capacity)
-        return lane_step(st, sc, pa, bu, k)
+        return lane_step(st, sc, pa, bu, culled_headings(st, st.steps, bu, sc, slots, pa, capacity))
 
     L = max(1, min(B, REFILL_LANES, max(MIN_REFILL_LANES, B // REFILL_SHARE)))  # lanes refilled at most per block
 
@@ -250,11 +246,8 @@ def run_lanes(scenario: ScenarioBatch, params: Params, live, gradual=None, *, ma
     # choice culled per step (apfjax.choice).
     slots = culling.slot_major(scenario) if cull_layout is not None or capacity is not None else None
 
-    def step(st, t, sc, pa, bu, g):
-        if capacity is None:  # every slot, or (block culled) sc holds the block's near slots
-            return lane_step(st, t, sc, pa, bu, g, None)
-        k = choice.choose_headings(st.p, st.w2cur, (st.status == RUNNING) & (t < bu), sc, slots, pa, capacity)
-        return lane_step(st, t, sc, pa, bu, g, k)
+    def step(st, t, sc, pa, bu, g):  # capacity None: every slot, or (block culled) sc holds the block's near slots
+        return lane_step(st, t, sc, pa, bu, g, culled_headings(st, t, bu, sc, slots, pa, capacity))
     width = max_steps + refill_every  # room for the last block's (inactive) steps
     if trajectories:
         positions = jnp.zeros((B, width + 1, 2), dtype).at[:, 0].set(scenario.start)

@@ -34,7 +34,7 @@ register_pytree()  # Params is handed to JAX from here on
 RUNNING = -1  # internal: still stepping
 
 __all__ = [
-    "PlanState", "RUNNING", "StepTrace", "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate",
+    "PlanState", "RUNNING", "StepTrace", "culled_headings", "first_argmin", "heading_constant", "init_state", "plan_step", "run_metrics", "simulate",
     "simulate_batch", "simulate_batch_jit", "simulate_runs", "simulate_runs_jit", "step_budget", "total_potential",
 ]
 
@@ -108,6 +108,18 @@ def _computed_once(k, steps):
     loop of its own whose (lanes,) result the gather reads. The value is exactly ``k``.
     """
     return jax.lax.div(k, (steps >= 0).astype(jnp.int32))
+
+
+def culled_headings(state: PlanState, t, budget, scenario: ScenarioBatch, slots, params: Params, capacity: int | None):
+    """(B,) int32 the headings ``B`` lanes' next step takes, chosen with the per-step cull
+    (:func:`apfjax.choice.choose_headings`, ``capacity`` slots a lane), for
+    :func:`plan_step`'s ``heading``; None (plan_step chooses over every slot) when
+    ``capacity`` is None. state, budget, scenario, params: (B,)-leading; t: () or (B,)
+    step index; slots: the scenario's obstacles slot-major (:class:`apfjax.culling.Slots`)."""
+    if capacity is None:
+        return None
+    active = (state.status == RUNNING) & (t < budget)  # as plan_step's
+    return choice.choose_headings(state.p, state.w2cur, active, scenario, slots, params, capacity)
 
 
 def plan_step(state: PlanState, t, scenario: ScenarioBatch, params: Params, headings, budget, gradual=None, heading=None):
@@ -247,10 +259,9 @@ def _exact_norm(v):
     """``_norm(v)`` with each square rounded on its own, in every program: XLA:CPU contracts
     a product and a sum into one fused multiply-add where both land in one loop, so the
     same expression rounds differently in differently fused programs. Each square goes
-    through a division by a one the compiler cannot see (exact), which no multiply-add
-    absorbs."""
-    hidden_one = (v[..., 0] == v[..., 0]).astype(v.dtype)  # 1: v is never NaN here
-    return jnp.sqrt(v[..., 0] * v[..., 0] / hidden_one + v[..., 1] * v[..., 1] / hidden_one)
+    through :func:`apfjax.choice.made_once` (a division by a one the compiler cannot see),
+    which no multiply-add absorbs."""
+    return jnp.sqrt(choice.made_once(v[..., 0] * v[..., 0]) + choice.made_once(v[..., 1] * v[..., 1]))
 
 
 def _norm(v):
@@ -368,10 +379,7 @@ def _simulate_until_done(batch: ScenarioBatch, params: Params, *, max_steps: int
                          in_axes=(0, None, 0, 0, 0, 0))
 
     def step(state, t, scenario, lane_params, budget):
-        if capacity is None:
-            return lane_step(state, t, scenario, lane_params, budget, None)
-        active = (state.status == RUNNING) & (t < budget)
-        k = choice.choose_headings(state.p, state.w2cur, active, scenario, slots, lane_params, capacity)
+        k = culled_headings(state, t, budget, scenario, slots, lane_params, capacity)
         return lane_step(state, t, scenario, lane_params, budget, k)
 
     def going(carry):
@@ -402,9 +410,8 @@ def _simulate_choices_culled(batch: ScenarioBatch, params: Params, *, max_steps:
                          in_axes=(0, None, 0, 0, 0, 0))
 
     def body(state, t):
-        active = (state.status == RUNNING) & (t < budget)
-        k = choice.choose_headings(state.p, state.w2cur, active, scenario, slots, lane_params, capacity)
-        return lane_step(state, t, scenario, lane_params, budget, k)
+        return lane_step(state, t, scenario, lane_params, budget, culled_headings(state, t, budget, scenario, slots, lane_params,
+                                                                                  capacity))
 
     final, traces = jax.lax.scan(body, jax.vmap(init_state)(scenario, lane_params), jnp.arange(max_steps, dtype=jnp.int32))
     metrics = jax.vmap(run_metrics)(final, scenario)

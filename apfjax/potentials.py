@@ -84,18 +84,22 @@ def adaptive_exponent(p, scenario: ScenarioBatch, params: Params, headings):
 def exponent_terms(p, scenario: ScenarioBatch, params: Params):
     """((M,), (M,), (M,)): each obstacle slot's exponent at heading ``u`` is
     ``base + slope_x u_x + slope_y u_y``; ``+inf``, 0, 0 for an absent slot. p: (2,)."""
-    lam, sigma = params.lam, params.sigma
-    robot_radius, obstacle_xy, obstacle_radius = scenario.robot_radius, scenario.obstacle_xy, scenario.obstacle_radius
-    obstacle_influence, obstacle_mask = scenario.obstacle_influence, scenario.obstacle_mask
-    d = p - obstacle_xy  # (M, 2)
-    inv_width2 = 1.0 / (sigma * obstacle_influence) ** 2  # (M,)
-    base = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + lam * lam - robot_radius * robot_radius - obstacle_radius * obstacle_radius) * inv_width2
-    slope = (2.0 * lam) * d * inv_width2[:, None]  # (M, 2)
+    d = p - scenario.obstacle_xy  # (M, 2)
+    return exponent_columns(d[:, 0], d[:, 1], scenario.obstacle_radius, scenario.obstacle_influence, scenario.obstacle_mask,
+                            scenario.robot_radius, params.lam, params.sigma)
+
+
+def exponent_columns(dx, dy, radius, influence, mask, robot_radius, lam, sigma):
+    """(base, slope_x, slope_y) of :func:`exponent_terms` from ``p - o`` per slot (dx, dy),
+    elementwise in any layout (the slots of one lane, or slot-major rows of lanes): the one
+    expression of the exponent's terms, so every caller gets the same bits."""
+    inv_width2 = 1.0 / (sigma * influence) ** 2
+    base = (dx * dx + dy * dy + lam * lam - robot_radius * robot_radius - radius * radius) * inv_width2
+    two_lam = 2.0 * lam
     # Padded slots: +inf offset and zero slope, so they never win the min and never
     # make NaNs from whatever coordinates the padding holds.
-    base = jnp.where(obstacle_mask, base, jnp.inf)
-    slope = jnp.where(obstacle_mask[:, None], slope, 0.0)
-    return base, slope[:, 0], slope[:, 1]
+    return (jnp.where(mask, base, jnp.inf), jnp.where(mask, two_lam * dx * inv_width2, 0.0),
+            jnp.where(mask, two_lam * dy * inv_width2, 0.0))
 
 
 def exponent_min(base, slope_x, slope_y, headings):
