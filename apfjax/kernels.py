@@ -37,6 +37,16 @@ REFILL_LANES = 512  # lanes of the work queue refilled at most per block
 # culled obstacles, 5.49 against 5.36 at 10; the same steps bit for bit.
 REFILL_SHARE = 8
 MIN_REFILL_LANES = 16
+# The queue's tail: once no run is pending and a quarter of the lanes can hold every run
+# left, those runs move to a queue a quarter as wide (at least 16 lanes). Measured on 2
+# cores (AMD EPYC with AVX-512, float32, 4,096 scenes at 10 obstacles, 128 lanes a device):
+# 1.11x over 500 steps (1.14x with the tail culled per step too, for 0.9 s more compile
+# time; 1.07x with a tail of 16 lanes), 1.0x over 100 steps; about 1.03x for a sweep chunk
+# of 65,536 runs (4,096 lanes a device, 300 steps), where a second, narrower level gained
+# nothing more; 1.04x at 100 obstacles culled in blocks, whose compile time it doubled.
+TAIL_SHARE = 4
+MIN_TAIL_LANES = 16
+TAIL_LEVELS = 1  # narrower queues at most
 
 
 class _Queue(NamedTuple):
@@ -57,7 +67,7 @@ def _take(tree, index):
 
 
 def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=0, gradual=None, *, max_steps: int,
-                   lanes: int, refill_every: int = 8, cull="auto"):
+                   lanes: int, refill_every: int = 8, cull="auto", tail: int | None = None):
     """Metrics of every (grid point, scenario) run, computed by ``lanes`` lanes that each
     take the next pending run as soon as theirs finishes (a work queue).
 
@@ -74,12 +84,19 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     cull: obstacle culling (:func:`apfjax.culling.choose_layout`; the same results either way): the
     lanes' obstacles are then kept slot-major and each block of ``refill_every`` steps runs
     on the lanes' near slots (:func:`apfjax.culling.advance`).
+    tail: the queue's tail runs narrower: once no run is pending and at most ``tail`` lanes
+    hold a run, those lanes move to a queue of ``tail`` lanes (:func:`tail_widths`), which
+    steps them on every obstacle slot, so that the last runs to finish no longer step every
+    lane; default :func:`tail_width`, or 0 (none) when culled in blocks.
     """
     S, M = batch.obstacle_mask.shape
     G = params.w2.shape[0]
     N = G * S
     B = min(lanes, N)
     cull_layout = culling.choose_layout(M, B, cull)
+    # (B, narrower widths for the tail ...); a queue culled in blocks keeps its width (its
+    # three compiled copies of the block would double its compile time for a few per cent)
+    widths = tail_widths(B, 0 if cull_layout is not None and tail is None else tail)
     capacity = choice.step_capacity(M, params, cull) if cull_layout is None else None  # the per-step cull's
     if cull_layout is not None:
         all_slots = culling.slot_major(batch)  # (M, S)
@@ -117,43 +134,52 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     headings = heading_constant(params.K, batch.start.dtype)
     lane_step = jax.vmap(lambda st, sc, pa, bu, k: plan_step(st, st.steps, sc, pa, headings, bu, gradual, heading=k)[0])
 
-    def step(st, sc, pa, bu, slots):
+    def step(st, sc, pa, bu, slots, capacity):
         return lane_step(st, sc, pa, bu, culled_headings(st, st.steps, bu, sc, slots, pa, capacity))
 
     L = max(1, min(B, REFILL_LANES, max(MIN_REFILL_LANES, B // REFILL_SHARE)))  # lanes refilled at most per block
 
-    def cond(q: _Queue):
-        return jnp.any(q.run < N) | (q.next_run < n_runs)
+    def cond(q: _Queue, narrower: int):
+        holding = q.run < N
+        pending = q.next_run < n_runs
+        go = jnp.any(holding) | pending
+        if narrower:  # hand over to the narrower queue once its lanes hold every run left
+            go &= pending | (jnp.sum(holding.astype(jnp.int32)) > narrower)
+        return go
 
-    def steps(sc, lanes):
+    def steps(sc, lanes, capacity=capacity):
         st, pa, bu = lanes
         # Without block culling the heading choice is culled per step (apfjax.choice), on the
         # lanes' obstacles slot-major, made once a block (the scenarios do not change within it).
         slots = culling.slot_major(sc) if capacity is not None else None
-        return jax.lax.fori_loop(0, refill_every, lambda _, st: step(st, sc, pa, bu, slots), st)
+        return jax.lax.fori_loop(0, refill_every, lambda _, st: step(st, sc, pa, bu, slots, capacity), st)
 
-    def body(q: _Queue):
+    def body(q: _Queue, width: int, refill: bool):
         # Several steps between refills: a finished run idles at most refill_every - 1
         # steps, and the gathers and scatters of a refill are paid once per block, for at
         # most L lanes (a free lane beyond them waits a block).
         holding = q.run < N
         if cull_layout is None:
-            state = steps(q.scenario, (q.state, q.params, q.budget))
+            # The tail steps every slot: few lanes, and one compiled copy of the potential less
+            # (the per-step cull's every-slot fix-up): 0.9 s less compile time, 3% slower.
+            state = steps(q.scenario, (q.state, q.params, q.budget), capacity if refill else None)
         else:
             running = holding & (q.state.status == RUNNING) & (q.state.steps < q.budget)
             state = culling.advance(steps, q.scenario, (q.state, q.params, q.budget), q.state.p, q.params, running,
-                                    steps=refill_every, layout=cull_layout, slots=q.slots,
+                                    steps=refill_every, layout=culling.choose_layout(M, width, cull), slots=q.slots,
                                     full=lambda: culling.lane_major(q.scenario, q.slots))
         finished = holding & ((state.status != RUNNING) | (state.steps >= q.budget))
         metrics = jax.vmap(run_metrics)(state, q.scenario)
         out = jax.tree.map(lambda o, m: o.at[jnp.where(finished, q.run, N)].set(m, mode="drop"), q.out, metrics)
+        if not refill:  # the tail: no run is pending
+            return q._replace(run=jnp.where(finished, N, q.run), state=state, out=out)
         free = finished | ~holding
         rank = (jnp.cumsum(free.astype(jnp.int32)) - 1).astype(jnp.int32)
         candidate = q.next_run + rank
         take = free & (rank < L) & (candidate < n_runs)
         run = jnp.where(take, candidate, jnp.where(free, N, q.run))
-        lane = jnp.nonzero(take, size=L, fill_value=B)[0]  # (L,) the lanes refilled, B: none
-        sc_new, sl_new, pa_new, st_new, bu_new = load(run[jnp.minimum(lane, B - 1)])
+        lane = jnp.nonzero(take, size=L, fill_value=width)[0]  # (L,) the lanes refilled, width: none
+        sc_new, sl_new, pa_new, st_new, bu_new = load(run[jnp.minimum(lane, width - 1)])
         put = lambda old, new: old.at[lane].set(new, mode="drop")  # noqa: E731
         return _Queue(
             run=run,
@@ -166,15 +192,59 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
             out=out,
         )
 
-    final = jax.lax.while_loop(cond, body, carry)
-    return jax.tree.map(lambda a: a.reshape(G, S), final.out)
+    q = carry
+    for level, width in enumerate(widths):
+        narrower = widths[level + 1] if level + 1 < len(widths) else 0
+        q = jax.lax.while_loop(lambda q, n=narrower: cond(q, n), lambda q, w=width, r=level == 0: body(q, w, r), q)
+        if narrower:
+            q = _narrow(q, narrower, N)
+    return jax.tree.map(lambda a: a.reshape(G, S), q.out)
 
 
-simulate_queue_jit = jax.jit(simulate_queue, static_argnames=("max_steps", "lanes", "refill_every", "cull"))
+def tail_width(lanes: int) -> int:
+    """The narrower queue's width for the tail of a ``lanes``-lane queue: a quarter of the
+    lanes, 0 (none) below :data:`MIN_TAIL_LANES`."""
+    width = lanes // TAIL_SHARE
+    return width if width >= MIN_TAIL_LANES else 0
+
+
+def tail_widths(lanes: int, tail: int | None = None) -> tuple[int, ...]:
+    """(lanes, narrower widths ...): the widths a queue of ``lanes`` lanes runs at, each
+    next one taking over once no run is pending and it can hold every run left; ``tail``:
+    the first narrower width (0: none; default :func:`tail_width`), the next ones from
+    :func:`tail_width` of it, at most :data:`TAIL_LEVELS` in all."""
+    widths = [lanes]
+    width = tail_width(lanes) if tail is None else min(int(tail), lanes - 1)
+    while width > 0 and len(widths) <= TAIL_LEVELS:
+        widths.append(width)
+        width = tail_width(width)
+    return tuple(widths)
+
+
+def _narrow(q: _Queue, width: int, N: int) -> _Queue:
+    """The queue's lanes that hold a run, moved to the first of ``width`` lanes (the rest
+    idle); no run may be pending and at most ``width`` lanes hold one."""
+    holding = q.run < N
+    lane = jnp.nonzero(holding, size=width, fill_value=0)[0]
+    kept = jnp.arange(width) < jnp.sum(holding.astype(jnp.int32))
+    take = lambda a: a[lane]  # noqa: E731
+    return _Queue(
+        run=jnp.where(kept, q.run[lane], N),
+        state=jax.tree.map(take, q.state),
+        scenario=jax.tree.map(take, q.scenario),
+        slots=None if q.slots is None else jax.tree.map(lambda a: a[:, lane], q.slots),
+        params=jax.tree.map(take, q.params),
+        budget=take(q.budget),
+        next_run=q.next_run,
+        out=q.out,
+    )
+
+
+simulate_queue_jit = jax.jit(simulate_queue, static_argnames=("max_steps", "lanes", "refill_every", "cull", "tail"))
 
 
 def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, gradual=None, *, max_steps: int, lanes: int,
-                           devices, refill_every: int = 8, cull="auto"):
+                           devices, refill_every: int = 8, cull="auto", tail: int | None = None):
     """:func:`simulate_queue` with the runs split over ``devices`` (for example the host
     CPU devices that ``jax_num_cpu_devices`` makes, one per core): each device works
     through a contiguous share with its own lanes, so every core stays busy, small
@@ -191,7 +261,7 @@ def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, gradual
         lo = jnp.minimum(d * per, n_runs)
         hi = jnp.minimum(lo + per, n_runs)
         m = simulate_queue(batch, params, hi, lo, gradual, max_steps=max_steps, lanes=lanes, refill_every=refill_every,
-                           cull=cull)
+                           cull=cull, tail=tail)
         return jax.tree.map(lambda a: a[None], m)
 
     parts = jax.shard_map(share, mesh=mesh, in_specs=(P(), P(), P(), P()), out_specs=P("d"), check_vma=False)(
@@ -204,7 +274,7 @@ def simulate_queue_sharded(batch: ScenarioBatch, params: Params, n_runs, gradual
 
 
 simulate_queue_sharded_jit = jax.jit(simulate_queue_sharded,
-                                     static_argnames=("max_steps", "lanes", "devices", "refill_every", "cull"))
+                                     static_argnames=("max_steps", "lanes", "devices", "refill_every", "cull", "tail"))
 
 
 class Trajectories(NamedTuple):

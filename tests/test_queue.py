@@ -64,3 +64,32 @@ def test_queue_with_few_refills_a_block(random_scenarios, monkeypatch, cull):
         queued = kernels.simulate_queue(*args, max_steps=120, lanes=32, refill_every=5, cull=cull)
     for name in ("status", "steps", "stall_events", "path_length", "min_clearance"):
         np.testing.assert_array_equal(np.asarray(getattr(plain, name)), np.asarray(getattr(queued, name)), err_msg=name)
+
+
+def test_the_tail_narrows_to_a_quarter_once():
+    assert kernels.tail_widths(128) == (128, 32)
+    assert kernels.tail_widths(4096) == (4096, 1024)
+    assert kernels.tail_widths(63) == (63,)  # a quarter would be under 16 lanes
+    assert kernels.tail_widths(128, 0) == (128,)
+    assert kernels.tail_widths(64, 100) == (64, 63)  # never as wide as the queue
+
+
+@pytest.mark.parametrize("obstacles, cull", [(12, "auto"), (40, 4), (40, 0)], ids=["per-step", "blocks", "every-slot"])
+def test_the_narrow_tail_gives_the_same_runs(obstacles, cull):
+    """Every run that the queue hands to its narrower tail (at most 8 of 48 lanes, many runs
+    still going, some idle lanes, culled or not) gives the same float64 metrics as with no
+    tail and as the scan."""
+    sc = generate("random", {"count": 50, "seed": 11, "obstacles": obstacles, "radius": [0.3, 0.8]})
+    with jax.enable_x64(True):
+        args = (sc.batch("float64"), GRID.as_arrays("float64"))
+        plain, _ = planner.simulate_batch_jit(*args, max_steps=160, trajectories=False, grid=True)
+        narrow = kernels.simulate_queue_jit(*args, max_steps=160, lanes=48, refill_every=5, cull=cull, tail=8)
+        wide = kernels.simulate_queue_jit(*args, max_steps=160, lanes=48, refill_every=5, cull=cull, tail=0)
+    assert (np.asarray(plain.steps) > 100).sum() > 8  # runs long enough to be in the tail
+    for name in apfjax.METRIC_NAMES:
+        a, b, c = (np.asarray(getattr(m, name)) for m in (plain, narrow, wide))
+        np.testing.assert_array_equal(b, c, err_msg=name)
+        if name in ("status", "steps", "stall_events"):
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=name)
