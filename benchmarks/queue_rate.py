@@ -1,4 +1,4 @@
-"""The sweep's work queue against the fixed workload (issue #16, part 3): how many useful
+"""The sweep's work queue against the fixed workload: how many useful
 scenario-steps per second (steps of runs still going) the queue delivers on a real sweep's
 runs, against the fixed-workload rate at the same obstacle count (a plain scan in which
 every scenario steps the whole scan, as ``benchmarks/throughput.py`` runs it, over the
@@ -11,7 +11,8 @@ density: 20 x 20 arena, radii 0.3 to 1, start and goal at least 10 apart) over a
 (sum of ``steps``) over the queue's time. Where the rest goes is estimated from the
 queue's schedule replayed in NumPy from the runs' steps: lane steps after a run ended
 (idle until its lane's next refill, every ``refill_every`` steps) and in the chunk's tail
-(lanes without a run while the last ones finish); the rest is the refills' bookkeeping.
+(lanes without a run while the last ones finish, on the narrower queue the tail moves to);
+the rest is the refills' bookkeeping.
 
     python benchmarks/queue_rate.py [--runs 65536] [--obstacles 10 100]
 """
@@ -39,10 +40,11 @@ LANES = 4096
 REFILL = 8
 
 
-def schedule(steps: np.ndarray, lanes: int, devices: int, refill: int) -> dict:
+def schedule(steps: np.ndarray, lanes: int, devices: int, refill: int, tail: int = 0) -> dict:
     """Lane steps of the queue's schedule for runs taking ``steps`` (in run order, as the
     queue takes them), split over ``devices`` as the sharded queue splits them (contiguous
-    shares), each device's ``lanes`` lanes refilled every ``refill`` steps:
+    shares), each device's ``lanes`` lanes refilled every ``refill`` steps, and (``tail``
+    lanes, 0 for none) narrowed once every run has started and at most ``tail`` are left:
     {"lane_steps", "useful", "idle", "tail"}."""
     total = {"lane_steps": 0, "useful": int(steps.sum()), "idle": 0, "tail": 0}
     per = -(-len(steps) // devices)  # contiguous shares, as simulate_queue_sharded splits the runs
@@ -52,13 +54,21 @@ def schedule(steps: np.ndarray, lanes: int, devices: int, refill: int) -> dict:
             continue
         B = min(lanes, len(share))
         heap = [(0, lane) for lane in range(B)]  # (block at which the lane is free, lane): refilled in lane order
-        end = 0
+        starts, ends = [], []
         for s in share:
             start, lane = heapq.heappop(heap)
             done = start + max(1, -(-int(s) // refill))  # a run is seen to end at the end of its last block
-            end = max(end, done)
+            starts.append(start)
+            ends.append(done)
             heapq.heappush(heap, (done, lane))
-        lane_steps = end * refill * B
+        end, last_start = max(ends), max(starts)
+        ends = np.sort(np.array(ends))
+        narrow = end
+        if 0 < tail < B:  # the first block end from the last start on at which at most `tail` runs are left
+            left = len(ends) - np.searchsorted(ends, np.arange(last_start, end + 1), side="right")
+            at = np.nonzero(left <= tail)[0]
+            narrow = last_start + int(at[0]) if len(at) else end
+        lane_steps = (narrow * B + (end - narrow) * tail) * refill
         busy_blocks = sum(max(1, -(-int(s) // refill)) for s in share)
         total["lane_steps"] += lane_steps
         total["idle"] += busy_blocks * refill - int(share.sum())  # within a run's last block
@@ -98,7 +108,9 @@ def main() -> None:
         scan()
         scan_rate = len(sc) * MAX_STEPS / common.best_time(scan, 3)
         useful_rate = steps.sum() / seconds
-        replayed = schedule(steps, args.lanes, 1 if culled else len(devices), REFILL)
+        widths = kernels.tail_widths(args.lanes)  # a queue culled in blocks keeps its width
+        tail = widths[1] if len(widths) > 1 and not culled else 0
+        replayed = schedule(steps, args.lanes, 1 if culled else len(devices), REFILL, tail)
         lane_rate = replayed["lane_steps"] / seconds  # lane steps per second the queue ran at
         rows.append({
             "obstacles": M, "arena": args.arena, "culled": culled, "runs": len(steps), "mean_steps": round(float(steps.mean()), 1), "queue_s": round(seconds, 3),

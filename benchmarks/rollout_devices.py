@@ -1,4 +1,4 @@
-"""``apfjax.rollout`` on one JAX device against one device per core (issue #16, part 2):
+"""``apfjax.rollout`` on one JAX device against one device per core:
 the same fixed workload (10-obstacle random scenes, every run stepping ``STEPS`` steps,
 metrics only, float32), each in a fresh process since the device count is fixed when JAX
 starts; best of 3 after a warm-up call.
