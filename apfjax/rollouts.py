@@ -35,11 +35,12 @@ def queue_lanes(runs: int) -> int | None:
     """Lanes a device for a metrics-only rollout of ``runs`` runs a device: a sixteenth of
     them (a power of two, 64 to 4,096), or None below :data:`QUEUE_RUNS` (every run in a
     lane of its own). The queue refills a finished run's lane with a waiting run, so a run
-    that ends early stops costing work. Measured on 2 cores (AMD EPYC, float32, 4,096
-    scenes, 2,048 runs a device): at 10 obstacles 1.4x the every-lane program over 100
-    steps and 4x over 500 (runs take a mean of 114 steps), within 10% of it where most runs
-    use every step (100 dense obstacles, 100 steps); 128 and 256 lanes a device were
-    fastest, 512 and more slower."""
+    that ends early stops costing work. Measured on 2 cores (AMD EPYC with AVX-512,
+    float32, 4,096 scenes, 2,048 runs a device): at 10 obstacles 1.5x the every-lane
+    program over 100 steps and 4.3x over 500 (runs take a mean of 114 steps); 128 and 256
+    lanes a device were fastest (64: 0.89x over 100 steps, 512: 0.92x over 500). Earlier,
+    on an AMD EPYC without AVX-512: within 10% of the every-lane program where most runs
+    use every step (100 dense obstacles, 100 steps)."""
     if runs < QUEUE_RUNS:
         return None
     return int(min(4096, max(64, 1 << ((runs // 16).bit_length() - 1))))
