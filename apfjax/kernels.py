@@ -38,15 +38,17 @@ REFILL_LANES = 512  # lanes of the work queue refilled at most per block
 REFILL_SHARE = 8
 MIN_REFILL_LANES = 16
 # The queue's tail: once no run is pending and a quarter of the lanes can hold every run
-# left, those runs move to a queue a quarter as wide (at least 16 lanes). Measured on 2
-# cores (AMD EPYC with AVX-512, float32, 4,096 scenes at 10 obstacles, 128 lanes a device):
-# 1.11x over 500 steps (1.14x with the tail culled per step too, for 0.9 s more compile
-# time; 1.07x with a tail of 16 lanes), 1.0x over 100 steps; about 1.03x for a sweep chunk
-# of 65,536 runs (4,096 lanes a device, 300 steps), where a second, narrower level gained
-# nothing more; 1.04x at 100 obstacles culled in blocks, whose compile time it doubled.
+# left, those runs move to a queue a quarter as wide (at least 16 lanes), for 0.9 s more
+# compile time. Measured on 2 cores (AMD EPYC with AVX-512, float32, 4,096 scenes at 10
+# obstacles, 128 lanes a device): 1.11x over 500 steps (1.14x with the tail culled per step
+# too, for 0.9 s more; 1.07x with a tail of 16 lanes), 1.09x over 300, 1.02x over 200 and
+# 1.0x over 100; about 1.03x for a sweep chunk of 65,536 runs (4,096 lanes a device, 300
+# steps), where a second, narrower level gained nothing more; 1.04x at 100 obstacles
+# culled in blocks, whose compile time it doubled.
 TAIL_SHARE = 4
 MIN_TAIL_LANES = 16
 TAIL_LEVELS = 1  # narrower queues at most
+TAIL_STEPS = 256  # the default tail from this step budget on
 
 
 class _Queue(NamedTuple):
@@ -87,16 +89,20 @@ def simulate_queue(batch: ScenarioBatch, params: Params, n_runs=None, first_run=
     tail: the queue's tail runs narrower: once no run is pending and at most ``tail`` lanes
     hold a run, those lanes move to a queue of ``tail`` lanes (:func:`tail_widths`), which
     steps them on every obstacle slot, so that the last runs to finish no longer step every
-    lane; default :func:`tail_width`, or 0 (none) when culled in blocks.
+    lane; default :func:`tail_width` from :data:`TAIL_STEPS` steps on, else 0 (none), and
+    0 when culled in blocks.
     """
     S, M = batch.obstacle_mask.shape
     G = params.w2.shape[0]
     N = G * S
     B = min(lanes, N)
     cull_layout = culling.choose_layout(M, B, cull)
-    # (B, narrower widths for the tail ...); a queue culled in blocks keeps its width (its
-    # three compiled copies of the block would double its compile time for a few per cent)
-    widths = tail_widths(B, 0 if cull_layout is not None and tail is None else tail)
+    # (B, narrower widths for the tail ...); by default none for short budgets (where the
+    # tail is short) or a queue culled in blocks (its three compiled copies of the block
+    # would double its compile time for a few per cent)
+    if tail is None and (cull_layout is not None or max_steps < TAIL_STEPS):
+        tail = 0
+    widths = tail_widths(B, tail)
     capacity = choice.step_capacity(M, params, cull) if cull_layout is None else None  # the per-step cull's
     if cull_layout is not None:
         all_slots = culling.slot_major(batch)  # (M, S)

@@ -7,12 +7,11 @@ same scenes, split over the devices).
 For each obstacle count: the runs of a random-clutter sweep (the bundled random sweep's
 density: 20 x 20 arena, radii 0.3 to 1, start and goal at least 10 apart) over a 4 x 4
 (sigma, w2) grid with their natural step budgets, as one chunk through
-``simulate_queue_sharded`` (as the sweep runs a chunk). ``useful``: the runs' own steps
-(sum of ``steps``) over the queue's time. Where the rest goes is estimated from the
+``simulate_queue_sharded`` as the sweep runs a chunk (its width kept to the end).
+``useful``: the runs' own steps (sum of ``steps``) over the queue's time. Where the rest goes is estimated from the
 queue's schedule replayed in NumPy from the runs' steps: lane steps after a run ended
 (idle until its lane's next refill, every ``refill_every`` steps) and in the chunk's tail
-(lanes without a run while the last ones finish, on the narrower queue the tail moves to);
-the rest is the refills' bookkeeping.
+(lanes without a run while the last ones finish); the rest is the refills' bookkeeping.
 
     python benchmarks/queue_rate.py [--runs 65536] [--obstacles 10 100]
 """
@@ -40,11 +39,10 @@ LANES = 4096
 REFILL = 8
 
 
-def schedule(steps: np.ndarray, lanes: int, devices: int, refill: int, tail: int = 0) -> dict:
+def schedule(steps: np.ndarray, lanes: int, devices: int, refill: int) -> dict:
     """Lane steps of the queue's schedule for runs taking ``steps`` (in run order, as the
     queue takes them), split over ``devices`` as the sharded queue splits them (contiguous
-    shares), each device's ``lanes`` lanes refilled every ``refill`` steps, and (``tail``
-    lanes, 0 for none) narrowed once every run has started and at most ``tail`` are left:
+    shares), each device's ``lanes`` lanes refilled every ``refill`` steps:
     {"lane_steps", "useful", "idle", "tail"}."""
     total = {"lane_steps": 0, "useful": int(steps.sum()), "idle": 0, "tail": 0}
     per = -(-len(steps) // devices)  # contiguous shares, as simulate_queue_sharded splits the runs
@@ -54,21 +52,13 @@ def schedule(steps: np.ndarray, lanes: int, devices: int, refill: int, tail: int
             continue
         B = min(lanes, len(share))
         heap = [(0, lane) for lane in range(B)]  # (block at which the lane is free, lane): refilled in lane order
-        starts, ends = [], []
+        end = 0
         for s in share:
             start, lane = heapq.heappop(heap)
             done = start + max(1, -(-int(s) // refill))  # a run is seen to end at the end of its last block
-            starts.append(start)
-            ends.append(done)
+            end = max(end, done)
             heapq.heappush(heap, (done, lane))
-        end, last_start = max(ends), max(starts)
-        ends = np.sort(np.array(ends))
-        narrow = end
-        if 0 < tail < B:  # the first block end from the last start on at which at most `tail` runs are left
-            left = len(ends) - np.searchsorted(ends, np.arange(last_start, end + 1), side="right")
-            at = np.nonzero(left <= tail)[0]
-            narrow = last_start + int(at[0]) if len(at) else end
-        lane_steps = (narrow * B + (end - narrow) * tail) * refill
+        lane_steps = end * refill * B
         busy_blocks = sum(max(1, -(-int(s) // refill)) for s in share)
         total["lane_steps"] += lane_steps
         total["idle"] += busy_blocks * refill - int(share.sum())  # within a run's last block
@@ -96,9 +86,9 @@ def main() -> None:
         culled = culling.choose_layout(sc.capacity, args.lanes) is not None  # the sweep runs culled chunks on one device
         if len(devices) > 1 and not culled:
             compiled = kernels.simulate_queue_sharded_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes,
-                                                                devices=devices).compile()
+                                                                devices=devices, tail=0).compile()
         else:
-            compiled = kernels.simulate_queue_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes).compile()
+            compiled = kernels.simulate_queue_jit.lower(batch, params, n, max_steps=MAX_STEPS, lanes=args.lanes, tail=0).compile()
             batch = jax.device_put(batch, devices[0])
         run = lambda: jax.block_until_ready(compiled(batch, params, n))  # noqa: E731
         steps = np.asarray(run().steps).reshape(-1)
@@ -108,9 +98,7 @@ def main() -> None:
         scan()
         scan_rate = len(sc) * MAX_STEPS / common.best_time(scan, 3)
         useful_rate = steps.sum() / seconds
-        widths = kernels.tail_widths(args.lanes)  # a queue culled in blocks keeps its width
-        tail = widths[1] if len(widths) > 1 and not culled else 0
-        replayed = schedule(steps, args.lanes, 1 if culled else len(devices), REFILL, tail)
+        replayed = schedule(steps, args.lanes, 1 if culled else len(devices), REFILL)
         lane_rate = replayed["lane_steps"] / seconds  # lane steps per second the queue ran at
         rows.append({
             "obstacles": M, "arena": args.arena, "culled": culled, "runs": len(steps), "mean_steps": round(float(steps.mean()), 1), "queue_s": round(seconds, 3),

@@ -114,11 +114,15 @@ class Kernel:
             if kind == "block":
                 lowered = kernels.simulate_block_grid_jit.lower(*args, max_steps=inputs.max_steps, trajectories=trajectories,
                                                                 devices=devices if len(devices) > 1 else None, cull=inputs.cull)
+            # The queue without a narrower tail: at a chunk's 4,096 lanes it gained about 3% for
+            # 0.9 s more compile time (kernels.TAIL_SHARE), which a sweep's compile-bound cold
+            # start would pay.
             elif len(devices) > 1:
                 lowered = kernels.simulate_queue_sharded_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes,
-                                                                   devices=devices, cull=inputs.cull)
+                                                                   devices=devices, cull=inputs.cull, tail=0)
             else:
-                lowered = kernels.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes, cull=inputs.cull)
+                lowered = kernels.simulate_queue_jit.lower(*args, max_steps=inputs.max_steps, lanes=self.lanes, cull=inputs.cull,
+                                                           tail=0)
             hits = compile_cache.counts()["hits"]
             self._compiled[key] = lowered.compile()
             # An executable JAX took from its own persistent cache serializes without all of its code (XLA CPU: it
