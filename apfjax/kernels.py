@@ -233,14 +233,13 @@ def _narrow(q: _Queue, width: int, N: int) -> _Queue:
     holding = q.run < N
     lane = jnp.nonzero(holding, size=width, fill_value=0)[0]
     kept = jnp.arange(width) < jnp.sum(holding.astype(jnp.int32))
-    take = lambda a: a[lane]  # noqa: E731
     return _Queue(
         run=jnp.where(kept, q.run[lane], N),
-        state=jax.tree.map(take, q.state),
-        scenario=jax.tree.map(take, q.scenario),
+        state=_take(q.state, lane),
+        scenario=_take(q.scenario, lane),
         slots=None if q.slots is None else jax.tree.map(lambda a: a[:, lane], q.slots),
-        params=jax.tree.map(take, q.params),
-        budget=take(q.budget),
+        params=_take(q.params, lane),
+        budget=q.budget[lane],
         next_run=q.next_run,
         out=q.out,
     )

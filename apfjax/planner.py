@@ -391,9 +391,7 @@ def _simulate_until_done(batch: ScenarioBatch, params: Params, *, max_steps: int
         return b + 1, jax.lax.fori_loop(0, T, lambda j, st: step(st, b * T + j, scenario, lane_params, budget), state)
 
     _, final = jax.lax.while_loop(going, block, (jnp.zeros((), jnp.int32), jax.vmap(init_state)(scenario, lane_params)))
-    metrics = jax.vmap(run_metrics)(final, scenario)
-    lead = (params.w2.shape[0], S) if grid else (S,)
-    return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), metrics), None
+    return _by_run(final, scenario, (params.w2.shape[0], S) if grid else (S,))
 
 
 def _simulate_choices_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, grid: bool, capacity: int):
@@ -414,13 +412,8 @@ def _simulate_choices_culled(batch: ScenarioBatch, params: Params, *, max_steps:
                                                                                   capacity))
 
     final, traces = jax.lax.scan(body, jax.vmap(init_state)(scenario, lane_params), jnp.arange(max_steps, dtype=jnp.int32))
-    metrics = jax.vmap(run_metrics)(final, scenario)
     per_step = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), traces)  # (lanes, max_steps, ...)
-    positions = jnp.concatenate([scenario.start[:, None, :], per_step.position], axis=1)
-    traces = StepTrace(position=positions, w2cur=per_step.w2cur, heading=per_step.heading)
-    lead = (params.w2.shape[0], S) if grid else (S,)
-    shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731
-    return jax.tree.map(shaped, metrics), jax.tree.map(shaped, traces)
+    return _by_run(final, scenario, (params.w2.shape[0], S) if grid else (S,), per_step)
 
 
 def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, trajectories: bool, grid: bool,
@@ -472,16 +465,24 @@ def _simulate_culled(batch: ScenarioBatch, params: Params, *, max_steps: int, tr
             return (b < blocks) & jnp.any((state.status == RUNNING) & (state.steps < budget))
 
         _, (final, _) = jax.lax.while_loop(going, lambda c: (c[0] + 1, block(c[1], c[0])[0]), (jnp.zeros((), jnp.int32), (state0, hint0)))
-    metrics = jax.vmap(run_metrics)(final, scenario)
     lead = (G, S) if grid else (S,)
-    shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731
     if not trajectories:
-        return jax.tree.map(shaped, metrics), None
+        return _by_run(final, scenario, lead)
     # (blocks, lanes, T, ...) -> (lanes, max_steps, ...)
     per_step = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1).reshape((a.shape[1], -1) + a.shape[3:])[:, :max_steps], traces)
+    return _by_run(final, scenario, lead, per_step)
+
+
+def _by_run(final: PlanState, scenario: ScenarioBatch, lead: tuple, per_step: StepTrace | None = None):
+    """(Metrics, StepTrace or None) with ``lead`` leading axes, (G, S) or (S,), from the
+    lanes' final states and scenarios ((G * S,) leaves) and their steps' traces, per_step:
+    (lanes, max_steps, ...) leaves (the positions after each step), or None."""
+    shaped = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731
+    metrics = jax.tree.map(shaped, jax.vmap(run_metrics)(final, scenario))
+    if per_step is None:
+        return metrics, None
     positions = jnp.concatenate([scenario.start[:, None, :], per_step.position], axis=1)
-    traces = StepTrace(position=positions, w2cur=per_step.w2cur, heading=per_step.heading)
-    return jax.tree.map(shaped, metrics), jax.tree.map(shaped, traces)
+    return metrics, jax.tree.map(shaped, StepTrace(position=positions, w2cur=per_step.w2cur, heading=per_step.heading))
 
 
 simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("max_steps", "trajectories", "grid", "devices", "cull"))
