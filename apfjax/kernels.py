@@ -422,7 +422,7 @@ def without_restore(params: Params) -> tuple[Params, jax.Array]:
     """``params`` with its static restore rule set to the default and the rule as a
     traced () bool (True: gradual): the form the sweep's programs take, so that both
     rules share one compiled program."""
-    return params.replace(restore=RESTORES[0]), jnp.asarray(params.restore == "gradual")
+    return params.replace(restore=RESTORES[0]), jax.device_put(np.bool_(params.restore == "gradual"))
 
 
 def replay(scenarios: Scenarios, points: list[dict], scenario_index: np.ndarray, grid_index: np.ndarray,

@@ -169,7 +169,7 @@ class Params:
         def cast(value):
             if isinstance(value, jax.Array):  # already on a device (or traced): cast there
                 return jax.numpy.broadcast_to(jax.numpy.asarray(value, dtype=dtype), shape)
-            return jax.numpy.asarray(np.broadcast_to(np.asarray(value, dtype=dtype), shape))  # on the host: nothing to compile
+            return jax.device_put(np.broadcast_to(np.asarray(value, dtype=dtype), shape))  # on the host: nothing to compile
 
         values = {name: cast(getattr(self, name)) for name in NUMERIC_FIELDS}
         return dataclasses.replace(self, **values)

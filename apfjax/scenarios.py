@@ -189,10 +189,10 @@ class Scenarios:
 
     def batch(self, dtype="float32") -> ScenarioBatch:
         """The arrays the core takes, cast to ``dtype`` (the mask stays bool)."""
-        import jax.numpy as jnp
+        import jax
 
-        def f(a):  # cast on the host: a device-side cast would compile a program per array
-            return jnp.asarray(np.asarray(a, dtype=dtype))
+        def f(a):  # cast on the host and copied over: jnp.asarray would compile a program per array shape
+            return jax.device_put(np.asarray(a, dtype=dtype))
 
         return ScenarioBatch(
             start=f(self.start),
@@ -201,7 +201,7 @@ class Scenarios:
             obstacle_xy=f(self.obstacle_xy),
             obstacle_radius=f(self.obstacle_radius),
             obstacle_influence=f(self.obstacle_influence),
-            obstacle_mask=jnp.asarray(self.obstacle_mask, dtype=bool),
+            obstacle_mask=jax.device_put(np.asarray(self.obstacle_mask, dtype=bool)),
         )
 
 

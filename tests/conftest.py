@@ -42,7 +42,9 @@ def pytest_unconfigure(config):
         os._exit(status)
 
 
-TOGETHER = {"tests/test_ray_security.py": "tests/test_ray.py"}  # modules one worker runs (each starts local Ray instances)
+# Modules one worker runs: each starts local Ray instances; both read the bundled
+# sensitivity sweep's run (the shared_cli fixture, one a worker).
+TOGETHER = {"tests/test_ray_security.py": "tests/test_ray.py", "tests/test_report_browser.py": "tests/test_docs.py"}
 
 
 @pytest.hookimpl(optionalhook=True)
@@ -67,6 +69,25 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+@pytest.fixture(scope="session")
+def shared_cli(tmp_path_factory):
+    """``shared_cli(*args)``: tests/helpers.cli run from the repository's root once a
+    session for each ``args``, ``{out}`` in an argument replaced by a folder of its own:
+    (that folder, the finished process). For the long runs that several tests read (a
+    test may add to the folder what the command line adds, never change what others read)."""
+    from tests.helpers import ROOT, cli
+
+    done = {}
+
+    def run(*args: str):
+        if args not in done:
+            out = tmp_path_factory.mktemp("shared") / "out"
+            done[args] = out, cli(*(a.replace("{out}", str(out)) for a in args), cwd=ROOT)
+        return done[args]
+
+    return run
 
 
 def make_random_records(n: int, seed: int, max_obstacles: int = 8) -> list[dict]:

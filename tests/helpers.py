@@ -3,6 +3,9 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent  # the repository
 
 # 16 scenarios x 20 grid points (adaptive: sigma x w2 x lam; traditional: lam), about 10 s from the command line.
 SMALL = """

@@ -20,14 +20,15 @@ import pytest
 from apfjax import compile_cache
 from tests.helpers import TINY, cli, tables_equal
 
-# Two kernel programs (one per variant): two kept executables, and two JAX entries of kernels, to swap.
-TWO_KERNELS = """
-name = "two"
+# Three kernel programs (one per heading count): three kept executables, and three JAX entries
+# of kernels, to swap two and damage one of each.
+THREE_KERNELS = """
+name = "three"
 max_steps = 60
 [[scenarios]]
 generator = "paper"
 [grid]
-variant = ["adaptive", "traditional"]
+K = [120, 90, 60]
 lam = [0.2, 0.3]
 """
 
@@ -346,36 +347,34 @@ def test_a_path_the_system_cannot_use_is_refused_not_raised(tmp_path):
 
 @pytest.mark.slow
 def test_swapped_and_damaged_entries_are_replaced_once(tmp_path):
-    """Two kept executables swapped, and two JAX entries of kernels (their checks too), and
-    two of small programs; one of each kind damaged: the next sweep says so in one line,
-    compiles those programs again and replaces them; the one after is silent and compiles
-    nothing; every table is the table of a sweep without the cache."""
+    """Two kept executables swapped and one damaged, and two JAX entries of kernels swapped
+    (their checks too) and one damaged: the next sweep says so in one line, compiles those
+    programs again and replaces them; the one after is silent and compiles nothing; every
+    table is the table of a sweep without the cache."""
     cache = tmp_path / "cache"
-    first, _ = _sweep(tmp_path, tmp_path / "a", cache, sweep=TWO_KERNELS)
+    first, _ = _sweep(tmp_path, tmp_path / "a", cache, sweep=THREE_KERNELS)
     folder = Path(first["compile_cache"]["folder"])
     kept = sorted(folder.glob("apfjax-executable-*.bin"))
     kernels = sorted(folder.glob("jit_simulate_block_grid-*-cache"))
-    small = sorted(folder.glob("jit_stage-*-cache"))
-    assert len(kept) == 2 and len(kernels) == 2 and len(small) >= 3
-    assert first["compile_cache"]["programs_written"] == len(kernels) + len(small)
-    _swap(*kept)
-    _swap(*kernels)
-    checks = [k.with_name(k.name.replace("-cache", "-check")) for k in kernels]
+    others = [e for e in folder.glob("*-cache") if e not in kernels]  # JAX entries of small programs, if any
+    assert len(kept) == 3 and len(kernels) == 3
+    assert first["compile_cache"]["programs_written"] == len(kernels) + len(others)
+    _swap(kept[0], kept[1])
+    _swap(kernels[0], kernels[1])
+    checks = [k.with_name(k.name.replace("-cache", "-check")) for k in kernels[:2]]
     if all(c.exists() for c in checks):
         _swap(*checks)  # a check moved with its entry does not vouch for it: it is keyed by the name
-    _swap(small[0], small[1])
-    _flip_a_byte(kept[0])
-    _flip_a_byte(small[2])
-    off, _ = _sweep(tmp_path, tmp_path / "off", cache, "--no-compile-cache", sweep=TWO_KERNELS)
-    repaired, done = _sweep(tmp_path, tmp_path / "b", cache, sweep=TWO_KERNELS)
+    _flip_a_byte(kept[2])
+    _flip_a_byte(kernels[2])
+    off, _ = _sweep(tmp_path, tmp_path / "off", cache, "--no-compile-cache", sweep=THREE_KERNELS)
+    repaired, done = _sweep(tmp_path, tmp_path / "b", cache, sweep=THREE_KERNELS)
     lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("apfjax: the compile cache in ") and "compiled again and replaced" in lines[0], done.stderr
-    assert repaired["compile_cache"]["programs_written"] == 5  # two kernels, three small programs
-    assert repaired["compile_cache"]["programs_loaded"] == len(small) - 3
-    again, done = _sweep(tmp_path, tmp_path / "c", cache, sweep=TWO_KERNELS)
+    assert repaired["compile_cache"]["programs_written"] == 3  # the three kernels
+    again, done = _sweep(tmp_path, tmp_path / "c", cache, sweep=THREE_KERNELS)
     assert done.stderr.strip() == ""
     assert again["compile_cache"]["programs_written"] == 0
-    assert again["compile_cache"]["programs_loaded"] == len(kept) + len(small)  # the kernels as kept executables
+    assert again["compile_cache"]["programs_loaded"] == len(kept) + len(others)  # the kernels as kept executables
     for name in ("a", "b", "c"):
         assert tables_equal(pq.read_table(tmp_path / "off" / "results.parquet"), pq.read_table(tmp_path / name / "results.parquet")), name
 
@@ -391,7 +390,9 @@ def test_swapped_entries_are_replaced_once_for_jaxs_own_reader(tmp_path):
         if sys.argv[1] == "on":
             apfjax.enable_compilation_cache({str(tmp_path / 'c')!r})
         r = apfjax.rollout(apfjax.paper_cases(), apfjax.Params(), max_steps=50)
-        print(r.status.tolist(), r.path_length.tolist())
+        import jax, numpy as np  # and two small programs of the user's own
+        small = [jax.jit(f)(np.arange(3.0, dtype=np.float32)).tolist() for f in (lambda x: x * 3, lambda x: x - 1)]
+        print(r.status.tolist(), r.path_length.tolist(), small)
     """)
 
     def run(setting):

@@ -160,18 +160,20 @@ def test_the_quickstart_prints_what_it_quotes(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_sensitivity_example_prints_what_it_quotes(tmp_path):
+def test_the_sensitivity_example_prints_what_it_quotes(shared_cli):
     """The README's sensitivity example run as written (from the repository's root, into a
-    temporary runs folder): every line it quotes is a line the commands printed."""
+    temporary runs folder): every line it quotes is a line the commands printed. (Its
+    sweep is run once a session: tests/test_report_browser.py opens its report.)"""
     text = section(README.read_text(), "Which parameter matters?")
     blocks = fenced_blocks(text)
     shell = [c for lang, body in blocks if lang == "bash" for c in commands(body)]
     quoted = [line for lang, body in blocks if lang in ("", "text") for line in body.splitlines()]
-    assert len(shell) == 2 and quoted
-    printed = set()
-    for command in shell:
-        args = [a.replace("runs/s", str(tmp_path / "s")) for a in shlex.split(command)[1:]]
-        done = cli(*args, cwd=ROOT)
+    assert len(shell) == 2 and quoted and shell[0].startswith("apfjax sweep ") and " runs/s" in shell[0]
+    out, done = shared_cli(*(a.replace("runs/s", "{out}") for a in shlex.split(shell[0])[1:]))
+    assert done.returncode == 0, (shell[0], done.stderr)
+    printed = {line.rstrip() for line in done.stdout.splitlines()}
+    for command in shell[1:]:
+        done = cli(*(a.replace("runs/s", str(out)) for a in shlex.split(command)[1:]), cwd=ROOT)
         assert done.returncode == 0, (command, done.stderr)
         printed |= {line.rstrip() for line in done.stdout.splitlines()}
     for line in quoted:

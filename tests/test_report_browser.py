@@ -280,12 +280,15 @@ def drawn_without_a_message(browser, report, check=None) -> list[str]:
 
 
 @pytest.mark.parametrize("name", ["paper", "traps", "random", "sensitivity"])
-def test_no_console_message_on_a_bundled_sweep(browser, tmp_path, name):
+def test_no_console_message_on_a_bundled_sweep(browser, tmp_path, name, shared_cli):
     from apfjax.sweep.bundled import bundled_sweep
     from tests.helpers import cli
 
-    out = tmp_path / name
-    done = cli("sweep", str(bundled_sweep(name)), "--out", str(out), "--trajectories", "1", "--quiet")
+    if name == "sensitivity":  # as the README runs it (tests/test_docs.py), once a session
+        out, done = shared_cli("sweep", "sweeps/sensitivity.toml", "--out", "{out}")
+    else:
+        out = tmp_path / name
+        done = cli("sweep", str(bundled_sweep(name)), "--out", str(out), "--trajectories", "1", "--quiet")
     assert done.returncode == 0, done.stderr
     assert drawn_without_a_message(browser, out / "report.html") == []
     if name == "sensitivity":  # the design's binned maps above; its indices added to the page by apfjax sensitivity

@@ -19,7 +19,6 @@ from __future__ import annotations
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from apfjax import compile_cache, culling, kernels
@@ -64,9 +63,9 @@ class Kernel:
     def arguments(self, inputs: ChunkInputs, n_runs: int, kind: str):
         """The program's arguments: (batch, params, n_runs[, first_run], gradual)."""
         params, gradual = kernels.without_restore(inputs.params)
-        args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jnp.asarray(np.int32(n_runs)))
+        args = (inputs.scenarios.batch(inputs.dtype), params.as_arrays(inputs.dtype), jax.device_put(np.int32(n_runs)))
         if kind == "queue" and len(self.devices(inputs)) == 1:
-            args += (jnp.asarray(np.int32(0)),)  # first_run
+            args += (jax.device_put(np.int32(0)),)  # first_run
         return (*args, gradual)
 
     def devices(self, inputs: ChunkInputs) -> tuple:
