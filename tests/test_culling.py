@@ -254,6 +254,7 @@ def test_a_hint_keeps_every_slot_kept_without_one(point, dtype):
         assert near(moved, last).sum() <= 1.5 * without.sum()  # the last block's slots are a close hint
 
 
+@pytest.mark.slow
 def test_the_next_hint_holds_the_minima_of_a_respilled_lane():
     """advance's next hint: a lane within its capacity keeps its near slots (and no more);
     for a lane respilled past its capacity, the two slots that attain the near rule's

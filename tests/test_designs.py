@@ -211,6 +211,7 @@ def test_bad_designs_are_one_line_exit_2_and_write_nothing(tmp_path, body, key, 
     assert not out.exists()
 
 
+@pytest.mark.slow  # the command line, and a sweep from it
 def test_sensitivity_refuses_what_it_cannot_analyse(design_run, small_run, tmp_path):
     _, out = design_run
     _, grid_out, _ = small_run

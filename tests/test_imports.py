@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import apfjax
 
 PACKAGE = Path(apfjax.__file__).resolve().parent
@@ -58,6 +60,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow  # a fresh interpreter for every module
 def test_every_module_imports_alone_and_only_the_sweep_imports_its_runner():
     names = sorted(modules())
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}

@@ -179,7 +179,7 @@ def test_first_argmin_is_numpys_argmin_with_ties_and_infinities():
     np.testing.assert_array_equal(got, np.argmin(u, axis=1))
 
 
-@pytest.mark.parametrize("variant", ["adaptive", "traditional"])
+@pytest.mark.parametrize("variant", ["adaptive", pytest.param("traditional", marks=pytest.mark.slow)])
 def test_metrics_only_rollout_ends_early_with_the_same_results(scenarios, variant):
     """Without trajectories the rollout stops once every run has ended (a while loop of
     blocks of steps, not a scan of max_steps): the same metrics, bit for bit in float64,

@@ -78,6 +78,7 @@ def test_capacity_rule():
     assert choice.step_capacity(10, traditional) is None
 
 
+@pytest.mark.slow  # sixteen compiled programs
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_programs_culled_per_step_give_the_same_results(dtype, monkeypatch):
     """The every-lane metrics program, the rollout with trajectories, the work queue and the
