@@ -42,9 +42,10 @@ def pytest_unconfigure(config):
         os._exit(status)
 
 
-# Modules one worker runs: each starts local Ray instances; both read the bundled
-# sensitivity sweep's run (the shared_cli fixture, one a worker).
-TOGETHER = {"tests/test_ray_security.py": "tests/test_ray.py", "tests/test_report_browser.py": "tests/test_docs.py"}
+# Modules one worker runs: each starts local Ray instances; they read the runs of bundled
+# sweeps that the shared_cli fixture makes once a worker (sensitivity, traps).
+TOGETHER = {"tests/test_ray_security.py": "tests/test_ray.py", "tests/test_report_browser.py": "tests/test_docs.py",
+            "tests/test_sweep.py": "tests/test_docs.py"}
 
 
 @pytest.hookimpl(optionalhook=True)

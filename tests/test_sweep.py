@@ -391,15 +391,18 @@ def test_paper_sweep_counts_in_float64(tmp_path):
     assert "float64, `--x64`, near-ties go the other way at a few points: 9 and 0, 32\n  and 29" in method
 
 
-def test_documented_best_against_best_on_the_bundled_traps(tmp_path):
-    """The --best example of docs/comparing.md, as the tool prints it (float32, the sweep's dtype)."""
+def test_documented_best_against_best_on_the_bundled_traps(shared_cli):
+    """The --best example of docs/comparing.md, as the tool prints it (float32, the sweep's
+    dtype), on the bundled traps sweep run from the command line (once a session:
+    tests/test_report_browser.py opens its report)."""
     from apfjax.compare.statistics import compare
     from apfjax.compare.text import format_report
+    from tests.test_report_browser import TRAPS_RUN
 
-    spec = load_sweep(bundled_sweep("traps"))
-    assert spec.dtype == "float32"
-    outcome = run_sweep(spec, tmp_path / "traps", progress=False, report=False)
-    comparison = compare([outcome.out], axis="variant", best="reached")
+    assert load_sweep(bundled_sweep("traps")).dtype == "float32"
+    out, done = shared_cli(*TRAPS_RUN)
+    assert done.returncode == 0, done.stderr
+    comparison = compare([out], axis="variant", best="reached")
     printed = format_report(comparison).splitlines()
     page = (Path(__file__).resolve().parents[1] / "docs" / "comparing.md").read_text()
     quoted = [line for line in printed if line.startswith(("best by", "  A chose", "  B chose", "n  ", "300 "))]
