@@ -151,7 +151,6 @@ def non_finite(metrics: dict[str, np.ndarray]) -> str | None:
 
 
 COLUMN_TYPES = {"code": pa.string(), "count": pa.int32(), "real": pa.float64()}  # a metric's kind -> its column
-NUMPY_TYPES = {"count": np.int32, "real": np.float64}  # (pyarrow's to_pandas_dtype would import pandas: 0.7 s)
 METRIC_TYPES = {name: COLUMN_TYPES[kind] for name, kind in METRIC_KINDS.items()}  # in apfjax.metrics.Metrics order
 
 
@@ -166,5 +165,5 @@ def metrics_table(metrics: dict[str, np.ndarray]) -> pa.Table:
         if METRIC_KINDS[name] == "code":
             cols[name] = pa.array(names[metrics[name]], typ)
         else:
-            cols[name] = pa.array(np.asarray(metrics[name]).astype(NUMPY_TYPES[METRIC_KINDS[name]]), typ)
+            cols[name] = pa.array(np.asarray(metrics[name]).astype(typ.to_pandas_dtype()), typ)
     return pa.table(cols)
