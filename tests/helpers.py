@@ -7,6 +7,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 
+# The conftest shared_cli fixture's arguments for runs of bundled sweeps that several tests read:
+# the README's sensitivity example (tests/test_docs.py derives it from the README) and the traps.
+SENSITIVITY_RUN = ("sweep", "sweeps/sensitivity.toml", "--out", "{out}")
+TRAPS_RUN = ("sweep", "sweeps/traps.toml", "--out", "{out}", "--trajectories", "1", "--quiet")
+
 # 16 scenarios x 20 grid points (adaptive: sigma x w2 x lam; traditional: lam), about 10 s from the command line.
 SMALL = """
 name = "small"

@@ -7,13 +7,11 @@ import re
 import shlex
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-from tests.helpers import cli
+from tests.helpers import ROOT, cli
 
-ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 CI = ROOT / ".ci" / "run"
 QUICKSTART = ROOT / "docs" / "quickstart.md"

@@ -3,16 +3,15 @@ of the paper's cases (docs/commands.md) is run as it is written, and the perform
 culling table and figures are those of the recorded benchmark result."""
 
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import apfjax
+from tests.helpers import ROOT
 
 pytestmark = pytest.mark.slow  # subprocesses, sweeps or many compiles: left out of the quick loop (-m "not slow")
 
-ROOT = Path(__file__).resolve().parent.parent
 COMMANDS = ROOT / "docs" / "commands.md"
 
 

@@ -259,9 +259,6 @@ sigma = [0.5, 2.0]
 """
 
 
-TRAPS_RUN = ("sweep", "sweeps/traps.toml", "--out", "{out}", "--trajectories", "1", "--quiet")  # shared_cli's arguments
-
-
 def drawn_without_a_message(browser, report, check=None) -> list[str]:
     """The console messages and page errors of ``report`` opened in Chromium (it must finish
     drawing, every heatmap at least 300 px wide; ``check(page)``: more, before it closes)."""
@@ -285,10 +282,10 @@ def drawn_without_a_message(browser, report, check=None) -> list[str]:
 @pytest.mark.parametrize("name", ["paper", "traps", "random", "sensitivity"])
 def test_no_console_message_on_a_bundled_sweep(browser, tmp_path, name, shared_cli):
     from apfjax.sweep.bundled import bundled_sweep
-    from tests.helpers import cli
+    from tests.helpers import SENSITIVITY_RUN, TRAPS_RUN, cli
 
     if name == "sensitivity":  # as the README runs it (tests/test_docs.py), once a session
-        out, done = shared_cli("sweep", "sweeps/sensitivity.toml", "--out", "{out}")
+        out, done = shared_cli(*SENSITIVITY_RUN)
     elif name == "traps":  # once a session (tests/test_sweep.py compares its variants)
         out, done = shared_cli(*TRAPS_RUN)
     else:

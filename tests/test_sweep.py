@@ -397,7 +397,7 @@ def test_documented_best_against_best_on_the_bundled_traps(shared_cli):
     tests/test_report_browser.py opens its report)."""
     from apfjax.compare.statistics import compare
     from apfjax.compare.text import format_report
-    from tests.test_report_browser import TRAPS_RUN
+    from tests.helpers import TRAPS_RUN
 
     assert load_sweep(bundled_sweep("traps")).dtype == "float32"
     out, done = shared_cli(*TRAPS_RUN)
