@@ -508,7 +508,7 @@ def potential_picture(scenarios: Scenarios, index: int, params: Params, resoluti
     percentile so that the obstacle peaks do not flatten the rest, as in the paper's
     figures.
     """
-    import jax.numpy as jnp
+    import jax
     from matplotlib import colormaps
 
     from apfjax import potentials
@@ -522,13 +522,14 @@ def potential_picture(scenarios: Scenarios, index: int, params: Params, resoluti
     ys = np.linspace(lo[1], hi[1], resolution)
     X, Y = np.meshgrid(xs, ys)
     grid = np.column_stack([X.ravel(), Y.ravel()])
+    f32 = lambda a: jax.device_put(np.asarray(a, np.float32))  # noqa: E731  (cast on the host, as Scenarios.batch)
     scenario = ScenarioBatch(  # one scenario, float32 (the robot radius a Python float, as it always was here)
-        start=jnp.asarray(scenarios.start[index], jnp.float32), goal=jnp.asarray(scenarios.goal[index], jnp.float32),
-        robot_radius=float(scenarios.robot_radius[index]), obstacle_xy=jnp.asarray(scenarios.obstacle_xy[index], jnp.float32),
-        obstacle_radius=jnp.asarray(scenarios.obstacle_radius[index], jnp.float32),
-        obstacle_influence=jnp.asarray(scenarios.obstacle_influence[index], jnp.float32), obstacle_mask=jnp.asarray(m),
+        start=f32(scenarios.start[index]), goal=f32(scenarios.goal[index]),
+        robot_radius=float(scenarios.robot_radius[index]), obstacle_xy=f32(scenarios.obstacle_xy[index]),
+        obstacle_radius=f32(scenarios.obstacle_radius[index]),
+        obstacle_influence=f32(scenarios.obstacle_influence[index]), obstacle_mask=jax.device_put(m),
     )
-    u = np.asarray(potentials.field(jnp.asarray(grid, jnp.float32), scenario, params, float(params.w2)))
+    u = np.asarray(potentials.field(f32(grid), scenario, params, float(params.w2)))
     cap = float(np.percentile(u, 90))
     z = np.minimum(u, cap)
     unit = (z - z.min()) / max(z.max() - z.min(), 1e-12)
