@@ -36,11 +36,12 @@ def queue_lanes(runs: int) -> int | None:
     them (a power of two, 64 to 4,096), or None below :data:`QUEUE_RUNS` (every run in a
     lane of its own). The queue refills a finished run's lane with a waiting run, so a run
     that ends early stops costing work. Measured on 2 cores (AMD EPYC with AVX-512,
-    float32, 4,096 scenes, 2,048 runs a device): at 10 obstacles 1.5x the every-lane
-    program over 100 steps and 4.3x over 500 (runs take a mean of 114 steps); 128 and 256
-    lanes a device were fastest (64: 0.89x over 100 steps, 512: 0.92x over 500). Earlier,
-    on an AMD EPYC without AVX-512: within 10% of the every-lane program where most runs
-    use every step (100 dense obstacles, 100 steps)."""
+    float32, 4,096 scenes, 2,048 runs a device, benchmarks/contenders.py's scenes): over
+    500 steps 3.3x the every-lane program at 10 obstacles and 1.75x at 100 in a 63 x 63
+    arena; over 100 steps 1.06x at 10, 2.7x in dense clutter (100 in 20 x 20), but 0.73x
+    at 100 in 63 x 63 and 0.59x at 1,000 in 100 x 100, where most runs use every step and
+    the queue's short blocks pay their fixed work more often. 128 and 256 lanes a device
+    were fastest (512 and 1,024 slower at every size measured)."""
     if runs < QUEUE_RUNS:
         return None
     return int(min(4096, max(64, 1 << ((runs // 16).bit_length() - 1))))

@@ -244,6 +244,40 @@ def numba_baseline(results: Path = RESULTS) -> str:
                          + grid(columns, rows), r)
 
 
+# ------------------------------------------------------------------ benchmark 10: every contender
+
+
+def contenders_table(result: dict) -> str:
+    """Every implementation's rate at each scene setting, from a result of
+    ``benchmarks/contenders.py`` (``results/contenders.json``); what ``--markdown`` prints."""
+    labels = list(dict.fromkeys(r["scenes"] for r in result["rows"]))
+    names = list(dict.fromkeys(r["implementation"] for r in result["rows"]))
+    at = {(r["implementation"], r["scenes"]): r for r in result["rows"]}
+    rows = []
+    for name in names:
+        cells = [f"{_rate(at[name, s]['steps_per_s'])} ({_times(at[name, s]['x_rollout'])})" if (name, s) in at else "-" for s in labels]
+        agree = [at[name, s]["outcomes_equal"] for s in labels if (name, s) in at and at[name, s]["outcomes_equal"] is not None]
+        span = "-" if not agree else f"{min(agree):.0%}" if f"{min(agree):.0%}" == f"{max(agree):.0%}" else f"{min(agree):.0%} to {max(agree):.0%}"
+        rows.append([name, *cells, span])
+    return grid(["implementation", *labels, "outcomes = apfjax.rollout's"], rows)
+
+
+def _rate(v: float) -> str:
+    """M/s to 3 significant digits (the NumPy loop runs at thousandths of apfjax's rate)."""
+    return f"{v / 1e6:.2f}" if v >= 1e6 else f"{v / 1e6:.3g}"
+
+
+def _times(x: float) -> str:
+    return f"{x:.2f}x" if x >= 0.1 else f"{x:.2g}x"
+
+
+def contenders(results: Path = RESULTS) -> str:
+    r = load("contenders", results)
+    return _with_machine(f"M scenario-steps/s (and times `apfjax.rollout`), {r['scenarios']:,} scenes, at most {r['steps']} steps "
+                         f"a run, best of {r['repeats']}; outcomes (status and steps) compared on the first {r['check_scenarios']} "
+                         "scenes of each setting.\n\n" + contenders_table(r), r)
+
+
 # ------------------------------------------------------------------ the shortest-path reference
 
 
@@ -266,5 +300,5 @@ TABLES = {
     "scaling_obstacles": scaling_obstacles, "scaling_steps": scaling_steps, "scaling_grid": scaling_grid,
     "end_to_end": end_to_end, "end_to_end_startup": end_to_end_startup, "report_page": report_page,
     "rollout_devices": rollout_devices, "queue_rate": queue_rate, "culling": culling, "culling_summary": culling_summary,
-    "numba_baseline": numba_baseline, "shortest_paths": shortest_paths,
+    "numba_baseline": numba_baseline, "shortest_paths": shortest_paths, "contenders": contenders,
 }

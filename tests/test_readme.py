@@ -95,3 +95,25 @@ def test_the_culling_table_is_the_recorded_culling_benchmark():
     assert f"100 obstacles run at {result['ratio_100']:.0%} of the 10-obstacle rate" in text
     assert f"1,000 obstacles at {result['ratio_1000']:.0%}" in text
     assert f"is **{result['x_careful']:.1f}x** the best batched NumPy" in text
+
+
+def test_the_side_by_side_table_is_the_recorded_contenders_benchmark():
+    """The performance page's table of every implementation is what benchmarks/contenders.py
+    prints from the result it recorded: every contender at 10, 100 and 1,000 obstacles."""
+    import importlib.util
+    import json
+    import subprocess
+    import sys
+
+    table = subprocess.run([sys.executable, "benchmarks/contenders.py", "--markdown"], cwd=ROOT, capture_output=True,
+                           text=True, check=True).stdout.strip()
+    spec = importlib.util.spec_from_file_location("docs_hooks", ROOT / "docs" / "hooks.py")
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    assert table and table in hooks.render((ROOT / "docs" / "performance.md").read_text())
+    result = json.loads((ROOT / "benchmarks" / "results" / "contenders.json").read_text())
+    assert {r["obstacles"] for r in result["rows"]} == {10, 100, 1000}
+    names = {r["implementation"] for r in result["rows"]}
+    assert {"apfjax.rollout", "Numba, cull + fast exp", "NumPy, careful batched", "NumPy loop, float64"} <= names
+    for r in result["rows"]:
+        assert r["steps_per_s"] > 0 and (r["outcomes_equal"] is None or r["outcomes_equal"] >= 0.9), r
