@@ -47,6 +47,39 @@ def queue_lanes(runs: int) -> int | None:
     return int(min(4096, max(64, 1 << ((runs // 16).bit_length() - 1))))
 
 
+# A metrics-only rollout runs every run in a lane of its own, not the work queue, when at
+# least this share of its runs cannot reach the goal within their step budget (each step
+# moves lam): those end by a collision or at the budget, all together, so the queue has
+# little to refill, and its many short blocks cost more than the every-lane program's few.
+# Measured on 2 cores (AMD EPYC with AVX-512, float32, 4,096 scenes, benchmarks/
+# contenders.py, results/contenders.json's "budgets"), the every-lane program against the
+# queue, with the share: 1.19x at 100 obstacles in a 63 x 63 arena over 100 steps (0.84),
+# 1.14x over 200 (0.37), 0.82x over 300 (0.04); 1.47x at 1,000 in 100 x 100 over 100 steps
+# (0.93), 1.17x over 200 (0.68), 0.94x over 300 (0.39; 1.16x in an earlier run); 0.89x and
+# 1.02x over 100 steps at 10 obstacles in 20 x 20 and in dense clutter (0.06).
+UNREACHABLE_SHARE = 0.25
+
+
+def unreachable(scenarios: Scenarios, params: Params, max_steps: int) -> np.ndarray:
+    """(G, S) bool (G = 1 without a grid): the runs that cannot come within
+    ``goal_ratio * lam`` of their goal in their step budget
+    (:func:`apfjax.planner.step_budget`), as each step moves ``lam``:
+    ``budget < |goal - start| / lam - goal_ratio``. On the host, in float64, from
+    ``params``' scalars or ``(G,)`` axes."""
+    dist = np.hypot(*(np.asarray(scenarios.goal, np.float64) - np.asarray(scenarios.start, np.float64)).T)  # (S,)
+    field = lambda name: np.asarray(getattr(params, name), np.float64).reshape(-1, 1)  # noqa: E731  (G or 1, 1)
+    lam, ratio, goal = field("lam"), field("budget_ratio"), field("goal_ratio")
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        ideal = dist / lam  # (G, S)
+        return np.minimum(np.ceil(ratio * ideal), max_steps) < ideal - goal
+
+
+def unreachable_share(scenarios: Scenarios, params: Params, max_steps: int) -> float:
+    """The share of the runs that :func:`unreachable` finds (0 with none)."""
+    runs = unreachable(scenarios, params, max_steps)
+    return float(np.mean(runs)) if runs.size else 0.0
+
+
 SOURCE = "rollout"  # the errors' source: rollout: ARGUMENT[: FIELD]: what is wrong
 DTYPES = ("float32", "float64")
 
@@ -112,7 +145,9 @@ def rollout(
         trajectories: keep positions / w2cur / headings (``False``: metrics only, which
             needs far less memory and, from :data:`QUEUE_RUNS` runs a device, runs as a
             work queue that gives a finished run's lane to a waiting run:
-            :func:`queue_lanes`; the same metrics, bit for bit in float64 on one device).
+            :func:`queue_lanes`; the same metrics, bit for bit in float64 on one device;
+            not when :data:`UNREACHABLE_SHARE` of the runs cannot reach their goal within
+            their budget: :func:`unreachable_share`).
         cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 20
             obstacle slots, keeping as many near slots a lane as 95% of the runs have at
             their start: :func:`apfjax.culling.measured_cull`), ``0`` (never) or a near-slot capacity; float64 results are
@@ -144,6 +179,8 @@ def rollout(
     split = len(devices) > 1 and S > 1  # every device takes a share of the scenarios
     G = params.grid_size if grid else 1
     lanes = None if trajectories else queue_lanes(-(-G * S // len(devices)))
+    if lanes is not None and unreachable_share(scenarios, params, max_steps) >= UNREACHABLE_SHARE:
+        lanes = None  # every run ends by a collision or at its budget: nothing to refill
     with jax.enable_x64(dtype == "float64"):
         batch = scenarios.batch(dtype)
         if lanes is not None:

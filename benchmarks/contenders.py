@@ -19,6 +19,10 @@ most 100 steps a run (the budget never ends one), rate = the workload's scenario
   the per-scenario loop in float64 (``common.numpy_loop``, a port of the paper's code),
   which ends each run at its end, on 32 scenes over all 100 steps.
 
+Then apfjax's two programs, the work queue and every lane, over budgets of 100 to 500
+steps, with the share of runs that cannot reach their goal in them (from which
+``apfjax.rollout`` takes the every-lane program).
+
 Before timing, each contender's outcomes (status and steps of every run) are compared
 with ``apfjax.rollout``'s on the first scenes (float32; the loop against float64).
 
@@ -44,6 +48,7 @@ from results_tables import contenders_table  # noqa: E402
 from throughput import PARAMS, apfjax_runner  # noqa: E402
 
 import apfjax  # noqa: E402
+from apfjax import rollouts  # noqa: E402
 
 SETTINGS = ((10, 20.0, "10 in 20 x 20"), (100, 63.2, "100 in 63 x 63"), (1000, 100.0, "1,000 in 100 x 100"),
             (100, 20.0, "100 in 20 x 20 (dense)"))
@@ -63,6 +68,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--check-scenarios", type=int, default=64)
+    ap.add_argument("--budgets", type=int, nargs="*", default=[100, 200, 300, 500],
+                    help="step budgets at which apfjax's two programs are compared")
     ap.add_argument("--quick", action="store_true", help="512 scenes, 40 steps, 2 repeats (a smoke run)")
     ap.add_argument("--markdown", action="store_true", help="print the performance page's table from results/contenders.json, run nothing")
     args = ap.parse_args()
@@ -70,7 +77,7 @@ def main() -> None:
         print(contenders_table(json.loads((common.RESULTS / "contenders.json").read_text())))
         return
     if args.quick:
-        args.scenarios, args.steps, args.repeats, args.check_scenarios = 512, 40, 2, 16
+        args.scenarios, args.steps, args.repeats, args.check_scenarios, args.budgets = 512, 40, 2, 16, [40, 80]
     try:
         import numba_baseline
     except ImportError:
@@ -126,7 +133,27 @@ def main() -> None:
             rows.append(row)
             print(f"{label}: {name}: {rate[name] / 1e6:.3f} M/s ({row['x_rollout']:.2f}x apfjax.rollout)"
                   + ("" if agree is None else f", outcomes equal on {agree:.0%}"), flush=True)
-    result = {"scenarios": n, "steps": steps, "repeats": args.repeats, "check_scenarios": args.check_scenarios, "rows": rows}
+    # apfjax's two programs over longer budgets, with the share of runs that cannot reach
+    # their goal in them (apfjax.rollout takes the every-lane program from UNREACHABLE_SHARE).
+    point = apfjax.Params(**PARAMS, budget_ratio=1e6)
+    budget_rows = []
+    for M, arena, label in SETTINGS:
+        sc = scenes(n, M, arena, seed=20 + M + int(arena))
+        for k in args.budgets:
+            queue, _ = apfjax_runner(sc, k, queue=True)
+            every, _ = apfjax_runner(sc, k, every_lane=True)
+            t = {"queue": math.inf, "every": math.inf}
+            for _ in range(args.repeats):
+                for name, call in (("queue", queue), ("every", every)):
+                    t[name] = min(t[name], common.best_time(call, 1))
+            row = {"scenes": label, "steps": k, "unreachable_share": rollouts.unreachable_share(sc, point, k),
+                   "queue_steps_per_s": n * k / t["queue"], "every_lane_steps_per_s": n * k / t["every"],
+                   "every_lane_x_queue": t["queue"] / t["every"]}
+            budget_rows.append(row)
+            print(f"{label}, {k} steps: every lane {row['every_lane_x_queue']:.2f}x the queue "
+                  f"({row['unreachable_share']:.0%} of the runs cannot reach their goal)", flush=True)
+    result = {"scenarios": n, "steps": steps, "repeats": args.repeats, "check_scenarios": args.check_scenarios, "rows": rows,
+              "budgets": budget_rows, "unreachable_share_threshold": rollouts.UNREACHABLE_SHARE}
     print()
     print(contenders_table(result))
     path = common.write("contenders", result)

@@ -262,6 +262,18 @@ def contenders_table(result: dict) -> str:
     return grid(["implementation", *labels, "outcomes = apfjax.rollout's"], rows)
 
 
+def contenders_budgets(results: Path = RESULTS) -> str:
+    """apfjax's every-lane program against its work queue by step budget
+    (``results/contenders.json``'s ``budgets``)."""
+    r = load("contenders", results)
+    labels = list(dict.fromkeys(x["scenes"] for x in r["budgets"]))
+    budgets = sorted({x["steps"] for x in r["budgets"]})
+    at = {(x["scenes"], x["steps"]): x for x in r["budgets"]}
+    rows = [[label, *(f"{at[label, k]['every_lane_x_queue']:.2f} ({at[label, k]['unreachable_share']:.0%})" if (label, k) in at
+                      else "-" for k in budgets)] for label in labels]
+    return _with_machine(grid(["scenes", *(f"{k} steps" for k in budgets)], rows), r)
+
+
 def _rate(v: float) -> str:
     """M/s to 3 significant digits (the NumPy loop runs at thousandths of apfjax's rate)."""
     return f"{v / 1e6:.2f}" if v >= 1e6 else f"{v / 1e6:.3g}"
@@ -301,4 +313,5 @@ TABLES = {
     "end_to_end": end_to_end, "end_to_end_startup": end_to_end_startup, "report_page": report_page,
     "rollout_devices": rollout_devices, "queue_rate": queue_rate, "culling": culling, "culling_summary": culling_summary,
     "numba_baseline": numba_baseline, "shortest_paths": shortest_paths, "contenders": contenders,
+    "contenders_budgets": contenders_budgets,
 }

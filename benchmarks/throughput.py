@@ -29,24 +29,31 @@ from apfjax import culling, planner  # noqa: E402
 PARAMS = dict(w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, kappa=0.5, w2_floor_ratio=1e-3, stall_ratio=1.5, goal_ratio=1.0)
 
 
-def apfjax_runner(sc, steps: int, cull=None, every_lane: bool = False):
+def apfjax_runner(sc, steps: int, cull=None, every_lane: bool = False, queue: bool = False):
     """A compiled fixed-workload rollout of ``sc`` and its compile time: the program
     :func:`apfjax.rollout` runs without trajectories (the work queue of
     :func:`apfjax.rollouts.queue_lanes` where it takes one, which refills finished runs'
     lanes), with the near-slot capacity it measures for these scenes. ``cull``: a capacity
     instead (0: every obstacle slot). ``every_lane``: every run in a lane of its own until
     the last has ended (:func:`apfjax.planner.simulate_batch`), the work that the flop
-    counts of the machine's limit assume."""
+    counts of the machine's limit assume; ``queue``: the work queue even where
+    :func:`apfjax.rollout` would take the every-lane program
+    (:func:`apfjax.rollouts.unreachable_share`)."""
     from apfjax import rollouts
 
-    params = apfjax.Params(**PARAMS, budget_ratio=1e6).as_arrays("float32")  # the budget never ends a run
+    point = apfjax.Params(**PARAMS, budget_ratio=1e6)  # the budget never ends a run
+    params = point.as_arrays("float32")
     devices = tuple(jax.devices())
     lanes = None if every_lane else rollouts.queue_lanes(-(-len(sc) // len(devices)))
+    if lanes is not None and not queue and rollouts.unreachable_share(sc, point, steps) >= rollouts.UNREACHABLE_SHARE:
+        lanes = None  # as apfjax.rollout chooses
     if lanes is None:
         batch = common.sharded(sc.batch("float32"))
         cull = culling.measured_cull(batch, params, grid=False) if cull is None else cull
         t = time.perf_counter()
-        compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False, cull=cull).compile()
+        split = devices if len(devices) > 1 and len(sc) % len(devices) == 0 else None  # as apfjax.rollout splits
+        compiled = planner.simulate_batch_jit.lower(batch, params, max_steps=steps, trajectories=False, devices=split,
+                                                    cull=cull).compile()
         compile_s = time.perf_counter() - t
         call = lambda: compiled(batch, params)[0]  # noqa: E731
     else:
