@@ -53,10 +53,10 @@ def queue_lanes(runs: int) -> int | None:
 # little to refill, and its many short blocks cost more than the every-lane program's few.
 # Measured on 2 cores (AMD EPYC with AVX-512, float32, 4,096 scenes, benchmarks/
 # contenders.py, results/contenders.json's "budgets"), the every-lane program against the
-# queue, with the share: 1.19x at 100 obstacles in a 63 x 63 arena over 100 steps (0.84),
-# 1.14x over 200 (0.37), 0.82x over 300 (0.04); 1.47x at 1,000 in 100 x 100 over 100 steps
-# (0.93), 1.17x over 200 (0.68), 0.94x over 300 (0.39; 1.16x in an earlier run); 0.89x and
-# 1.02x over 100 steps at 10 obstacles in 20 x 20 and in dense clutter (0.06).
+# queue, with the share: 1.73x at 100 obstacles in a 63 x 63 arena over 100 steps (0.84),
+# 1.10x over 200 (0.37), 0.91x over 300 (0.04); 1.70x at 1,000 in 100 x 100 over 100 steps
+# (0.93), 1.39x over 200 (0.68), 1.20x over 300 (0.39), 1.04x over 500 (0.03); 0.95x and
+# 0.94x over 100 steps at 10 obstacles in 20 x 20 and in dense clutter (0.06).
 UNREACHABLE_SHARE = 0.25
 
 

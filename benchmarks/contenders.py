@@ -7,10 +7,11 @@ most 100 steps a run (the budget never ends one), rate = the workload's scenario
 1,000 in 100 x 100, four times denser) and the Numba table's dense clutter (100 in
 20 x 20).
 
-* apfjax: what ``apfjax.rollout`` runs without trajectories (the work queue, culled as it
-  chooses); the every-lane program (``planner.simulate_batch``: every run in a lane of its
-  own until the last has ended, culled as by default, the culling table's figure); and
-  that program on every obstacle slot.
+* apfjax: what ``apfjax.rollout`` runs without trajectories (the work queue, or every run
+  in a lane of its own where most runs cannot reach their goal, culled as it chooses); its
+  two programs apart (``throughput.apfjax_runner``: the queue, and ``planner.simulate_batch``
+  with every run in a lane of its own until the last has ended, both culled as
+  ``apfjax.rollout`` culls); and the every-lane program on every obstacle slot.
 * Numba (``numba_baseline.py``, with the ``bench`` extra): a thread per scenario, with and
   without the exact per-step cull and the fast float32 exp.
 * NumPy, on one core: the careful batched form (``common.numpy_careful``) and the simple
@@ -42,7 +43,6 @@ common.setup()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from culling import runner as every_lane_runner  # noqa: E402
 from culling import scenes  # noqa: E402
 from results_tables import contenders_table  # noqa: E402
 from throughput import PARAMS, apfjax_runner  # noqa: E402
@@ -96,9 +96,11 @@ def main() -> None:
         contenders = {}  # name -> (call, runs, steps, agreement, compile s)
         run, compile_s = apfjax_runner(sc, steps)
         contenders["apfjax.rollout"] = (run, n, steps, 1.0, compile_s)
-        run, compile_s = every_lane_runner(sc, steps, "auto")
+        run, compile_s = apfjax_runner(sc, steps, queue=True)
+        contenders["apfjax, work queue"] = (run, n, steps, None, compile_s)
+        run, compile_s = apfjax_runner(sc, steps, every_lane=True)
         contenders["apfjax, every lane"] = (run, n, steps, None, compile_s)
-        run, compile_s = every_lane_runner(sc, steps, 0)
+        run, compile_s = apfjax_runner(sc, steps, cull=0, every_lane=True)
         contenders["apfjax, every lane, every slot"] = (run, n, steps, None, compile_s)
         if numba_baseline is not None:
             for name, kw in NUMBA.items():
