@@ -80,6 +80,17 @@ def unreachable_share(scenarios: Scenarios, params: Params, max_steps: int) -> f
     return float(np.mean(runs)) if runs.size else 0.0
 
 
+def metrics_lanes(scenarios: Scenarios, params: Params, max_steps: int, runs: int) -> int | None:
+    """Lanes a device for a metrics-only rollout of ``runs`` runs a device: the work
+    queue's (:func:`queue_lanes`), or None (every run in a lane of its own) below
+    :data:`QUEUE_RUNS` runs or when :data:`UNREACHABLE_SHARE` of the runs cannot reach
+    their goal within their budget (:func:`unreachable_share`)."""
+    lanes = queue_lanes(runs)
+    if lanes is not None and unreachable_share(scenarios, params, max_steps) >= UNREACHABLE_SHARE:
+        return None  # every run ends by a collision or at its budget: nothing to refill
+    return lanes
+
+
 SOURCE = "rollout"  # the errors' source: rollout: ARGUMENT[: FIELD]: what is wrong
 DTYPES = ("float32", "float64")
 
@@ -147,7 +158,7 @@ def rollout(
             work queue that gives a finished run's lane to a waiting run:
             :func:`queue_lanes`; the same metrics, bit for bit in float64 on one device;
             not when :data:`UNREACHABLE_SHARE` of the runs cannot reach their goal within
-            their budget: :func:`unreachable_share`).
+            their budget: :func:`metrics_lanes`).
         cull: exact obstacle culling (docs/method.md, "Culling"): ``"auto"`` (above 20
             obstacle slots, keeping as many near slots a lane as 95% of the runs have at
             their start: :func:`apfjax.culling.measured_cull`), ``0`` (never) or a near-slot capacity; float64 results are
@@ -178,9 +189,7 @@ def rollout(
     S = len(scenarios)
     split = len(devices) > 1 and S > 1  # every device takes a share of the scenarios
     G = params.grid_size if grid else 1
-    lanes = None if trajectories else queue_lanes(-(-G * S // len(devices)))
-    if lanes is not None and unreachable_share(scenarios, params, max_steps) >= UNREACHABLE_SHARE:
-        lanes = None  # every run ends by a collision or at its budget: nothing to refill
+    lanes = None if trajectories else metrics_lanes(scenarios, params, max_steps, -(-G * S // len(devices)))
     with jax.enable_x64(dtype == "float64"):
         batch = scenarios.batch(dtype)
         if lanes is not None:

@@ -38,15 +38,14 @@ def apfjax_runner(sc, steps: int, cull=None, every_lane: bool = False, queue: bo
     the last has ended (:func:`apfjax.planner.simulate_batch`), the work that the flop
     counts of the machine's limit assume; ``queue``: the work queue even where
     :func:`apfjax.rollout` would take the every-lane program
-    (:func:`apfjax.rollouts.unreachable_share`)."""
+    (:func:`apfjax.rollouts.metrics_lanes`)."""
     from apfjax import rollouts
 
     point = apfjax.Params(**PARAMS, budget_ratio=1e6)  # the budget never ends a run
     params = point.as_arrays("float32")
     devices = tuple(jax.devices())
-    lanes = None if every_lane else rollouts.queue_lanes(-(-len(sc) // len(devices)))
-    if lanes is not None and not queue and rollouts.unreachable_share(sc, point, steps) >= rollouts.UNREACHABLE_SHARE:
-        lanes = None  # as apfjax.rollout chooses
+    runs = -(-len(sc) // len(devices))
+    lanes = None if every_lane else rollouts.queue_lanes(runs) if queue else rollouts.metrics_lanes(sc, point, steps, runs)
     if lanes is None:
         batch = common.sharded(sc.batch("float32"))
         cull = culling.measured_cull(batch, params, grid=False) if cull is None else cull
