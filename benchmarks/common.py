@@ -108,6 +108,17 @@ def best_time(fn, repeats: int = 3) -> float:
     return min(times)
 
 
+def interleaved_best(calls: dict, repeats: int = 3) -> dict:
+    """{name: best wall time} of ``calls`` ({name: a function that blocks until done}),
+    called in turn ``repeats`` times, each after :func:`settle`: the contenders share
+    whatever the machine does meanwhile."""
+    best = {name: math.inf for name in calls}
+    for _ in range(repeats):
+        for name, call in calls.items():
+            best[name] = min(best[name], best_time(call, 1))
+    return best
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 

@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import time
 
 import common
 
@@ -58,7 +56,8 @@ NUMBA = {"Numba": dict(cull=False, fast_exp=False), "Numba, cull": dict(cull=Tru
 
 def numpy_steps(M: int, steps: int) -> int:
     """Steps the batched NumPy contenders are timed over at ``M`` obstacles (their time per
-    step does not depend on it): about 5 s of the careful form on this machine's cores."""
+    step grows with ``M`` and does not change as runs end): 50 at 10 obstacles, 5 at 100,
+    2 at 1,000."""
     return max(2, min(steps, 500 // M))
 
 
@@ -84,13 +83,14 @@ def main() -> None:
         numba_baseline = None
         print("numba is not installed (pip install -e '.[bench]'): the Numba rows are left out", flush=True)
     n, steps = args.scenarios, args.steps
+    point = apfjax.Params(**PARAMS, budget_ratio=1e6)  # as apfjax_runner's: the budget never ends a run
+    scene_sets = {label: scenes(n, M, arena, seed=20 + M + int(arena)) for M, arena, label in SETTINGS}
     rows = []
     for M, arena, label in SETTINGS:
-        sc = scenes(n, M, arena, seed=20 + M + int(arena))
+        sc = scene_sets[label]
         check = sc.subset(range(min(n, args.check_scenarios)))
-        ref32 = apfjax.rollout(check, apfjax.Params(**PARAMS, budget_ratio=1e6), max_steps=steps, trajectories=False)
-        ref64 = apfjax.rollout(check, apfjax.Params(**PARAMS, budget_ratio=1e6), max_steps=steps, trajectories=False,
-                               dtype="float64")
+        ref32 = apfjax.rollout(check, point, max_steps=steps, trajectories=False)
+        ref64 = apfjax.rollout(check, point, max_steps=steps, trajectories=False, dtype="float64")
         same = lambda out, ref=ref32: float(np.mean((out[0] == ref.status) & (out[1] == ref.steps)))  # noqa: E731
 
         contenders = {}  # name -> (call, runs, steps, agreement, compile s)
@@ -118,15 +118,10 @@ def main() -> None:
         contenders["NumPy loop, float64"] = ((lambda: common.numpy_loop(loop, PARAMS, steps)), len(loop), steps,
                                              same(common.numpy_loop(check, PARAMS, steps), ref64), None)
 
-        for call, *_ in contenders.values():
-            jax.block_until_ready(call())  # warm
-        best = {name: math.inf for name in contenders}
-        for _ in range(args.repeats):  # interleaved
-            for name, (call, *_) in contenders.items():
-                common.settle()
-                t = time.perf_counter()
-                jax.block_until_ready(call())
-                best[name] = min(best[name], time.perf_counter() - t)
+        calls = {name: (lambda call=call: jax.block_until_ready(call())) for name, (call, *_) in contenders.items()}
+        for call in calls.values():
+            call()  # warm
+        best = common.interleaved_best(calls, args.repeats)
         rate = {name: runs * k / best[name] for name, (_, runs, k, _, _) in contenders.items()}
         for name, (_, runs, k, agree, compile_s) in contenders.items():
             row = {"obstacles": M, "arena": arena, "scenes": label, "implementation": name, "runs timed": runs,
@@ -137,17 +132,11 @@ def main() -> None:
                   + ("" if agree is None else f", outcomes equal on {agree:.0%}"), flush=True)
     # apfjax's two programs over longer budgets, with the share of runs that cannot reach
     # their goal in them (apfjax.rollout takes the every-lane program from UNREACHABLE_SHARE).
-    point = apfjax.Params(**PARAMS, budget_ratio=1e6)
     budget_rows = []
-    for M, arena, label in SETTINGS:
-        sc = scenes(n, M, arena, seed=20 + M + int(arena))
+    for label, sc in scene_sets.items():
         for k in args.budgets:
-            queue, _ = apfjax_runner(sc, k, queue=True)
-            every, _ = apfjax_runner(sc, k, every_lane=True)
-            t = {"queue": math.inf, "every": math.inf}
-            for _ in range(args.repeats):
-                for name, call in (("queue", queue), ("every", every)):
-                    t[name] = min(t[name], common.best_time(call, 1))
+            t = common.interleaved_best({"queue": apfjax_runner(sc, k, queue=True)[0],
+                                         "every": apfjax_runner(sc, k, every_lane=True)[0]}, args.repeats)
             row = {"scenes": label, "steps": k, "unreachable_share": rollouts.unreachable_share(sc, point, k),
                    "queue_steps_per_s": n * k / t["queue"], "every_lane_steps_per_s": n * k / t["every"],
                    "every_lane_x_queue": t["queue"] / t["every"]}

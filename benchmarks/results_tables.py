@@ -257,8 +257,8 @@ def contenders_table(result: dict) -> str:
     for name in names:
         cells = [f"{_rate(at[name, s]['steps_per_s'])} ({_times(at[name, s]['x_rollout'])})" if (name, s) in at else "-" for s in labels]
         agree = [at[name, s]["outcomes_equal"] for s in labels if (name, s) in at and at[name, s]["outcomes_equal"] is not None]
-        span = "-" if not agree else f"{min(agree):.0%}" if f"{min(agree):.0%}" == f"{max(agree):.0%}" else f"{min(agree):.0%} to {max(agree):.0%}"
-        rows.append([name, *cells, span])
+        lo, hi = (f"{min(agree):.0%}", f"{max(agree):.0%}") if agree else ("-", "-")
+        rows.append([name, *cells, lo if lo == hi else f"{lo} to {hi}"])
     return grid(["implementation", *labels, "outcomes = apfjax.rollout's"], rows)
 
 

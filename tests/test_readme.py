@@ -74,22 +74,34 @@ def test_every_cell_of_the_paper_table(row, column, gains, expected):
     assert np.all(result.steps >= 1)
 
 
-def test_the_culling_table_is_the_recorded_culling_benchmark():
-    """The performance page's culling table is what benchmarks/culling.py prints from the
-    result it recorded, and the ratios quoted beside it are that result's."""
-    import importlib.util
-    import json
+def _markdown_of(benchmark: str) -> str:
+    """What ``benchmarks/BENCHMARK.py --markdown`` prints (its table from the recorded result)."""
     import subprocess
     import sys
 
-    table = subprocess.run([sys.executable, "benchmarks/culling.py", "--markdown"], cwd=ROOT, capture_output=True,
-                           text=True, check=True).stdout.strip()
+    return subprocess.run([sys.executable, f"benchmarks/{benchmark}.py", "--markdown"], cwd=ROOT, capture_output=True,
+                          text=True, check=True).stdout.strip()
+
+
+def _rendered(page: str) -> str:
+    """``page`` with its generated parts filled in, as the documentation build fills them (docs/hooks.py)."""
+    import importlib.util
+
     spec = importlib.util.spec_from_file_location("docs_hooks", ROOT / "docs" / "hooks.py")
     hooks = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(hooks)
+    return hooks.render(page)
+
+
+def test_the_culling_table_is_the_recorded_culling_benchmark():
+    """The performance page's culling table is what benchmarks/culling.py prints from the
+    result it recorded, and the ratios quoted beside it are that result's."""
+    import json
+
+    table = _markdown_of("culling")
     page = (ROOT / "docs" / "performance.md").read_text()
     assert "<!-- performance:culling -->" in page.splitlines() and "<!-- performance:culling_summary -->" in page.splitlines()
-    text = hooks.render(page)
+    text = _rendered(page)
     assert table in text
     result = json.loads((ROOT / "benchmarks" / "results" / "culling.json").read_text())
     assert f"100 obstacles run at {result['ratio_100']:.0%} of the 10-obstacle rate" in text
@@ -100,17 +112,10 @@ def test_the_culling_table_is_the_recorded_culling_benchmark():
 def test_the_side_by_side_table_is_the_recorded_contenders_benchmark():
     """The performance page's table of every implementation is what benchmarks/contenders.py
     prints from the result it recorded: every contender at 10, 100 and 1,000 obstacles."""
-    import importlib.util
     import json
-    import subprocess
-    import sys
 
-    table = subprocess.run([sys.executable, "benchmarks/contenders.py", "--markdown"], cwd=ROOT, capture_output=True,
-                           text=True, check=True).stdout.strip()
-    spec = importlib.util.spec_from_file_location("docs_hooks", ROOT / "docs" / "hooks.py")
-    hooks = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(hooks)
-    assert table and table in hooks.render((ROOT / "docs" / "performance.md").read_text())
+    table = _markdown_of("contenders")
+    assert table and table in _rendered((ROOT / "docs" / "performance.md").read_text())
     result = json.loads((ROOT / "benchmarks" / "results" / "contenders.json").read_text())
     assert {r["obstacles"] for r in result["rows"]} == {10, 100, 1000}
     names = {r["implementation"] for r in result["rows"]}
