@@ -22,6 +22,15 @@ def pytest_configure(config):
         config._apfjax_cache = folder
 
 
+def pytest_collection_finish(session):
+    """Everything alive once the tests are collected (the imported libraries, the test
+    parameters) is moved out of the garbage collector's reach: each later collection,
+    the modules' own (:func:`_release_compiled_programs`) included, then looks at what
+    the tests made only (about 0.05 s a collection against 0.2 s)."""
+    gc.collect()
+    gc.freeze()
+
+
 def pytest_sessionfinish(session, exitstatus):
     session.config._apfjax_exit = int(exitstatus)
 

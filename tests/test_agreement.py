@@ -18,15 +18,29 @@ POINTS = [
     dict(variant="traditional", eta=100.0, rho0=1.0, lam=0.25),
 ]
 
+QUICK_POINTS = (0, 4)  # the quick loop's points (adaptive defaults, traditional); the others are slow
+
 
 def _params(point):
     return apfjax.Params(**point)
 
 
+class _ReferenceRuns(dict):
+    """``runs[which]``: the NumPy reference's runs of every scenario at ``POINTS[which]``,
+    computed when first asked for (the quick loop asks for two of the points)."""
+
+    def __init__(self, scenarios):
+        super().__init__()
+        self.dicts = reference.scenario_dicts(scenarios)
+
+    def __missing__(self, which):
+        self[which] = [reference.plan(sc, POINTS[which], MAX_STEPS) for sc in self.dicts]
+        return self[which]
+
+
 @pytest.fixture(scope="module")
 def reference_runs(random_scenarios):
-    dicts = reference.scenario_dicts(random_scenarios)
-    return [[reference.plan(sc, point, MAX_STEPS) for sc in dicts] for point in POINTS]
+    return _ReferenceRuns(random_scenarios)
 
 
 def test_heading_table_matches_reference_and_is_mirror_symmetric():
@@ -42,7 +56,7 @@ def test_heading_table_matches_reference_and_is_mirror_symmetric():
     assert tuple(u[0]) == (1.0, 0.0) and tuple(u[30]) == (0.0, 1.0)
 
 
-@pytest.mark.parametrize("which", range(len(POINTS)))
+@pytest.mark.parametrize("which", [w if w in QUICK_POINTS else pytest.param(w, marks=pytest.mark.slow) for w in range(len(POINTS))])
 def test_float64_matches_numpy_reference(random_scenarios, reference_runs, which):
     result = apfjax.rollout(random_scenarios, _params(POINTS[which]), max_steps=MAX_STEPS, dtype="float64")
     statuses = set()
@@ -113,6 +127,7 @@ def test_float32_replay(random_scenarios, which):
         _replay_check(result, random_scenarios, point, i)
 
 
+@pytest.mark.slow
 def test_float32_mostly_agrees_with_float64(random_scenarios, reference_runs):
     """Near-ties aside, float32 takes the same path: most outcomes must match exactly."""
     result = apfjax.rollout(random_scenarios, _params(POINTS[0]), max_steps=MAX_STEPS, dtype="float32")

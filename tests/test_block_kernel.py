@@ -23,8 +23,9 @@ def _assert_metrics_equal(a, b, close=True):
             np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12, err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("restore", ["reset", "gradual"])
-@pytest.mark.parametrize("variant", ["adaptive", pytest.param("traditional", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("variant", ["adaptive", "traditional"])
 def test_block_equals_scan_with_trajectories_in_float64(random_scenarios, variant, restore):
     sc = random_scenarios.subset(range(40))
     params = GRID.replace(variant=variant, restore=restore)

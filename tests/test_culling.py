@@ -98,6 +98,7 @@ def test_plan_rules():
         apfjax.rollout(_clutter(2, 40, 0), max_steps=5, cull="sometimes")
 
 
+@pytest.mark.slow
 def test_capacity_follows_the_near_slots_the_runs_start_with():
     assert culling.capacity_for(culling.CULL_ABOVE, 50) == "auto"  # no culling at all there
     assert culling.capacity_for(100, culling.CAPACITY) == "auto"
@@ -135,6 +136,7 @@ def test_a_measured_capacity_gives_the_same_bits():
     assert _equal(got.positions, want.positions) and _equal(got.status, want.status) and _equal(got.min_clearance, want.min_clearance)
 
 
+@pytest.mark.slow
 def test_a_sweep_block_culls_by_its_scenes():
     """Every chunk of a sweep's block carries the capacity measured over the block's points
     and all of the sweep's scenes, and its program is keyed by it."""
@@ -165,6 +167,7 @@ def _write(text):
     return path
 
 
+@pytest.mark.slow
 def test_first_slots_are_the_first_near_slots_in_order():
     rng = np.random.default_rng(0)
     for M in (1, 31, 32, 33, 70, 200):
@@ -182,6 +185,7 @@ def test_first_slots_are_the_first_near_slots_in_order():
                 assert (picked[len(want):, lane] == M).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
 def test_near_rule_keeps_every_obstacle_that_decides(point):
     """Brute force in float64 over candidates in the block's reach: the obstacle that wins
@@ -217,8 +221,9 @@ def test_near_rule_keeps_every_obstacle_that_decides(point):
         assert ok[(dist < r + R).any(axis=0)].all(), i
 
 
-@pytest.mark.parametrize("point", [pytest.param(ADAPTIVE, marks=pytest.mark.slow), TRADITIONAL], ids=["adaptive", "traditional"])
-@pytest.mark.parametrize("dtype", ["float64", pytest.param("float32", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("point", [ADAPTIVE, TRADITIONAL], ids=["adaptive", "traditional"])
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_a_hint_keeps_every_slot_kept_without_one(point, dtype):
     """The near rule's minima taken over hinted slots only (the last block's, some at
     random, none but padding, or slots that are absent) keep a superset of the slots kept
@@ -344,7 +349,7 @@ def _check_w2_rule_and_budget(result, scenarios, params, dtype):
     return int((changed & (cur > prev) & (cur < w2) & (np.log2(kappa) % 1 != 0)).sum())
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("dtype", ["float64", pytest.param("float32", marks=pytest.mark.slow)])
 def test_the_step_divides_exactly_with_shared_or_own_parameters(dtype):
     """The step's two quotients, the gradual restore's ``w2cur / kappa`` and the step budget's
     ``budget_ratio |g - s| / lam``, are the correctly rounded ones whether the lanes share

@@ -43,6 +43,7 @@ def step_cuts(positions, n, scenarios, i):
     return (R + r[None] - np.hypot(gap[..., 0], gap[..., 1])).max(axis=1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("check", CHECKS)
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_max_cut_and_cut_steps_from_the_trajectories(scenes, check, dtype):
@@ -71,6 +72,7 @@ def test_max_cut_and_cut_steps_from_the_trajectories(scenes, check, dtype):
         np.testing.assert_array_equal(getattr(longer, name)[done], getattr(result, name)[done], err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", [HOP, HOP_TRADITIONAL, dict(sigma=0.4, w2=50.0)], ids=["hop", "hop-traditional", "weak"])
 def test_swept_runs_stop_at_their_first_cut(scenes, point):
     """Under "swept" no reached or timed-out run has a cutting segment, and a collided run's
@@ -117,7 +119,7 @@ def held_out():
                                          _leaky(20, [8, 20], seed=17)])
 
 
-@pytest.mark.parametrize("which", range(len(SWEPT_POINTS)))
+@pytest.mark.parametrize("which", [w if w == 0 else pytest.param(w, marks=pytest.mark.slow) for w in range(len(SWEPT_POINTS))])
 def test_float64_matches_numpy_reference_swept(held_out, which):
     point = SWEPT_POINTS[which]
     result = apfjax.rollout(held_out, apfjax.Params(**point), max_steps=160, dtype="float64")
@@ -146,6 +148,7 @@ def test_the_reference_sees_a_cut_between_two_clear_positions():
     assert reference.segment_cut(np.array([0.0, 0.0]), np.array([0.8, 0.0]), sc) == pytest.approx(0.0, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_a_straight_line_through_a_thin_disc():
     """One scene whose straight path crosses a disc thinner than a step: positions reaches
     the goal, swept collides on the crossing step, both report its depth."""

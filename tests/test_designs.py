@@ -119,6 +119,7 @@ def design_run(tmp_path_factory):
     return path, out
 
 
+@pytest.mark.slow  # a design sweep first (the design_run fixture)
 def test_sensitivity_equals_salib_on_the_results_table(design_run):
     from SALib.analyze import sobol
 
@@ -157,6 +158,7 @@ def test_sensitivity_equals_salib_on_the_results_table(design_run):
     assert "variant=adaptive: 16 points x 6 scenes" in pooled.stdout and "restore=" not in pooled.stdout
 
 
+@pytest.mark.slow  # a design sweep first (the design_run fixture)
 def test_resume_of_a_design_sweep_is_bit_identical(design_run, tmp_path):
     from apfjax import run_folder
 
@@ -229,6 +231,7 @@ def test_sensitivity_refuses_what_it_cannot_analyse(design_run, small_run, tmp_p
     assert not (lhs / "sensitivity.csv").exists()
 
 
+@pytest.mark.slow  # a design sweep first (the design_run fixture)
 def test_a_design_sweep_draws_binned_maps_and_partial_dependence(design_run):
     from apfjax.sweep import binning
 

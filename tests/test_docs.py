@@ -93,6 +93,7 @@ def test_every_page_is_in_the_navigation():
     assert pages == set(re.findall(r":\s+([\w.-]+\.md)\s*$", config, re.MULTILINE))
 
 
+@pytest.mark.slow  # the documentation site built
 def test_mkdocs_build_strict(tmp_path):
     """The site builds with no warning, and its command reference holds the help of every
     command of the parser (and of every generator of ``apfjax scenarios``)."""

@@ -40,6 +40,7 @@ def test_masked_obstacles_change_nothing(scenarios, dtype, variant):
     _same(plain, apfjax.rollout(garbage, params, max_steps=STEPS, dtype=dtype))
 
 
+@pytest.mark.slow  # a program for each run's obstacle count
 def test_batch_equals_single_runs(scenarios):
     params = apfjax.Params(restore="gradual")
     batch = apfjax.rollout(scenarios, params, max_steps=STEPS)
@@ -49,6 +50,7 @@ def test_batch_equals_single_runs(scenarios):
             np.testing.assert_array_equal(getattr(one, name)[0], getattr(batch, name)[i], err_msg=name)
 
 
+@pytest.mark.slow
 def test_grid_equals_loop_over_points(scenarios):
     grid = apfjax.Params(sigma=np.array([0.5, 0.75, 1.5]), w2=np.array([100.0, 300.0, 600.0]), lam=0.15, restore="gradual")
     together = apfjax.rollout(scenarios, grid, max_steps=STEPS)
@@ -59,6 +61,7 @@ def test_grid_equals_loop_over_points(scenarios):
             np.testing.assert_array_equal(getattr(alone, name), getattr(together, name)[g], err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["adaptive", "traditional"])
 def test_finished_runs_are_frozen_and_collisions_never_missed(scenarios, variant):
     result = apfjax.rollout(scenarios, apfjax.Params(variant=variant, sigma=0.4, w2=50.0), max_steps=STEPS)
@@ -179,7 +182,8 @@ def test_first_argmin_is_numpys_argmin_with_ties_and_infinities():
     np.testing.assert_array_equal(got, np.argmin(u, axis=1))
 
 
-@pytest.mark.parametrize("variant", ["adaptive", pytest.param("traditional", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["adaptive", "traditional"])
 def test_metrics_only_rollout_ends_early_with_the_same_results(scenarios, variant):
     """Without trajectories the rollout stops once every run has ended (a while loop of
     blocks of steps, not a scan of max_steps): the same metrics, bit for bit in float64,

@@ -176,7 +176,9 @@ BAD_FILES = [
 ]
 
 
-@pytest.mark.parametrize("data,words", BAD_FILES, ids=range(len(BAD_FILES)))
+# the million obstacles (about 2 s to read and refuse) in the slow tests only
+@pytest.mark.parametrize("data,words", [pytest.param(*case, marks=pytest.mark.slow) if case[1] == "obstacles[0]" else case for case in BAD_FILES],
+                         ids=range(len(BAD_FILES)))
 def test_hostile_scenario_files_give_one_short_line(tmp_path, data, words):
     path = tmp_path / "bad.json"
     path.write_bytes(data)
@@ -311,6 +313,7 @@ def _files(folder):
     return {p: (p.stat().st_mtime_ns, p.stat().st_size) for p in folder.rglob("*")}
 
 
+@pytest.mark.slow  # a finished sweep first (the tiny fixture)
 def test_dry_run_on_a_read_only_folder_fails_as_the_run_does(tiny, tmp_path):
     """--dry-run --force (or --resume) on a read-only run folder: the run cannot take the
     lock, so it stops with an OutputError (exit status 1); the dry run says the same in
@@ -335,6 +338,7 @@ def test_dry_run_on_a_read_only_folder_fails_as_the_run_does(tiny, tmp_path):
         assert _files(out) == before
 
 
+@pytest.mark.slow  # a finished sweep first (the tiny fixture)
 def test_dry_run_on_a_writable_folder_is_not_refused(tiny, tmp_path):
     from apfjax.run_folder import RunFolder
     from apfjax.sweep.dry_run import check_writable

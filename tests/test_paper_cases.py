@@ -20,8 +20,10 @@ TABLE = [
 ]
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
-@pytest.mark.parametrize("point,expected", TABLE)
+@pytest.mark.parametrize("dtype,point,expected", [
+    pytest.param(dtype, point, expected, marks=() if (dtype == "float64" and row < 4) or row == 0 else pytest.mark.slow)
+    for row, (point, expected) in enumerate(TABLE) for dtype in ("float64", "float32")],
+    ids=[f"row{row}-{dtype}" for row in range(len(TABLE)) for dtype in ("float64", "float32")])
 def test_paper_table(point, expected, dtype):
     result = apfjax.rollout(apfjax.paper_cases(), apfjax.Params(**point), dtype=dtype)
     assert list(result.names) == ["case1", "case2", "case3"]

@@ -137,7 +137,8 @@ def _segment_enters_disc(a, b, centres, radii):
     return bool((gap < radii - 1e-9).any())
 
 
-@pytest.mark.parametrize("point", [dict(), dict(w2=100.0, sigma=2.0, lam=0.1, restore="gradual"), dict(variant="traditional")])
+@pytest.mark.parametrize("point", [dict(), pytest.param(dict(w2=100.0, sigma=2.0, lam=0.1, restore="gradual"), marks=pytest.mark.slow),
+                                   pytest.param(dict(variant="traditional"), marks=pytest.mark.slow)])
 def test_reached_runs_are_never_shorter_than_the_reference(random_scenarios, point):
     """float64: a reached run plus its last stretch to the goal is a path from start to
     goal, so it is at least the shortest free path, unless one of its steps crossed an
@@ -230,6 +231,7 @@ def test_plan_prints_the_reference(tmp_path):
     assert f"{int(ref.feasible.sum())}/6 feasible" in table.stdout
 
 
+@pytest.mark.slow
 def test_bundled_sweeps_and_default_generators_are_feasible():
     """What docs/shortest-path-reference.md says of the bundled sweeps' scenes."""
     from apfjax.sweep.bundled import bundled_sweep

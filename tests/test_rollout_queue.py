@@ -20,6 +20,7 @@ def test_lanes_are_a_sixteenth_of_the_runs_from_the_threshold():
         assert lanes & (lanes - 1) == 0 and 64 <= lanes <= min(4096, runs)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obstacles, grid", [([0, 12], False), pytest.param([0, 12], True, marks=pytest.mark.slow),
                                              pytest.param([40, 60], False, marks=pytest.mark.slow)], ids=["plain", "grid", "culled"])
 def test_queued_metrics_equal_every_lane_in_float64(obstacles, grid, monkeypatch):
@@ -38,6 +39,7 @@ def test_queued_metrics_equal_every_lane_in_float64(obstacles, grid, monkeypatch
     assert steps.min() < 100 and len(np.unique(fast.status)) > 1  # runs end at different times: lanes were refilled
 
 
+@pytest.mark.slow
 def test_runs_found_unreachable_never_reach_their_goal():
     sc = generate("random", {"count": 120, "seed": 5, "obstacles": [0, 6]})
     params = apfjax.Params(lam=[0.2, 0.35], budget_ratio=[1.3, 10.0])
@@ -50,6 +52,7 @@ def test_runs_found_unreachable_never_reach_their_goal():
     assert rollouts.unreachable_share(sc, apfjax.Params(), 10**6) == 0.0  # the default budget always leaves room
 
 
+@pytest.mark.slow
 def test_a_rollout_whose_runs_cannot_reach_their_goal_runs_every_lane(monkeypatch):
     """Runs that all end at their budget (or in a collision) leave the queue nothing to
     refill: the rollout takes the every-lane program, with the same metrics."""

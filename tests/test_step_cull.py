@@ -33,6 +33,7 @@ def _lanes(scenes, dtype, seed, **params):
     return p, w2cur, batch, lane_params
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_the_kept_slots_hold_every_minimum(dtype):
     ctx = jax.enable_x64(dtype == "float64")
@@ -54,8 +55,8 @@ def test_the_kept_slots_hold_every_minimum(dtype):
         assert counts.mean() < 6  # and it culls: most slots can never be the minimum
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
-@pytest.mark.parametrize("capacity", [1, 4])
+@pytest.mark.parametrize("dtype, capacity", [pytest.param("float32", 1, marks=pytest.mark.slow), pytest.param("float32", 4, marks=pytest.mark.slow),
+                                             pytest.param("float64", 1, marks=pytest.mark.slow), ("float64", 4)])
 def test_the_culled_choice_is_the_choice_on_every_slot(dtype, capacity, monkeypatch):
     # capacity 1 overflows in most lanes: they are chosen again, a few at a time (several
     # passes of the loop that does it).
