@@ -40,7 +40,7 @@ def test_masked_obstacles_change_nothing(scenarios, dtype, variant):
     _same(plain, apfjax.rollout(garbage, params, max_steps=STEPS, dtype=dtype))
 
 
-@pytest.mark.slow  # a program for each run's obstacle count
+@pytest.mark.slow  # compiles the batch's program and a single run's
 def test_batch_equals_single_runs(scenarios):
     params = apfjax.Params(restore="gradual")
     batch = apfjax.rollout(scenarios, params, max_steps=STEPS)
