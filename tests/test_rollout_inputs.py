@@ -252,8 +252,7 @@ def _direct(scenarios, params, max_steps, dtype):
                 "w2cur": np.asarray(traces.w2cur), "heading": np.asarray(traces.heading)}
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("dtype", ["float64", pytest.param("float32", marks=pytest.mark.slow)])
 def test_valid_input_gives_the_results_of_the_unchecked_planner(random_scenarios, dtype):
     import jax
 

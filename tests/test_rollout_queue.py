@@ -21,8 +21,7 @@ def test_lanes_are_a_sixteenth_of_the_runs_from_the_threshold():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("obstacles, grid", [([0, 12], False), pytest.param([0, 12], True, marks=pytest.mark.slow),
-                                             pytest.param([40, 60], False, marks=pytest.mark.slow)], ids=["plain", "grid", "culled"])
+@pytest.mark.parametrize("obstacles, grid", [([0, 12], False), ([0, 12], True), ([40, 60], False)], ids=["plain", "grid", "culled"])
 def test_queued_metrics_equal_every_lane_in_float64(obstacles, grid, monkeypatch):
     sc = generate("random", {"count": 150 if grid else 300, "seed": 11, "obstacles": obstacles})
     params = apfjax.Params(sigma=[0.5, 1.5], restore="gradual", budget_ratio=2.0) if grid else apfjax.Params(budget_ratio=2.0)
