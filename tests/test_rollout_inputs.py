@@ -252,7 +252,8 @@ def _direct(scenarios, params, max_steps, dtype):
                 "w2cur": np.asarray(traces.w2cur), "heading": np.asarray(traces.heading)}
 
 
-@pytest.mark.parametrize("dtype", ["float64", pytest.param("float32", marks=pytest.mark.slow)])
+@pytest.mark.slow  # a grid rollout of 200 steps (about 4 s)
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_valid_input_gives_the_results_of_the_unchecked_planner(random_scenarios, dtype):
     import jax
 
