@@ -413,8 +413,15 @@ def _run_plan(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / "plan"
     if record and out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder", source=str(out), field="--out")
-    if record and (out / "trajectories.rrd").exists() and not args.force:
-        raise InputError("holds trajectories.rrd from an earlier plan; use --force to overwrite it or choose another --out",
+    if record:
+        from apfjax.run_folder import owning_run_folder
+
+        owner = owning_run_folder(out / "trajectories.rrd")
+        if owner is not None:  # a sweep's folder: only the sweep writes there, under its lock
+            raise InputError(f"is inside the apfjax sweep folder {owner[0].path}, whose files only apfjax sweep writes; choose "
+                             "another --out", source=str(out), field="--out")
+    if record and os.path.lexists(out / "trajectories.rrd") and not args.force:
+        raise InputError("already holds a trajectories.rrd; use --force to overwrite it or choose another --out",
                          source=str(out), field="--out")
     dtype = "float64" if args.x64 else "float32"
     max_steps = _size_plan(args, scenarios, params, dtype, record)

@@ -10,6 +10,7 @@ an :class:`~apfjax.errors.OutputError` naming the final path.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import os
 import re
@@ -108,6 +109,64 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+@dataclasses.dataclass(frozen=True, repr=False)
+class VerifiedFile:
+    """The bytes of file ``path`` as they were when their checksum was verified.
+
+    Readers parse ``data`` (or :meth:`arrow`), never the path again: a file replaced
+    between the check and the parse is not the file that was checked. ``str()`` is the
+    path, for messages."""
+
+    path: Path
+    data: bytes
+
+    def __str__(self) -> str:
+        return str(self.path)
+
+    def __repr__(self) -> str:
+        return f"VerifiedFile({str(self.path)!r}, {len(self.data):,} bytes)"
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    def text(self) -> str:
+        """The bytes as UTF-8 text; InputError naming the file when they are not."""
+        try:
+            return self.data.decode("utf-8")
+        except UnicodeDecodeError:
+            raise InputError("is not UTF-8 text", source=str(self.path)) from None
+
+    def arrow(self):
+        """A random-access pyarrow reader over the bytes (for ``pyarrow.parquet``)."""
+        import pyarrow as pa
+
+        return pa.BufferReader(self.data)
+
+
+def arrow_source(source):
+    """What ``pyarrow.parquet`` reads for ``source``: the verified bytes of a
+    :class:`VerifiedFile`, anything else (a path, a buffer) as it is."""
+    return source.arrow() if isinstance(source, VerifiedFile) else source
+
+
+def read_regular(path: Path, flags: int = 0) -> bytes:
+    """The bytes of regular file ``path``, read through one descriptor opened without
+    following a final link and without blocking (a FIFO or a device at ``path`` is refused
+    with ``OSError(EINVAL)``, never waited on)."""
+    import errno
+    import stat
+
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC | flags)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(errno.EINVAL, "not a regular file", str(path))
+        with os.fdopen(os.dup(fd), "rb") as fh:
+            return fh.read()
+    finally:
+        os.close(fd)
 
 
 def make_folder(path: Path, what: str = "out") -> None:

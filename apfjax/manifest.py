@@ -16,6 +16,7 @@ they were (``extra``) and written back unchanged.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 from pathlib import Path
@@ -28,6 +29,8 @@ FORMAT = "apfjax-sweep"
 FORMAT_VERSION = 1
 FILE = "manifest.json"
 CHUNK_PATTERN = "chunks/chunk-{index:06d}.parquet"
+CHUNK_NAME = re.compile(r"chunks/chunk-(\d{6,})\.parquet")  # a name CHUNK_PATTERN makes
+DTYPES = ("float32", "float64")
 _SHA = re.compile(r"[0-9a-f]{64}")
 
 __all__ = ["CHUNK_PATTERN", "ChunkEntry", "Chunks", "FILE", "FORMAT", "FORMAT_VERSION", "Manifest", "ReferenceEntry",
@@ -103,6 +106,11 @@ class _Reader:
         return _frozen(value)
 
 
+def _extra(data: dict, known) -> Mapping:
+    """The fields of record ``data`` this apfjax does not know, kept to be written back."""
+    return _frozen({k: v for k, v in data.items() if k not in known})
+
+
 @dataclasses.dataclass(frozen=True)
 class ChunkEntry:
     """A finished chunk: its file's SHA-256 and row count, and the ``[first, end)`` grid
@@ -113,13 +121,14 @@ class ChunkEntry:
     rows: int
     grid: tuple[int, int]
     scenarios: tuple[int, int]
+    extra: Mapping[str, Any] = dataclasses.field(default_factory=_frozen, compare=False)
 
     @property
     def file(self) -> str:
         return CHUNK_PATTERN.format(index=self.index)
 
     def to_json(self) -> dict:
-        return {"index": self.index, "sha256": self.sha256, "rows": self.rows, "grid": list(self.grid),
+        return {**_plain(self.extra), "index": self.index, "sha256": self.sha256, "rows": self.rows, "grid": list(self.grid),
                 "scenarios": list(self.scenarios)}
 
 
@@ -133,9 +142,10 @@ class Chunks:
     shape: tuple[int, int] | None = None
     file_pattern: str = CHUNK_PATTERN
     done: tuple[ChunkEntry, ...] = ()
+    extra: Mapping[str, Any] = dataclasses.field(default_factory=_frozen, compare=False)
 
     def to_json(self) -> dict:
-        out: dict[str, Any] = {"total": self.total, "chunk_size": self.chunk_size}
+        out: dict[str, Any] = {**_plain(self.extra), "total": self.total, "chunk_size": self.chunk_size}
         if self.runs_per_chunk is not None:
             out["runs_per_chunk"] = self.runs_per_chunk
         if self.shape is not None:
@@ -151,9 +161,10 @@ class ReferenceEntry:
 
     sha256: str
     rows: int
+    extra: Mapping[str, Any] = dataclasses.field(default_factory=_frozen, compare=False)
 
     def to_json(self) -> dict:
-        return {"sha256": self.sha256, "rows": self.rows}
+        return {**_plain(self.extra), "sha256": self.sha256, "rows": self.rows}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,9 +174,10 @@ class ReportEntry:
     sha256: str
     bytes: int
     seconds: float | None = None
+    extra: Mapping[str, Any] = dataclasses.field(default_factory=_frozen, compare=False)
 
     def to_json(self) -> dict:
-        return {"sha256": self.sha256, "bytes": self.bytes, "seconds": self.seconds}
+        return {**_plain(self.extra), "sha256": self.sha256, "bytes": self.bytes, "seconds": self.seconds}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -236,6 +248,21 @@ class Manifest:
     # ------------------------------------------------------------------ reading
 
     @classmethod
+    def from_bytes(cls, raw: bytes, source: str | Path) -> Manifest:
+        """The manifest parsed from the bytes of ``manifest.json`` (see :meth:`from_json`);
+        a key given twice in one object is damage, not a choice of the last one."""
+        try:
+            data = json.loads(raw.decode("utf-8"), object_pairs_hook=_unique_keys)
+        except _DuplicateKey as exc:
+            if f'"{FORMAT}"'.encode() not in raw:
+                data = None  # not a manifest of apfjax's at all
+            else:
+                raise _Reader(str(source)).damaged(exc.key, "given twice (a manifest names each field once)") from None
+        except (UnicodeDecodeError, ValueError, RecursionError):
+            data = None
+        return cls.from_json(data, source)
+
+    @classmethod
     def from_json(cls, data, source: str | Path) -> Manifest:
         """The manifest parsed from ``data`` (the file's JSON value), read from ``source``.
 
@@ -255,11 +282,12 @@ class Manifest:
         fingerprint = r.need(data, "fingerprint", str)
         complete = r.need(data, "complete", bool)
         dtype = r.need(data, "dtype", str)
+        if dtype not in DTYPES:
+            raise r.damaged("dtype", f"must be one of {', '.join(DTYPES)}, got {short(dtype)}")
         files = r.need(data, "files", list)
         for i, name in enumerate(files):
             if not is_safe_relative(name):
                 raise r.damaged(f"files[{i}]", f"not a path inside the folder: {short(name)}")
-        chunks = _read_chunks(r, r.need(data, "chunks", dict))
         sessions = data.get("sessions", [])
         if not isinstance(sessions, list) or not isinstance(data.get("outputs", {}), (dict, type(None))):
             raise r.damaged("sessions", "must be a list (and outputs a table)")
@@ -269,6 +297,10 @@ class Manifest:
             if (value is not None or complete) and not _int(value, 1):
                 raise r.damaged(key, f"must be a positive integer, got {short(value)}")
             sizes[key] = value
+        if None not in sizes.values() and sizes["runs"] != sizes["grid_points"] * sizes["scenarios"]:
+            raise r.damaged("runs", f"must be grid_points x scenarios ({sizes['grid_points']:,} x {sizes['scenarios']:,}), "
+                                    f"got {sizes['runs']:,}")
+        chunks = _read_chunks(r, r.need(data, "chunks", dict), sizes)
         ref = data.get("reference")
         if ref is not None and not (isinstance(ref, dict) and isinstance(ref.get("sha256"), str)
                                     and _SHA.fullmatch(ref["sha256"]) and _int(ref.get("rows"), 0)):
@@ -294,10 +326,11 @@ class Manifest:
             versions=_frozen(versions), devices=tuple(devices or ()), max_steps=data.get("max_steps"), **sizes,
             sessions=tuple(_read_session(r, i, s) for i, s in enumerate(sessions)),
             outputs=r.checksums(data, "outputs"), timings=_frozen(timings),
-            reference=ReferenceEntry(ref["sha256"], ref["rows"]) if ref is not None else None,
+            reference=ReferenceEntry(ref["sha256"], ref["rows"], _extra(ref, ("sha256", "rows"))) if ref is not None else None,
             compile_cache=_frozen(data["compile_cache"]) if data.get("compile_cache") is not None else None,
             execution=_frozen(data["execution"]) if data.get("execution") is not None else None,
-            report=ReportEntry(report["sha256"], report["bytes"], report.get("seconds")) if report is not None else None,
+            report=(ReportEntry(report["sha256"], report["bytes"], report.get("seconds"), _extra(report, ("sha256", "bytes", "seconds")))
+                    if report is not None else None),
             compare_outputs=r.checksums(data, "compare_outputs"),
             analysis_outputs=r.checksums(data, "analysis_outputs"),
             extra=_frozen({k: v for k, v in data.items() if k not in _KNOWN}),
@@ -352,9 +385,18 @@ class Manifest:
         """{index: entry} of the finished chunks."""
         return {c.index: c for c in self.chunks.done}
 
-    def owned_files(self) -> list[str]:
-        """Every file the manifest claims: its ``files`` and its chunk files."""
-        return list(dict.fromkeys([*self.files, *(CHUNK_PATTERN.format(index=i) for i in range(self.chunks.total))]))
+    def owns(self, name: str) -> bool:
+        """Whether the manifest claims file ``name``: one of its ``files``, or the file of a
+        chunk index below ``chunks.total``."""
+        m = CHUNK_NAME.fullmatch(name)
+        return name in self.files or (m is not None and int(m.group(1)) < self.chunks.total
+                                      and CHUNK_PATTERN.format(index=int(m.group(1))) == name)
+
+    @property
+    def identity(self) -> tuple:
+        """What tells one sweep run into a folder from another: its fingerprint, when it
+        started, and the checksums of its sweep file and results."""
+        return (self.fingerprint, self.started, self.outputs.get("sweep.toml"), self.outputs.get("results.parquet"))
 
     def recorded_sha256(self, name: str) -> str | None:
         """The SHA-256 the manifest records for file ``name`` (an output, reference.parquet,
@@ -366,16 +408,37 @@ class Manifest:
         return self.outputs.get(name) or self.compare_outputs.get(name) or self.analysis_outputs.get(name)
 
 
-def _read_chunks(r: _Reader, chunks: dict) -> Chunks:
+class _DuplicateKey(ValueError):
+    def __init__(self, key: str):
+        super().__init__(key)
+        self.key = key
+
+
+def _unique_keys(pairs: list) -> dict:
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
+def _read_chunks(r: _Reader, chunks: dict, sizes: dict) -> Chunks:
     if not _int(chunks.get("total"), 0) or not _int(chunks.get("chunk_size"), 1):
         raise r.damaged("chunks", "needs integer 'total' >= 0 and 'chunk_size' >= 1")
     total = chunks["total"]
+    runs, G, S = sizes["runs"], sizes["grid_points"], sizes["scenarios"]
+    if runs is not None and total > runs:  # every chunk holds a run at least
+        raise r.damaged("chunks.total", f"must be at most the sweep's {runs:,} runs, got {total:,}")
     done = chunks.get("done")
     if not isinstance(done, list):
         raise r.damaged("chunks.done", "must be a list of chunk records")
     shape = chunks.get("shape")
     if shape is not None and not (isinstance(shape, list) and len(shape) == 2 and all(_int(v, 1) for v in shape)):
         raise r.damaged("chunks.shape", f"must be [grid points, scenarios], got {short(shape)}")
+    if shape is not None and runs is not None and total * shape[0] * shape[1] < runs:  # the chunks cover every run
+        raise r.damaged("chunks.total", f"{total:,} chunks of at most {shape[0]} x {shape[1]} runs cannot hold the sweep's "
+                                        f"{runs:,} runs")
     r.optional(chunks, "runs_per_chunk", lambda v: _int(v, 1), "must be a positive integer", "chunks.runs_per_chunk")
     pattern = chunks.get("file_pattern", CHUNK_PATTERN)
     if pattern != CHUNK_PATTERN:
@@ -392,14 +455,18 @@ def _read_chunks(r: _Reader, chunks: dict) -> Chunks:
         if not _int(rec.get("rows"), 0):
             raise r.damaged(f"{where}.rows", "must be an integer >= 0")
         ranges = []
-        for key in ("grid", "scenarios"):
+        for key, size in (("grid", G), ("scenarios", S)):
             v = rec.get(key)
-            if not (isinstance(v, list) and len(v) == 2 and all(_int(x, 0) for x in v) and v[0] <= v[1]):
-                raise r.damaged(f"{where}.{key}", "must be [first, end] indices")
+            if not (isinstance(v, list) and len(v) == 2 and all(_int(x, 0, size) for x in v) and v[0] <= v[1]):
+                raise r.damaged(f"{where}.{key}", "must be [first, end] indices" + (f" within {size:,}" if size else ""))
             ranges.append((v[0], v[1]))
-        entries.append(ChunkEntry(rec["index"], rec["sha256"], rec["rows"], *ranges))
+        if rec["rows"] != (ranges[0][1] - ranges[0][0]) * (ranges[1][1] - ranges[1][0]):
+            raise r.damaged(f"{where}.rows", f"must be the runs of its grid and scenario ranges, got {rec['rows']:,}")
+        entries.append(ChunkEntry(rec["index"], rec["sha256"], rec["rows"], *ranges,
+                                  _extra(rec, ("index", "sha256", "rows", "grid", "scenarios"))))
+    known = ("total", "chunk_size", "runs_per_chunk", "shape", "file_pattern", "done")
     return Chunks(total, chunks["chunk_size"], chunks.get("runs_per_chunk"), tuple(shape) if shape else None, pattern,
-                  tuple(entries))
+                  tuple(entries), _extra(chunks, known))
 
 
 def _read_timings(r: _Reader, value, where: str) -> dict:

@@ -31,10 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from apfjax.errors import InputError, OutputError
+from apfjax.files import arrow_source
 from apfjax.manifest import Manifest
 from apfjax.metrics import METRIC_KINDS, STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS
-from apfjax.run_folder import RunFolder
+from apfjax.results_check import check_results
+from apfjax.run_folder import RunFolder, owning_run_folder
 
 # The twelve experiment columns of ompl_benchmark_statistics.py, in its order.
 EXPERIMENT_COLUMNS = (
@@ -162,8 +164,9 @@ def build(run_folder: RunFolder, manifest: Manifest):
     sweep_file = run_folder.verified(manifest, "sweep.toml")
     results = run_folder.verified(manifest, "results.parquet")
     spec = load_sweep(sweep_file, files_must_exist=False)
+    check_results(results, spec, manifest)
     try:
-        table = pq.read_table(results)
+        table = pq.read_table(arrow_source(results))
         cols = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
         needed = ("source", "grid_index", "scenario_index", "status", "steps", "path_length", "min_clearance", "stall_events",
                   "turning", "path_ratio", "final_distance")
@@ -310,6 +313,10 @@ def export_ompl(folder, db, *, force: bool = False) -> dict:
     if folder.resolve() in db.resolve().parents:
         raise InputError("is inside the run folder, which holds only the files apfjax lists in its manifest; write it "
                          "elsewhere", source=str(db), field="--ompl")
+    owner = owning_run_folder(db.parent)
+    if owner is not None:  # another sweep's folder: apfjax writes there only what its manifest lists, under its lock
+        raise InputError(f"is inside the apfjax run folder {owner[0].path}, which holds only the files apfjax lists in its "
+                         "manifest; write it outside every run folder", source=str(db), field="--ompl")
     tables = build(run_folder, manifest)
     remove_stale_temporaries(db)
     if os.path.lexists(files.temporary(db)):  # not apfjax's (or it would have been removed): never written over

@@ -42,6 +42,7 @@ import numpy as np
 
 from apfjax import files
 from apfjax.errors import OutputError
+from apfjax.files import arrow_source
 from apfjax.metrics import COLLIDED, REACHED, STATUS_NAMES, TIMEOUT
 from apfjax.params import Params
 from apfjax.scenarios import ScenarioBatch, Scenarios
@@ -395,7 +396,7 @@ def write_sweep_recording(out: Path, spec, scenarios: Scenarios, per_point, *, r
     import pyarrow.parquet as pq
 
     results = results or out / "results.parquet"
-    table = pq.read_table(results, columns=["grid_index", "scenario_index", "status", "steps"])
+    table = pq.read_table(arrow_source(results), columns=["grid_index", "scenario_index", "status", "steps"])
     names = {n: i for i, n in enumerate(STATUS_NAMES)}
     grid_index = table.column("grid_index").to_numpy()
     scenario_index = table.column("scenario_index").to_numpy()

@@ -16,17 +16,21 @@ PID. Every command that reads or writes a run folder (the sweep, ``compare``, ``
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import re
+import stat
 from pathlib import Path
 
 from apfjax.errors import InputError, OutputError
-from apfjax.files import atomic_write, sha256_bytes, sha256_file, temporary_target
+from apfjax.files import VerifiedFile, atomic_write, read_regular, sha256_bytes, temporary_target
 from apfjax.manifest import CHUNK_PATTERN, FILE, FORMAT, ChunkEntry, Manifest
 
 MANIFEST = FILE
 LOCK = ".apfjax.lock"
 FOLDERS = ("chunks", "heatmaps")  # folders apfjax makes; removed by --force only when empty
+_PID = re.compile(r"(\d{1,20}\n?)?")  # what apfjax writes into its lock file: its PID, or nothing yet
 
 __all__ = ["CHUNK_PATTERN", "FOLDERS", "LOCK", "MANIFEST", "RunFolder", "chunk_file", "owning_run_folder"]
 
@@ -60,21 +64,17 @@ class RunFolder:
         """The folder's validated manifest; None when there is none. InputError when the
         file is not an apfjax manifest or is damaged."""
         try:
-            raw = self.manifest_path.read_bytes()
+            raw = read_regular(self.manifest_path)
         except (FileNotFoundError, NotADirectoryError):
             return None
         except OSError as exc:
             raise InputError(f"cannot be read ({exc.strerror or exc})", source=str(self.manifest_path)) from None
-        try:
-            data = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError, RecursionError):
-            data = None
-        return Manifest.from_json(data, self.manifest_path)
+        return Manifest.from_bytes(raw, self.manifest_path)
 
     def claims(self) -> bool:
         """Whether the folder holds a manifest that says it is apfjax's (damaged or not)."""
         try:
-            data = json.loads(self.manifest_path.read_bytes().decode("utf-8"))
+            data = json.loads(read_regular(self.manifest_path).decode("utf-8"))
         except (OSError, ValueError, RecursionError):
             return False
         return isinstance(data, dict) and data.get("format") == FORMAT
@@ -122,32 +122,64 @@ class RunFolder:
                              source=str(self.path))
         return manifest
 
-    def verified(self, manifest: Manifest, name: str) -> Path:
-        """``path/name``, a finished sweep's file, which must exist and match the SHA-256
-        ``manifest`` records for it. InputError naming the file otherwise."""
+    def verified(self, manifest: Manifest, name: str) -> VerifiedFile:
+        """The bytes of ``path/name``, a finished sweep's file, which must exist and match
+        the SHA-256 ``manifest`` records for it (read once: what is parsed is what was
+        checked). A file of a complete manifest without a recorded checksum is damaged,
+        not trusted. InputError naming the file otherwise."""
         path = self.path / name
-        if not path.is_file():
-            raise InputError("is missing (a finished apfjax sweep folder holds it)", source=str(path))
         recorded = manifest.recorded_sha256(name)
-        if recorded and sha256_file(path) != recorded:
+        if not recorded:
+            raise InputError(f"is damaged (no SHA-256 recorded for {name}, so it cannot be verified); run the sweep again "
+                             "(apfjax sweep SWEEP.toml --out DIR --force)", source=str(self.manifest_path))
+        try:
+            data = read_regular(path) if self.through_folders(name) else None
+        except FileNotFoundError:
+            data = None
+        except OSError as exc:
+            raise InputError(f"cannot be read ({exc.strerror or exc})", source=str(path)) from None
+        if data is None:
+            raise InputError("is missing (a finished apfjax sweep folder holds it)", source=str(path))
+        if sha256_bytes(data) != recorded:
             raise InputError("changed since the sweep wrote it (its SHA-256 is not the one in manifest.json); run the sweep "
                              "again (apfjax sweep SWEEP.toml --out DIR --resume writes it anew)", source=str(path))
-        return path
+        return VerifiedFile(path, data)
 
     def intact(self, manifest: Manifest, name: str) -> bool:
         """Whether ``name`` exists and matches the SHA-256 the manifest records (False when
         none is recorded)."""
         recorded = manifest.recorded_sha256(name)
-        path = self.path / name
-        return bool(recorded) and path.is_file() and sha256_file(path) == recorded
+        if not recorded or not self.through_folders(name):
+            return False
+        try:
+            return sha256_bytes(read_regular(self.path / name)) == recorded
+        except OSError:
+            return False
 
     def verify_chunk(self, entry: ChunkEntry) -> bytes | None:
         """The bytes of ``entry``'s chunk file if their SHA-256 is the recorded one."""
+        if not self.through_folders(entry.file):
+            return None
         try:
-            data = (self.path / entry.file).read_bytes()
+            data = read_regular(self.path / entry.file)
         except OSError:
             return None
         return data if sha256_bytes(data) == entry.sha256 else None
+
+    def confirm_same(self, read: Manifest, command: str) -> Manifest:
+        """The manifest on disk now (this process holding the lock), when it is still that
+        of the sweep ``read`` was (the same fingerprint, start and results checksum): a
+        command that read the folder without the lock writes into it only then.
+        InputError ("changed while apfjax COMMAND ran") otherwise."""
+        self._need_lock()
+        try:
+            now = self.read()
+        except InputError:
+            now = None
+        if now is None or not now.complete or now.identity != read.identity:
+            raise InputError(f"changed while apfjax {command} ran (another sweep was run into it); run apfjax {command} again",
+                             source=str(self.path))
+        return now
 
     def through_folders(self, name: str) -> bool:
         """Whether listed file ``name`` lies in the folder through real folders (no link on the way)."""
@@ -169,21 +201,45 @@ class RunFolder:
     def check_unlocked(self) -> None:
         """The InputError :meth:`lock` would raise when another process holds the lock,
         found without taking it or writing anything (a shared lock on the lock file,
-        dropped at once); nothing when there is no lock file."""
+        dropped at once); nothing when there is no lock file. Anything but a regular file
+        at the lock's name (a link, a FIFO, a folder) is refused, never opened through nor
+        waited on."""
         import fcntl
 
+        path = self.path / LOCK
         try:
-            fd = os.open(self.path / LOCK, os.O_RDONLY)
-        except OSError:
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+        except FileNotFoundError:
+            return
+        except OSError as exc:
+            if exc.errno in (errno.ELOOP, errno.EISDIR, errno.ENXIO):
+                raise self._not_a_lock(path) from None
             return
         try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise self._not_a_lock(path)
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
         except BlockingIOError:
             raise self._in_use(fd) from None
+        except InputError:
+            raise
         except OSError:
             pass
         finally:
             os.close(fd)
+
+    def owned_files(self, manifest: Manifest) -> list[str]:
+        """Every file ``manifest`` claims that may be here: its ``files``, and the chunk
+        files found in ``chunks/`` (listed, not enumerated: a damaged ``chunks.total``
+        cannot make this slow)."""
+        chunks = self.path / "chunks"
+        found = []
+        if chunks.is_dir() and not chunks.is_symlink():
+            try:
+                found = sorted(f"chunks/{e.name}" for e in os.scandir(chunks) if manifest.owns(f"chunks/{e.name}"))
+            except OSError:
+                found = []
+        return list(dict.fromkeys([*manifest.files, *found]))
 
     # ------------------------------------------------------------------ holding
 
@@ -194,27 +250,45 @@ class RunFolder:
     def lock(self) -> RunFolder:
         """Take the folder's exclusive lock (``.apfjax.lock``, which holds the PID) for this
         process; it is released by :meth:`release`, at the end of a ``with`` block, or when
-        the process ends, however it ends. Another process holding it: InputError at once."""
+        the process ends, however it ends. Another process holding it: InputError at once.
+
+        The lock file is opened without following a link and without blocking, and must be
+        a regular file of one name (not a hard link to a file elsewhere) that apfjax made:
+        empty or holding a PID. Anything else is refused and left as it is: apfjax never
+        truncates a file it did not create."""
         import fcntl
 
         if self._fd is not None:
             return self
         path = self.path / LOCK
+        flags = os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fd, made = os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o644), True
+            except FileExistsError:
+                fd, made = os.open(path, flags), False
         except OSError as exc:
+            if exc.errno in (errno.ELOOP, errno.EISDIR, errno.ENXIO, errno.EEXIST):
+                raise self._not_a_lock(path) from None
             raise OutputError(path, exc, action="cannot create the lock file") from None
         try:
+            info = os.fstat(fd)
+            if not made and (not stat.S_ISREG(info.st_mode) or info.st_nlink != 1
+                             or not _PID.fullmatch(os.pread(fd, 64, 0).decode("ascii", "replace"))):
+                raise self._not_a_lock(path)
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             error = self._in_use(fd)
             os.close(fd)
             raise error from None
+        except InputError:
+            os.close(fd)
+            raise
         except OSError as exc:
             os.close(fd)
             raise OutputError(path, exc, action="cannot lock") from None
         try:
-            os.ftruncate(fd, 0)
+            os.ftruncate(fd, 0)  # a file apfjax made (checked above): its own PID only
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         except OSError:
             pass  # the PID is informative only; the lock holds without it
@@ -236,8 +310,13 @@ class RunFolder:
     def _in_use(self, fd: int) -> InputError:
         holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
         holder = holder if holder.isdigit() else "unknown"
-        return InputError(f"is in use by another apfjax process (PID {holder}); wait for it to finish or stop it",
-                          source=str(self.path), field="out")
+        return InputError(f"is in use by another apfjax process (PID {holder}); wait for it to finish or stop it, then run "
+                          "the command again", source=str(self.path), field="out")
+
+    def _not_a_lock(self, path: Path) -> InputError:
+        return InputError(f"{LOCK} there is not apfjax's lock file (a link, a folder, a pipe, a hard link or a file of other "
+                          "content); apfjax neither opens nor changes it: move it away, then run the command again",
+                          source=str(self.path), field=LOCK)
 
     # ------------------------------------------------------------------ writing (under the lock)
 
@@ -260,7 +339,7 @@ class RunFolder:
         of files removed; the manifest stays, so the folder stays apfjax's."""
         self._need_lock()
         removed = 0
-        names = [n for n in manifest.owned_files() if n not in (MANIFEST, LOCK) and self.through_folders(n)]
+        names = [n for n in self.owned_files(manifest) if n not in (MANIFEST, LOCK) and self.through_folders(n)]
         by_folder: dict[Path, set[str]] = {}
         for name in names:
             path = self.path / name
@@ -281,7 +360,7 @@ class RunFolder:
         apfjax process is writing them). Returns how many were removed."""
         self._need_lock()
         by_folder: dict[Path, set[str]] = {}
-        for name in manifest.owned_files():
+        for name in self.owned_files(manifest):
             if name not in (MANIFEST, LOCK) and self.through_folders(name):
                 by_folder.setdefault((self.path / name).parent, set()).add((self.path / name).name)
         by_folder.setdefault(self.path, set()).add(MANIFEST)

@@ -298,8 +298,9 @@ def pooled_by_scene(diff_sum, count, a_sum, b_sum, *, seed: int = BOOTSTRAP_SEED
     Each scene with ``count > 0`` is one unit: its mean difference ``d_s = diff_sum /
     count``. Returns ``n`` (scenes), ``value_a`` / ``value_b`` (the scenes' mean A and B),
     ``difference`` (mean of d_s) with a seeded percentile bootstrap interval over scenes
-    (:func:`bootstrap_mean_interval`), ``only_a`` / ``only_b`` (scenes with d_s > 0 / < 0)
-    and ``p``, the exact two-sided sign test on the scenes with d_s != 0."""
+    (:func:`bootstrap_mean_interval`; nan with fewer than two scenes), ``only_a`` /
+    ``only_b`` (scenes with d_s > 0 / < 0) and ``p``, the exact two-sided sign test on the
+    scenes with d_s != 0 (nan without scenes)."""
     import numpy as np
 
     count = np.asarray(count, dtype=np.float64)
@@ -308,7 +309,8 @@ def pooled_by_scene(diff_sum, count, a_sum, b_sum, *, seed: int = BOOTSTRAP_SEED
     a = np.asarray(a_sum, dtype=np.float64)[used] / count[used]
     b = np.asarray(b_sum, dtype=np.float64)[used] / count[used]
     n = int(d.size)
-    lo, hi = bootstrap_mean_interval(d, seed=seed)
+    # One scene resamples to itself: an "interval" of one value would read as certainty.
+    lo, hi = bootstrap_mean_interval(d, seed=seed) if n >= 2 else (math.nan, math.nan)
     pos, neg = int(np.count_nonzero(d > 0)), int(np.count_nonzero(d < 0))
     return {
         "n": n,
@@ -319,5 +321,5 @@ def pooled_by_scene(diff_sum, count, a_sum, b_sum, *, seed: int = BOOTSTRAP_SEED
         "diff_ci_high": hi,
         "only_a": pos,
         "only_b": neg,
-        "p": sign_test(pos, neg),
+        "p": sign_test(pos, neg) if n else math.nan,  # no scene: no test, not p = 1
     }

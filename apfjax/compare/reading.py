@@ -13,12 +13,14 @@ import numpy as np
 
 from apfjax.compare.measures import METRICS, OUTCOMES, is_outcome
 from apfjax.errors import InputError, short
+from apfjax.files import VerifiedFile, arrow_source
 from apfjax.manifest import Manifest
 from apfjax.metrics import METRIC_KINDS
 from apfjax.params import UNUSED_BY_VARIANT
+from apfjax.results_check import check_results
 from apfjax.run_folder import MANIFEST, RunFolder
 from apfjax.sweep.outputs import checked_status
-from apfjax.sweep.spec import ALL_PARAMS
+from apfjax.sweep.spec import ALL_PARAMS, load_sweep
 
 RESULTS, SWEEP, REFERENCE = "results.parquet", "sweep.toml", "reference.parquet"
 
@@ -38,7 +40,8 @@ class Run:
     status: np.ndarray  # (G, S) int8: the STATUS_NAMES index of scene s's run at point g, -1 where there is none
     scenarios: list  # (S,) scenario names by scenario_index
     sources: list  # (S,) the scenario source (its label) of each scene
-    results: Path  # the verified results table, read again for a metric
+    digests: list  # (S,) each scene's SHA-256 (start, goal, robot, obstacles); None in a folder written before it was recorded
+    results: VerifiedFile  # the verified results table's bytes, read again for a metric
     metric_columns: tuple  # the METRICS the results table holds
     _values: dict = dataclasses.field(default_factory=dict, repr=False)
 
@@ -81,10 +84,10 @@ def run_folder_manifest(folder: Path) -> Manifest | None:
 
 
 
-def _read_sweep_file(path: Path) -> dict:
+def _read_sweep_file(path: VerifiedFile) -> dict:
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        data = tomllib.loads(path.text())
+    except (InputError, tomllib.TOMLDecodeError, RecursionError, ValueError) as exc:
         raise InputError(f"cannot be read ({short(str(exc))})", source=str(path)) from None
     for key in ("grid", "params", "heatmap"):
         if not isinstance(data.get(key, {}), dict):
@@ -104,7 +107,7 @@ def _read_results(path: Path) -> tuple:
     results table, read batch by batch (the parameters once per grid point)."""
     pa, pc, pq = _arrow()
     try:
-        pf = pq.ParquetFile(path)
+        pf = pq.ParquetFile(arrow_source(path))
     except (OSError, pa.ArrowException) as exc:
         raise InputError(f"cannot be read as Parquet ({short(str(exc))})", source=str(path)) from None
     names_in = pf.schema_arrow.names
@@ -112,7 +115,7 @@ def _read_results(path: Path) -> tuple:
     if missing:
         raise InputError("is missing from the results table", source=str(path), field=missing[0])
     params = [c for c in ALL_PARAMS if c in names_in]  # a parameter newer than the folder: null throughout
-    extra = ["source"] if "source" in names_in else []
+    extra = [c for c in ("source", "scene_sha256") if c in names_in]
     counts = [c for c, kind in METRIC_KINDS.items() if kind == "count" and c in names_in]  # checked: integers >= 0
     columns = [*ID_COLUMNS, *extra, *params, *counts]
     points, names = {}, {}
@@ -168,7 +171,7 @@ def _read_results(path: Path) -> tuple:
     scen = [names.get(i, {}) for i in range(S)]
     metric_columns = tuple(c for c in METRICS if c in names_in)
     return (normalised, grid_index, status, [r.get("scenario", "") for r in scen], [str(r.get("source") or "") for r in scen],
-            metric_columns)
+            [r.get("scene_sha256") for r in scen], metric_columns)
 
 
 
@@ -177,7 +180,7 @@ def _read_metric(run: Run, name: str) -> np.ndarray:
     pa, pc, pq = _arrow()
     out = np.full(run.status.shape, np.nan)
     try:
-        for batch in pq.ParquetFile(run.results).iter_batches(columns=["grid_index", "scenario_index", name], batch_size=65536):
+        for batch in pq.ParquetFile(arrow_source(run.results)).iter_batches(columns=["grid_index", "scenario_index", name], batch_size=65536):
             g = np.searchsorted(run.grid_index, np.asarray(batch.column("grid_index"), dtype=np.int64))
             s = np.asarray(batch.column("scenario_index"), dtype=np.int64)
             v = pc.fill_null(pc.cast(batch.column(name), pa.float64()), math.nan)
@@ -204,12 +207,14 @@ def load_run(folder, field: str = "DIR") -> Run:
     if not manifest.complete:
         raise InputError("the sweep is unfinished (complete: false); finish it first (apfjax sweep SWEEP.toml --out DIR "
                          "--resume)", source=str(folder / MANIFEST), field="complete")
-    sweep = _read_sweep_file(RunFolder(folder).verified(manifest, SWEEP))
+    sweep_file = RunFolder(folder).verified(manifest, SWEEP)
+    sweep = _read_sweep_file(sweep_file)
     results = RunFolder(folder).verified(manifest, RESULTS)
-    points, grid_index, status, names, sources, metric_columns = _read_results(results)
+    check_results(results, load_sweep(sweep_file, files_must_exist=False), manifest)
+    points, grid_index, status, names, sources, digests, metric_columns = _read_results(results)
     heatmap = sweep.get("heatmap", {})
     return Run(folder, str(sweep.get("name", folder.name)), manifest, dict(sweep.get("grid", {})), dict(sweep.get("params", {})),
-               (heatmap.get("x"), heatmap.get("y")), points, grid_index, status, names, sources, results, metric_columns)
+               (heatmap.get("x"), heatmap.get("y")), points, grid_index, status, names, sources, digests, results, metric_columns)
 
 
 
@@ -220,7 +225,7 @@ def _reference(run: Run):
     import pyarrow.parquet as pq
 
     path = RunFolder(run.folder).verified(run.manifest, REFERENCE)
-    table = pq.read_table(path, columns=["scenario_index", "feasible", "shortest_length"])
+    table = pq.read_table(arrow_source(path), columns=["scenario_index", "feasible", "shortest_length"])
     order = np.argsort(np.asarray(table.column("scenario_index")))
     return (np.asarray(table.column("feasible"), dtype=bool)[order], np.asarray(table.column("shortest_length"), dtype=float)[order])
 
@@ -228,7 +233,8 @@ def _reference(run: Run):
 
 def check_same_scenarios(a: Run, b: Run) -> None:
     """Refuse (InputError) two sweeps whose scenarios differ: names and order, and the
-    scenes themselves where both folders hold the shortest-path reference."""
+    scenes themselves (start, goal, robot and obstacles, by their digests; for folders
+    written before digests were recorded, the shortest-path references where both have one)."""
     where = str(b.folder / RESULTS)
     if len(a.scenarios) != len(b.scenarios):
         raise InputError(f"the sweeps run different scenarios: {len(a.scenarios):,} in {a.folder}, {len(b.scenarios):,} here",
@@ -237,6 +243,12 @@ def check_same_scenarios(a: Run, b: Run) -> None:
         if x != y:
             raise InputError(f"the sweeps run different scenarios: #{i} is {short(x)} in {a.folder} and {short(y)} here",
                              source=where, field="scenarios")
+    if None not in a.digests and None not in b.digests:
+        for i, (x, y) in enumerate(zip(a.digests, b.digests)):
+            if x != y:
+                raise InputError(f"scenario {short(a.scenarios[i])} (#{i}) is not the same scene in both sweeps (its start, goal, "
+                                 f"robot or obstacles differ between {a.folder} and here)", source=where, field="scenarios")
+        return
     ra, rb = _reference(a), _reference(b)
     if ra is None or rb is None or len(ra[0]) != len(rb[0]):
         return

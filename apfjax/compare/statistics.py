@@ -62,6 +62,7 @@ class Comparison:
     folder: Path | None  # where the files go by default (None: --out is needed)
     best: dict | None = None  # --best: {"metric", "seed", "chosen_on", "compared_on", "a", "b"} (the chosen settings)
     sources: tuple = ()  # the folders compared (a comparison is written into one of them, or outside every run folder)
+    manifests: tuple = ()  # the manifest each of ``sources`` had when it was read (written into only while it still has it)
 
     @property
     def constants(self) -> dict:
@@ -153,7 +154,7 @@ def compare(dirs, *, axis: str | None = None, values=None, outcome: str | None =
     rows, pooled = measure_rows(sides.run_a, sides.run_b, settings, columns, measures)
     return Comparison(sides.title, sides.label_a, sides.label_b, key, only_a, only_b, columns, settings, measures, rows, pooled,
                       _named([sides.run_a, sides.run_b]), sides.run_a.heatmap, sides.folder, None,
-                      (sides.run_a.folder, sides.run_b.folder))
+                      (sides.run_a.folder, sides.run_b.folder), (sides.run_a.manifest, sides.run_b.manifest))
 
 
 
@@ -192,7 +193,7 @@ def _compare_best(sides: Sides, measures, best: str, seed: int) -> Comparison:
             "score_a": score_a, "score_b": score_b, "swept": sorted({*run_a.grid, *run_b.grid})}
     return Comparison(sides.title, f"{sides.label_a}, best by {best}", f"{sides.label_b}, best by {best}", [], [], [], columns,
                       [setting], measures, rows, pooled, _named([run_a, run_b]), run_a.heatmap, sides.folder, info,
-                      (run_a.folder, run_b.folder))
+                      (run_a.folder, run_b.folder), (run_a.manifest, run_b.manifest))
 
 
 

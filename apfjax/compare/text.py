@@ -42,6 +42,15 @@ def _interval(r: dict, rate: bool) -> str:
     return f"{_signed(r['difference'], rate)} [{_signed(r['diff_ci_low'], rate)}, {_signed(r['diff_ci_high'], rate)}]"
 
 
+def _pooled_interval(r: dict, rate: bool) -> str:
+    """A pooled row's mean difference and interval, or in words why there is none."""
+    if r["n"] == 0:
+        return "no scene has runs of both"
+    if r["n"] == 1:
+        return f"{_signed(r['difference'], rate)} (one scene: no interval)"
+    return _interval(r, rate)
+
+
 
 def _marked_p(p) -> str:
     return p_value(p) + ("*" if p is not None and not math.isnan(p) and p < ALPHA else "")
@@ -83,7 +92,7 @@ def _pooled_lines(comp: Comparison) -> list:
     for r in comp.pooled:
         rate = is_outcome(r["measure"])
         cells.append({"measure": r["measure"], "scenes": r["n"], "A": _num(r["value_a"], rate), "B": _num(r["value_b"], rate),
-                      "mean A-B [95% CI]": _interval(r, rate), "A higher": r["only_a"], "B higher": r["only_b"],
+                      "mean A-B [95% CI]": _pooled_interval(r, rate), "A higher": r["only_a"], "B higher": r["only_b"],
                       "sign p": p_value(r["p"])})
     head = ("pooled with the scene as the unit (per scene the mean A-B over its matched settings; A, B: the scenes' mean "
             f"{'rates' if is_outcome(comp.measures[0]) else 'values'}; interval: bootstrap over scenes; exact sign test over the "

@@ -91,7 +91,11 @@ def write(comp: Comparison, out=None) -> Written:
     except InputError as exc:
         raise InputError(exc.detail, source=exc.source) from None
     try:
-        manifest = run_folder_manifest(folder)  # again, under the lock
+        read = [m for f, m in zip(comp.sources, comp.manifests) if _same_folder(folder, f)]
+        if read:  # the sweep compared must still be the one there: a sweep --force in between makes this stale
+            manifest = run_folder.confirm_same(read[0], "compare")
+        else:
+            manifest = run_folder_manifest(folder)  # again, under the lock
         if manifest is None:
             raise InputError(f"holds no {MANIFEST} any more", source=str(folder))
         earlier = [n for n in manifest.files if n.rpartition("/")[0] == rel and OWN_NAME.fullmatch(n.rpartition("/")[2])]

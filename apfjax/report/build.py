@@ -17,7 +17,9 @@ from pathlib import Path
 
 from apfjax.compare.writing import REPORTED_CSV
 from apfjax.errors import InputError
+from apfjax.files import arrow_source
 from apfjax.manifest import Manifest
+from apfjax.results_check import check_results
 from apfjax.run_folder import LOCK, RunFolder
 
 REPORT = "report.html"
@@ -57,7 +59,7 @@ def _first_names(path: Path, S: int) -> list:
     import pyarrow.parquet as pq
 
     names: list = []
-    for batch in pq.ParquetFile(path).iter_batches(columns=["scenario"], batch_size=max(1, min(S, 65536))):
+    for batch in pq.ParquetFile(arrow_source(path)).iter_batches(columns=["scenario"], batch_size=max(1, min(S, 65536))):
         names += batch.column("scenario").to_pylist()
         if len(names) >= S:
             break
@@ -220,6 +222,7 @@ def gather(folder, *, manifest: Manifest | None = None) -> dict:
     sweep_file = run_folder.verified(manifest, "sweep.toml")
     results = run_folder.verified(manifest, "results.parquet")
     spec = load_sweep(sweep_file, files_must_exist=False)
+    check_results(results, spec, manifest)
     S = manifest.scenarios
     try:
         rows = summarise(results, spec)

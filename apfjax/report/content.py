@@ -19,6 +19,7 @@ import numpy as np
 
 from apfjax import plots
 from apfjax.errors import InputError
+from apfjax.files import arrow_source
 from apfjax.metrics import STATUS_NAMES
 from apfjax.stats import wilson_interval
 from apfjax.sweep import binning
@@ -169,7 +170,7 @@ def scan_results(path: Path, spec, S: int, wanted: set) -> dict:
     (grid point x scenario) product in order; InputError otherwise."""
     import pyarrow.parquet as pq
 
-    pf = pq.ParquetFile(path)
+    pf = pq.ParquetFile(arrow_source(path))
     names = [c for c, *_ in DISTRIBUTIONS]
     lo = dict.fromkeys(names, math.inf)
     hi = dict.fromkeys(names, -math.inf)
@@ -214,7 +215,7 @@ def distributions(path: Path, spec, ranges: dict) -> dict:
     variants = list(dict.fromkeys(b.variant for b in spec.blocks))
     shape = (len(labels), len(variants), len(OUTCOMES))
     fine = {c: np.zeros((*shape, len(edges[c]) - 1), dtype=np.int64) for c in names}
-    pf = pq.ParquetFile(path)
+    pf = pq.ParquetFile(arrow_source(path))
     for batch in pf.iter_batches(columns=["source", "variant", "status", *names], batch_size=65536):
         codes = [np.asarray(_codes(batch.column(k), vocabulary)) for k, vocabulary in
                  (("source", labels), ("variant", variants), ("status", OUTCOMES))]

@@ -16,6 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from apfjax.errors import InputError, short
+from apfjax.files import arrow_source
+from apfjax.manifest import Manifest
+from apfjax.results_check import check_results
 from apfjax.sensitivity.analysis import Indices, analyse, unstable
 from apfjax.sweep.designs import ANALYSED
 
@@ -46,6 +49,7 @@ class Sensitivity:
     source: str
     by: tuple[str, ...]
     groups: list[Group]
+    manifest: Manifest | None = None  # the folder's when it was read: the results are written there only while it is the same
 
 
 def compute(folder, metric: str = "success_rate", source: str | None = None, by: list[str] | None = None) -> Sensitivity:
@@ -77,8 +81,9 @@ def compute(folder, metric: str = "success_rate", source: str | None = None, by:
         raise InputError(f"{short(source)} is not a source of this sweep ({', '.join([POOLED, *labels])})", source=CLI,
                          field="--source")
     path = run_folder.verified(manifest, "results.parquet")
+    check_results(path, spec, manifest)
     columns = ["grid_index", "scenario_index", "source", "status" if metric in RATES else metric]
-    table = pq.read_table(path, columns=columns)
+    table = pq.read_table(arrow_source(path), columns=columns)
     grid_index = np.asarray(table.column("grid_index"), np.int64)
     scene = np.asarray(table.column("scenario_index"), np.int64)
     if metric in RATES:
@@ -104,7 +109,7 @@ def compute(folder, metric: str = "success_rate", source: str | None = None, by:
         X = design.unit_points(len(blocks[0].names))
         found = analyse(design.kind, list(blocks[0].names), X, V, levels=design.levels, seed=design.seed)
         groups.append(Group(dict(key), found, blocks[0].size, V.shape[1]))
-    return Sensitivity(run_folder.path, spec.name, spec.design.kind, metric, source or POOLED, by, groups)
+    return Sensitivity(run_folder.path, spec.name, spec.design.kind, metric, source or POOLED, by, groups, manifest)
 
 
 def _grouped(blocks, by) -> dict:
@@ -216,9 +221,12 @@ def write(result: Sensitivity) -> list[Path]:
     except InputError as exc:
         raise InputError(exc.detail, source=exc.source) from None
     try:
-        manifest = run_folder.read()
-        if manifest is None or not manifest.complete:
-            raise InputError("changed while apfjax sensitivity waited for it; run it again", source=str(result.folder))
+        if result.manifest is not None:  # still the sweep the indices were computed from
+            manifest = run_folder.confirm_same(result.manifest, "sensitivity")
+        else:
+            manifest = run_folder.read()
+            if manifest is None or not manifest.complete:
+                raise InputError("changed while apfjax sensitivity waited for it; run it again", source=str(result.folder))
         for name in names:
             run_folder.check_listed(manifest, name, "move it away, or run the sensitivity analysis on a copy of the folder")
         manifest = run_folder.save(manifest.with_files(names))  # listed before written

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from apfjax.files import arrow_source
 from apfjax.sweep.designs import Range
 from apfjax.sweep.spec import POOLED, SweepSpec
 
@@ -105,7 +106,7 @@ def binned_rows(results_path, spec: SweepSpec) -> list[dict]:
 
     from apfjax.sweep.outputs import SUMMARY_INPUTS, column_arrays, group_rows
 
-    pf = pq.ParquetFile(results_path)
+    pf = pq.ParquetFile(arrow_source(results_path))
     columns = [c for c in SUMMARY_INPUTS if c in pf.schema_arrow.names]
     table = pf.read(columns=["grid_index", "source", *columns])
     g = np.asarray(table.column("grid_index"), np.int64)
@@ -160,7 +161,7 @@ def write_partial_dependence(folder, results_path, spec: SweepSpec, *, fmt: str 
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    table = pq.read_table(results_path, columns=["grid_index", "status"])
+    table = pq.read_table(arrow_source(results_path), columns=["grid_index", "status"])
     g = np.asarray(table.column("grid_index"), np.int64)
     ok = np.asarray(table.column("status").to_pylist(), dtype=object) == "reached"
     ranges = _ranges(spec)

@@ -102,7 +102,7 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
     if ready.previous is not None:
         folder.check_unlocked()  # refused, as the run would be, while another process works there
     spec, scenarios, layout = ready.spec, ready.scenarios, ready.layout
-    done = verified_done(folder, ready.previous, layout, lambda _: None) if resume else {}
+    done = verified_done(folder, ready.previous, layout, lambda _: None, spec.max_steps) if resume else {}
     nothing_to_do = report_only = False
     if ready.previous is None:
         what = "a new sweep folder" if not out.exists() else "an empty folder"
@@ -241,7 +241,7 @@ def check_writable(folder: RunFolder, previous: Manifest | None, *, force: bool,
     if not writes:
         return
     if force and previous is not None:
-        for name in previous.owned_files():
+        for name in folder.owned_files(previous):
             path = out / name
             if name in (MANIFEST, LOCK) or not folder.through_folders(name):
                 continue

@@ -22,7 +22,7 @@ from apfjax.sweep.spec import SweepSpec
 
 OUTPUT_FILES = ("sweep.toml", "results.parquet", "summary.csv", "trajectories.rrd")
 
-__all__ = ["OUTPUT_FILES", "check_folder", "new_manifest", "now", "open_folder", "output_checksums", "output_names", "stale_outputs",
+__all__ = ["OUTPUT_FILES", "check_folder", "chunk_table", "new_manifest", "now", "open_folder", "output_checksums", "output_names", "stale_outputs",
            "verified_done"]
 
 
@@ -126,21 +126,59 @@ def new_manifest(spec: SweepSpec, scenarios: Scenarios, layout: chunking.ChunkLa
     )
 
 
-def verified_done(folder: RunFolder, previous: Manifest | None, layout: chunking.ChunkLayout, log) -> dict:
+def verified_done(folder: RunFolder, previous: Manifest | None, layout: chunking.ChunkLayout, log,
+                  max_steps: int | None = None) -> dict:
     """{index: ChunkEntry} of the previous session's chunks whose files are intact
-    (checksum, range); a chunk that fails is said and computed again, never used."""
+    (checksum, range, and rows that are exactly the chunk's runs with values a run can
+    take, :func:`chunk_table`); a chunk that fails is said and computed again, never used."""
     if not previous:
         return {}
     good = {}
     for rec in previous.chunks.done:
         chunk = layout.chunks[rec.index] if rec.index < len(layout) else None
-        if chunk is None or rec.grid != chunk.grid or rec.scenarios != chunk.scenarios:
+        if chunk is None or rec.grid != chunk.grid or rec.scenarios != chunk.scenarios or rec.rows != chunk.runs:
             log(f"chunk {rec.index}: its record does not match this sweep's chunks; computing it again")
-        elif folder.verify_chunk(rec) is None:
+            continue
+        data = folder.verify_chunk(rec)
+        if data is None:
             log(f"chunk {rec.index}: {rec.file} is missing or changed since it was written (checksum); computing it again")
+            continue
+        table = chunk_table(data, chunk, folder.path / rec.file, max_steps)
+        if isinstance(table, str):
+            log(f"chunk {rec.index}: {rec.file} {table}; computing it again")
         else:
             good[rec.index] = rec
     return good
+
+
+def chunk_table(data: bytes, chunk: chunking.Chunk, path: Path, max_steps: int | None):
+    """The table of a chunk file's (verified) bytes when it holds exactly ``chunk``'s runs
+    in order, with values a run can take (:func:`apfjax.results_check.check_metric_values`);
+    otherwise a string saying what is wrong."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from apfjax.results_check import check_metric_values
+
+    try:
+        table = pq.read_table(pa.BufferReader(data))
+    except (pa.ArrowException, OSError):
+        return "cannot be read as Parquet"
+    if table.num_rows != chunk.runs or not {"grid_index", "scenario_index"} <= set(table.column_names):
+        return f"holds {table.num_rows:,} rows, not the chunk's {chunk.runs:,} runs"
+    ng, ns = chunk.grid[1] - chunk.grid[0], chunk.scenarios[1] - chunk.scenarios[0]
+    if not (np.array_equal(table.column("grid_index").to_numpy(), np.repeat(np.arange(*chunk.grid), ns))
+            and np.array_equal(table.column("scenario_index").to_numpy(), np.tile(np.arange(*chunk.scenarios), ng))):
+        return "does not hold the chunk's (grid point, scenario) pairs in order"
+    missing = [name for name in chunking.METRIC_TYPES if name not in table.column_names]
+    if missing:
+        return f"has no column {missing[0]}"
+    try:
+        check_metric_values(table, path, max_steps)
+    except InputError as exc:
+        return f"holds values no run can take ({exc.field}: {exc.detail.split(';')[0]})"
+    return table
 
 
 def output_names(heatmaps: list[str]) -> list[str]:

@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from apfjax.files import atomic_write
+from apfjax.files import arrow_source, atomic_write
 from apfjax.params import NUMERIC_FIELDS, UNUSED_BY_VARIANT
 from apfjax.scenarios import Scenarios
 from apfjax.stats import wilson_interval
@@ -68,6 +68,24 @@ def reference_columns(scenario_index: np.ndarray, status: np.ndarray, path_lengt
             "optimality": pa.array(optimality, pa.float64())}
 
 
+def scene_digests(scenarios: Scenarios) -> list[str]:
+    """(S,) the SHA-256 of each scene: its start, goal, robot radius and its obstacles
+    (centre, radius, influence, in order) as float64 bytes. Two sweeps ran the same scene
+    exactly when the digests are equal, whatever the scenes are named."""
+    import hashlib
+
+    out = []
+    for s in range(len(scenarios)):
+        keep = scenarios.obstacle_mask[s]
+        parts = (scenarios.start[s], scenarios.goal[s], scenarios.robot_radius[s:s + 1], scenarios.obstacle_xy[s][keep],
+                 scenarios.obstacle_radius[s][keep], scenarios.obstacle_influence[s][keep])
+        h = hashlib.sha256(b"apfjax-scene-1")
+        for part in parts:
+            h.update(np.ascontiguousarray(part, dtype="<f8").tobytes())
+        out.append(h.hexdigest())
+    return out
+
+
 def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec, scenarios: Scenarios, reference,
                   sources: np.ndarray) -> int:
     """Stream chunk tables (in grid-index order) into ``results.parquet``, joined with the
@@ -76,6 +94,7 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
     grid = grid_table(spec)
     names = pa.array(scenarios.names, pa.string())
     labels = pa.array(list(sources), pa.string())
+    digests = pa.array(scene_digests(scenarios), pa.string())
     writer = None
     rows = 0
     with atomic_write(path) as tmp:
@@ -86,6 +105,7 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
                     "scenario": names.take(table.column("scenario_index")),
                     "scenario_index": table.column("scenario_index"),
                     "source": labels.take(table.column("scenario_index")),
+                    "scene_sha256": digests.take(table.column("scenario_index")),
                     "grid_index": g,
                 }
                 for f in ALL_PARAMS:
@@ -197,7 +217,7 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     labels = spec.source_labels
     rows: list[dict] = []
     columns = ["grid_index", "source", *SUMMARY_INPUTS]
-    pf = pq.ParquetFile(results_path)
+    pf = pq.ParquetFile(arrow_source(results_path))
     columns = [c for c in columns if c != "max_cut" or c in pf.schema_arrow.names]  # (not in a table written before it)
     values = columns[2:]
     state: dict = {"g": None}

@@ -42,7 +42,7 @@ from apfjax.scenarios import Scenarios
 from apfjax.sweep import binning, outputs
 from apfjax.sweep import chunks as chunking
 from apfjax.sweep import reference as stored_reference
-from apfjax.sweep.opening import new_manifest, now, open_folder, output_checksums, output_names, stale_outputs, verified_done
+from apfjax.sweep.opening import chunk_table, new_manifest, now, open_folder, output_checksums, output_names, stale_outputs, verified_done
 from apfjax.sweep.options import SweepOptions
 from apfjax.sweep.sizing import prepare_sweep, resolve_options
 from apfjax.sweep.spec import SweepSpec
@@ -207,23 +207,14 @@ def run_chunks(run: SweepRun, executor, progress: bool, recorder=None, say: Call
     return {"chunk_write_s": write_s, "runs_computed": total_runs - done_runs}
 
 
-def read_chunk(folder: RunFolder, chunk: chunking.Chunk, entry: ChunkEntry) -> pa.Table:
-    """A finished chunk's table, verified: checksum, row count and exactly the chunk's
-    (grid index, scenario index) pairs in order. SweepError if it changed on disk."""
+def read_chunk(folder: RunFolder, chunk: chunking.Chunk, entry: ChunkEntry, max_steps: int | None = None) -> pa.Table:
+    """A finished chunk's table, verified: checksum, row count, exactly the chunk's
+    (grid index, scenario index) pairs in order, and values a run can take. SweepError if
+    it changed on disk (every chunk was checked when it was written or resumed)."""
     data = folder.verify_chunk(entry)
-    table = None
-    if data is not None:
-        try:
-            table = pq.read_table(pa.BufferReader(data))
-        except (pa.ArrowException, OSError):
-            table = None
-    if table is not None and table.num_rows == entry.rows == chunk.runs:
-        ng, ns = chunk.grid[1] - chunk.grid[0], chunk.scenarios[1] - chunk.scenarios[0]
-        g = np.repeat(np.arange(*chunk.grid), ns)
-        s = np.tile(np.arange(*chunk.scenarios), ng)
-        if (np.array_equal(table.column("grid_index").to_numpy(), g)
-                and np.array_equal(table.column("scenario_index").to_numpy(), s)):
-            return table
+    table = chunk_table(data, chunk, folder.path / entry.file, max_steps) if data is not None else None
+    if isinstance(table, pa.Table):
+        return table
     raise SweepError(f"chunk {chunk.index}: {chunk_file(chunk.index)} changed on disk during the run; "
                      "run again with resume=True to compute it again")
 
@@ -247,7 +238,7 @@ def write_outputs(run: SweepRun, recorder=None, figures=None, say: Callable[[str
     def tables():
         for chunk in run.layout.chunks:
             try:
-                yield read_chunk(run.folder, chunk, run.done[chunk.index])
+                yield read_chunk(run.folder, chunk, run.done[chunk.index], run.spec.max_steps)
             except SweepError:
                 run.done.pop(chunk.index, None)
                 run.save()
@@ -307,7 +298,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions | None = N
         heatmaps = [m.name(o.figure_format) for m in binning.heatmaps(spec)]
         if spec.design is not None:
             heatmaps += binning.partial_dependence_names(spec, o.figure_format)
-        done = verified_done(folder, previous, layout, log)
+        done = verified_done(folder, previous, layout, log, spec.max_steps)
         if previous is not None and previous.complete and len(done) == len(layout):
             stale = stale_outputs(folder, previous)
             if not stale:

@@ -33,7 +33,7 @@ def check_sweep_shape(spec: SweepSpec, limits: Limits) -> None:
     """What the sweep file alone decides: grid points, headings and generated scenarios
     (checked before any scenario is generated)."""
     source = spec.path
-    sizing.check_grid(spec.grid_size, limits, source)
+    sizing.check_grid(spec.grid_size, limits, source, "design.n" if spec.design is not None else "grid")
     sizing.check_headings(spec.values("K"), limits, source, "grid.K" if any(a.name == "K" for a in spec.grid) else "params.K")
     generated = sum(s.args.get("count", 3) for s in spec.sources if s.generator is not None)
     sizing.check_scenario_count(generated, limits, source)

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from apfjax.errors import InputError, short
+from apfjax.files import VerifiedFile
 from apfjax.generators import GENERATORS, check_args, generate
 from apfjax.limits import MAX_STEPS, finite_float, is_number
 from apfjax.params import COLLISION_CHECKS, NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params, reads
@@ -90,6 +91,34 @@ class Axis:
     @property
     def categorical(self) -> bool:
         return self.name in STATIC_FIELDS
+
+
+@dataclasses.dataclass(frozen=True)
+class SampledAxis:
+    """A design parameter as an axis (read as an :class:`Axis`): every value its points
+    take, over the variants that sample it. Sampled when first read, not when the file
+    is: a design's size follows from ``n`` and ``D``, so the limits refuse one that is too
+    large before it samples (SALib takes minutes over a million Morris points)."""
+
+    name: str
+    design: Design
+    variants: tuple[str, ...]
+    categorical = False
+
+    @functools.cached_property
+    def values(self) -> tuple[float, ...]:
+        columns = []
+        for v in self.variants:
+            ranges = _sampled(self.design, v)
+            names = [r.name for r in ranges]
+            if self.name in names:
+                columns.append(self.design.points(ranges)[:, names.index(self.name)])
+        return tuple(np.unique(np.concatenate(columns)).tolist())
+
+
+def _sampled(design: Design, variant: str) -> tuple:
+    """The ranges of ``design`` that ``variant`` samples (those it reads)."""
+    return design.reading(lambda name: reads(variant, name))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,16 +178,14 @@ class SweepSpec:
     def blocks(self) -> tuple[Block, ...]:
         """The grid's categorical blocks, in grid-index order (see the class docstring). With a
         design, each block's points are the design's over the parameters its variant reads."""
-        categorical = [a for a in self.grid if a.categorical and a.name != "variant"]
         numeric = [a for a in self.grid if not a.categorical]
-        swept = next((a for a in self.grid if a.name == "variant"), None)
-        variants = swept.values if swept else (self.params.get("variant", Params().variant),)
+        swept = self._swept_variant
         out, start = [], 0
-        for v in variants:
-            cats = [a for a in categorical if reads(v, a.name)]
+        for v in self._variants:
+            cats = self._categories(v)
             design = {}
             if self.design is not None:
-                ranges = self.design.reading(lambda name, v=v: reads(v, name))
+                ranges = _sampled(self.design, v)
                 design = {"names": tuple(r.name for r in ranges), "points": tuple(map(tuple, self.design.points(ranges).tolist()))}
                 axes = ()
             else:
@@ -169,6 +196,19 @@ class SweepSpec:
                 out.append(block)
                 start += block.size
         return tuple(out)
+
+    @property
+    def _swept_variant(self) -> Axis | None:
+        return next((a for a in self.grid if a.name == "variant"), None)
+
+    @property
+    def _variants(self) -> tuple[str, ...]:
+        swept = self._swept_variant
+        return swept.values if swept else (self.params.get("variant", Params().variant),)
+
+    def _categories(self, variant: str) -> list[Axis]:
+        """The swept categorical axes ``variant`` reads, ``variant`` aside: one block per combination of their values."""
+        return [a for a in self.grid if a.categorical and a.name != "variant" and reads(variant, a.name)]
 
     def heatmap_groups(self) -> list[tuple[str, dict, list]]:
         """Per variant: (variant, {"variant": v} when swept else {}, [(axis, values)] swept
@@ -194,7 +234,13 @@ class SweepSpec:
 
     @property
     def grid_size(self) -> int:
-        return sum(b.size for b in self.blocks)
+        """Grid points: for a design, its points per variant times that variant's categorical
+        combinations, counted from ``n`` and ``D`` without sampling (the limits size a sweep
+        before anything is computed)."""
+        if self.design is None:
+            return sum(b.size for b in self.blocks)
+        return sum(self.design.count(len(_sampled(self.design, v))) * math.prod(len(a.values) for a in self._categories(v))
+                   for v in self._variants)
 
     def _point(self, block: Block, coords) -> dict:
         point = {f: getattr(Params(), f) for f in ALL_PARAMS}
@@ -308,9 +354,13 @@ def _fail(path, key, why):
 def load_sweep(path: str | Path, *, files_must_exist: bool = True) -> SweepSpec:
     """Read and validate a sweep file; raises :class:`InputError` naming the key.
     ``files_must_exist=False`` accepts scenario files that are not there (to read a
-    finished run folder's ``sweep.toml`` after its scenario files moved)."""
-    path = Path(path)
-    text = read_text_file(path, "sweep file")
+    finished run folder's ``sweep.toml`` after its scenario files moved). ``path`` may be
+    a :class:`~apfjax.files.VerifiedFile`: its bytes are parsed, not the file again."""
+    if isinstance(path, VerifiedFile):
+        path, text = path.path, path.text()
+    else:
+        path = Path(path)
+        text = read_text_file(path, "sweep file")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -387,12 +437,16 @@ def _with_design(design: Design, grid: list[Axis], params: dict, variants, path)
             Params(**{r.name: np.array([r.low, r.high])}).validate()
         except InputError as exc:
             raise _fail(path, key, exc.detail) from None
-    values = {}
+    # A variant that reads none of the ranges would run one point, with nothing to bin
+    # or analyse (other categorical axes never remove a range: only the variant decides).
     for v in variants:
-        ranges = design.reading(lambda name, v=v: reads(v, name))
-        for j, r in enumerate(ranges):
-            values.setdefault(r.name, set()).update(design.points(ranges)[:, j].tolist())
-    return grid + [Axis(r.name, tuple(sorted(values[r.name]))) for r in design.ranges]
+        if not _sampled(design, v):
+            readable = [n for n in NUMERIC_FIELDS if reads(v, n) and n not in params]
+            raise _fail(path, "grid.variant", f"the {v} variant samples no parameter of the design (it reads none of "
+                                              f"{', '.join(r.name for r in design.ranges)}): give [design] a range of a "
+                                              f"parameter it reads ({', '.join(readable)}), or run it in a sweep of its own")
+    # The values are sampled when first read, after the sweep is sized (SampledAxis).
+    return grid + [SampledAxis(r.name, design, tuple(variants)) for r in design.ranges]
 
 
 def _parse_metrics(raw, path) -> tuple[str, ...]:
@@ -454,7 +508,9 @@ def _parse_sources(raw, path, files_must_exist: bool = True) -> list[Source]:
             except (OSError, ValueError) as exc:  # a name too long, a NUL byte
                 raise _fail(path, f"{key}.file", f"cannot be used as a file name ({getattr(exc, 'strerror', None) or exc})") from None
             if not found and files_must_exist:
-                raise _fail(path, f"{key}.file", f"no such scenario file: {short(entry['file'])}")
+                what = ("is a folder, not a scenario file" if file.is_dir() else "is not a regular file (a device, FIFO or "
+                        "socket), not a scenario file" if file.exists() else "no such scenario file")
+                raise _fail(path, f"{key}.file", f"{what}: {short(entry['file'])}")
             sources.append(Source(file=str(file), label=label))
             continue
         gen = entry["generator"]
