@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from apfjax.errors import InputError, short
-from apfjax.limits import MAX_HEADINGS
+from apfjax.limits import MAX_HEADINGS, is_number
 
 NUMERIC_FIELDS = (
     "w_a",
@@ -74,6 +74,29 @@ def _range_text(name: str) -> str:
     return f"{left}{lo:g}, {hi:g}{right}"
 
 
+def check_heading_count(K, source: str = "Params", field: str = "K") -> None:
+    """``K`` must be an integer (not a bool) in ``[3, MAX_HEADINGS]``; raises :class:`InputError`."""
+    if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or not 3 <= K <= MAX_HEADINGS:
+        raise InputError(f"must be an integer in [3, {MAX_HEADINGS:,}], got {short(K)}", source=source, field=field)
+
+
+def _reals(value) -> np.ndarray | None:
+    """``value`` as a float64 array if it is a real number or an array (or list) of real
+    numbers, else None. A bool, a string or a complex number is not a number here, as in a
+    sweep file, although NumPy would convert it (True to 1.0, "1.5" to 1.5, 1+1j to 1.0)."""
+    if is_number(value):
+        return np.asarray(value, dtype=np.float64)
+    dtype = getattr(value, "dtype", None)
+    if isinstance(dtype, np.dtype) and dtype.kind in "iuf":  # NumPy and JAX arrays: the dtype decides
+        return np.asarray(value, dtype=np.float64)
+    if not (isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and dtype.kind == "O")):
+        return None
+    items = np.asarray(value, dtype=object)
+    if not all(is_number(v) for v in items.ravel()):
+        return None
+    return np.asarray(items, dtype=np.float64)
+
+
 @dataclasses.dataclass(frozen=True)
 class Params:
     """Parameters of the adaptive / traditional APF planner.
@@ -127,23 +150,26 @@ class Params:
 
     def validate(self, source: str = "Params") -> "Params":
         """Check every value against its range (docs/method.md); raises :class:`InputError`."""
-        if isinstance(self.K, bool) or not isinstance(self.K, (int, np.integer)) or not 3 <= self.K <= MAX_HEADINGS:
-            raise InputError(f"must be an integer in [3, {MAX_HEADINGS:,}], got {short(self.K)}", source=source, field="K")
-        if self.restore not in RESTORES:
+        check_heading_count(self.K, source)
+        # A string is required, not just a value equal to one: an array(['reset']) compares
+        # equal, yet as a static field it is unhashable and cannot key a compiled program.
+        if not isinstance(self.restore, str) or self.restore not in RESTORES:
             raise InputError(f"must be one of {RESTORES}, got {short(self.restore)}", source=source, field="restore")
-        if self.variant not in VARIANTS:
+        if not isinstance(self.variant, str) or self.variant not in VARIANTS:
             raise InputError(f"must be one of {VARIANTS}, got {short(self.variant)}", source=source, field="variant")
-        if self.collision_check not in COLLISION_CHECKS:
+        if not isinstance(self.collision_check, str) or self.collision_check not in COLLISION_CHECKS:
             raise InputError(f"must be one of {COLLISION_CHECKS}, got {short(self.collision_check)}", source=source,
                              field="collision_check")
         for name in NUMERIC_FIELDS:
             value = getattr(self, name)
             try:
-                arr = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise InputError(f"must be a number, got {short(value)}", source=source, field=name) from None
+                arr = _reals(value)
+            except (TypeError, ValueError):  # a tracer, a ragged list: not numbers on the host
+                arr = None
             except OverflowError:
                 raise InputError(f"must be finite, got {short(value)}", source=source, field=name) from None
+            if arr is None:
+                raise InputError(f"must be a number, got {short(value)}", source=source, field=name)
             if arr.ndim > 1:
                 raise InputError(f"must be a scalar or a 1-D grid axis, got shape {arr.shape}", source=source, field=name)
             if arr.ndim == 1 and arr.size == 0:

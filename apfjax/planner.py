@@ -17,6 +17,7 @@ Nothing raises inside ``jit``; statuses come back as integer codes.
 from __future__ import annotations
 
 import math
+import numbers
 from typing import NamedTuple
 
 import jax
@@ -25,6 +26,8 @@ import numpy as np
 
 from apfjax import choice, culling, potentials
 from apfjax.choice import first_argmin, heading_constant, total_potential
+from apfjax.errors import InputError, short
+from apfjax.limits import check_max_steps
 from apfjax.metrics import COLLIDED, REACHED, TIMEOUT, Metrics
 from apfjax.params import Params, register_pytree
 from apfjax.scenarios import ScenarioBatch
@@ -63,6 +66,17 @@ class StepTrace(NamedTuple):
     position: jax.Array  # (2,) position after the step (repeats once finished)
     w2cur: jax.Array  # () the w2cur this step used (unchanged once finished)
     heading: jax.Array  # () int32 chosen heading index, -1 when no step was taken
+
+
+def _checked_max_steps(max_steps, source: str) -> int:
+    """``max_steps`` as an int if it is an integer in ``[1, MAX_STEPS]`` (not a bool), else
+    :class:`InputError`. Checked while tracing (it is static): a scan of 0 steps would
+    report every run as a timeout, and 2.5 steps has no meaning."""
+    if not isinstance(max_steps, numbers.Integral) or isinstance(max_steps, (bool, np.bool_)) or max_steps < 1:
+        raise InputError(f"must be an integer >= 1, got {short(max_steps)}", source=source, field="max_steps")
+    max_steps = int(max_steps)
+    check_max_steps(max_steps, source)
+    return max_steps
 
 
 def step_budget(scenario: ScenarioBatch, params: Params, max_steps: int):
@@ -199,6 +213,7 @@ def simulate(scenario: ScenarioBatch, params: Params, *, max_steps: int, traject
     ``trajectories=False``) holds positions ``(max_steps + 1, 2)``, w2cur
     ``(max_steps,)`` and headings ``(max_steps,)``.
     """
+    max_steps = _checked_max_steps(max_steps, "simulate")
     budget = step_budget(scenario, params, max_steps)
     headings = heading_constant(params.K, scenario.start.dtype)
 
@@ -310,6 +325,7 @@ def simulate_batch(batch: ScenarioBatch, params: Params, *, max_steps: int, traj
     the same vectorised program on its share (None or one device: not split). ``cull``:
     obstacle culling (:func:`apfjax.culling.choose_layout`; the same results either way).
     """
+    max_steps = _checked_max_steps(max_steps, "simulate_batch")
     S, M = batch.obstacle_mask.shape
     # The layout from the whole batch's lanes, also when each device culls its share: every
     # device may then respill a 64th of the whole batch (measured at 1,000 obstacles, up to
@@ -492,6 +508,7 @@ def simulate_runs(batch: ScenarioBatch, params: Params, *, max_steps: int, traje
     """``simulate`` over ``n`` runs, each with its own scenario and parameter point:
     ``batch`` leaves lead with ``(n,)`` and so do ``params``' numeric leaves. Used to
     replay chosen runs of a sweep (for their trajectories) with one compiled program."""
+    max_steps = _checked_max_steps(max_steps, "simulate_runs")
     run = lambda sc, pa: simulate(sc, pa, max_steps=max_steps, trajectories=trajectories)  # noqa: E731
     return jax.vmap(run, in_axes=(0, 0))(batch, params)
 

@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from apfjax.params import check_heading_count
+
 if TYPE_CHECKING:
     from apfjax.params import Params
     from apfjax.scenarios import ScenarioBatch
@@ -34,9 +36,12 @@ def heading_table(K: int = 120) -> np.ndarray:
     computed (axis vectors exact) and the rest filled by sign flips, so that
     ``u[K/2-k] == (-x_k, y_k)`` and ``u[K-k] == (x_k, -y_k)`` hold bit for bit and
     symmetric scenes tie exactly. Cast to the working dtype after building it.
+
+    ``K``: an integer in ``[3, MAX_HEADINGS]`` (:mod:`apfjax.limits`), as ``Params.K``;
+    anything else raises :class:`~apfjax.errors.InputError`.
     """
-    if K < 1:
-        raise ValueError(f"K must be positive, got {K}")
+    check_heading_count(K, source="heading_table")
+    K = int(K)
     if K % 4:
         theta = 2.0 * math.pi * np.arange(K) / K
         return np.stack([np.cos(theta), np.sin(theta)], axis=1)

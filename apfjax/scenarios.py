@@ -188,8 +188,14 @@ class Scenarios:
         )
 
     def batch(self, dtype="float32") -> ScenarioBatch:
-        """The arrays the core takes, cast to ``dtype`` (the mask stays bool)."""
+        """The arrays the core takes, cast to ``dtype`` (the mask stays bool).
+
+        ``dtype``: ``"float32"`` or ``"float64"`` (or ``np.float32``, ``np.dtype("float64")``,
+        ``jnp.float32``); anything else raises :class:`~apfjax.errors.InputError`.
+        """
         import jax
+
+        dtype = _working_dtype(dtype, "Scenarios.batch")
 
         def f(a):  # cast on the host and copied over: jnp.asarray would compile a program per array shape
             return jax.device_put(np.asarray(a, dtype=dtype))
@@ -203,6 +209,25 @@ class Scenarios:
             obstacle_influence=f(self.obstacle_influence),
             obstacle_mask=jax.device_put(np.asarray(self.obstacle_mask, dtype=bool)),
         )
+
+
+WORKING_DTYPES = ("float32", "float64")  # what the planner computes in (rollout's and the sweep's dtype)
+
+
+def _working_dtype(dtype, source: str) -> str:
+    """The name of ``dtype`` if it is a working dtype, else :class:`InputError`: an integer
+    dtype would round every radius and coordinate silently (0.5 to 0), and the dtype checks
+    of :mod:`apfjax.limits` know float32 and float64 only."""
+    if isinstance(dtype, str) or dtype is None or isinstance(dtype, bool):
+        name = dtype  # a string by its exact name, as rollout takes it; None is not float64 here
+    else:  # np.float32, np.dtype("float64"), jnp.float32
+        try:
+            name = np.dtype(dtype).name
+        except (TypeError, ValueError):
+            name = None
+    if name not in WORKING_DTYPES:
+        raise InputError(f"must be 'float32' or 'float64', got {short(dtype)}", source=source, field="dtype")
+    return name
 
 
 # ----------------------------------------------------------------------------- checks of a whole set
