@@ -287,7 +287,8 @@ def write_report(folder) -> tuple[Path, dict]:
         data = render(report).encode("utf-8")
         write_bytes(folder / REPORT, data)
         seconds = round(time.perf_counter() - t, 4)
-        run_folder.save(dataclasses.replace(manifest, report=ReportEntry(sha256_bytes(data), len(data), seconds)))
+        kept = manifest.report.extra if manifest.report is not None else {}  # unknown fields are kept, as everywhere
+        run_folder.save(dataclasses.replace(manifest, report=ReportEntry(sha256_bytes(data), len(data), seconds, kept)))
     finally:
         if not held:
             run_folder.release()
