@@ -309,3 +309,15 @@ def test_a_pooled_row_of_one_scene_or_none_says_so():
     assert text._pooled_interval(none, True) == "no scene has runs of both"
     two = pooled_by_scene([1.0, 0.0], [1, 1], [1.0, 0.0], [0.0, 0.0])
     assert two["diff_ci_low"] <= two["difference"] <= two["diff_ci_high"] and two["p"] == 1.0
+
+
+def test_a_manifest_whose_scene_count_disagrees_with_the_table_is_said_truly(tiny, tmp_path, capsys):
+    path, ref, table = tiny
+    out = _copy(ref, tmp_path / "t")
+    m = _manifest(out)
+    m["scenarios"], m["runs"] = 48, 48 * m["grid_points"]  # the table holds 48 rows of 8 scenarios
+    m["chunks"]["shape"] = [1, 48]
+    _save_manifest(out, m)
+    code, err = _main(capsys, "report", str(out))
+    assert code == 2 and err.count("\n") == 1, err
+    assert "holds 48 runs, not the sweep's 6 grid points x 48 scenarios" in err and "holds 48 scenarios" not in err, err
