@@ -315,12 +315,17 @@ def test_a_scenario_file_that_is_a_device_is_not_called_missing(tmp_path):
 
 
 @pytest.mark.slow  # a subprocess
-def test_a_held_lock_is_refused_without_resume_advice(tiny, tmp_path):
+@pytest.mark.parametrize("flags", [["--resume"], []])
+def test_a_held_lock_is_refused_without_resume_advice(tiny, tmp_path, flags):
+    # Another process at work on an unfinished sweep: said as such, not "use --resume to continue it".
     path, _, _ = tiny
     out = _copy(tiny, tmp_path)
+    m = _manifest(out)
+    m["complete"] = False
+    _write_manifest(out, m)
     with RunFolder(out).lock():
-        done = cli("sweep", str(path), "--out", str(out), "--resume", "--quiet", "--trajectories", "none")
+        done = cli("sweep", str(path), "--out", str(out), *flags, "--quiet", "--trajectories", "none")
     assert done.returncode == 2, done.stderr
     assert f"in use by another apfjax process (PID {os.getpid()})" in done.stderr, done.stderr
-    assert "Continue with" not in done.stderr, done.stderr
+    assert "Continue with" not in done.stderr and "--resume" not in done.stderr, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1, done.stderr

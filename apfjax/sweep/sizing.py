@@ -118,6 +118,7 @@ def prepare_sweep(spec: SweepSpec, out, options: SweepOptions | None = None, **c
     # The sweep as written (before max_steps is resolved, which follows from it); the dtype is checked on its own.
     fingerprint = dataclasses.replace(spec, dtype="float32").fingerprint()
     if previous is not None:  # refused before any scenario is generated and before the lock file is made
+        folder.check_unlocked()  # another process at work there is said first: advice to resume or force would not help
         check_folder(folder, previous, resume=o.resume, force=o.force, fingerprint=fingerprint, dtype=spec.dtype,
                      chunk_runs=o.chunk_runs, report=o.report)
     t = time.perf_counter()
