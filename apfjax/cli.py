@@ -23,7 +23,7 @@ from apfjax.params import COLLISION_CHECKS, NUMERIC_FIELDS, RESTORES, VARIANTS
 from apfjax.plots import FORMATS as FIGURE_FORMATS
 
 MIN_MEMORY_MB = 16  # about what a chunk of 4,096 runs (one per kernel lane) needs: 14 MB at K = 120, 10 obstacles
-PLAN_COLUMNS = ("scenario", "status", "steps", "path_length", "path_ratio", "feasible", "shortest_length", "optimality", "min_clearance",
+PLAN_COLUMNS = ("scenario", "status", "steps", "time", "path_length", "path_ratio", "feasible", "shortest_length", "optimality", "min_clearance",
                 "stall_events", "final_distance", "turning", "max_cut", "cut_steps")
 
 
@@ -192,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--outcome", default=None, metavar="OUTCOME",
                          help="compare one outcome: reached, collided or timeout (default: all three side by side)")
     compare.add_argument("--metric", default=None, metavar="NAME",
-                         help="compare a per-run metric of results.parquet instead (steps, path_length, optimality, "
+                         help="compare a per-run metric of results.parquet instead (steps, time, path_length, optimality, "
                               "min_clearance, ...): medians, the median paired difference, Wilcoxon's test")
     compare.add_argument("--best", default=None, metavar="METRIC",
                          help="compare each side's best setting by METRIC (an outcome or a metric), chosen on one half of "
@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
                 _add_flag(g, arg_name, dest=f"gen_{arg_name}", action="store_true", default=None, help=arg.help)
                 continue
             kind = {"int": int, "count": int, "float": float, "range": float, "irange": int, "box": float}[arg.kind]
-            nargs = {"range": "+", "irange": "+", "box": 4}.get(arg.kind)
+            nargs = "+" if arg.many else {"range": "+", "irange": "+", "box": 4}.get(arg.kind)
             _add_flag(g, arg_name, dest=f"gen_{arg_name}", type=kind, nargs=nargs, default=None, metavar="X",
                            help=f"{arg.help} [{arg.default}]")
         g.set_defaults(run=_run_scenarios)
@@ -511,8 +511,8 @@ def _size_plan(args: argparse.Namespace, scenarios, params, dtype: str, record: 
     else:
         max_steps = largest_budget(scenarios, params)
         limits.check_max_steps(max_steps, source, "step budget",
-                               " (ceil(budget_ratio * |goal - start| / lam), the default --max-steps); raise --lam, lower "
-                               "--budget-ratio or give --max-steps")
+                               " (min(ceil(budget_ratio * |goal - start| / lam), floor(time_limit / dt)), the default "
+                               "--max-steps); raise --lam, lower --budget-ratio or --time-limit, or give --max-steps")
     limits.check_work(len(scenarios), max_steps, bounds, source, what="the plan")
     if record:
         limits.check_trajectories(len(scenarios), max_steps, bounds, source, "--trajectories",

@@ -1,8 +1,9 @@
-"""Scenario generators: the paper's cases and four families of random scenes.
+"""Scenario generators: the paper's cases, four families of random scenes and the BARN worlds.
 
 Each generator is deterministic for its arguments (``seed`` included) on any machine:
-it draws from one ``numpy.random.default_rng(seed)`` in a fixed order, in float64.
-No generated start or goal touches an obstacle (a ``margin`` of free space is kept).
+a random one draws from one ``numpy.random.default_rng(seed)`` in a fixed order, in
+float64. No random start or goal touches an obstacle (a ``margin`` of free space is kept).
+``barn`` reads the 300 BARN benchmark worlds shipped with apfjax (no seed, no count).
 
 The registry :data:`GENERATORS` describes every generator's arguments, so that sweep
 files and ``apfjax scenarios`` validate them the same way (unknown keys are errors).
@@ -20,6 +21,7 @@ import numpy as np
 from apfjax.errors import InputError, short
 from apfjax.limits import MAX_OBSTACLES_GENERATED, MAX_SCENARIOS_GENERATED, finite_float
 from apfjax.scenarios import Scenarios
+from apfjax.worlds import barn
 
 PAPER_RADIUS = 0.5  # the paper gives no radii; apfjax uses R = r = 0.5
 MAX_TRIES = 10_000
@@ -266,6 +268,18 @@ def paper_scenes():
     return paper_cases().to_records()
 
 
+def barn_scenes(*, worlds, robot_radius):
+    """The BARN benchmark worlds ``worlds`` (:mod:`apfjax.worlds.barn`), robot radius
+    ``robot_radius``, each with its reference path length. A robot too large for a
+    world's start or goal is refused naming ``robot_radius`` and the world."""
+    for i in worlds:
+        fits = barn.largest_robot(i)
+        if not robot_radius < fits:
+            raise InputError(f"a robot of radius {robot_radius:g} touches an obstacle at the start or goal of barn-{i}; "
+                             f"it must be below {fits:.4g} there", field="robot_radius")
+    return barn.records(worlds, robot_radius)
+
+
 # ----------------------------------------------------------------------------- registry
 
 
@@ -280,6 +294,7 @@ class Arg:
     help: str = ""
     maximum: float = math.inf
     positive: bool = False  # the minimum is exclusive (a disc radius of 0 makes a wall of infinitely many discs)
+    many: bool = False  # kind "int" only: a list of distinct integers (one integer is a list of one; "all": minimum to maximum)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -352,6 +367,14 @@ GENERATORS: dict[str, Generator] = {
         },
         "goals inside an obstacle's field",
     ),
+    "barn": Generator(
+        barn_scenes,
+        {
+            "worlds": Arg("int", "all", maximum=barn.WORLDS - 1, many=True, help="BARN world indices 0 to 299 (a list, or all)"),
+            "robot_radius": Arg("float", barn.ROBOT_RADIUS, positive=True, help="robot radius (the Jackal's circumscribed disc)"),
+        },
+        "the 300 BARN benchmark worlds (shipped with apfjax; no seed)",
+    ),
 }
 
 
@@ -383,6 +406,8 @@ def _convert(key: str, arg: Arg, value: Any):
         if v > arg.maximum:
             raise bad(f"must be <= {int(arg.maximum):,}, got {shown}")
 
+    if arg.many:
+        return _convert_many(key, arg, value)
     if arg.kind == "bool":
         if not isinstance(value, (bool, np.bool_)):
             raise bad(f"must be true or false, got {short(value)}")
@@ -424,6 +449,26 @@ def _convert(key: str, arg: Arg, value: Any):
             raise bad(f"is empty or reversed: {short(list(value))}")
         return [xmin, ymin, xmax, ymax]
     raise AssertionError(arg.kind)
+
+
+def _convert_many(key: str, arg: Arg, value: Any) -> list[int]:
+    """A list of distinct integers in [minimum, maximum] (``"all"``: every one of them)."""
+    lo, hi = int(arg.minimum), int(arg.maximum)
+    if isinstance(value, str) and value == "all":
+        return list(range(lo, hi + 1))
+    items = [value] if isinstance(value, (int, np.integer)) and not isinstance(value, bool) else value
+    if not isinstance(items, (list, tuple)) or not items:
+        raise InputError(f"must be an integer {lo} to {hi}, a list of them or 'all', got {short(value)}", field=key)
+    out = []
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise InputError(f"must be integers {lo} to {hi}, got {short(v)}", field=key)
+        if not lo <= v <= hi:
+            raise InputError(f"must be integers {lo} to {hi}, got {int(v)}", field=key)
+        if int(v) in out:
+            raise InputError(f"holds {int(v)} twice", field=key)
+        out.append(int(v))
+    return out
 
 
 def generate(name: str, args: dict | None = None, *, source: str = "generator", capacity: int | None = None) -> Scenarios:

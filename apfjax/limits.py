@@ -34,6 +34,8 @@ MAX_FILE_BYTES = 256 * 2**20  # hard: a scenario or sweep file
 PARAM_MAGNITUDE = {"float32": (1e-15, 1e15), "float64": (1e-100, 1e100)}
 # A step must be resolved to this fraction of lam at the scene's coordinates.
 STEP_RESOLUTION = 1e-3
+# Numeric parameters that may be +inf, meaning no limit (apfjax.params.MAY_BE_INFINITE): any dtype holds it.
+UNLIMITED = ("time_limit",)
 BYTES_PER_RECORDED_STEP = 16  # position (2 values), w2cur and heading of one step, 4 bytes each
 
 
@@ -165,6 +167,8 @@ def check_parameters(values: Mapping[str, np.ndarray], dtype: str, source: str) 
     lo, hi = PARAM_MAGNITUDE[dtype]
     for name, arr in values.items():
         a = np.abs(np.asarray(arr, dtype=np.float64)).ravel()
+        if name in UNLIMITED:
+            a = a[np.isfinite(a)]  # inf: no limit, in any dtype
         bad = a[(a > hi) | ((a > 0) & (a < lo))]
         if bad.size:
             raise InputError(f"{float(bad[0]):g} is beyond what {dtype} computes faithfully here (non-zero values "
@@ -211,14 +215,37 @@ def check_numerics(scenarios, params_values: Mapping[str, np.ndarray], dtype: st
     check_scene_numerics(scenarios, float(lam.min()), dtype, source)
 
 
+def time_steps(time_limit, lam, speed) -> np.ndarray:
+    """float64 ``max(floor(time_limit / dt), 1)`` with ``dt = lam / speed``: the steps a
+    time limit allows (``inf`` for ``time_limit = inf``), arrays broadcast. The host's form
+    of the time term of :func:`apfjax.planner.step_budget` (the same two correctly rounded
+    divisions, so the same value in float64)."""
+    time_limit, lam, speed = (np.asarray(v, np.float64) for v in (time_limit, lam, speed))
+    with np.errstate(over="ignore", divide="ignore"):
+        return np.maximum(np.floor(time_limit / (lam / speed)), 1.0)
+
+
+def step_budgets(dist, params, max_steps=None) -> np.ndarray:
+    """float64 step budgets ``min(max_steps, ceil(budget_ratio * dist / lam),
+    max(floor(time_limit / dt), 1))``, ``dt = lam / speed``, as
+    :func:`apfjax.planner.step_budget` computes them in float64: ``dist`` and ``params``'
+    scalars or arrays broadcast (``(G, 1)`` parameters and ``(S,)`` distances give
+    ``(G, S)``); without ``max_steps`` unbounded (possibly ``inf`` where it overflows)."""
+    field = lambda name: np.asarray(getattr(params, name), np.float64)  # noqa: E731
+    lam = field("lam")
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        budget = np.minimum(np.ceil(field("budget_ratio") * np.asarray(dist, np.float64) / lam),
+                            time_steps(field("time_limit"), lam, field("speed")))
+    return budget if max_steps is None else np.minimum(budget, max_steps)
+
+
 def largest_budget(scenarios, params) -> int:
-    """The largest step budget over scenarios and grid points (float64, host); at most
-    2**62 (a budget that overflows is larger than any scan length allowed)."""
+    """The largest step budget over scenarios and grid points (float64, host; see
+    :func:`step_budgets`); at most 2**62 (a budget that overflows is larger than any scan
+    length allowed)."""
     # ceil(ratio * dist / lam) never decreases with dist (ratio, lam > 0 and rounding is
-    # monotone), so the farthest pair decides: O(G + S), not a (G, S) table (10^5 x 10^4 is 8 GB).
+    # monotone) and the time term does not depend on it, so the farthest pair decides:
+    # O(G + S), not a (G, S) table (10^5 x 10^4 is 8 GB).
     dist = float(np.max(np.hypot(*(scenarios.goal - scenarios.start).T)))
-    lam = np.atleast_1d(np.asarray(params.lam, np.float64))
-    ratio = np.atleast_1d(np.asarray(params.budget_ratio, np.float64))
-    with np.errstate(over="ignore"):
-        worst = float(np.max(np.ceil(ratio * dist / lam)))
+    worst = float(np.max(step_budgets(dist, params)))
     return int(worst) if worst < 2**62 else 2**62

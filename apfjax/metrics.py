@@ -6,6 +6,8 @@ the work-queue kernel takes its output buffers from ``jax.eval_shape`` of the me
 step computes; ``RolloutResult`` gets one field per metric; the Parquet column types
 (``apfjax.sweep.chunks.METRIC_TYPES``) map each kind to a column type. A new metric is a
 new field here (with its kind) and its value in :func:`apfjax.planner.run_metrics`.
+A metric that follows from those and the parameters (``time``) is not computed in the
+kernels: :data:`DERIVED_METRICS`, computed on the host in float64.
 
 Kinds: ``Code`` an int32 index into ``STATUS_NAMES`` (a string column in the tables),
 ``Count`` int32, ``Real`` the working dtype (float32 or float64; float64 in the tables).
@@ -42,6 +44,22 @@ class Metrics(NamedTuple):
 
 
 METRIC_NAMES: tuple[str, ...] = Metrics._fields
+
+# Per-run metrics the host derives from the kernel's, in float64, wherever metrics become
+# results (:class:`apfjax.RolloutResult`, ``results.parquet``, ``apfjax plan``): they cost
+# the kernels nothing and are the same whatever the working dtype. Each is a ``real``.
+#   time: seconds, ``steps * dt`` with ``dt = lam / speed`` (:func:`run_time`).
+DERIVED_METRICS: tuple[str, ...] = ("time",)
+
+
+def run_time(steps, lam, speed):
+    """float64 ``steps * (lam / speed)``: the seconds runs of ``steps`` steps of length
+    ``lam`` take at ``speed`` (arrays broadcast), each step ``dt = lam / speed``."""
+    import numpy as np
+
+    return np.asarray(steps, np.float64) * (np.asarray(lam, np.float64) / np.asarray(speed, np.float64))
+
+
 KINDS = ("code", "count", "real")
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from apfjax.errors import InputError, short
-from apfjax.limits import MAX_HEADINGS, is_number
+from apfjax.limits import MAX_HEADINGS, UNLIMITED, is_number
 
 NUMERIC_FIELDS = (
     "w_a",
@@ -28,6 +28,8 @@ NUMERIC_FIELDS = (
     "goal_ratio",
     "w2_floor_ratio",
     "budget_ratio",
+    "speed",
+    "time_limit",
     "eta",
     "rho0",
 )
@@ -50,6 +52,8 @@ def reads(variant: str, name: str) -> bool:
     """Whether ``variant`` reads parameter ``name``."""
     return name not in UNUSED_BY_VARIANT[variant]
 RESTORES = ("reset", "gradual")
+# Numeric fields that may be +inf, meaning no limit (every other must be finite); NaN never.
+MAY_BE_INFINITE = UNLIMITED
 
 # (lower, lower_inclusive, upper, upper_inclusive) for each numeric field.
 _RANGES: dict[str, tuple[float, bool, float, bool]] = {
@@ -62,6 +66,8 @@ _RANGES: dict[str, tuple[float, bool, float, bool]] = {
     "goal_ratio": (0.0, True, math.inf, False),
     "w2_floor_ratio": (0.0, True, 1.0, True),
     "budget_ratio": (0.0, False, math.inf, False),
+    "speed": (0.0, False, math.inf, False),
+    "time_limit": (0.0, False, math.inf, True),  # inf (the default): no time limit
     "eta": (0.0, True, math.inf, False),
     "rho0": (0.0, False, math.inf, False),
 }
@@ -111,6 +117,9 @@ class Params:
     goal_ratio: reached when within ``goal_ratio * lam`` of the goal.
     w2_floor_ratio: w2cur never drops below ``w2_floor_ratio * w2``.
     budget_ratio: step budget ``ceil(budget_ratio * |goal - start| / lam)``.
+    speed: units per second; a step takes ``dt = lam / speed`` seconds.
+    time_limit: seconds (default inf: none); the step budget is at most
+        ``floor(time_limit / dt)``, and at least 1.
     eta, rho0: Khatib potential gain and influence distance (traditional variant).
     K: number of headings (static).  restore: "reset" | "gradual" (static).
     variant: "adaptive" | "traditional" (static).
@@ -128,6 +137,8 @@ class Params:
     goal_ratio: Any = 1.0
     w2_floor_ratio: Any = 1e-3
     budget_ratio: Any = 10.0
+    speed: Any = 1.0
+    time_limit: Any = math.inf
     eta: Any = 10.0
     rho0: Any = 2.0
     K: int = dataclasses.field(default=120, metadata=dict(static=True))
@@ -174,7 +185,10 @@ class Params:
                 raise InputError(f"must be a scalar or a 1-D grid axis, got shape {arr.shape}", source=source, field=name)
             if arr.ndim == 1 and arr.size == 0:
                 raise InputError("grid axis is empty", source=source, field=name)
-            if not np.all(np.isfinite(arr)):
+            if name in MAY_BE_INFINITE:
+                if np.any(np.isnan(arr)):
+                    raise InputError(f"must be a number, not NaN, got {short(value)}", source=source, field=name)
+            elif not np.all(np.isfinite(arr)):
                 raise InputError(f"must be finite, got {short(value)}", source=source, field=name)
             lo, lo_in, hi, hi_in = _RANGES[name]
             ok = (arr >= lo if lo_in else arr > lo) & (arr <= hi if hi_in else arr < hi)

@@ -80,10 +80,19 @@ def _checked_max_steps(max_steps, source: str) -> int:
 
 
 def step_budget(scenario: ScenarioBatch, params: Params, max_steps: int):
-    """() int32 ``min(max_steps, ceil(budget_ratio * |goal - start| / lam))``."""
+    """() int32 ``min(max_steps, ceil(budget_ratio * |goal - start| / lam),
+    max(floor(time_limit / dt), 1))`` with ``dt = lam / speed``, in the working dtype.
+
+    Every division is :func:`_quotient`'s (correctly rounded in every program), so each
+    kernel, culled or not, work queue or not, computes the same budget, and in float64 the
+    time term is the host's (:func:`apfjax.limits.time_steps`) bit for bit.
+    ``time_limit = inf`` makes the time term inf, which leaves the budget exactly what it
+    is without it. The minimum is taken in the working dtype before the cast, so that a
+    huge quotient never overflows the int32."""
     dist = _norm(scenario.goal - scenario.start)
     raw = jnp.ceil(_quotient(params.budget_ratio * dist, params.lam))
-    return jnp.minimum(raw, max_steps).astype(jnp.int32)
+    timed = jnp.maximum(jnp.floor(_quotient(params.time_limit, _quotient(params.lam, params.speed))), 1)
+    return jnp.minimum(jnp.minimum(raw, timed), max_steps).astype(jnp.int32)
 
 
 def init_state(scenario: ScenarioBatch, params: Params) -> PlanState:

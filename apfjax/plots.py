@@ -111,13 +111,13 @@ def metric_label(metric: str) -> str:
     return metric.replace("_", " ")
 
 
-LOWER_IS_BETTER = ("collision_rate", "timeout_rate", "median_steps_success", "median_path_ratio_success",
+LOWER_IS_BETTER = ("collision_rate", "timeout_rate", "median_steps_success", "median_time_success", "median_path_ratio_success",
                    "median_optimality_success", "below_reference_runs", "cut_runs")
 
 
 def lower_is_better(metric: str) -> bool:
     """Whether a lower value of a summary metric (or of its interval bounds) is better: the
-    failure rates, the medians of successes' steps, path ratio and optimality, the counts
+    failure rates, the medians of successes' steps, time, path ratio and optimality, the counts
     of runs that cut corners."""
     return metric.split("_ci_")[0] in LOWER_IS_BETTER
 

@@ -10,7 +10,7 @@ every chunk it keeps, so the same rules hold everywhere:
 * ``status`` is an outcome (``reached``, ``collided``, ``timeout``);
 * counts are integers >= 0, ``steps`` at most the sweep's step budget, and
   ``stall_events`` and ``cut_steps`` at most ``steps``;
-* lengths, ratios, ``turning`` and ``max_cut`` are finite and >= 0;
+* lengths, ratios, ``turning``, ``max_cut`` and ``time`` are finite and >= 0;
   ``min_clearance`` is a number (``+inf`` without obstacles);
 * ``grid_index`` and ``scenario_index`` lie in the sweep's grid and scenarios, and each
   (grid point, scenario) pair appears exactly once;
@@ -25,11 +25,12 @@ import numpy as np
 
 from apfjax.errors import InputError, short
 from apfjax.files import arrow_source
-from apfjax.metrics import METRIC_KINDS, STATUS_NAMES
+from apfjax.metrics import DERIVED_METRICS, METRIC_KINDS, STATUS_NAMES
 
-NONNEGATIVE = ("path_length", "path_ratio", "final_distance", "turning", "max_cut")  # finite and >= 0
+NONNEGATIVE = ("path_length", "path_ratio", "final_distance", "turning", "max_cut", "time")  # finite and >= 0
 NOT_NAN = ("min_clearance",)  # a number; +inf without obstacles, negative after a collision
 BOUNDED_BY_STEPS = ("stall_events", "cut_steps")
+KINDS = {**METRIC_KINDS, **dict.fromkeys(DERIVED_METRICS, "real")}  # the kernel's metrics, then those derived on the host
 BATCH = 65536
 
 __all__ = ["check_metric_values", "check_results"]
@@ -56,7 +57,7 @@ def check_metric_values(batch, source, max_steps: int | None) -> np.ndarray:
         bad = status.filter(pc.is_null(code)).to_pylist()[0]
         raise _fail(source, "status", f"a status is {short(bad)}, not one of {', '.join(STATUS_NAMES)}")
     steps = None
-    for name, kind in METRIC_KINDS.items():
+    for name, kind in KINDS.items():
         if name not in names or kind == "code":
             continue
         column = batch.column(name)

@@ -23,7 +23,7 @@ from apfjax import culling
 from apfjax import limits as sizing
 from apfjax.errors import InputError, short
 from apfjax.limits import Limits, largest_budget
-from apfjax.metrics import METRIC_NAMES, STATUS_NAMES
+from apfjax.metrics import DERIVED_METRICS, METRIC_NAMES, STATUS_NAMES, run_time
 from apfjax.params import NUMERIC_FIELDS, Params
 from apfjax.planner import simulate_batch_jit
 from apfjax.scenarios import Scenarios, validate_scenarios
@@ -63,15 +63,16 @@ UNREACHABLE_SHARE = 0.25
 def unreachable(scenarios: Scenarios, params: Params, max_steps: int) -> np.ndarray:
     """(G, S) bool (G = 1 without a grid): the runs that cannot come within
     ``goal_ratio * lam`` of their goal in their step budget
-    (:func:`apfjax.planner.step_budget`), as each step moves ``lam``:
-    ``budget < |goal - start| / lam - goal_ratio``. On the host, in float64, from
+    (:func:`apfjax.planner.step_budget`, the time limit's term included), as each step
+    moves ``lam``: ``budget < |goal - start| / lam - goal_ratio``. On the host, in float64, from
     ``params``' scalars or ``(G,)`` axes."""
     dist = np.hypot(*(np.asarray(scenarios.goal, np.float64) - np.asarray(scenarios.start, np.float64)).T)  # (S,)
     field = lambda name: np.asarray(getattr(params, name), np.float64).reshape(-1, 1)  # noqa: E731  (G or 1, 1)
     lam, ratio, goal = field("lam"), field("budget_ratio"), field("goal_ratio")
+    timed = sizing.time_steps(field("time_limit"), lam, field("speed"))  # (G or 1, 1)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         ideal = dist / lam  # (G, S)
-        return np.minimum(np.ceil(ratio * ideal), max_steps) < ideal - goal
+        return np.minimum(np.minimum(np.ceil(ratio * ideal), timed), max_steps) < ideal - goal
 
 
 def unreachable_share(scenarios: Scenarios, params: Params, max_steps: int) -> float:
@@ -110,10 +111,11 @@ class RolloutResult:
     positions: (..., S, max_steps + 1, 2)   p_0 .. p_max_steps (frozen once finished)
     w2cur: (..., S, max_steps)               the w2cur each step used
     heading: (..., S, max_steps)             chosen heading index, -1 once finished
+    time: (..., S) float64                   seconds, ``steps * dt`` with ``dt = lam / speed``
     and one (..., S) field per metric of :class:`apfjax.metrics.Metrics`, in its order:
     status: int codes into ``STATUS_NAMES`` (``status_names`` gives strings);
-    steps, stall_events: ints; path_length, path_ratio, min_clearance, final_distance,
-    turning: floats.
+    steps, stall_events, cut_steps: ints; path_length, path_ratio, min_clearance,
+    final_distance, turning, max_cut: floats.
     """
 
     names: tuple[str, ...]
@@ -122,6 +124,7 @@ class RolloutResult:
     positions: np.ndarray | None
     w2cur: np.ndarray | None
     heading: np.ndarray | None
+    time: np.ndarray
 
     STATUS_NAMES = STATUS_NAMES
 
@@ -131,7 +134,9 @@ class RolloutResult:
         return np.asarray(STATUS_NAMES, dtype=object)[self.status]
 
     def metrics(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name) for name in METRIC_NAMES}
+        """Every per-run metric: the kernel's (``METRIC_NAMES``), then those derived on the
+        host (``apfjax.metrics.DERIVED_METRICS``: ``time``)."""
+        return {name: getattr(self, name) for name in (*METRIC_NAMES, *DERIVED_METRICS)}
 
 
 def rollout(
@@ -236,6 +241,12 @@ def queue_program(batch, arrays: Params, *, grid: bool, max_steps: int, cull, de
 
 
 def _result(scenarios: Scenarios, params: Params, max_steps: int, traces, metrics) -> RolloutResult:
+    G = params.grid_size
+
+    def axis(name):  # (G, 1) with a grid (a scalar broadcast), else ()
+        value = np.asarray(getattr(params, name), np.float64)
+        return value if G is None else np.broadcast_to(value, (G,))[:, None]
+
     return RolloutResult(
         names=scenarios.names,
         params=params,
@@ -243,6 +254,7 @@ def _result(scenarios: Scenarios, params: Params, max_steps: int, traces, metric
         positions=traces.position if traces is not None else None,
         w2cur=traces.w2cur if traces is not None else None,
         heading=traces.heading if traces is not None else None,
+        time=run_time(metrics.steps, axis("lam"), axis("speed")),
         **metrics._asdict(),
     )
 
@@ -334,7 +346,7 @@ def _checked(scenarios, params, max_steps, dtype, trajectories, cull, limits: Li
     if max_steps is None:
         max_steps = largest_budget(scenarios, params)
         sizing.check_max_steps(max_steps, SOURCE, "max_steps", " (the default: the largest step budget, "
-                               "ceil(budget_ratio * |goal - start| / lam); give max_steps or raise lam)")
+                               "min(ceil(budget_ratio * |goal - start| / lam), floor(time_limit / dt)); give max_steps or raise lam)")
     with _as_argument(lambda f: blame if f == "runs" else f):
         sizing.check_work(runs, max_steps, limits, SOURCE, what="the rollout")
     what = f"{G:,} grid points x {S:,} scenarios" if G is not None else f"{S:,} scenarios"
@@ -343,7 +355,8 @@ def _checked(scenarios, params, max_steps, dtype, trajectories, cull, limits: Li
         sizing.check_trajectories(runs, max_steps, limits, SOURCE, "trajectories",
                                   f"pass trajectories=False (metrics only) or fewer runs per call ({what})",
                                   bytes_per_step=3 * itemsize + 4)  # position (2), w2cur, heading (int32)
-    sizing.check_working_memory(runs, sizing.rollout_bytes_per_run(params.K, M, dtype) + 8 * len(METRIC_NAMES), limits,
+    metric_bytes = 8 * (len(METRIC_NAMES) + len(DERIVED_METRICS))
+    sizing.check_working_memory(runs, sizing.rollout_bytes_per_run(params.K, M, dtype) + metric_bytes, limits,
                                 SOURCE, blame, f"rolling out {what} at once",
                                 "split them over several calls, or run them as a sweep (apfjax.sweep works in chunks)")
     return scenarios, params, max_steps, dtype, cull

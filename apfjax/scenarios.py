@@ -24,7 +24,7 @@ from apfjax.errors import InputError, short
 from apfjax.files import atomic_write
 from apfjax.limits import MAX_FILE_BYTES, finite_float, is_number
 
-SCENARIO_KEYS = ("name", "start", "goal", "robot_radius", "obstacles")
+SCENARIO_KEYS = ("name", "start", "goal", "robot_radius", "obstacles", "reference_path_length")
 REQUIRED_KEYS = ("start", "goal", "robot_radius", "obstacles")
 MAX_NAME = 200  # characters of a scenario name
 
@@ -47,6 +47,10 @@ class Scenarios:
 
     Build one with :meth:`from_records` (Python lists / dicts, as in a scenario file),
     :func:`load_scenarios` (a JSON file) or a generator such as ``paper_cases()``.
+
+    ``reference_path_length`` is scene data the planner never reads: the length of a
+    benchmark's own reference path (the BARN worlds' score needs it), NaN where the scene
+    has none; omitted, it is NaN for every scene.
     """
 
     names: tuple[str, ...]  # (S,)
@@ -57,6 +61,11 @@ class Scenarios:
     obstacle_radius: np.ndarray  # (S, M)
     obstacle_influence: np.ndarray  # (S, M)
     obstacle_mask: np.ndarray  # (S, M) bool
+    reference_path_length: np.ndarray | None = None  # (S,) float64, NaN where the scene has none
+
+    def __post_init__(self):
+        if self.reference_path_length is None and isinstance(self.names, (tuple, list)):  # other names: validate_scenarios says so
+            object.__setattr__(self, "reference_path_length", np.full(len(self.names), np.nan))
 
     def __len__(self) -> int:
         return len(self.names)
@@ -82,7 +91,8 @@ class Scenarios:
         """Validate scenario dicts (the scenario-file format) and pad them into a batch.
 
         ``records[i]``: ``{"name": str (optional), "start": [x, y], "goal": [x, y],
-        "robot_radius": R, "obstacles": [[x, y, r] or [x, y, r, influence], ...]}``.
+        "robot_radius": R, "obstacles": [[x, y, r] or [x, y, r, influence], ...],
+        "reference_path_length": L (optional, finite > 0)}``.
         ``capacity``: obstacle slots ``M`` (default: the largest count), so that batches
         of different contents keep one shape and one compiled program.
         Raises :class:`InputError` naming ``source``, the scenario and the field.
@@ -102,7 +112,7 @@ class Scenarios:
         obstacle_radius = np.zeros((s, capacity))
         obstacle_influence = np.ones((s, capacity))
         obstacle_mask = np.zeros((s, capacity), dtype=bool)
-        for i, (_, _, _, _, obstacles) in enumerate(parsed):
+        for i, (_, _, _, _, obstacles, _) in enumerate(parsed):
             n = len(obstacles)
             if n:
                 arr = np.asarray(obstacles, dtype=np.float64)
@@ -119,12 +129,14 @@ class Scenarios:
             obstacle_radius=obstacle_radius,
             obstacle_influence=obstacle_influence,
             obstacle_mask=obstacle_mask,
+            reference_path_length=np.array([p[5] for p in parsed], dtype=np.float64),
         )
         check_values(out, source)
         return out
 
     def to_records(self) -> list[dict]:
-        """The scenario-file form (``from_records(s.to_records())`` gives ``s`` back)."""
+        """The scenario-file form (``from_records(s.to_records())`` gives ``s`` back); a
+        scene's ``reference_path_length`` is written where it has one."""
         out = []
         for i, name in enumerate(self.names):
             m = self.obstacle_mask[i]
@@ -134,15 +146,17 @@ class Scenarios:
                 if s != 1.0:
                     row.append(float(s))
                 obstacles.append(row)
-            out.append(
-                {
-                    "name": name,
-                    "start": [float(v) for v in self.start[i]],
-                    "goal": [float(v) for v in self.goal[i]],
-                    "robot_radius": float(self.robot_radius[i]),
-                    "obstacles": obstacles,
-                }
-            )
+            record = {
+                "name": name,
+                "start": [float(v) for v in self.start[i]],
+                "goal": [float(v) for v in self.goal[i]],
+                "robot_radius": float(self.robot_radius[i]),
+                "obstacles": obstacles,
+            }
+            length = float(self.reference_path_length[i])
+            if not math.isnan(length):
+                record["reference_path_length"] = length
+            out.append(record)
         return out
 
     def padded(self, capacity: int) -> "Scenarios":
@@ -172,6 +186,7 @@ class Scenarios:
             obstacle_radius=self.obstacle_radius[idx],
             obstacle_influence=self.obstacle_influence[idx],
             obstacle_mask=self.obstacle_mask[idx],
+            reference_path_length=self.reference_path_length[idx],
         )
 
     @staticmethod
@@ -183,7 +198,8 @@ class Scenarios:
             names=tuple(n for p in parts for n in p.names),
             **{
                 f: np.concatenate([getattr(p, f) for p in parts], axis=0)
-                for f in ("start", "goal", "robot_radius", "obstacle_xy", "obstacle_radius", "obstacle_influence", "obstacle_mask")
+                for f in ("start", "goal", "robot_radius", "obstacle_xy", "obstacle_radius", "obstacle_influence", "obstacle_mask",
+                          "reference_path_length")
             },
         )
 
@@ -232,12 +248,13 @@ def _working_dtype(dtype, source: str) -> str:
 
 # ----------------------------------------------------------------------------- checks of a whole set
 
-ARRAY_FIELDS = ("start", "goal", "robot_radius", "obstacle_xy", "obstacle_radius", "obstacle_influence", "obstacle_mask")
+ARRAY_FIELDS = ("start", "goal", "robot_radius", "obstacle_xy", "obstacle_radius", "obstacle_influence", "obstacle_mask",
+                "reference_path_length")
 CHECK_BLOCK = 1 << 20  # obstacle slots checked at once: bounds the checks' temporaries (about 40 MB)
 # What check_values tests, in the order a scenario file's reader meets it: per scenario,
 # then per obstacle slot. The first failing test of the first failing scenario is reported.
 _SCENE_TESTS = ("start[0] finite", "start[1] finite", "goal[0] finite", "goal[1] finite", "robot_radius finite",
-                "robot_radius >= 0", "start != goal")
+                "robot_radius >= 0", "start != goal", "reference_path_length NaN or finite > 0")
 _OBSTACLE_TESTS = ("x finite", "y finite", "radius finite", "radius >= 0", "influence finite", "influence > 0",
                    "start clear", "goal clear")
 
@@ -283,7 +300,7 @@ def validate_scenarios(value: Any, source: str, field: str = "scenarios") -> "Sc
                          source=source, field=field)
     M = mask.shape[1]
     shapes = {"start": (S, 2), "goal": (S, 2), "robot_radius": (S,), "obstacle_xy": (S, M, 2), "obstacle_radius": (S, M),
-              "obstacle_influence": (S, M)}
+              "obstacle_influence": (S, M), "reference_path_length": (S,)}
     for name, want in shapes.items():
         if arrays[name].shape != want:
             raise InputError(f"{name} must have shape {want} (S = {S} names, M = {M} obstacle slots as in obstacle_mask), "
@@ -297,7 +314,8 @@ def validate_scenarios(value: Any, source: str, field: str = "scenarios") -> "Sc
 def check_values(scenarios: "Scenarios", source: str, field: str | None = None) -> None:
     """Refuse (:class:`InputError`) the first scenario holding a value a scenario file may
     not: a non-finite number (in any slot, padding included), a negative radius, an
-    influence <= 0, start equal to goal, a start or goal touching a present obstacle
+    influence <= 0, start equal to goal, a reference path length that is neither NaN (none)
+    nor finite and > 0, a start or goal touching a present obstacle
     (clearance ``|p - o_i| - r_i - R <= 0``). The message names ``source``, ``field``,
     the scenario and the value's place as in the file (``obstacles[3][2]``).
 
@@ -320,11 +338,12 @@ def check_values(scenarios: "Scenarios", source: str, field: str | None = None) 
 
 def _failed_tests(sc: "Scenarios", rows: slice) -> tuple[np.ndarray, np.ndarray]:
     """(B, len(_SCENE_TESTS)) and (B, M, len(_OBSTACLE_TESTS)) bool: the failed tests of scenarios ``rows``."""
-    start, goal, R = sc.start[rows], sc.goal[rows], sc.robot_radius[rows]
+    start, goal, R, L = sc.start[rows], sc.goal[rows], sc.robot_radius[rows], sc.reference_path_length[rows]
     xy, r, s, present = sc.obstacle_xy[rows], sc.obstacle_radius[rows], sc.obstacle_influence[rows], sc.obstacle_mask[rows]
     with np.errstate(invalid="ignore", over="ignore"):
         scene = np.stack([~np.isfinite(start[:, 0]), ~np.isfinite(start[:, 1]), ~np.isfinite(goal[:, 0]),
-                          ~np.isfinite(goal[:, 1]), ~np.isfinite(R), R < 0, np.all(start == goal, axis=1)], axis=1)
+                          ~np.isfinite(goal[:, 1]), ~np.isfinite(R), R < 0, np.all(start == goal, axis=1),
+                          ~np.isnan(L) & ~(np.isfinite(L) & (L > 0))], axis=1)
         obstacle = np.stack([~np.isfinite(xy[..., 0]), ~np.isfinite(xy[..., 1]), ~np.isfinite(r), present & (r < 0),
                              ~np.isfinite(s), present & (s <= 0), _touches(start, xy, r, R, present),
                              _touches(goal, xy, r, R, present)], axis=-1)
@@ -359,7 +378,8 @@ def _describe(sc: "Scenarios", i: int, scene: np.ndarray, obstacle: np.ndarray) 
             return f"{point[0]}[{j}]", f"coordinate must be finite, got {short(point[1][j])}"
         return {4: ("robot_radius", f"radius must be finite, got {short(R)}"),
                 5: ("robot_radius", f"must be >= 0, got {R:g}"),
-                6: ("goal", "start and goal coincide")}[int(failed)]
+                6: ("goal", "start and goal coincide"),
+                7: ("reference_path_length", f"must be finite and > 0, got {short(float(sc.reference_path_length[i]))}")}[int(failed)]
     j, test = divmod(int(failed) - len(_SCENE_TESTS), len(_OBSTACLE_TESTS))
     (x, y), r, s = (float(v) for v in sc.obstacle_xy[i, j]), float(sc.obstacle_radius[i, j]), float(sc.obstacle_influence[i, j])
     where = f"obstacles[{j}]"
@@ -490,6 +510,11 @@ def _parse_record(rec: Any, index: int, source: str):
         start = _point(rec["start"], "start")
         goal = _point(rec["goal"], "goal")
         radius = _number(rec["robot_radius"], "robot_radius", "radius")
+        length = math.nan  # none
+        if "reference_path_length" in rec:
+            length = _number(rec["reference_path_length"], "reference_path_length", "length")
+            if not length > 0:
+                raise InputError(f"length must be > 0, got {length:g}", field="reference_path_length")
         raw = rec["obstacles"]
         if not isinstance(raw, (list, tuple)):
             raise InputError(f"must be a list of [x, y, r] or [x, y, r, influence], got {short(raw)}", field="obstacles")
@@ -506,4 +531,4 @@ def _parse_record(rec: Any, index: int, source: str):
     except InputError as exc:
         field = exc.field
         raise InputError(exc.detail, source=source, field=f"{label}: {field}" if field else label) from None
-    return name, start, goal, radius, obstacles  # its values' ranges and clearances: check_values, on the whole batch
+    return name, start, goal, radius, obstacles, length  # its values' ranges and clearances: check_values, on the whole batch

@@ -16,8 +16,8 @@ import numpy as np
 
 DEFAULTS = dict(
     w_a=1.0, w2=300.0, sigma=0.75, lam=0.2, K=120, kappa=0.5, stall_ratio=1.5, goal_ratio=1.0,
-    w2_floor_ratio=1e-3, restore="reset", budget_ratio=10.0, eta=10.0, rho0=2.0, variant="adaptive",
-    collision_check="positions",
+    w2_floor_ratio=1e-3, restore="reset", budget_ratio=10.0, speed=1.0, time_limit=math.inf, eta=10.0, rho0=2.0,
+    variant="adaptive", collision_check="positions",
 )
 
 
@@ -107,7 +107,10 @@ def plan(scenario: dict, params: dict, max_steps: int) -> dict:
     goal = np.asarray(scenario["goal"], float)
     scenario = {**scenario, "start": start, "goal": goal}
     lam = prm["lam"]
+    dt = lam / prm["speed"]  # seconds a step
     budget = min(max_steps, math.ceil(prm["budget_ratio"] * math.hypot(*(goal - start)) / lam))
+    if math.isfinite(prm["time_limit"] / dt):
+        budget = min(budget, max(math.floor(prm["time_limit"] / dt), 1))
     p, p_prev = start.copy(), None
     w2cur = prm["w2"]
     status = "timeout"
@@ -144,6 +147,7 @@ def plan(scenario: dict, params: dict, max_steps: int) -> dict:
     return dict(
         status=status,
         steps=len(chosen),
+        time=len(chosen) * dt,
         headings=np.array(chosen, dtype=int),
         w2cur=np.array(w2_used),
         positions=np.array(positions),

@@ -16,6 +16,7 @@ POINTS = [
     dict(restore="gradual", kappa=0.7, sigma=0.5, w2=500.0, lam=0.15, stall_ratio=1.2, w2_floor_ratio=0.05),
     dict(variant="traditional"),
     dict(variant="traditional", eta=100.0, rho0=1.0, lam=0.25),
+    dict(restore="gradual", sigma=1.2, w2=150.0, speed=0.5, time_limit=12.0),  # the time limit cuts the budget to 30 steps
 ]
 
 QUICK_POINTS = (0, 4)  # the quick loop's points (adaptive defaults, traditional); the others are slow
@@ -64,7 +65,7 @@ def test_float64_matches_numpy_reference(random_scenarios, reference_runs, which
         n = ref["steps"]
         statuses.add(ref["status"])
         assert result.status_names[i] == ref["status"], f"scenario {i}"
-        assert result.steps[i] == n
+        assert result.steps[i] == n and result.time[i] == ref["time"]
         np.testing.assert_array_equal(result.heading[i, :n], ref["headings"], err_msg=f"scenario {i}")
         assert result.stall_events[i] == ref["stall_events"]
         np.testing.assert_allclose(result.positions[i, : n + 1], ref["positions"], rtol=0, atol=1e-9)
@@ -114,6 +115,9 @@ def _replay_check(result, scenarios, point, i):
         assert np.hypot(*(last - sc["goal"])) <= prm["goal_ratio"] * lam + 1e-5
     else:
         budget = int(np.ceil(np.float32(prm["budget_ratio"]) * np.float32(np.hypot(*(sc["goal"] - sc["start"]))) / np.float32(lam)))
+        if np.isfinite(prm["time_limit"]):
+            dt = np.float32(lam) / np.float32(prm["speed"])
+            budget = min(budget, max(int(np.floor(np.float32(prm["time_limit"]) / dt)), 1))
         assert n == min(MAX_STEPS, budget) or abs(n - min(MAX_STEPS, budget)) <= 1
 
 

@@ -492,11 +492,17 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
     renamed = copy_run(folder_b, tmp_path / "renamed")
     rewrite(renamed, "results.parquet", lambda t: t.set_column(t.schema.get_field_index("scenario"), "scenario",
                                                                _replace(t.column("scenario"), "case2", "elsewhere")))
-    moved = copy_run(folder_b, tmp_path / "moved")  # same names, another scene: its shortest path differs
-    rewrite(moved, "reference.parquet", lambda t: t.set_column(t.schema.get_field_index("shortest_length"), "shortest_length",
+    moved = copy_run(folder_b, tmp_path / "moved")  # same names, another scene: its digest differs
+    rewrite(moved, "results.parquet", lambda t: t.set_column(t.schema.get_field_index("scene_sha256"), "scene_sha256",
+                                                             _replace(t.column("scene_sha256"), t.column("scene_sha256")[0].as_py(),
+                                                                      "0" * 64)))
+    older = copy_run(folder_b, tmp_path / "older")  # written before scene digests: the references tell the scenes apart
+    rewrite(older, "results.parquet", lambda t: t.drop_columns(["scene_sha256"]))
+    rewrite(older, "reference.parquet", lambda t: t.set_column(t.schema.get_field_index("shortest_length"), "shortest_length",
                                                                _scale_first(t.column("shortest_length"))))
     apart = copy_run(folder_b, tmp_path / "apart")  # no sigma value in common with A
     rewrite(apart, "results.parquet", lambda t: t.set_column(t.schema.get_field_index("sigma"), "sigma", _shift(t.column("sigma"))))
+    _shift_sweep_axis(apart, "sigma")  # its sweep.toml says so too: the results' values are the sweep's
     linked = copy_run(folder_b, tmp_path / "linked")  # its compare/ leads elsewhere: apfjax writes only through its own folders
     (tmp_path / "elsewhere").mkdir()
     (linked / "compare").symlink_to(tmp_path / "elsewhere")
@@ -514,7 +520,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
         ([str(tmp_path / "nope"), "--axis", "restore"], "does not exist"),
         ([str(plain), "--axis", "restore"], "not an apfjax sweep folder"),
         ([str(unfinished), "--axis", "restore"], "unfinished"),
-        ([str(folder_b), "--axis", "speed"], "--axis: 'speed' is not a parameter"),
+        ([str(folder_b), "--axis", "velocity"], "--axis: 'velocity' is not a parameter"),
         ([str(folder_b), "--axis", "eta"], "sweep.toml: --axis: eta is not swept"),
         ([str(folder_b), "--axis", "sigma"], "--values: sigma has 3 values"),
         ([str(folder_b), "--axis", "sigma", "--values", "0.5", "7"], "--values: '7' is not a value of sigma"),
@@ -526,6 +532,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
         ([str(folder_a), str(folder_a), "--out", str(out)], "DIR_B"),
         ([str(folder_a), str(renamed), "--out", str(out)], "different scenarios: #1 is 'case2'"),
         ([str(folder_a), str(moved), "--out", str(out)], "is not the same scene"),
+        ([str(folder_a), str(older), "--out", str(out)], "is not the same scene"),
         ([str(folder_a), str(apart), "--out", str(out)], "nothing to compare: no value of sigma is in both sweeps"),
         ([str(folder_b), "--axis", "restore", "--out", str(a_file)], "--out: exists and is not a folder"),
         ([str(linked), "--axis", "restore"], "is a symbolic link or not a folder"),
@@ -539,11 +546,11 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(sweeps, jax_cache, t
         ([str(folder_a), "--axis", "restore", "--out", str(folder_b / "compare" / "x")], "which this comparison does not compare"),
         ([str(folder_b), str(same), "--out", str(out)], "DIR_B: runs the same settings as"),
         ([str(forged["status"]), "--axis", "restore"], "status: a status is '<script>x</script>', not one of"),
-        ([str(forged["steps"]), "--axis", "restore"], "steps: holds a count that is negative or missing"),
-        ([str(forged["sigma"]), "--axis", "restore"], "sigma: grid point 0 (adaptive) has no value of sigma"),
-        ([str(forged["missing"]), "--axis", "restore"], "is missing the run of scenario #0 at grid point 0"),
+        ([str(forged["steps"]), "--axis", "restore"], "steps: a count is -5, below 0"),
+        ([str(forged["sigma"]), "--axis", "restore"], "sigma: grid point 0 has sigma = None, but sweep.toml gives"),
+        ([str(forged["missing"]), "--axis", "restore"], "scenario_index: holds"),
     ]
-    folders = [folder_a, folder_b, plain, unfinished, renamed, moved, apart, linked, tmp_path / "elsewhere", same, *forged.values()]
+    folders = [folder_a, folder_b, plain, unfinished, renamed, moved, older, apart, linked, tmp_path / "elsewhere", same, *forged.values()]
     before = {str(f): tree(f) for f in folders}
     for args, words in cases:
         rc, captured = run_main(capsys, "compare", *args)
@@ -585,6 +592,22 @@ def _scale_first(column):
     values = column.to_pylist()
     values[0] *= 1.5
     return pa.array(values, pa.float64())
+
+
+def _shift_sweep_axis(folder, axis):
+    """``folder``'s sweep.toml with every value of grid axis ``axis`` shifted as :func:`_shift`
+    shifts a column, its new checksum recorded in the manifest."""
+    import hashlib
+    import re
+
+    path = folder / "sweep.toml"
+    text = path.read_text()
+    m = re.search(rf"^{axis} = \[\n((?:    .*,\n)*)\]", text, flags=re.M)
+    shifted = "".join(f"    {float(v.strip().rstrip(',')) + 10.0},\n" for v in m.group(1).splitlines())
+    path.write_text(text[:m.start(1)] + shifted + text[m.end(1):])
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["outputs"]["sweep.toml"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (folder / "manifest.json").write_text(json.dumps(manifest))
 
 
 def _shift(column):

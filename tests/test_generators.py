@@ -15,7 +15,7 @@ def _same(a, b):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f
 
 
-@pytest.mark.parametrize("name", [n for n in GENERATORS if n != "paper"])
+@pytest.mark.parametrize("name", [n for n in GENERATORS if "seed" in GENERATORS[n].args])  # the random ones
 def test_same_seed_same_scenarios_other_seed_others(name):
     a = generate(name, {"count": 30, "seed": 5})
     _same(a, generate(name, {"count": 30, "seed": 5}))
@@ -23,7 +23,7 @@ def test_same_seed_same_scenarios_other_seed_others(name):
     assert not np.array_equal(a.start, b.start)
 
 
-@pytest.mark.parametrize("name", [n for n in GENERATORS if n != "paper"])
+@pytest.mark.parametrize("name", [n for n in GENERATORS if "seed" in GENERATORS[n].args])  # the random ones
 def test_no_start_or_goal_touches_an_obstacle(name):
     sc = generate(name, {"count": 200, "seed": 3})
     for i in range(len(sc)):

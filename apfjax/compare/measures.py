@@ -3,13 +3,13 @@ the results table, which way each is better, and how each is named when printed.
 
 from __future__ import annotations
 
-from apfjax.metrics import METRIC_KINDS, STATUS_NAMES
+from apfjax.metrics import DERIVED_METRICS, METRIC_KINDS, STATUS_NAMES
 
 OUTCOMES = STATUS_NAMES  # ("reached", "collided", "timeout"): the measures compared by default
 # Per-run metrics of results.parquet that compare reads (the status is the outcomes).
-METRICS = tuple(n for n, kind in METRIC_KINDS.items() if kind != "code") + ("optimality",)
+METRICS = tuple(n for n, kind in METRIC_KINDS.items() if kind != "code") + DERIVED_METRICS + ("optimality",)
 # Which way is better, for the colours (blue: A better) and for --best.
-LOWER_IS_BETTER = {"collided", "timeout", "steps", "path_length", "path_ratio", "optimality", "stall_events", "final_distance",
+LOWER_IS_BETTER = {"collided", "timeout", "steps", "time", "path_length", "path_ratio", "optimality", "stall_events", "final_distance",
                    "turning", "max_cut", "cut_steps"}
 RATE_NAMES = {"reached": "success rate", "collided": "collision rate", "timeout": "timeout rate"}
 

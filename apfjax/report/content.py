@@ -40,7 +40,7 @@ DISTRIBUTIONS = (  # (results column, label, what it covers)
 INTEGER = {"steps", "stall_events"}
 OUTCOMES = STATUS_NAMES  # reached, collided, timeout
 TABLE_COLUMNS = ("runs", "success_rate", "success_ci_low", "success_ci_high", "collision_rate", "timeout_rate",
-                 "median_steps_success", "median_path_ratio_success", "feasible_runs", "success_rate_feasible",
+                 "median_steps_success", "median_time_success", "median_path_ratio_success", "feasible_runs", "success_rate_feasible",
                  "median_optimality_success", "below_reference_runs")
 _CI = {"success_rate": ("success_ci_low", "success_ci_high"),
        "success_rate_feasible": ("success_feasible_ci_low", "success_feasible_ci_high")}

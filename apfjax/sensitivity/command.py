@@ -25,7 +25,7 @@ from apfjax.sweep.designs import ANALYSED
 CSV = "sensitivity.csv"
 PNG = "sensitivity.png"
 RATES = {"success_rate": "reached", "collision_rate": "collided", "timeout_rate": "timeout"}
-RUN_METRICS = ("steps", "path_length", "path_ratio", "min_clearance", "stall_events", "final_distance", "turning", "max_cut",
+RUN_METRICS = ("steps", "time", "path_length", "path_ratio", "min_clearance", "stall_events", "final_distance", "turning", "max_cut",
                "cut_steps", "optimality")
 CLI = "command line"
 

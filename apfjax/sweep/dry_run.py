@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from apfjax.errors import OutputError
+from apfjax.limits import step_budgets
 from apfjax.manifest import Manifest
 from apfjax.params import Params
 from apfjax.report.build import REPORT
@@ -205,8 +206,8 @@ def _uncompiled(kernel, key, members) -> Program:
         ng, ns = chunk.grid[1] - chunk.grid[0], chunk.scenarios[1] - chunk.scenarios[0]
         p, sc = inputs.params, inputs.scenarios
         dist = np.hypot(*(np.asarray(sc.goal, np.float64) - np.asarray(sc.start, np.float64)).T)[:ns]  # (ns,)
-        budget = np.minimum(np.ceil(np.asarray(p.budget_ratio, np.float64)[:ng, None] * dist / np.asarray(p.lam, np.float64)[:ng, None]),
-                            inputs.max_steps)
+        points = Params(**{f: np.asarray(getattr(p, f), np.float64)[:ng, None] for f in ("lam", "budget_ratio", "speed", "time_limit")})
+        budget = step_budgets(dist, points, inputs.max_steps)  # (ng, ns)
         lane_steps += float(budget.sum())
     return Program(key[-2], key[1], key[0], key[2], len(members), sum(c.runs for c, _ in members), cached, compile_s, 0, 0.0,
                    lane_steps * per_step, compiled=False)

@@ -15,6 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from apfjax.files import arrow_source, atomic_write
+from apfjax.metrics import run_time
 from apfjax.params import NUMERIC_FIELDS, UNUSED_BY_VARIANT
 from apfjax.scenarios import Scenarios
 from apfjax.stats import wilson_interval
@@ -89,8 +90,9 @@ def scene_digests(scenarios: Scenarios) -> list[str]:
 def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec, scenarios: Scenarios, reference,
                   sources: np.ndarray) -> int:
     """Stream chunk tables (in grid-index order) into ``results.parquet``, joined with the
-    grid's parameters, each scenario's source label (``sources`` (S,)) and the scenarios'
-    reference (:func:`reference_columns`); returns rows."""
+    grid's parameters, each scenario's source label (``sources`` (S,)), the metrics derived
+    on the host (``time``, float64: ``steps * lam / speed``) and the scenarios' reference
+    (:func:`reference_columns`); returns rows."""
     grid = grid_table(spec)
     names = pa.array(scenarios.names, pa.string())
     labels = pa.array(list(sources), pa.string())
@@ -113,6 +115,8 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
                 for name in table.column_names:
                     if name not in cols:
                         cols[name] = table.column(name)
+                cols["time"] = pa.array(run_time(table.column("steps").to_numpy(), cols["lam"].to_numpy(zero_copy_only=False),
+                                                 cols["speed"].to_numpy(zero_copy_only=False)), pa.float64())
                 status = np.asarray(table.column("status").to_pylist(), dtype=object)
                 cols.update(reference_columns(table.column("scenario_index").to_numpy(), status,
                                               table.column("path_length").to_numpy(), reference))
@@ -127,8 +131,9 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
     return rows
 
 
-SUMMARY_INPUTS = ("status", "steps", "path_ratio", "path_length", "final_distance", "feasible", "shortest_length", "optimality",
+SUMMARY_INPUTS = ("status", "steps", "time", "path_ratio", "path_length", "final_distance", "feasible", "shortest_length", "optimality",
                   "max_cut")  # the results columns a summary row is made of
+LATER_INPUTS = ("max_cut", "time")  # not in a results table written before them
 
 
 def _summary_row(c: dict, dtype: str) -> dict:
@@ -152,6 +157,7 @@ def _summary_row(c: dict, dtype: str) -> dict:
         success_ci_low=lo,
         success_ci_high=hi,
         median_steps_success=float(np.median(c["steps"][ok])) if k else math.nan,
+        median_time_success=float(np.median(c["time"][ok])) if k and "time" in c else math.nan,
         median_path_ratio_success=float(np.median(c["path_ratio"][ok])) if k else math.nan,
         feasible_runs=nf,
         success_rate_feasible=kf / nf if nf else math.nan,
@@ -218,7 +224,7 @@ def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     rows: list[dict] = []
     columns = ["grid_index", "source", *SUMMARY_INPUTS]
     pf = pq.ParquetFile(arrow_source(results_path))
-    columns = [c for c in columns if c != "max_cut" or c in pf.schema_arrow.names]  # (not in a table written before it)
+    columns = [c for c in columns if c not in LATER_INPUTS or c in pf.schema_arrow.names]  # (not in a table written before them)
     values = columns[2:]
     state: dict = {"g": None}
 

@@ -29,13 +29,21 @@ from apfjax.sweep.spec import SweepSpec
 __all__ = ["PreparedSweep", "check_sweep_shape", "prepare_sweep", "resolve_options", "size_sweep"]
 
 
+def _generated(source) -> int:
+    """How many scenes a generator source makes, known before it runs."""
+    if source.generator == "barn":
+        worlds = source.args.get("worlds", "all")
+        return 300 if worlds == "all" else len(worlds) if isinstance(worlds, (list, tuple)) else 1
+    return source.args.get("count", 3)
+
+
 def check_sweep_shape(spec: SweepSpec, limits: Limits) -> None:
     """What the sweep file alone decides: grid points, headings and generated scenarios
     (checked before any scenario is generated)."""
     source = spec.path
     sizing.check_grid(spec.grid_size, limits, source, "design.n" if spec.design is not None else "grid")
     sizing.check_headings(spec.values("K"), limits, source, "grid.K" if any(a.name == "K" for a in spec.grid) else "params.K")
-    generated = sum(s.args.get("count", 3) for s in spec.sources if s.generator is not None)
+    generated = sum(_generated(s) for s in spec.sources if s.generator is not None)
     sizing.check_scenario_count(generated, limits, source)
     if spec.max_steps is not None:
         sizing.check_work(spec.grid_size * generated, spec.max_steps, limits, source)  # before generating them

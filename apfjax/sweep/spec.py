@@ -44,7 +44,7 @@ from apfjax.errors import InputError, short
 from apfjax.files import VerifiedFile
 from apfjax.generators import GENERATORS, check_args, generate
 from apfjax.limits import MAX_STEPS, finite_float, is_number
-from apfjax.params import COLLISION_CHECKS, NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params, reads
+from apfjax.params import COLLISION_CHECKS, MAY_BE_INFINITE, NUMERIC_FIELDS, RESTORES, STATIC_FIELDS, VARIANTS, Params, reads
 from apfjax.scenarios import Scenarios, load_scenarios, read_text_file
 from apfjax.sweep.designs import Design, parse_design
 
@@ -54,7 +54,7 @@ POOLED = "all"  # the source label of the rows and heatmaps that pool every sour
 LABEL_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")  # ASCII: a label names heatmap files on any file system
 SUMMARY_COLUMNS = (  # summary.csv's metrics per grid point and source (any of them, "runs" aside, can be a heatmap)
     "runs", "success_rate", "collision_rate", "timeout_rate", "success_ci_low", "success_ci_high",
-    "median_steps_success", "median_path_ratio_success",
+    "median_steps_success", "median_time_success", "median_path_ratio_success",
     "feasible_runs", "success_rate_feasible", "success_feasible_ci_low", "success_feasible_ci_high", "median_optimality_success",
     "below_reference_runs", "cut_runs", "success_rate_clean",
 )
@@ -283,17 +283,21 @@ class SweepSpec:
 
     def with_max_steps(self, scenarios: Scenarios) -> "SweepSpec":
         """The sweep with ``max_steps`` set: as given, or the largest step budget
-        ``ceil(budget_ratio * |goal - start| / lam)`` over its scenarios and grid (float64),
-        so that the budget, not the scan length, ends every run. InputError above the limit."""
+        ``min(ceil(budget_ratio * |goal - start| / lam), floor(time_limit / dt))``, ``dt =
+        lam / speed``, over its scenarios and grid (float64), so that the budget, not the
+        scan length, ends every run. InputError above the limit."""
         if self.max_steps is not None:
             return self
         from apfjax.limits import check_max_steps, largest_budget
 
-        # The grid is a full product, so its largest budget is at the largest ratio and smallest lam.
-        extreme = Params(lam=min(self.values("lam")), budget_ratio=max(self.values("budget_ratio")))
+        # The grid is a full product of the axes each variant reads (every variant reads these
+        # four), and each budget term grows with budget_ratio, time_limit and speed and
+        # shrinks with lam: the largest budget is at the largest of the three and the smallest lam.
+        extreme = Params(lam=min(self.values("lam")), budget_ratio=max(self.values("budget_ratio")),
+                         speed=max(self.values("speed")), time_limit=max(self.values("time_limit")))
         steps = largest_budget(scenarios, extreme)
-        check_max_steps(steps, self.path, "max_steps", " (the default, the largest step budget ceil(budget_ratio * "
-                        "|goal - start| / lam) of the sweep)")
+        check_max_steps(steps, self.path, "max_steps", " (the default, the largest step budget min(ceil(budget_ratio * "
+                        "|goal - start| / lam), floor(time_limit / dt)) of the sweep)")
         return dataclasses.replace(self, max_steps=steps)
 
     def load_scenarios(self) -> Scenarios:
@@ -542,8 +546,12 @@ def _check_param_value(name, value, path, key):
         if not is_number(value):
             raise _fail(path, key, f"must be a number, got {short(value)}")
         number = finite_float(value)
+        if number is None and name in MAY_BE_INFINITE and isinstance(value, float) and not math.isnan(value):
+            number = value  # inf: no limit (the range check refuses -inf)
         if number is None:
-            raise _fail(path, key, f"must be finite, got {short(value)}")
+            nan = isinstance(value, float) and math.isnan(value)
+            raise _fail(path, key, f"must be a number, not NaN, got {short(value)}" if nan and name in MAY_BE_INFINITE
+                        else f"must be finite, got {short(value)}")
         value = number
     return value
 
