@@ -21,6 +21,7 @@ nav:
       - Run folders: run-folders.md
       - Reports and recordings: reports-and-recordings.md
       - Comparing: comparing.md
+      - BARN worlds: barn.md
       - Execution: execution.md
   - The method:
       - The method: method.md

@@ -16,10 +16,14 @@ every chunk it keeps, so the same rules hold everywhere:
   (grid point, scenario) pair appears exactly once;
 * every parameter column holds, at each row, the value ``sweep.toml`` gives that grid
   point (null where the point's variant does not read the parameter);
+* ``reference_path_length`` is null or a finite length > 0, ``barn_score`` null or in
+  [0, 0.5] (a score is at most ``T_opt / (2 T_opt)``);
 * each scenario has one name, one scene digest and one source, a source of the sweep.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -86,6 +90,14 @@ def check_metric_values(batch, source, max_steps: int | None) -> np.ndarray:
                 raise _fail(source, name, "a value is NaN or infinite")
             elif name in NONNEGATIVE and v.size and v.min() < 0:
                 raise _fail(source, name, f"a value is {float(v.min()):g}, below 0")
+    for name, lo, hi in (("reference_path_length", 0.0, math.inf), ("barn_score", 0.0, 0.5)):
+        if name in names:  # null for a scene without a benchmark reference path
+            v = np.asarray(batch.column(name).to_numpy(zero_copy_only=False), np.float64)
+            v = v[~np.isnan(v)]
+            if v.size and not (np.isfinite(v).all() and v.min() >= lo and v.max() <= hi and (name != "reference_path_length"
+                                                                                                 or v.min() > 0)):
+                raise _fail(source, name, f"a value lies outside [{lo:g}, {hi:g}]" if name == "barn_score"
+                            else "a value is not a finite length > 0")
     return np.asarray(code, dtype=np.int8)
 
 

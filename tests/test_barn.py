@@ -278,3 +278,14 @@ def test_a_bad_reference_path_length_in_python_is_refused(value):
         validate_scenarios(bad, "rollout")
     with pytest.raises(InputError, match=r"reference_path_length must have shape \(3,\)"):
         validate_scenarios(Scenarios(**{**bad.__dict__, "reference_path_length": np.ones(2)}), "rollout")
+
+
+def test_the_bundled_barn_sweep_is_the_one_its_page_describes():
+    from apfjax.sweep.bundled import bundled_sweep
+    from apfjax.sweep.spec import load_sweep
+
+    spec = load_sweep(bundled_sweep("barn"))
+    assert spec.grid_size == 24 and [b.size for b in spec.blocks] == [9, 9, 6]
+    assert [s.generator for s in spec.sources] == ["barn"] and spec.sources[0].args["worlds"] == list(range(300))
+    assert spec.params["speed"] == 0.5 and spec.params["time_limit"] == 100.0 and spec.params["lam"] == 0.1
+    assert "mean_barn_score" in spec.heatmap_metrics

@@ -7,7 +7,7 @@ from apfjax.metrics import DERIVED_METRICS, METRIC_KINDS, STATUS_NAMES
 
 OUTCOMES = STATUS_NAMES  # ("reached", "collided", "timeout"): the measures compared by default
 # Per-run metrics of results.parquet that compare reads (the status is the outcomes).
-METRICS = tuple(n for n, kind in METRIC_KINDS.items() if kind != "code") + DERIVED_METRICS + ("optimality",)
+METRICS = tuple(n for n, kind in METRIC_KINDS.items() if kind != "code") + DERIVED_METRICS + ("optimality", "barn_score")
 # Which way is better, for the colours (blue: A better) and for --best.
 LOWER_IS_BETTER = {"collided", "timeout", "steps", "time", "path_length", "path_ratio", "optimality", "stall_events", "final_distance",
                    "turning", "max_cut", "cut_steps"}

@@ -26,7 +26,7 @@ CSV = "sensitivity.csv"
 PNG = "sensitivity.png"
 RATES = {"success_rate": "reached", "collision_rate": "collided", "timeout_rate": "timeout"}
 RUN_METRICS = ("steps", "time", "path_length", "path_ratio", "min_clearance", "stall_events", "final_distance", "turning", "max_cut",
-               "cut_steps", "optimality")
+               "cut_steps", "optimality", "barn_score")
 CLI = "command line"
 
 

@@ -18,7 +18,7 @@ from apfjax.files import arrow_source, atomic_write
 from apfjax.metrics import run_time
 from apfjax.params import NUMERIC_FIELDS, UNUSED_BY_VARIANT
 from apfjax.scenarios import Scenarios
-from apfjax.stats import wilson_interval
+from apfjax.stats import bootstrap_mean_interval, wilson_interval
 from apfjax.sweep.spec import ALL_PARAMS, POOLED, SUMMARY_COLUMNS, SweepSpec
 
 # A reached run whose path plus its final distance to the goal is shorter than the
@@ -69,6 +69,16 @@ def reference_columns(scenario_index: np.ndarray, status: np.ndarray, path_lengt
             "optimality": pa.array(optimality, pa.float64())}
 
 
+def barn_scores(reached: np.ndarray, time: np.ndarray, reference_path_length: np.ndarray) -> np.ndarray:
+    """(runs,) float64 the BARN challenge's score of each run: ``success * T_opt /
+    clip(time, 2 T_opt, 8 T_opt)`` with ``T_opt`` the scene's reference path length / 2
+    (its ``run.py``); NaN for a scene without a reference path. Arrays of one value per run."""
+    t_opt = np.asarray(reference_path_length, np.float64) / 2.0
+    with np.errstate(invalid="ignore"):
+        score = np.where(reached, t_opt / np.clip(np.asarray(time, np.float64), 2.0 * t_opt, 8.0 * t_opt), 0.0)
+    return np.where(np.isnan(t_opt), np.nan, score)
+
+
 def scene_digests(scenarios: Scenarios) -> list[str]:
     """(S,) the SHA-256 of each scene: its start, goal, robot radius and its obstacles
     (centre, radius, influence, in order) as float64 bytes. Two sweeps ran the same scene
@@ -97,6 +107,7 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
     names = pa.array(scenarios.names, pa.string())
     labels = pa.array(list(sources), pa.string())
     digests = pa.array(scene_digests(scenarios), pa.string())
+    paths = np.asarray(scenarios.reference_path_length, np.float64)
     writer = None
     rows = 0
     with atomic_write(path) as tmp:
@@ -120,6 +131,11 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
                 status = np.asarray(table.column("status").to_pylist(), dtype=object)
                 cols.update(reference_columns(table.column("scenario_index").to_numpy(), status,
                                               table.column("path_length").to_numpy(), reference))
+                length = paths[table.column("scenario_index").to_numpy()]
+                none = np.isnan(length)  # a scene without a benchmark reference path: null, not a number
+                cols["reference_path_length"] = pa.array(length, pa.float64(), mask=none)
+                cols["barn_score"] = pa.array(barn_scores(status == "reached", cols["time"].to_numpy(), length), pa.float64(),
+                                              mask=none)
                 out = pa.table(cols)
                 if writer is None:
                     writer = pq.ParquetWriter(tmp, out.schema, compression="zstd")
@@ -132,8 +148,8 @@ def write_results(path: Path, chunk_tables: Iterable[pa.Table], spec: SweepSpec,
 
 
 SUMMARY_INPUTS = ("status", "steps", "time", "path_ratio", "path_length", "final_distance", "feasible", "shortest_length", "optimality",
-                  "max_cut")  # the results columns a summary row is made of
-LATER_INPUTS = ("max_cut", "time")  # not in a results table written before them
+                  "max_cut", "barn_score")  # the results columns a summary row is made of
+LATER_INPUTS = ("max_cut", "time", "barn_score")  # not in a results table written before them
 
 
 def _summary_row(c: dict, dtype: str) -> dict:
@@ -149,6 +165,9 @@ def _summary_row(c: dict, dtype: str) -> dict:
     below = below_reference(ok, c["path_length"], c["final_distance"], c["shortest_length"], dtype)
     optimal = c["optimality"][ok & feasible]
     cut = c["max_cut"] > 0 if "max_cut" in c else None  # (a results table written before max_cut has none)
+    score = c["barn_score"].astype(np.float64) if "barn_score" in c else np.zeros(0)
+    score = score[~np.isnan(score)]  # the runs of scenes with a BARN reference path
+    score_lo, score_hi = bootstrap_mean_interval(score)
     return dict(
         runs=n,
         success_rate=k / n,
@@ -167,6 +186,10 @@ def _summary_row(c: dict, dtype: str) -> dict:
         below_reference_runs=int(below.sum()),
         cut_runs=int(cut.sum()) if cut is not None else None,
         success_rate_clean=float((ok & ~cut).mean()) if cut is not None else math.nan,
+        barn_runs=int(score.size),
+        mean_barn_score=float(score.mean()) if score.size else math.nan,
+        barn_score_ci_low=score_lo,
+        barn_score_ci_high=score_hi,
     )
 
 

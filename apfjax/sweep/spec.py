@@ -56,7 +56,8 @@ SUMMARY_COLUMNS = (  # summary.csv's metrics per grid point and source (any of t
     "runs", "success_rate", "collision_rate", "timeout_rate", "success_ci_low", "success_ci_high",
     "median_steps_success", "median_time_success", "median_path_ratio_success",
     "feasible_runs", "success_rate_feasible", "success_feasible_ci_low", "success_feasible_ci_high", "median_optimality_success",
-    "below_reference_runs", "cut_runs", "success_rate_clean",
+    "below_reference_runs", "cut_runs", "success_rate_clean", "barn_runs", "mean_barn_score", "barn_score_ci_low",
+    "barn_score_ci_high",
 )
 DEFAULT_HEATMAP_METRICS = ("success_rate", "collision_rate", "timeout_rate", "success_rate_feasible")
 MAX_STEPS_LIMIT = MAX_STEPS
