@@ -107,8 +107,9 @@ def is_rate(metric: str) -> bool:
 
 
 def metric_label(metric: str) -> str:
-    """``success_rate_feasible`` -> ``success rate feasible`` (colour bars and titles)."""
-    return metric.replace("_", " ")
+    """``success_rate_feasible`` -> ``success rate feasible``, ``mean_barn_score`` -> ``mean
+    BARN score`` (colour bars and titles)."""
+    return " ".join("BARN" if word == "barn" else word for word in metric.split("_"))
 
 
 LOWER_IS_BETTER = ("collision_rate", "timeout_rate", "median_steps_success", "median_time_success", "median_path_ratio_success",

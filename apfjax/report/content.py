@@ -41,7 +41,7 @@ INTEGER = {"steps", "stall_events"}
 OUTCOMES = STATUS_NAMES  # reached, collided, timeout
 TABLE_COLUMNS = ("runs", "success_rate", "success_ci_low", "success_ci_high", "collision_rate", "timeout_rate",
                  "median_steps_success", "median_time_success", "median_path_ratio_success", "feasible_runs", "success_rate_feasible",
-                 "median_optimality_success", "below_reference_runs")
+                 "median_optimality_success", "below_reference_runs", "mean_barn_score")
 _CI = {"success_rate": ("success_ci_low", "success_ci_high"),
        "success_rate_feasible": ("success_feasible_ci_low", "success_feasible_ci_high")}
 
@@ -137,7 +137,9 @@ def summary_table(spec, rows: list[dict]) -> dict:
     beyond MAX_TABLE_ROWS the best and the worst by success rate are kept."""
     swept = [a.name for a in spec.grid]
     sources = len({r["source"] for r in rows}) > 1
-    columns = ["grid_index", *swept, *(["source"] if sources else []), *TABLE_COLUMNS]
+    scored = any(isinstance(r.get("mean_barn_score"), float) and math.isfinite(r["mean_barn_score"]) for r in rows)
+    shown = [c for c in TABLE_COLUMNS if c != "mean_barn_score" or scored]  # a score column only for BARN scenes
+    columns = ["grid_index", *swept, *(["source"] if sources else []), *shown]
     kept = rows
     if len(rows) > MAX_TABLE_ROWS:
         order = sorted(range(len(rows)), key=lambda i: (-rows[i]["success_rate"], rows[i]["grid_index"]))
