@@ -33,9 +33,9 @@ import numpy as np
 from apfjax.errors import InputError, OutputError
 from apfjax.files import arrow_source
 from apfjax.manifest import Manifest
-from apfjax.metrics import METRIC_KINDS, STATUS_NAMES
+from apfjax.metrics import STATUS_NAMES
 from apfjax.params import NUMERIC_FIELDS
-from apfjax.results_check import check_results
+from apfjax.results_check import check_metric_values, check_results
 from apfjax.run_folder import RunFolder, owning_run_folder
 
 # The twelve experiment columns of ompl_benchmark_statistics.py, in its order.
@@ -275,9 +275,7 @@ def _check_runs(cols: dict, table, G: int, S: int, results: Path) -> None:
     """InputError naming the column when the results do not hold every (grid point,
     scenario) run once, or hold a count that is negative or missing, or a scenario index
     outside the sweep's."""
-    from apfjax.sweep.outputs import checked_status
-
-    checked_status(table, results, [name for name, kind in METRIC_KINDS.items() if kind == "count" and name in cols])
+    check_metric_values(table, results, None)
     s = np.asarray(cols["scenario_index"], dtype=np.int64)
     if len(s) and (s.min() < 0 or s.max() >= S):
         raise InputError(f"holds a value the sweep does not have (scenario_index outside 0..{S - 1})", source=str(results))

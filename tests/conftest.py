@@ -157,6 +157,22 @@ def tiny(tmp_path_factory):
     return path, out, pq.read_table(out / "results.parquet")
 
 
+@pytest.fixture(scope="module")
+def design_run(tmp_path_factory):
+    """tests/helpers.DESIGN as a Sobol' design of n = 4, a finished sweep in chunks of 24 runs
+    (library call, this process): (sweep file, output folder)."""
+    from apfjax.sweep.runner import run_sweep
+    from apfjax.sweep.spec import load_sweep
+    from tests.helpers import DESIGN
+
+    folder = tmp_path_factory.mktemp("design")
+    path = folder / "sobol.toml"
+    path.write_text(DESIGN.format(kind="sobol", n=4))
+    out = folder / "out"
+    run_sweep(load_sweep(path), out, chunk_runs=24, progress=False, report=False)
+    return path, out
+
+
 @pytest.fixture()
 def small_sweep(tmp_path):
     """tests/helpers.SMALL written to a sweep file."""

@@ -61,6 +61,28 @@ metrics = ["success_rate"]
 """
 
 
+# A design sweep over 6 random scenes (the kind and n filled in): three variant blocks, both restore rules.
+DESIGN = """
+name = "design"
+max_steps = 120
+[[scenarios]]
+generator = "random"
+count = 6
+seed = 5
+obstacles = [3, 6]
+[grid]
+variant = ["adaptive", "traditional"]
+restore = ["reset", "gradual"]
+[design]
+kind = "{kind}"
+n = {n}
+seed = 7
+sigma = {{low = 0.3, high = 3.0, scale = "log"}}
+lam = {{low = 0.1, high = 0.3}}
+eta = {{low = 1, high = 100, scale = "log"}}
+"""
+
+
 def cli(*args, **kw):
     """``python -m apfjax ARGS`` in a subprocess, as a user runs it (``env``: variables
     added to this process's environment)."""
@@ -84,3 +106,30 @@ def tables_equal(a, b) -> bool:
         elif not x.equals(y):
             return False
     return True
+
+
+def assert_agrees_with_reference(result, refs, labels) -> set:
+    """The float64 agreement of an ``apfjax.rollout`` result with the NumPy reference's runs
+    ``refs`` (tests/reference.py), run by run (``labels``: how each is named in a failure):
+    statuses, steps, time, headings, stalls and cuts exactly; positions to 1e-9, w2cur to
+    1e-12 relative, the path metrics to 1e-9. Returns the statuses seen."""
+    import numpy as np
+
+    statuses = set()
+    for i, ref in enumerate(refs):
+        n = ref["steps"]
+        statuses.add(ref["status"])
+        assert result.status_names[i] == ref["status"], labels[i]
+        assert result.steps[i] == n and result.time[i] == ref["time"], (labels[i], result.steps[i], n, result.time[i], ref["time"])
+        np.testing.assert_array_equal(result.heading[i, :n], ref["headings"], err_msg=labels[i])
+        assert result.stall_events[i] == ref["stall_events"], labels[i]
+        np.testing.assert_allclose(result.positions[i, : n + 1], ref["positions"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(result.w2cur[i, :n], ref["w2cur"], rtol=1e-12)
+        assert result.cut_steps[i] == ref["cut_steps"], labels[i]
+        for metric in ("path_length", "path_ratio", "min_clearance", "final_distance", "turning", "max_cut"):
+            got, want = getattr(result, metric)[i], ref[metric]
+            if np.isinf(want):
+                assert got == want
+            else:
+                assert abs(got - want) <= 1e-9, (metric, labels[i], got, want)
+    return statuses

@@ -5,6 +5,7 @@ import pytest
 
 import apfjax
 from tests import reference
+from tests.helpers import assert_agrees_with_reference
 
 MAX_STEPS = 160
 
@@ -60,23 +61,7 @@ def test_heading_table_matches_reference_and_is_mirror_symmetric():
 @pytest.mark.parametrize("which", [w if w in QUICK_POINTS else pytest.param(w, marks=pytest.mark.slow) for w in range(len(POINTS))])
 def test_float64_matches_numpy_reference(random_scenarios, reference_runs, which):
     result = apfjax.rollout(random_scenarios, _params(POINTS[which]), max_steps=MAX_STEPS, dtype="float64")
-    statuses = set()
-    for i, ref in enumerate(reference_runs[which]):
-        n = ref["steps"]
-        statuses.add(ref["status"])
-        assert result.status_names[i] == ref["status"], f"scenario {i}"
-        assert result.steps[i] == n and result.time[i] == ref["time"]
-        np.testing.assert_array_equal(result.heading[i, :n], ref["headings"], err_msg=f"scenario {i}")
-        assert result.stall_events[i] == ref["stall_events"]
-        np.testing.assert_allclose(result.positions[i, : n + 1], ref["positions"], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(result.w2cur[i, :n], ref["w2cur"], rtol=1e-12)
-        assert result.cut_steps[i] == ref["cut_steps"], f"scenario {i}"
-        for metric in ("path_length", "path_ratio", "min_clearance", "final_distance", "turning", "max_cut"):
-            got, want = getattr(result, metric)[i], ref[metric]
-            if np.isinf(want):
-                assert got == want
-            else:
-                assert abs(got - want) <= 1e-9, (metric, i, got, want)
+    statuses = assert_agrees_with_reference(result, reference_runs[which], [f"scenario {i}" for i in range(len(random_scenarios))])
     # The sample must exercise more than one outcome, or it proves little.
     assert len(statuses) >= 2, statuses
 

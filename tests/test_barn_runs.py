@@ -20,6 +20,7 @@ from apfjax.errors import InputError
 from apfjax.sweep.outputs import barn_scores
 from apfjax.worlds import barn
 from tests import reference
+from tests.helpers import assert_agrees_with_reference
 
 # 0, 150, 299: the first, a middle and the last world (they time out or collide at these
 # settings); 5 and 40: two that the robot crosses in about 100 steps (reached).
@@ -70,25 +71,9 @@ def _bits(a):
 
 
 def _check_against_reference(result, refs):
-    """tests/test_agreement.py's comparison: statuses, steps, time, headings, stalls and cuts
-    exactly; positions to 1e-9, w2cur to 1e-12 relative, the path metrics to 1e-9."""
-    statuses = set()
-    for i, ref in enumerate(refs):
-        n = ref["steps"]
-        statuses.add(ref["status"])
-        assert result.status_names[i] == ref["status"], f"world {WORLDS[i]}"
-        assert result.steps[i] == n and result.time[i] == ref["time"], (WORLDS[i], result.steps[i], n, result.time[i], ref["time"])
-        np.testing.assert_array_equal(result.heading[i, :n], ref["headings"], err_msg=f"world {WORLDS[i]}")
-        assert result.stall_events[i] == ref["stall_events"]
-        np.testing.assert_allclose(result.positions[i, : n + 1], ref["positions"], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(result.w2cur[i, :n], ref["w2cur"], rtol=1e-12)
-        assert result.cut_steps[i] == ref["cut_steps"], f"world {WORLDS[i]}"
-        for metric in ("path_length", "path_ratio", "min_clearance", "final_distance", "turning", "max_cut"):
-            got, want = getattr(result, metric)[i], ref[metric]
-            if np.isinf(want):
-                assert got == want
-            else:
-                assert abs(got - want) <= 1e-9, (metric, WORLDS[i], got, want)
+    """The agreement tests' comparison (tests/helpers.assert_agrees_with_reference), over more
+    than one outcome."""
+    statuses = assert_agrees_with_reference(result, refs, [f"world {w}" for w in WORLDS])
     assert len(statuses) >= 2, statuses  # more than one outcome, or it proves little
     return statuses
 

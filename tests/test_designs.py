@@ -13,7 +13,7 @@ from apfjax.sensitivity.analysis import analyse, sobol_indices
 from apfjax.sweep.designs import Design, Range
 from apfjax.sweep.runner import run_sweep
 from apfjax.sweep.spec import load_sweep
-from tests.helpers import cli, tables_equal
+from tests.helpers import DESIGN, cli, tables_equal
 
 ISHIGAMI_S1 = (0.3139, 0.4424, 0.0)  # a = 7, b = 0.1 (Ishigami and Homma 1990; SALib's documented example)
 ISHIGAMI_ST = (0.5576, 0.4424, 0.2437)
@@ -52,30 +52,12 @@ def test_morris_ranks_the_ishigami_inputs():
     assert mu["x3"] < mu["x1"] and mu["x3"] < mu["x2"] and all(v > 0 for v in mu.values())
 
 
-SWEEP = """
-name = "design"
-max_steps = 120
-[[scenarios]]
-generator = "random"
-count = 6
-seed = 5
-obstacles = [3, 6]
-[grid]
-variant = ["adaptive", "traditional"]
-restore = ["reset", "gradual"]
-[design]
-kind = "{kind}"
-n = {n}
-seed = 7
-sigma = {{low = 0.3, high = 3.0, scale = "log"}}
-lam = {{low = 0.1, high = 0.3}}
-eta = {{low = 1, high = 100, scale = "log"}}
-"""
+
 
 
 def _spec(tmp_path, kind="sobol", n=4):
     path = tmp_path / f"{kind}.toml"
-    path.write_text(SWEEP.format(kind=kind, n=n))
+    path.write_text(DESIGN.format(kind=kind, n=n))
     return load_sweep(path)
 
 
@@ -107,16 +89,6 @@ def test_design_points_lie_in_their_ranges_and_count_as_the_method_says(tmp_path
             assert sorted(np.floor(u * n).astype(int)) == list(range(n))
     again = _spec(tmp_path, kind, n)
     assert again.blocks == blocks and again.sample_sha256() == spec.sample_sha256()
-
-
-@pytest.fixture(scope="module")
-def design_run(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("design")
-    path = folder / "sobol.toml"
-    path.write_text(SWEEP.format(kind="sobol", n=4))
-    out = folder / "out"
-    run_sweep(load_sweep(path), out, chunk_runs=24, progress=False, report=False)
-    return path, out
 
 
 @pytest.mark.slow  # a design sweep first (the design_run fixture)

@@ -169,18 +169,6 @@ def test_compare_refuses_to_write_into_a_folder_swept_again_meanwhile(tiny, tmp_
     assert not (out / "compare").exists() and _manifest(out)["files"] == listed
 
 
-@pytest.fixture(scope="module")
-def design_run(tmp_path_factory):
-    from tests.test_designs import SWEEP
-
-    folder = tmp_path_factory.mktemp("design")
-    path = folder / "sobol.toml"
-    path.write_text(SWEEP.format(kind="sobol", n=4))
-    out = folder / "out"
-    run_sweep(load_sweep(path), out, chunk_runs=96, progress=False, report=False)
-    return path, out
-
-
 @pytest.mark.slow  # a design sweep, then another in between
 def test_sensitivity_refuses_to_write_into_a_folder_swept_again_meanwhile(design_run, tmp_path):
     from apfjax.sensitivity.command import compute, write
@@ -188,7 +176,7 @@ def test_sensitivity_refuses_to_write_into_a_folder_swept_again_meanwhile(design
     path, ref = design_run
     out = _copy(ref, tmp_path / "d")
     result = compute(out)
-    run_sweep(load_sweep(path), out, force=True, chunk_runs=96, progress=False, report=False)
+    run_sweep(load_sweep(path), out, force=True, chunk_runs=24, progress=False, report=False)
     with pytest.raises(InputError, match="changed while apfjax sensitivity ran"):
         write(result)
     assert not (out / "sensitivity.csv").exists() and "sensitivity.csv" not in _manifest(out)["files"]

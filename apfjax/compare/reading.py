@@ -17,9 +17,8 @@ from apfjax.files import VerifiedFile, arrow_source
 from apfjax.manifest import Manifest
 from apfjax.metrics import METRIC_KINDS
 from apfjax.params import UNUSED_BY_VARIANT
-from apfjax.results_check import check_results
+from apfjax.results_check import check_metric_values, check_results
 from apfjax.run_folder import MANIFEST, RunFolder
-from apfjax.sweep.outputs import checked_status
 from apfjax.sweep.spec import ALL_PARAMS, load_sweep
 
 RESULTS, SWEEP, REFERENCE = "results.parquet", "sweep.toml", "reference.parquet"
@@ -124,7 +123,7 @@ def _read_results(path: Path) -> tuple:
         for batch in pf.iter_batches(columns=columns, batch_size=65536):
             g = np.asarray(batch.column("grid_index"), dtype=np.int64)
             s = np.asarray(batch.column("scenario_index"), dtype=np.int64)
-            code = checked_status(batch, path, counts)
+            code = check_metric_values(batch, path, None)
             gs.append(g)
             ss.append(s)
             codes.append(code)

@@ -21,9 +21,10 @@ from apfjax import plots
 from apfjax.errors import InputError
 from apfjax.files import arrow_source
 from apfjax.metrics import STATUS_NAMES
+from apfjax.results_check import check_metric_values
 from apfjax.stats import wilson_interval
 from apfjax.sweep import binning
-from apfjax.sweep.outputs import by_source, checked_status, pooled
+from apfjax.sweep.outputs import by_source, pooled
 from apfjax.sweep.spec import ALL_PARAMS, POOLED
 from apfjax.tables import format_value
 
@@ -186,7 +187,7 @@ def scan_results(path: Path, spec, S: int, wanted: set) -> dict:
         if not (np.array_equal(g, rows // S) and np.array_equal(s, rows % S)):
             raise InputError("is not one row per (grid point, scenario) in order", source=str(path))
         offset += len(g)
-        checked_status(batch, path, ["steps"])
+        check_metric_values(batch, path, spec.max_steps)
         for c in names:
             v = batch.column(c).to_numpy(zero_copy_only=False).astype(float)
             v = v[np.isfinite(v)]

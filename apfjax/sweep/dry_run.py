@@ -100,8 +100,6 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
     resume, force, report = o.resume, o.force, o.report
     folder = ready.folder
     out = folder.path
-    if ready.previous is not None:
-        folder.check_unlocked()  # refused, as the run would be, while another process works there
     spec, scenarios, layout = ready.spec, ready.scenarios, ready.layout
     done = verified_done(folder, ready.previous, layout, lambda _: None, spec.max_steps) if resume else {}
     nothing_to_do = report_only = False

@@ -214,26 +214,6 @@ def column_arrays(batch, names) -> dict:
                 else batch.column(k).to_numpy(zero_copy_only=False)) for k in names}
 
 
-def checked_status(batch, path: Path, counts=()) -> np.ndarray:
-    """(n,) int8 status codes (into ``STATUS_NAMES``) of a batch of results read back, after
-    checking its values: InputError naming the column for a status that is not an outcome,
-    or a count of ``counts`` (column names) that is negative or missing."""
-    import pyarrow.compute as pc
-
-    from apfjax.errors import InputError, short
-    from apfjax.metrics import STATUS_NAMES
-
-    code = pc.index_in(batch.column("status"), value_set=pa.array(list(STATUS_NAMES), pa.string()))
-    if code.null_count:
-        bad = batch.column("status").filter(pc.is_null(code)).to_pylist()[0]
-        raise InputError(f"a status is {short(bad)}, not one of {', '.join(STATUS_NAMES)}", source=str(path), field="status")
-    for c in counts:
-        column = batch.column(c)
-        if column.null_count or (len(column) and pc.min(column).as_py() < 0):
-            raise InputError("holds a count that is negative or missing", source=str(path), field=c)
-    return np.asarray(code, dtype=np.int8)
-
-
 def summarise(results_path: Path, spec: SweepSpec) -> list[dict]:
     """Summary rows from ``results.parquet``, streamed batch by batch (rows of a grid point
     are contiguous), so memory stays bounded by one grid point's runs.
