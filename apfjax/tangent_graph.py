@@ -76,12 +76,14 @@ class ShortestPaths:
         return len(self.feasible)
 
 
-def shortest_paths(scenarios: Scenarios) -> ShortestPaths:
+def shortest_paths(scenarios: Scenarios, *, prune: bool = True) -> ShortestPaths:
     """The exact shortest free path of every scenario (see the module docstring).
 
     scenarios: :class:`~apfjax.scenarios.Scenarios`, ``S`` of them. Returns
     :class:`ShortestPaths`. Scenarios are grouped by obstacle count so that a block's
-    padding stays small; results do not depend on the grouping.
+    padding stays small; results do not depend on the grouping. ``prune``: first drop the
+    discs whose whole boundary lies inside other discs (the inner discs of dense clusters);
+    the paths are the same either way, ``False`` is slower and there to check that.
 
     Raises :class:`~apfjax.errors.InputError` (``shortest_paths: scenarios: ...``) for what
     a scenario file may not hold (a non-finite coordinate, a negative radius, a start or
@@ -96,7 +98,7 @@ def shortest_paths(scenarios: Scenarios) -> ShortestPaths:
     paths: list = [None] * S
     pieces: list = [None] * S
     for idx in _blocks(counts):
-        for s, (ok, total, path, parts) in zip(idx, _solve_block(scenarios, idx)):
+        for s, (ok, total, path, parts) in zip(idx, _solve_block(scenarios, idx, prune)):
             feasible[s], length[s], paths[s], pieces[s] = ok, total, path, parts
     return ShortestPaths(feasible, length, paths, pieces)
 
@@ -173,7 +175,8 @@ def _coverage(theta: np.ndarray, valid: np.ndarray, centre: np.ndarray, half: np
     counter-clockwise, is covered), ``starts_le``, ``starts_lt`` (covered arcs starting at
     or before / strictly before it), and (B, M) ``starts`` (covered arcs on the disc).
 
-    One sort of points and arc ends per disc: O(M log M) per tangent point, not O(M).
+    The arcs' ends sorted once per disc, then a binary search per tangent point: O(log M)
+    per point, not O(M).
     """
     B, M, P = theta.shape
     s = np.mod(centre - half, _TWO_PI)
@@ -182,28 +185,72 @@ def _coverage(theta: np.ndarray, valid: np.ndarray, centre: np.ndarray, half: np
     e = np.where(e >= _TWO_PI, e - _TWO_PI, e)
     init = wraps.sum(axis=2)  # (B, M): covered arcs that contain angle 0
     inf = np.inf
-    ang = np.concatenate([np.where(valid, theta, inf), np.where(covers, s, inf), np.where(covers, e, inf)], axis=2)
-    kind = np.concatenate([np.full(P, 1), np.full(M, 2), np.full(M, 0)])  # end 0, point 1, start 2
-    is_start = np.concatenate([np.zeros((B, M, P), bool), covers, np.zeros_like(covers)], axis=2)
-    is_end = np.concatenate([np.zeros((B, M, P), bool), np.zeros_like(covers), covers], axis=2)
-
-    def counts(tie):  # per point: starts and ends sorted before it (ties broken by ``tie``)
-        order = np.lexsort((np.broadcast_to(tie, ang.shape), ang), axis=-1)
-        cs = np.cumsum(np.take_along_axis(is_start, order, axis=2), axis=2)
-        ce = np.cumsum(np.take_along_axis(is_end, order, axis=2), axis=2)
-        back_s, back_e = np.empty_like(cs), np.empty_like(ce)
-        np.put_along_axis(back_s, order, cs, axis=2)
-        np.put_along_axis(back_e, order, ce, axis=2)
-        return back_s[:, :, :P], back_e[:, :, :P]
-
-    starts_lt, ends_le = counts(kind)  # ends, points, starts at one angle
-    starts_le, _ = counts(np.where(kind == 2, 0, kind))  # starts before points at one angle
+    n = covers.sum(axis=2)  # (B, M)
+    starts = np.sort(np.where(covers, s, inf), axis=2).reshape(B * M, M)  # covered arcs last (inf)
+    ends = np.sort(np.where(covers, e, inf), axis=2).reshape(B * M, M)
+    points = np.where(valid, theta, inf).reshape(B * M, P)
+    starts_lt, starts_le, ends_le = (np.empty((B * M, P), np.int64) for _ in range(3))
+    for row in range(B * M):  # a binary search per point: ties count exactly, with no tolerance
+        starts_lt[row] = np.searchsorted(starts[row], points[row], "left")
+        starts_le[row] = np.searchsorted(starts[row], points[row], "right")
+        ends_le[row] = np.searchsorted(ends[row], points[row], "right")
+    starts_lt, starts_le, ends_le = (np.minimum(x.reshape(B, M, P), n[..., None]) for x in (starts_lt, starts_le, ends_le))
     inside = init[..., None] + starts_lt - ends_le > 0
     after = init[..., None] + starts_le - ends_le > 0
-    return inside, after, starts_le, starts_lt, covers.sum(axis=2)
+    return inside, after, starts_le, starts_lt, n
 
 
-def _solve_block(scenarios: Scenarios, idx: np.ndarray):
+class _Pairs(NamedTuple):
+    """(B, M, M) geometry of every ordered pair of discs (i, j) of a block ((B, M) for ``whole``)."""
+
+    dij: np.ndarray  # centre distance
+    gamma: np.ndarray  # direction from c_i to c_j
+    safe: np.ndarray  # dij, at least the smallest positive float
+    pair: np.ndarray  # both present, i != j
+    cos_alpha: np.ndarray  # disc j covers the open arc of disc i within alpha of gamma (law of cosines)
+    alpha: np.ndarray  # that half-angle, less the tolerance
+    overlap: np.ndarray  # disc j covers a non-empty arc of disc i
+    whole: np.ndarray  # (B, M): disc i lies inside another disc
+
+
+def _pairs(c: np.ndarray, rho: np.ndarray, present: np.ndarray, tol: np.ndarray) -> _Pairs:
+    """The pair geometry of discs with centres c (B, M, 2), radii rho (B, M), tolerance tol (B,)."""
+    tiny = np.finfo(float).tiny
+    M = rho.shape[1]
+    tol3 = tol[:, None, None]
+    dv = c[:, None, :, :] - c[:, :, None, :]  # [b, i, j] = c_j - c_i
+    dij = np.hypot(dv[..., 0], dv[..., 1])
+    gamma = np.arctan2(dv[..., 1], dv[..., 0])
+    ri, rj = rho[:, :, None], rho[:, None, :]
+    pair = present[:, :, None] & present[:, None, :] & ~np.eye(M, dtype=bool)
+    safe = np.maximum(dij, tiny)
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):  # padded slots (radius 0) are masked below
+        cos_alpha = (dij ** 2 + ri ** 2 - rj ** 2) / (2.0 * safe * ri)
+    cos_alpha = np.where(dij > tol3, cos_alpha, np.where(rj > ri + tol3, -1.0, 1.0))
+    alpha = np.arccos(np.clip(cos_alpha, -1.0, 1.0)) - tol3 / np.maximum(ri, tiny)
+    overlap = pair & (dij < ri + rj - tol3) & (alpha > 0)
+    whole = (overlap & (cos_alpha <= -1.0)).any(axis=2)
+    return _Pairs(dij, gamma, safe, pair, cos_alpha, alpha, overlap, whole)
+
+
+def _covered(g: _Pairs) -> np.ndarray:
+    """(B, M) the discs whose whole boundary lies in the open union of the other discs.
+
+    Dropping all of them changes no shortest path: a free path never enters one (it would
+    cross its boundary, which lies inside another disc), and what they hold beyond the
+    other discs is a pocket cut off from free space (a path out of it would leave the
+    dropped discs' union through the boundary of one of them, inside a disc that stays).
+    Open arcs cover a circle exactly when the first point of each lies strictly inside
+    another.
+    """
+    covers = g.overlap & (g.cos_alpha > -1.0)
+    half = np.minimum(g.alpha, math.pi - 1e-12)
+    first = np.mod(g.gamma - half, _TWO_PI)
+    inside = _coverage(first, covers, g.gamma, half, covers)[0]
+    return g.whole | (covers.any(axis=2) & ~(covers & ~inside).any(axis=2))
+
+
+def _solve_block(scenarios: Scenarios, idx: np.ndarray, prune: bool = True):
     """Yields (feasible, length, polyline, pieces) for each scenario of ``idx``, in order."""
     from scipy.sparse import csr_array
     from scipy.sparse.csgraph import dijkstra
@@ -218,6 +265,16 @@ def _solve_block(scenarios: Scenarios, idx: np.ndarray):
     tol3 = tol[:, None, None]
     present = present & (rho > tol[:, None])  # a disc of radius 0 (point robot, point obstacle) blocks nothing
     rho = np.where(present, rho, 0.0)
+    g = _pairs(c, rho, present, tol)
+    if prune and M > 1:  # drop the discs that others cover: fewer tangents, the same paths
+        kept = present & ~_covered(g)
+        if (kept != present).any():
+            M = int(kept.sum(axis=1).max())
+            order = np.argsort(~kept, axis=1, kind="stable")[:, :M]
+            c = np.take_along_axis(c, order[..., None], axis=1)
+            present = np.take_along_axis(kept, order, axis=1)
+            rho = np.where(present, np.take_along_axis(rho, order, axis=1), 0.0)
+            g = _pairs(c, rho, present, tol)
 
     # Nodes: per scenario [start, goal, then P tangent slots on each of the M discs]:
     # slot 0/1 the start's tangents (+/-), 2/3 the goal's, 4 + 4j + q the bitangents with disc j
@@ -236,12 +293,8 @@ def _solve_block(scenarios: Scenarios, idx: np.ndarray):
         outside = d >= rho - tol[:, None]
         valid[:, :, 2 * k] = valid[:, :, 2 * k + 1] = present & outside
         blocked_end |= (present & ~outside).any(axis=1)
-    dv = c[:, None, :, :] - c[:, :, None, :]  # [b, i, j] = c_j - c_i
-    dij = np.hypot(dv[..., 0], dv[..., 1])
-    gamma = np.arctan2(dv[..., 1], dv[..., 0])
+    dij, gamma, safe, pair = g.dij, g.gamma, g.safe, g.pair
     ri, rj = rho[:, :, None], rho[:, None, :]
-    pair = present[:, :, None] & present[:, None, :] & ~np.eye(M, dtype=bool)
-    safe = np.maximum(dij, tiny)
     with np.errstate(over="ignore"):  # coincident centres: the ratios overflow to inf, clipped (and masked below)
         a_out = np.arccos(np.clip((ri - rj) / safe, -1.0, 1.0))
         a_in = np.arccos(np.clip((ri + rj) / safe, -1.0, 1.0))
@@ -254,12 +307,7 @@ def _solve_block(scenarios: Scenarios, idx: np.ndarray):
     theta = np.where(theta >= _TWO_PI, 0.0, theta)  # mod of a tiny negative angle rounds up to 2 pi
 
     # Disc k covers the open arc of disc i within alpha of the direction gamma[i, k] (law of cosines).
-    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):  # padded slots (radius 0) are masked below
-        cos_alpha = (dij ** 2 + ri ** 2 - rj ** 2) / (2.0 * safe * ri)
-    cos_alpha = np.where(dij > tol3, cos_alpha, np.where(rj > ri + tol3, -1.0, 1.0))
-    alpha = np.arccos(np.clip(cos_alpha, -1.0, 1.0)) - tol3 / np.maximum(ri, tiny)
-    overlap = pair & (dij < ri + rj - tol3) & (alpha > 0)
-    whole = (overlap & (cos_alpha <= -1.0)).any(axis=2)  # (B, M): disc i lies inside another disc
+    cos_alpha, alpha, overlap, whole = g.cos_alpha, g.alpha, g.overlap, g.whole
     inside, after, starts_le, starts_lt, n_starts = _coverage(theta, valid, gamma, np.minimum(alpha, math.pi - 1e-12),
                                                               overlap & (cos_alpha > -1.0))
     free_node = valid & ~inside & ~whole[..., None]

@@ -272,3 +272,18 @@ def test_a_bad_barn_sweep_is_refused_in_one_line(tmp_path, capsys, body, field, 
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("apfjax: error: ") and all(n in err for n in names), err
     assert not out.exists()
+
+
+def test_the_dry_runs_reference_estimate_follows_the_obstacle_counts(scenes):
+    """``--dry-run`` sizes the shortest-path reference by the obstacles (a BARN world costs
+    far more than a scene of 10 discs), and calibrated it times a sample of the scenes."""
+    from apfjax.sweep.dry_run import reference_estimate
+
+    small = apfjax.Scenarios.from_records([{"name": f"s{k}", "start": [0.0, 0.0], "goal": [10.0, 0.0], "robot_radius": 0.2,
+                                            "obstacles": [[1.0 + k * 0.8, 2.0, 0.3]] * 1 + [[x, -3.0, 0.2] for x in range(9)]}
+                                           for k in range(len(scenes))])
+    assert (small.obstacle_counts == 10).all() and (scenes.obstacle_counts > 180).all()
+    typical_barn, typical_small = reference_estimate(scenes, False), reference_estimate(small, False)
+    assert typical_barn > 50 * typical_small > 0
+    calibrated = reference_estimate(scenes, True)
+    assert 0 < calibrated < np.inf

@@ -701,6 +701,86 @@ def test_property_resolved_scenes_agree_with_the_fine_grid(rec):
         assert length - GRID_BELOW * H[1] <= grid <= length + GRID_ABOVE * H[1]
 
 
+# ----------------------------------------------------------------------------- pruning
+
+
+def assert_same_paths(a, b):
+    """Two ShortestPaths of the same scenarios agree to rounding."""
+    np.testing.assert_array_equal(a.feasible, b.feasible)
+    np.testing.assert_allclose(a.length[a.feasible], b.length[b.feasible], rtol=1e-12, atol=0)
+    for s in np.nonzero(a.feasible)[0]:
+        assert math.isclose(math.fsum(p.length for p in a.pieces[s]), math.fsum(p.length for p in b.pieces[s]), rel_tol=1e-12)
+
+
+def covered_flags(rec):
+    """(M,) which discs of ``rec`` the solver drops before it builds the graph."""
+    from apfjax import tangent_graph
+
+    c, rho = _xyr(rec)
+    M = len(rho)
+    present = np.ones((1, M), bool)
+    return tangent_graph._covered(tangent_graph._pairs(c[None], rho[None], present, np.array([1e-12])))[0]
+
+
+def pocket_scene(goal_inside_ring=False):
+    """A disc whose boundary a ring of smaller discs covers, leaving a pocket around its
+    centre that the ring does not reach: the large disc is redundant."""
+    obs = [[0.0, 0.0, 1.0]] + ring((0.0, 0.0), 1.0, 12, 0.45)
+    return record([-5.0, 0.3], [5.0, -0.2], 0.1, obs, "pocket")
+
+
+def dense_cluster_scene(seed: int) -> dict:
+    """Many overlapping discs in a small box (inner discs covered by their neighbours), as in BARN."""
+    rng = np.random.default_rng(seed)
+    R = 0.2
+    obs = [[float(x), float(y), 0.3] for x, y in rng.uniform([-2, -2], [2, 2], size=(int(rng.integers(30, 60)), 2))]
+    obs = [ob for ob in obs if _clear((-6, 0.5), [ob], R) and _clear((6, -0.5), [ob], R)]
+    return record([-6.0, 0.5], [6.0, -0.5], R, obs, f"cluster{seed}")
+
+
+def test_a_disc_whose_boundary_others_cover_is_dropped_and_the_path_stays():
+    rec = pocket_scene()
+    flags = covered_flags(rec)
+    assert flags[0] and not flags[1:].any()
+    pruned, unpruned = solve([rec]), apfjax.shortest_paths(apfjax.Scenarios.from_records([rec]), prune=False)
+    assert pruned.feasible[0]
+    assert_same_paths(pruned, unpruned)
+    check_path(pruned, 0, rec)
+    # dropping the disc by hand gives the same path: it never mattered
+    alone = solve([dict(rec, obstacles=rec["obstacles"][1:])])
+    assert_same_paths(pruned, alone)
+
+
+def test_a_ring_with_a_gap_covers_nothing():
+    rec = dict(pocket_scene(), obstacles=[[0.0, 0.0, 1.0]] + ring((0.0, 0.0), 1.0, 12, 0.45, skip=(3,)))
+    assert not covered_flags(rec).any()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_pruned_equals_unpruned_in_dense_clusters(seed):
+    rec = dense_cluster_scene(seed)
+    assert covered_flags(rec).sum() >= 3  # the construction does cover discs
+    sc = apfjax.Scenarios.from_records([rec])
+    pruned, unpruned = apfjax.shortest_paths(sc), apfjax.shortest_paths(sc, prune=False)
+    assert_same_paths(pruned, unpruned)
+    check_path(pruned, 0, rec)
+
+
+def test_pruned_equals_unpruned_on_barn_worlds():
+    from apfjax.worlds import barn
+
+    recs = barn.records([0, 77, 150, 299])
+    assert all(covered_flags(rec).sum() > 0 for rec in recs)
+    sc = apfjax.Scenarios.from_records(recs)
+    assert_same_paths(apfjax.shortest_paths(sc), apfjax.shortest_paths(sc, prune=False))
+
+
+def test_pruned_equals_unpruned_on_the_constructed_and_ring_scenes():
+    recs = [rec for rec, *_ in CONSTRUCTED] + [random_ring_scene(s) for s in range(8)] + [pocket_scene()]
+    sc = apfjax.Scenarios.from_records(recs)
+    assert_same_paths(apfjax.shortest_paths(sc), apfjax.shortest_paths(sc, prune=False))
+
+
 # ----------------------------------------------------------------------------- batching
 
 

@@ -51,6 +51,11 @@ CULLED_SLOTS = 12
 COMPILE_S = 3.0
 CULLED_COMPILE_S = 10.0
 LOAD_S = 0.1
+# The shortest-path reference costs one core about REFERENCE_S * M**1.5 per scenario of M
+# obstacles (AMD EPYC: 0.6 ms at 10, 10 ms at 60, 85 ms for a BARN world); calibrated, the
+# dry run times it on the scenarios with the most obstacles, REFERENCE_SAMPLE of this work.
+REFERENCE_S = 2.2e-5
+REFERENCE_SAMPLE = 2e4
 
 
 @dataclasses.dataclass
@@ -175,13 +180,32 @@ def dry_run(spec: SweepSpec, out: str | Path, options: SweepOptions | None = Non
     estimate = {
         "compile": sum(p.compile_s for p in programs),
         "kernel": sum(p.estimate_s for p in programs),
-        "reference": 0.0 if resume and ready.previous and ready.previous.reference else 5e-4 * len(scenarios),
+        "reference": 0.0 if resume and ready.previous and ready.previous.reference else reference_estimate(scenarios, calibrate),
         "heatmaps and recording": max(heatmaps * HEATMAP_S / 2, ready.logged_runs * RECORDED_RUN_S),
     }
     if report:  # its tables stream the results; the gallery reads a few dozen logged runs back
         estimate["report"] = REPORT_S + REPORT_RUN_S * spec.grid_size * len(scenarios)
     return DryRun(spec, out, what, spec.grid_size * len(scenarios), len(scenarios), _sources(ready.sources), len(layout),
                   layout.chunks[0].shape, len(pending), programs, memory / 2**20, recording_mb, ready.logged_runs, heatmaps, estimate)
+
+
+def reference_estimate(scenarios, calibrate: bool) -> float:
+    """Seconds the shortest-path reference of ``scenarios`` would take: the typical cost per
+    unit of work (M**1.5 a scenario of M obstacles), or (``calibrate``) the cost measured on
+    the scenarios with the most obstacles, scaled by the work of the others."""
+    work = np.maximum(scenarios.obstacle_counts, 1).astype(np.float64) ** 1.5
+    if not calibrate or not len(work):
+        return REFERENCE_S * float(work.sum())
+    import scipy.sparse.csgraph  # noqa: F401  (imported here, not timed)
+
+    from apfjax.tangent_graph import shortest_paths
+
+    order = np.argsort(-work, kind="stable")
+    n = int(np.searchsorted(np.cumsum(work[order]), REFERENCE_SAMPLE)) + 1
+    sample = np.sort(order[:n])
+    t = time.perf_counter()
+    shortest_paths(scenarios.subset(sample))
+    return (time.perf_counter() - t) * float(work.sum() / work[sample].sum())
 
 
 def _uncompiled(kernel, key, members) -> Program:
