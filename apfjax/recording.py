@@ -2,13 +2,15 @@
 
 What a recording holds (entity paths):
 
-* ``scenes/sNNNNNN``: one scenario, static: obstacles as circles of their true radii,
-  the goal's tolerance circle (``goal_ratio * lam``), start and goal points labelled
-  with the scenario name. Each logged scene, with the runs on it, is drawn on a tile of
-  a contact sheet of its own (shifted so that no two scenes overlap; the shift is in
-  its frame's label).
+* ``scenes/sNNNNNN``: one scenario, static: the goal's tolerance circle (``goal_ratio *
+  lam``, a closed line strip), start and goal points labelled with the scenario name. Each logged scene, with
+  the runs on it, is drawn on a tile of a contact sheet of its own (shifted so that no two
+  scenes overlap; the shift is in the start's and goal's labels).
+* ``scenes/sNNNNNN/obstacles``: its obstacles as filled discs of their true radii (points
+  of that radius: a world of hundreds of cylinders draws as fast as a few), under the paths.
 * ``scenes/sNNNNNN/frame``: the tile's frame, coloured by the worst outcome of the
-  scene's logged runs and labelled with its name, the outcomes and the shift.
+  scene's logged runs and labelled with its name and the outcomes (the labels show on a
+  sheet of up to :data:`SHOWN_LABELS` tiles; on a larger one, on hover).
 * ``scenes/sNNNNNN/shortest_path``: the scenario's shortest free path (the reference,
   :mod:`apfjax.tangent_graph`) as a thin line of its own colour, labelled with its
   length; an entity of its own, so the viewer can hide it.
@@ -24,7 +26,10 @@ What a recording holds (entity paths):
   the arena at the start's w2, as an image and a 3-D surface.
 
 A default blueprint (:meth:`Recorder.blueprint`) opens on the contact sheet, beside the
-w2 series, the heatmaps side by side and the legend.
+w2 series, the heatmaps side by side and the legend. Rerun's 2D views point y down, so the
+viewer shows the sheet mirrored top to bottom (the positions logged are the scenes' own,
+plus the tile's shift; a transform that mirrors y back makes the web viewer 0.41 draw the
+entities displaced from one another, so none is logged).
 Recording is headless: nothing is spawned or served; the file is written with a
 ``RecordingStream`` and ``save``, then ``disconnect``ed. Writing goes to a temporary
 name and is renamed at the end, so a reader never sees half a recording.
@@ -52,6 +57,9 @@ SHORTEST_PATH_COLOR = (150, 80, 210)
 FAILURE_FIRST = {COLLIDED: 0, TIMEOUT: 1, REACHED: 2}  # order in which runs are picked
 POTENTIAL_PICTURES = 16  # plans: potential pictures for at most this many scenarios
 POTENTIAL_RESOLUTION = 128
+RING_SEGMENTS = 48  # the goal's tolerance circle as a polygon of this many sides
+SHOWN_LABELS = 25  # a contact sheet of more tiles shows its frames' labels on hover only (they would overlap)
+OBSTACLE_DRAW_ORDER = 5.0  # below the frames (10), paths (20) and robots (30)
 TILE_GAP = 0.25  # the contact sheet's gap between tiles, as a share of the larger tile side
 # The views' entity queries (Rerun's query expressions: a path, or a path ending in "/**" for
 # its whole subtree; no other wildcard). The scene view draws scenes, paths and robots (the
@@ -131,10 +139,11 @@ def contact_sheet(boxes: list[np.ndarray], gap: float = TILE_GAP) -> tuple[np.nd
     return offsets, np.stack([centres - half, centres + half], axis=1)
 
 
-def _circle_batch(centres, radii):
-    centres = np.asarray(centres, dtype=np.float32).reshape(-1, 2)
-    radii = np.asarray(radii, dtype=np.float32).reshape(-1, 1)
-    return centres, np.repeat(radii, 2, axis=1)
+def tolerance_ring(centre, radius: float, n: int = RING_SEGMENTS) -> np.ndarray:
+    """(n + 1, 2) float32 the closed polygon drawn for a circle of ``radius`` round ``centre``
+    (a line strip, drawn as the paths that end in it are)."""
+    t = np.linspace(0.0, 2.0 * np.pi, n + 1)
+    return (np.asarray(centre, np.float64) + radius * np.stack([np.cos(t), np.sin(t)], axis=1)).astype(np.float32)
 
 
 FLUSH_TIMEOUT_S = 120.0  # the SDK's encoder must hand over the recording within this
@@ -199,7 +208,8 @@ class Recorder:
             label = f"{scenarios.names[i]} #{i}: {counts or 'no runs logged'}"
             self.rec.log(f"scenes/s{i:06d}/frame", rr.Boxes2D(mins=[frame[0].astype(np.float32)],
                                                                sizes=[(frame[1] - frame[0]).astype(np.float32)],
-                                                               colors=[OUTCOME_COLORS[worst]], labels=[label], show_labels=True,
+                                                               colors=[OUTCOME_COLORS[worst]], labels=[label],
+                                                               show_labels=len(order) <= SHOWN_LABELS,
                                                                radii=rr.Radius.ui_points(2.0)), static=True)
 
     def _shift(self, index: int):
@@ -216,16 +226,15 @@ class Recorder:
         m = scenarios.obstacle_mask[index]
         name = scenarios.names[index]
         shift = self._shift(index)
-        centres, half = _circle_batch(
-            np.vstack([scenarios.obstacle_xy[index][m], scenarios.goal[index][None]]) + shift,
-            np.r_[scenarios.obstacle_radius[index][m], tolerance],
-        )
-        colors = [(120, 120, 120)] * int(m.sum()) + [(46, 160, 67)]
-        labels = [f"{name} obstacle {j}" for j in range(int(m.sum()))] + [f"{name} goal tolerance"]
         path = f"scenes/s{index:06d}"
+        self.rec.log(f"{path}/obstacles", rr.Points2D(
+            (scenarios.obstacle_xy[index][m] + shift).astype(np.float32), radii=scenarios.obstacle_radius[index][m].astype(np.float32),
+            colors=[(120, 120, 120)], labels=[f"{name} obstacle {j}" for j in range(int(m.sum()))], show_labels=False,
+            draw_order=OBSTACLE_DRAW_ORDER), static=True)
         self.rec.log(
             path,
-            rr.Ellipses2D(centers=centres, half_sizes=half, colors=colors, labels=labels, show_labels=False),
+            rr.LineStrips2D([tolerance_ring(scenarios.goal[index] + shift, tolerance)], colors=[(46, 160, 67)],
+                            radii=rr.Radius.ui_points(1.0), labels=[f"{name} goal tolerance"], show_labels=False),
             rr.Points2D(
                 (np.vstack([scenarios.start[index], scenarios.goal[index]]) + shift).astype(np.float32),
                 radii=[float(scenarios.robot_radius[index]), 0.08], colors=[(40, 90, 220), (46, 160, 67)],

@@ -177,3 +177,21 @@ def test_the_sensitivity_example_prints_what_it_quotes(shared_cli):
         printed |= {line.rstrip() for line in done.stdout.splitlines()}
     for line in quoted:
         assert "..." in line or line.rstrip() in printed, line
+
+
+def test_the_barn_pages_measured_blocks_are_the_scripts():
+    """Every measured block of docs/barn.md follows a marker that docs/make_barn.py fills
+    (and it fills no other), none is empty, and the picture it draws is there."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_barn", ROOT / "docs" / "make_barn.py")
+    make_barn = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_barn)
+    text = make_barn.PAGE.read_text()
+    blocks = {m.group(2): m.group(3) for m in make_barn.FENCE.finditer(text)}
+    documented = set(re.findall(r"^\* ``(\w+)``:", make_barn.__doc__, re.MULTILINE))
+    assert blocks and set(blocks) == documented
+    assert text.count("<!-- barn:") == len(blocks)
+    assert all(body.strip() for body in blocks.values())
+    assert make_barn.PICTURE.name in text and make_barn.PICTURE.is_file()
+    assert "apfjax sweep sweeps/barn.toml: " in blocks["wall"] and "exact McNemar" in blocks["best"]

@@ -145,9 +145,11 @@ def check_tiles(entities, indices):
         half = np.array(column(entities[f"{key}/frame"], "Boxes2D:half_sizes")[0][0].as_py()[0], float)
         frame = np.stack([centre - half, centre + half])
         frames[int(i)] = frame
-        c = np.array(column(entities[key], "Ellipses2D:centers")[0][0].as_py(), float)
-        h = np.array(column(entities[key], "Ellipses2D:half_sizes")[0][0].as_py(), float)
-        assert _inside(c - h, frame) and _inside(c + h, frame), (i, frame)
+        ring = np.array(column(entities[key], "LineStrips2D:strips")[0][0].as_py()[0], float)  # the goal's tolerance circle
+        assert _inside(ring, frame), (i, frame)
+        c = np.array(column(entities[f"{key}/obstacles"], "Points2D:positions")[0][0].as_py(), float).reshape(-1, 2)
+        r = np.array(column(entities[f"{key}/obstacles"], "Points2D:radii")[0][0].as_py(), float).reshape(-1, 1)
+        assert _inside(c - r, frame) and _inside(c + r, frame), (i, frame)
         assert _inside(column(entities[key], "Points2D:positions")[0][0].as_py(), frame)
         if f"{key}/shortest_path" in entities:
             assert _inside(column(entities[f"{key}/shortest_path"], "LineStrips2D:strips")[0][0].as_py()[0], frame)
@@ -192,9 +194,16 @@ def test_plan_recording(tmp_path):
     assert points[0] == f"case3 start ({start[0]:.4g}, {start[1]:.4g}), drawn shifted by ({shift[2][0]:+.4g}, {shift[2][1]:+.4g})"
     labels = column(entities["/grid/g000000/paths"], "LineStrips2D:labels")[0][0].as_py()
     assert labels[2].startswith("case3 #2: reached")
-    # obstacles with their true radii; the goal's tolerance circle is lam * goal_ratio
-    half = np.array(column(entities["/scenes/s000002"], "Ellipses2D:half_sizes")[0][0].as_py())
-    np.testing.assert_allclose(half, [[0.5, 0.5], [0.2, 0.2]], rtol=1e-6)
+    # obstacles as discs of their true radii, drawn under the paths; the goal's tolerance circle is lam * goal_ratio
+    obstacles = entities["/scenes/s000002/obstacles"]
+    np.testing.assert_allclose(column(obstacles, "Points2D:radii")[0][0].as_py(), [0.5], rtol=1e-6)
+    np.testing.assert_allclose(np.array(column(obstacles, "Points2D:positions")[0][0].as_py()) - shift[2],
+                               apfjax.paper_cases().obstacle_xy[2][apfjax.paper_cases().obstacle_mask[2]], rtol=1e-6)
+    assert column(obstacles, "Points2D:draw_order")[0][0].as_py() == [recording.OBSTACLE_DRAW_ORDER] and recording.OBSTACLE_DRAW_ORDER < 10
+    ring = np.array(column(entities["/scenes/s000002"], "LineStrips2D:strips")[0][0].as_py()[0])
+    goal = np.array(column(entities["/scenes/s000002"], "Points2D:positions")[0][0].as_py()[1])
+    assert len(ring) == recording.RING_SEGMENTS + 1 and np.array_equal(ring[0], ring[-1])
+    np.testing.assert_allclose(np.hypot(*(ring - goal).T), 0.2, rtol=1e-5)
     check_views(path, entities)
     verify(path)
 
@@ -291,3 +300,23 @@ def test_select_runs_rule():
     assert list(rows) == [1, 2, 4, 6]  # collided + timeout at point 0; timeout + first reached at point 1
     assert list(recording.select_runs(g, s, st, "all")) == list(range(7))
     assert len(recording.select_runs(g, s, st, "none")) == 0
+
+
+@pytest.mark.parametrize("n, shown", [(3, True), (recording.SHOWN_LABELS, True), (recording.SHOWN_LABELS + 1, False)])
+def test_frame_labels_show_on_a_small_sheet_and_on_hover_on_a_large_one(tmp_path, n, shown):
+    """A tile's caption is drawn beside it while the sheet is small; past SHOWN_LABELS
+    tiles the captions would overlap, and the viewer shows them on hover only."""
+    scenarios = apfjax.Scenarios.from_records([{"name": f"s{k}", "start": [0.0, 0.0], "goal": [5.0, 0.0], "robot_radius": 0.2,
+                                                "obstacles": [[2.5, 0.5, 0.3]]} for k in range(n)])
+    path = tmp_path / "sheet.rrd"
+    with recording.Recorder(path) as rec:
+        rec.lay_out(scenarios, {k: [0] for k in range(n)})
+        for k in range(n):
+            rec.scene(scenarios, k, 0.1)
+        rec.close("sheet")
+    entities, _ = read(path)
+    for k in range(n):
+        frame = entities[f"/scenes/s{k:06d}/frame"]
+        assert column(frame, "Boxes2D:show_labels")[0][0].as_py() == [shown]
+        assert column(frame, "Boxes2D:labels")[0][0].as_py() == [f"s{k} #{k}: 1 reached"]
+    check_tiles(entities, range(n))

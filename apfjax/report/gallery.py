@@ -72,7 +72,7 @@ class Recording:
             raise InputError(f"cannot be read as a Rerun recording ({str(exc).splitlines()[0][:200]})", source=self.source) from None
         self._parts: dict = {}
         for chunk in chunks:
-            if re.fullmatch(r"/grid/g\d+/paths|/scenes/s\d+(/shortest_path)?", chunk.entity_path):
+            if re.fullmatch(r"/grid/g\d+/paths|/scenes/s\d+(/shortest_path|/obstacles)?", chunk.entity_path):
                 self._parts.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
         self._scenes: dict = {}
 
@@ -93,20 +93,26 @@ class Recording:
             return self._scenes[s]
         entity = f"/scenes/s{s:06d}"
         batches = self._parts.get(entity, [])
-        centres = [c for b in batches for c in _cells(b, "Ellipses2D:centers") if c]
-        half = [c for b in batches for c in _cells(b, "Ellipses2D:half_sizes") if c]
+        rings = [c for b in batches for c in _cells(b, "LineStrips2D:strips") if c]
         points = [c for b in batches for c in _cells(b, "Points2D:positions") if c]
         radii = [c for b in batches for c in _cells(b, "Points2D:radii") if c]
-        if not (centres and half and points and radii) or len(points[0]) != 2:
-            raise InputError(f"logs runs of scenario {s} without its scene (entity {entity})", source=self.source)
-        c, h = np.asarray(centres[0], float).reshape(-1, 2), np.asarray(half[0], float).reshape(-1, 2)
+        obstacles = self._parts.get(f"{entity}/obstacles", [])
+        centres = [c for b in obstacles for c in _cells(b, "Points2D:positions") if c is not None]
+        sizes = [c for b in obstacles for c in _cells(b, "Points2D:radii") if c is not None]
+        if (not (rings and points and radii and centres and sizes) or len(points[0]) != 2 or len(centres[0]) != len(sizes[0])
+                or len(rings[0][0]) < 3):
+            raise InputError(f"logs runs of scenario {s} without its scene (entities {entity} and {entity}/obstacles)",
+                             source=self.source)
+        c, r = np.asarray(centres[0], float).reshape(-1, 2), np.asarray(sizes[0], float).reshape(-1)
+        goal = np.asarray(points[0][1], float)
+        tolerance = float(np.hypot(*(np.asarray(rings[0][0][0], float) - goal)))  # the ring's first vertex
         shortest = None
         for b in self._parts.get(f"{entity}/shortest_path", []):
             strips = [x for x in _cells(b, "LineStrips2D:strips") if x]
             if strips:
                 shortest = np.asarray(strips[0][0], float).reshape(-1, 2)
-        self._scenes[s] = Scene(np.c_[c[:-1], h[:-1, 0]], np.asarray(points[0][0], float), np.asarray(points[0][1], float),
-                                float(h[-1, 0]), float(radii[0][0]), shortest)
+        self._scenes[s] = Scene(np.c_[c, r], np.asarray(points[0][0], float), np.asarray(points[0][1], float),
+                                tolerance, float(radii[0][0]), shortest)
         return self._scenes[s]
 
 
