@@ -211,6 +211,8 @@ class _Pairs(NamedTuple):
     alpha: np.ndarray  # that half-angle, less the tolerance
     overlap: np.ndarray  # disc j covers a non-empty arc of disc i
     whole: np.ndarray  # (B, M): disc i lies inside another disc
+    covers: np.ndarray  # overlap, less the discs j that hold disc i whole
+    half: np.ndarray  # alpha below pi: the covered arcs as :func:`_coverage` takes them
 
 
 def _pairs(c: np.ndarray, rho: np.ndarray, present: np.ndarray, tol: np.ndarray) -> _Pairs:
@@ -230,7 +232,8 @@ def _pairs(c: np.ndarray, rho: np.ndarray, present: np.ndarray, tol: np.ndarray)
     alpha = np.arccos(np.clip(cos_alpha, -1.0, 1.0)) - tol3 / np.maximum(ri, tiny)
     overlap = pair & (dij < ri + rj - tol3) & (alpha > 0)
     whole = (overlap & (cos_alpha <= -1.0)).any(axis=2)
-    return _Pairs(dij, gamma, safe, pair, cos_alpha, alpha, overlap, whole)
+    return _Pairs(dij, gamma, safe, pair, cos_alpha, alpha, overlap, whole, overlap & (cos_alpha > -1.0),
+                  np.minimum(alpha, math.pi - 1e-12))
 
 
 def _covered(g: _Pairs) -> np.ndarray:
@@ -243,11 +246,9 @@ def _covered(g: _Pairs) -> np.ndarray:
     Open arcs cover a circle exactly when the first point of each lies strictly inside
     another.
     """
-    covers = g.overlap & (g.cos_alpha > -1.0)
-    half = np.minimum(g.alpha, math.pi - 1e-12)
-    first = np.mod(g.gamma - half, _TWO_PI)
-    inside = _coverage(first, covers, g.gamma, half, covers)[0]
-    return g.whole | (covers.any(axis=2) & ~(covers & ~inside).any(axis=2))
+    first = np.mod(g.gamma - g.half, _TWO_PI)
+    inside = _coverage(first, g.covers, g.gamma, g.half, g.covers)[0]
+    return g.whole | (g.covers.any(axis=2) & ~(g.covers & ~inside).any(axis=2))
 
 
 def _solve_block(scenarios: Scenarios, idx: np.ndarray, prune: bool = True):
@@ -307,9 +308,8 @@ def _solve_block(scenarios: Scenarios, idx: np.ndarray, prune: bool = True):
     theta = np.where(theta >= _TWO_PI, 0.0, theta)  # mod of a tiny negative angle rounds up to 2 pi
 
     # Disc k covers the open arc of disc i within alpha of the direction gamma[i, k] (law of cosines).
-    cos_alpha, alpha, overlap, whole = g.cos_alpha, g.alpha, g.overlap, g.whole
-    inside, after, starts_le, starts_lt, n_starts = _coverage(theta, valid, gamma, np.minimum(alpha, math.pi - 1e-12),
-                                                              overlap & (cos_alpha > -1.0))
+    whole = g.whole
+    inside, after, starts_le, starts_lt, n_starts = _coverage(theta, valid, gamma, g.half, g.covers)
     free_node = valid & ~inside & ~whole[..., None]
     point = c[:, :, None, :] + rho[:, :, None, None] * np.stack([np.cos(theta), np.sin(theta)], axis=-1)  # (B, M, P, 2)
 

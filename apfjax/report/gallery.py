@@ -111,8 +111,7 @@ class Recording:
             strips = [x for x in _cells(b, "LineStrips2D:strips") if x]
             if strips:
                 shortest = np.asarray(strips[0][0], float).reshape(-1, 2)
-        self._scenes[s] = Scene(np.c_[c, r], np.asarray(points[0][0], float), np.asarray(points[0][1], float),
-                                tolerance, float(radii[0][0]), shortest)
+        self._scenes[s] = Scene(np.c_[c, r], np.asarray(points[0][0], float), goal, tolerance, float(radii[0][0]), shortest)
         return self._scenes[s]
 
 
